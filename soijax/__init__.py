@@ -1,0 +1,26 @@
+"""soijax: bimanual manipulation of deformable loops through a structure of interest.
+
+MJX simulation and data (:mod:`soijax.sim`, :mod:`soijax.data`), particle graphs and a
+Flax GNN dynamics model (:mod:`soijax.graph`, :mod:`soijax.dynamics`), point-set costs
+(:mod:`soijax.costs`), constraints and MPC (:mod:`soijax.constraints`,
+:mod:`soijax.planning`), tasks (:mod:`soijax.tasks`).
+"""
+
+from soijax import _xla
+
+_xla.configure()
+
+__version__ = "0.1.0"
+
+from soijax import config, constraints, costs, graph  # noqa: E402
+from soijax.constraints import Bounds  # noqa: E402
+from soijax.costs import chamfer, chamfer_mean, exact_emd, geodesic_distance, hybrid, hybrid_metric, sinkhorn_emd  # noqa: E402
+from soijax.dynamics import DynState, ModelConfig, TrainConfig, load_checkpoint, save_checkpoint  # noqa: E402
+from soijax.planning import Controller, CostConfig, PlannerConfig, PlanResult, plan  # noqa: E402
+
+__all__ = [
+    "Bounds", "Controller", "CostConfig", "DynState", "ModelConfig", "PlanResult", "PlannerConfig",
+    "TrainConfig", "chamfer", "chamfer_mean", "config", "constraints", "costs", "exact_emd",
+    "geodesic_distance", "graph", "hybrid", "hybrid_metric", "load_checkpoint", "plan", "save_checkpoint",
+    "sinkhorn_emd",
+]

@@ -1,0 +1,123 @@
+"""The ``soijax`` command: ``soijax demo | generate | train | inspect``.
+
+Every subcommand's settings are dataclasses; each field is an option named by its
+dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
+:mod:`soijax.config`. ``soijax SUBCOMMAND --help`` lists them with their defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def _enable_cache() -> None:
+    import jax
+
+    cache = os.environ.get("SOIJAX_JAX_CACHE", str(Path.home() / ".cache" / "soijax" / "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _demo(args) -> int:
+    from soijax.config import from_options
+    from soijax.tasks.servoing import DemoConfig, run_demo
+
+    cfg = from_options(args, "demo", DemoConfig())
+    result = run_demo(cfg, progress=not args.quiet)
+    return 0 if result.success or not args.strict else 1
+
+
+def _generate(args) -> int:
+    from soijax.config import from_options
+    from soijax.data.dataset import GenerateConfig, generate
+
+    cfg = from_options(args, "data", GenerateConfig())
+    out = generate(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
+    print(f"wrote {cfg.n_episodes} episodes × {cfg.n_frames} frames to {out}")
+    return 0
+
+
+def _train(args) -> int:
+    from soijax.config import from_options
+    from soijax.data.dataset import load_dataset
+    from soijax.dynamics import ModelConfig, TrainConfig, loss_curve_png, train
+
+    ds = load_dataset(args.dataset)
+    mcfg = from_options(args, "model", ModelConfig())
+    tcfg = from_options(args, "train", TrainConfig())
+    out = Path(args.out)
+    result = train(
+        ds.particles, ds.grippers, ds.actions, mcfg, tcfg, checkpoint=out, progress=not args.quiet,
+        extra={"generate_config": ds.meta["config"], "dataset": str(args.dataset)},
+    )
+    curve = out.with_suffix(".png")
+    loss_curve_png(result.history, curve)
+    print(f"best validation loss {result.best_val:.4e} at epoch {result.best_epoch}; checkpoint {out}; curve {curve}")
+    return 0
+
+
+def _inspect(args) -> int:
+    from soijax.data.dataset import load_dataset
+
+    ds = load_dataset(args.dataset)
+    cfg = ds.meta["config"]
+    print(f"{args.dataset}: {ds.n_episodes} episodes × {ds.n_frames} frames × {ds.n_particles} particles")
+    print(f"loop: {json.dumps(cfg['loop'])}")
+    for name, arr in ds.arrays().items():
+        if arr.dtype.kind == "f":
+            print(f"  {name:10s} {str(arr.shape):22s} min {arr.min():+.4f} max {arr.max():+.4f}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from soijax.config import add_options
+    from soijax.data.dataset import GenerateConfig
+    from soijax.dynamics import ModelConfig, TrainConfig
+    from soijax.tasks.servoing import DemoConfig
+
+    parser = argparse.ArgumentParser(prog="soijax", description=__doc__.splitlines()[0])
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="closed-loop shape servoing with the shipped model; prints numbers, writes a PNG")
+    p.add_argument("--strict", action="store_true", help="exit 1 if the episode fails")
+    add_options(p, "demo", DemoConfig())
+    p.set_defaults(func=_demo)
+
+    p = sub.add_parser("generate", help="collect random-policy episodes in MJX and write a dataset")
+    p.add_argument("out", help="dataset directory")
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset with another configuration")
+    add_options(p, "data", GenerateConfig())
+    p.set_defaults(func=_generate)
+
+    p = sub.add_parser("train", help="train the particle dynamics on a dataset")
+    p.add_argument("dataset", help="dataset directory (from `soijax generate`)")
+    p.add_argument("--out", default="model.msgpack", help="checkpoint path (a loss-curve PNG goes beside it)")
+    add_options(p, "model", ModelConfig())
+    add_options(p, "train", TrainConfig())
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("inspect", help="summarise a dataset")
+    p.add_argument("dataset")
+    p.set_defaults(func=_inspect)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _enable_cache()
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"soijax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

@@ -1,0 +1,97 @@
+"""One configuration mechanism: frozen dataclasses, overridable from the command line.
+
+Every field of a (possibly nested) dataclass becomes an option named by its dotted
+path: ``--planner.samples 512``, ``--loop.n_links 24``, ``--train.epochs 10``.
+Booleans take ``true``/``false``; tuples take comma-separated values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from typing import Any
+
+
+def _is_dataclass_type(t) -> bool:
+    return isinstance(t, type) and dataclasses.is_dataclass(t)
+
+
+def _parse_bool(s: str) -> bool:
+    v = s.strip().lower()
+    if v in ("1", "true", "yes", "on"):
+        return True
+    if v in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
+def _converter(default: Any, annotation: Any):
+    if isinstance(default, bool):
+        return _parse_bool
+    if isinstance(default, tuple):
+        inner = type(default[0]) if default else float
+        return lambda s: tuple(inner(x) for x in s.split(",") if x != "")
+    if default is None:
+        return str
+    return type(default)
+
+
+def _fields(cls):
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        yield f, hints.get(f.name, f.type)
+
+
+def add_options(parser: argparse.ArgumentParser, name: str, instance) -> None:
+    """Add one ``--name.field`` option per leaf field of the dataclass ``instance``."""
+    group = parser.add_argument_group(f"{name} ({type(instance).__name__})")
+    for f, ann in _fields(type(instance)):
+        value = getattr(instance, f.name)
+        dotted = f"{name}.{f.name}"
+        if dataclasses.is_dataclass(value):
+            add_options(parser, dotted, value)
+            continue
+        shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+        group.add_argument(
+            f"--{dotted}", dest=dotted, type=_converter(value, ann), default=None, metavar=type(value).__name__.upper(),
+            help=f"default: {shown}",
+        )
+
+
+def from_options(args: argparse.Namespace, name: str, instance):
+    """``instance`` with the fields that ``args`` set replaced (validation re-runs)."""
+    changes = {}
+    for f, _ in _fields(type(instance)):
+        value = getattr(instance, f.name)
+        dotted = f"{name}.{f.name}"
+        if dataclasses.is_dataclass(value):
+            new = from_options(args, dotted, value)
+            if new is not value:
+                changes[f.name] = new
+            continue
+        given = getattr(args, dotted, None)
+        if given is not None:
+            changes[f.name] = given
+    return dataclasses.replace(instance, **changes) if changes else instance
+
+
+def to_dict(instance) -> dict:
+    return dataclasses.asdict(instance)
+
+
+def from_dict(cls, d: dict):
+    """Rebuild a (nested) dataclass from :func:`to_dict`'s output; unknown keys are an error."""
+    kwargs = {}
+    known = {f.name: (f, ann) for f, ann in _fields(cls)}
+    unknown = set(d) - set(known)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+    for k, v in d.items():
+        f, ann = known[k]
+        if _is_dataclass_type(ann):
+            v = from_dict(ann, v)
+        elif isinstance(f.default, tuple) or (isinstance(v, list)):
+            v = tuple(v)
+        kwargs[k] = v
+    return cls(**kwargs)

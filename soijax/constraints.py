@@ -1,0 +1,146 @@
+"""The bimanual constraints: step bound ``‖a_t‖ ≤ ε`` and ``d_lb ≤ ‖R0 − R1‖ ≤ d_ub``.
+
+Both the data-collection policy and the planner honour them *by construction*:
+:func:`project` maps any proposed action to a feasible one, and every action that
+leaves this module feasible stays feasible in floating point (the bounds are
+tightened by a small margin inside).
+
+The action norm mixes metres and radians, so yaw is counted as the arc it sweeps at
+``rot_radius`` (10 cm by default): ``‖a‖² = Σ_arms ‖Δp‖² + (rot_radius·Δrz)²``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounds:
+    """Constraint set.
+
+    Attributes:
+      eps: bound on the (weighted) norm of one bimanual action, m.
+      d_lb, d_ub: bounds on the distance between the two grippers, m.
+      rot_radius: length that converts yaw to arc length in the action norm, m.
+    """
+
+    eps: float = 0.03
+    d_lb: float = 0.12
+    d_ub: float = 0.40
+    rot_radius: float = 0.1
+
+    def __post_init__(self):
+        if not (self.eps > 0):
+            raise ValueError(f"eps must be positive, got {self.eps}")
+        if not (0 <= self.d_lb < self.d_ub):
+            raise ValueError(f"need 0 <= d_lb < d_ub, got d_lb={self.d_lb}, d_ub={self.d_ub}")
+
+    @property
+    def weights(self) -> np.ndarray:
+        return np.array([1.0, 1.0, 1.0, self.rot_radius] * 2)
+
+
+_MARGIN = 1e-4  # relative tightening so that rounding never lands outside
+
+
+def action_norm(bounds: Bounds, action: jax.Array) -> jax.Array:
+    """Weighted norm of one action (8,); its gradient is finite at zero."""
+    v = action * jnp.asarray(bounds.weights, action.dtype)
+    return jnp.sqrt(jnp.sum(v * v) + 1e-30)
+
+
+def gripper_distance(grippers: jax.Array) -> jax.Array:
+    """Distance between the two gripper positions of ``grippers`` (2, 4)."""
+    return jnp.linalg.norm(grippers[0, :3] - grippers[1, :3])
+
+
+def clip_norm(bounds: Bounds, action: jax.Array) -> jax.Array:
+    """Scale ``action`` (8,) down onto the ball ``‖a‖ ≤ ε`` if it lies outside."""
+    n = action_norm(bounds, action)
+    eps = bounds.eps * (1 - _MARGIN)
+    return action * jnp.minimum(1.0, eps / jnp.maximum(n, 1e-12))
+
+
+def _first_exit(c0, c1, c2, r2):
+    """Smallest s in (0, 1] where the quadratic c0 + c1 s + c2 s² reaches r2, else 1.
+
+    Every division and square root is guarded on both sides of its ``where`` so that
+    the gradient stays finite on the branch that is not taken.
+    """
+    disc = c1 * c1 - 4 * c2 * (c0 - r2)
+    has_real = disc > 0
+    sq = jnp.where(has_real, jnp.sqrt(jnp.where(has_real, disc, 1.0)), 0.0)
+    quad = c2 > 1e-16
+    safe_c2 = jnp.where(quad, c2, 1.0)
+    lin_ok = jnp.abs(c1) > 1e-16
+    lin = (r2 - c0) / jnp.where(lin_ok, c1, 1.0)
+    roots = jnp.stack([(-c1 - sq) / (2 * safe_c2), (-c1 + sq) / (2 * safe_c2)])
+    valid = jnp.where(quad, has_real, lin_ok) & (jnp.where(quad, roots, lin) > 0)
+    roots = jnp.where(quad, roots, jnp.stack([lin, lin]))
+    roots = jnp.where(valid, roots, 2.0)
+    return jnp.minimum(1.0, jnp.min(roots))
+
+
+def feasible_fraction(bounds: Bounds, grippers: jax.Array, action: jax.Array) -> jax.Array:
+    """Largest ``s ∈ [0, 1]`` such that the motion ``s·a`` keeps the gripper distance in bounds.
+
+    The distance is a convex quadratic (under the square root) in ``s``, so the
+    feasible set around ``s = 0`` is an interval that ends at the first crossing of
+    ``d_ub`` or ``d_lb``. If the grippers start outside the bounds, translation is
+    only allowed in the direction that reduces the violation.
+    """
+    r = grippers[0, :3] - grippers[1, :3]
+    a = action.reshape(2, 4)
+    v = a[0, :3] - a[1, :3]
+    c0, c1, c2 = r @ r, 2 * (r @ v), v @ v
+    lb = (bounds.d_lb * (1 + _MARGIN)) ** 2
+    ub = (bounds.d_ub * (1 - _MARGIN)) ** 2
+    s_ub = jnp.where(c0 < ub, _first_exit(c0, c1, c2, ub), jnp.where(c1 < 0, 1.0, 0.0))
+    # leaving the lower bound: the squared distance decreases through lb
+    s_lb = jnp.where(c0 > lb, _first_exit(c0, c1, c2, lb), jnp.where(c1 > 0, 1.0, 0.0))
+    return jnp.clip(jnp.minimum(s_ub, s_lb), 0.0, 1.0)
+
+
+def project(bounds: Bounds, grippers: jax.Array, action: jax.Array) -> jax.Array:
+    """A feasible action near ``action`` (8,) for grippers at ``grippers`` (2, 4).
+
+    Clip to the step bound, then shorten the translations (both arms by the same
+    factor; yaw is untouched, it does not move the grippers apart) until the
+    gripper distance stays within ``[d_lb, d_ub]``.
+    """
+    a = clip_norm(bounds, action)
+    s = feasible_fraction(bounds, grippers, a)
+    mask = jnp.asarray([1.0, 1.0, 1.0, 0.0] * 2, a.dtype)
+    return a * (mask * s + (1 - mask))
+
+
+def project_sequence(bounds: Bounds, grippers: jax.Array, actions: jax.Array):
+    """Project a sequence ``actions`` (T, 8) step by step from ``grippers`` (2, 4).
+
+    Returns ``(feasible actions (T, 8), gripper poses after each step (T, 2, 4))``.
+    """
+
+    def body(g, a):
+        a = project(bounds, g, a)
+        g = g + a.reshape(2, 4)
+        return g, (a, g)
+
+    _, (acts, grips) = jax.lax.scan(body, grippers, actions)
+    return acts, grips
+
+
+def is_feasible(bounds: Bounds, grippers: np.ndarray, actions: np.ndarray, tol: float = 1e-6) -> bool:
+    """Host-side check that ``actions`` (T, 8) from ``grippers`` (2, 4) satisfy both bounds."""
+    g = np.asarray(grippers, np.float64).copy()
+    for a in np.asarray(actions, np.float64).reshape(-1, 8):
+        if np.linalg.norm(a * bounds.weights) > bounds.eps * (1 + tol):
+            return False
+        g = g + a.reshape(2, 4)
+        d = np.linalg.norm(g[0, :3] - g[1, :3])
+        if not (bounds.d_lb * (1 - tol) <= d <= bounds.d_ub * (1 + tol)):
+            return False
+    return True

@@ -1,0 +1,479 @@
+"""Point-set distances between particle clouds, for ONE scene.
+
+Every JAX function here takes a single scene (``x: (n, d)``, ``y: (m, d)``)
+and is pure, so batches are handled with ``jax.vmap`` at the call site and the
+functions can be jitted and differentiated w.r.t. ``x`` (and ``y``).  The
+host-side functions (``exact_emd``, ``exact_assignment``, ``hybrid_metric``,
+``geodesic_distance``) take NumPy arrays, validate them and are meant for
+evaluation and reports, not for gradients.
+
+Distances
+---------
+* ``chamfer``       -- the paper's CD: summed squared nearest-neighbour distances
+  in both directions.
+* ``chamfer_mean``  -- scale-free per-point mean variant (squared or not).
+* ``sinkhorn_emd``  -- EMD approximated with an entropic (Sinkhorn, ott-jax)
+  transport plan held constant, so its gradient is the envelope gradient.
+* ``hybrid``        -- ``alpha * CD + beta * EMD`` (training loss / planning cost).
+* ``hybrid_metric`` -- host-side reporting metric in metres.
+* ``exact_emd`` / ``exact_assignment`` -- Hungarian-algorithm EMD and bijection.
+* ``geodesic_distance`` -- GD along the kNN graph of both sets.
+
+Choosing epsilon (metre-scale scenes)
+-------------------------------------
+``epsilon`` is ABSOLUTE, in the units of the ground cost (metres; the cost is
+the plain Euclidean distance, not its square).  Plain Sinkhorn needs on the
+order of ``cost_scale / epsilon`` iterations, so at ``epsilon=1e-3`` m and 100
+iterations an un-accelerated solver stops far from the optimal plan and
+underestimates the EMD by 15-40 % on 64-particle loops of radius 0.15-0.3 m
+(measured).  ``sinkhorn_plan`` therefore anneals epsilon geometrically from
+``anneal * epsilon`` down to ``epsilon`` over the first 70 % of the iterations
+and over-relaxes the dual updates (``relaxation``; ott's constant
+``Momentum``).  With the defaults (``epsilon=1e-3``, ``iterations=100``,
+``anneal=30``, ``relaxation=1.7``), measured against the exact EMD on 16-64
+random scene pairs per setting (float32; loops of radius 0.15 m / 0.3 m with
+1-2 cm noise, offsets 0-10 cm, and unit cubes):
+
+* n <= 64 particles: typically < 1.2 %, worst seen 2.3 % (one of 64
+  interleaved 0.3 m loop pairs); cubes of side 0.1-2 m: < 1.7 %;
+* n = 128: < 4 %, n = 256: < 7 % (underestimates); ``iterations=200``
+  brings these to < 1.5 % and < 3 %.
+* Harder cases: noise-free (1-D) 0.3 m loops, n = 64: up to 1.5 %, n = 200:
+  up to 17 % at 100 iterations.  Small scenes where the per-point EMD is only
+  a few mm (0.05 m loops, 5 mm noise): +2..4 % entropic bias at n = 64 --
+  scale epsilon with the scene (the problem is scale-equivariant: multiplying
+  points and epsilon by s multiplies the EMD by s).
+
+Larger epsilon adds a positive entropic bias (``epsilon=1e-2`` m: +15 % on the
+0.15 m loops even when converged); much smaller epsilon converges too slowly
+for a 100-iteration budget.  ``relaxation=1.8`` was unstable (errors > 100 %
+on unit cubes) and 1.6 converges visibly slower: keep 1.7.  An epsilon far too
+small for the scene gives a poor but finite value (see ``sinkhorn_plan``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import scipy.optimize
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.spatial
+import scipy.spatial.distance
+from ott.geometry import costs as ott_costs
+from ott.geometry import epsilon_scheduler
+from ott.geometry import pointcloud
+from ott.problems.linear import linear_problem
+from ott.solvers.linear import acceleration
+from ott.solvers.linear import sinkhorn as ott_sinkhorn
+
+__all__ = [
+    "ALPHA",
+    "BETA",
+    "chamfer",
+    "chamfer_mean",
+    "sinkhorn_plan",
+    "sinkhorn_emd",
+    "hybrid",
+    "hybrid_metric",
+    "exact_emd",
+    "exact_assignment",
+    "geodesic_distance",
+]
+
+ALPHA = 0.15
+BETA = 0.85
+
+# Fraction of the iteration budget over which epsilon is annealed down to its
+# target; the remaining iterations run at the target to settle the marginals.
+_ANNEAL_FRACTION = 0.7
+
+
+# ----------------------------------------------------------------------------
+# JAX helpers
+# ----------------------------------------------------------------------------
+
+
+def _sq_dists(x, y):
+    """Pairwise squared distances.
+
+    x: (n, d), y: (m, d) -> (n, m).  Uses explicit differences rather than
+    ``|x|^2 + |y|^2 - 2 x.y`` so the result is never negative and is exact for
+    coincident points (the sets here are small).
+    """
+    diff = x[:, None, :] - y[None, :, :]
+    return jnp.sum(diff * diff, axis=-1)
+
+
+def _safe_sqrt(d2):
+    """sqrt with a finite (zero) gradient at 0.
+
+    The double ``where`` keeps the value exact and stops the 1/(2 sqrt(0)) in
+    the untaken branch from turning into NaN in the backward pass.
+    """
+    positive = d2 > 0.0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)
+
+
+def _dists(x, y):
+    """Pairwise Euclidean distances, (n, d), (m, d) -> (n, m), NaN-free grads."""
+    return _safe_sqrt(_sq_dists(x, y))
+
+
+# ----------------------------------------------------------------------------
+# Chamfer
+# ----------------------------------------------------------------------------
+
+
+def chamfer(x, y):
+    """Paper's Chamfer distance (squared distances, summed over both sets).
+
+    ``CD = sum_{x in X} min_y |x - y|^2 + sum_{y in Y} min_x |x - y|^2``.
+
+    Args:
+      x: (n, d) points.
+      y: (m, d) points; m may differ from n.
+
+    Returns:
+      Scalar, in squared length units.
+    """
+    d2 = _sq_dists(x, y)
+    return jnp.sum(jnp.min(d2, axis=1)) + jnp.sum(jnp.min(d2, axis=0))
+
+
+def chamfer_mean(x, y, squared=True):
+    """Per-point mean Chamfer: ``0.5 * (mean_x min_y D + mean_y min_x D)``.
+
+    Scale-free in the number of points, so it can be mixed with a per-point EMD.
+
+    Args:
+      x: (n, d) points.
+      y: (m, d) points.
+      squared: D is the squared distance if True (squared length units), the
+        Euclidean distance otherwise (length units; gradient is finite at
+        coincident points).
+
+    Returns:
+      Scalar.
+    """
+    d = _sq_dists(x, y)
+    if not squared:  # Python bool, fixed at trace time
+        d = _safe_sqrt(d)
+    return 0.5 * (jnp.mean(jnp.min(d, axis=1)) + jnp.mean(jnp.min(d, axis=0)))
+
+
+# ----------------------------------------------------------------------------
+# Sinkhorn EMD
+# ----------------------------------------------------------------------------
+
+
+def sinkhorn_plan(
+    x,
+    y,
+    epsilon=1e-3,
+    iterations=100,
+    anneal=30.0,
+    relaxation=1.7,
+):
+    """Entropic optimal-transport plan between uniform point clouds (ott-jax).
+
+    Ground cost is the Euclidean distance ``|x_i - y_j|`` (not squared) and
+    ``epsilon`` is absolute, in the cost's units (metres): ott 0.6 only
+    rescales epsilon when ``relative_epsilon`` is set, which we leave at None
+    (and it ignores ``relative_epsilon`` altogether when given an ``Epsilon``
+    scheduler, as in the annealed case).  ``epsilon`` may be traced;
+    ``iterations``, ``anneal`` and ``relaxation`` must be Python numbers.
+
+    The solver runs EXACTLY ``iterations`` Sinkhorn iterations: with
+    ``min_iterations == max_iterations`` ott 0.6 replaces its convergence
+    ``while_loop`` by a ``lax.scan`` of ``max_iterations // inner_iterations``
+    blocks of ``inner_iterations`` steps, so ``inner_iterations=1`` is used to
+    make the count exact for any ``iterations`` (with the default of 10,
+    ``iterations=25`` would silently run 20).  The marginal error is then only
+    evaluated once, at the last iteration, so this costs nothing;
+    ``threshold=0`` additionally documents that no early stop is wanted.
+
+    To reach a sharp plan in a short fixed budget, epsilon is annealed
+    geometrically from ``anneal * epsilon`` to ``epsilon`` over the first 70 %
+    of the iterations (ott's ``Epsilon`` scheduler; the returned plan uses
+    the target ``epsilon``), and the dual updates are over-relaxed by
+    ``relaxation`` (ott's constant ``Momentum``; 1 = plain Sinkhorn).
+    See the module docstring for measured accuracy.
+
+    Inputs go through ``stop_gradient``: the plan is a constant for autodiff
+    (see ``sinkhorn_emd``), which also avoids ott's implicit differentiation.
+
+    Args:
+      x: (n, d) points, uniform weights 1/n.
+      y: (m, d) points, uniform weights 1/m.
+      epsilon: target entropic regularisation, absolute (metres).
+      iterations: number of Sinkhorn iterations.
+      anneal: initial epsilon multiplier (<= 1 disables annealing).
+      relaxation: over-relaxation weight of the dual updates, in [1, 1.8].
+
+    Returns:
+      (n, m) transport plan; rows sum to 1/n exactly (a final plain
+      half-step on ott's potentials), columns to ~1/m.
+    """
+    x = jax.lax.stop_gradient(x)
+    y = jax.lax.stop_gradient(y)
+    if anneal > 1.0:
+        decay = (1.0 / anneal) ** (1.0 / max(1.0, _ANNEAL_FRACTION * iterations))
+        eps = epsilon_scheduler.Epsilon(target=epsilon, init=anneal, decay=decay)
+    else:
+        eps = epsilon
+    geom = pointcloud.PointCloud(x, y, cost_fn=ott_costs.Euclidean(), epsilon=eps)
+    problem = linear_problem.LinearProblem(geom)  # uniform a, b by default
+    solver = ott_sinkhorn.Sinkhorn(
+        threshold=0.0,
+        inner_iterations=1,
+        min_iterations=iterations,
+        max_iterations=iterations,
+        momentum=acceleration.Momentum(value=relaxation),
+    )
+    out = solver(problem)
+    # Over-relaxed potentials are not a plan yet: far from convergence (e.g.
+    # epsilon too small for the scene) exp((f + g - C) / eps) overshoots and
+    # can overflow to inf.  One plain f-update at the target epsilon makes
+    # every row sum exactly 1/n, so entries are <= 1/n and the total mass is 1.
+    f = geom.update_potential(out.f, out.g, jnp.log(problem.a), axis=1)
+    return geom.transport_from_potentials(f, out.g)
+
+
+def sinkhorn_emd(
+    x,
+    y,
+    epsilon=1e-3,
+    iterations=100,
+    reduction="sum",
+    anneal=30.0,
+    relaxation=1.7,
+):
+    """EMD approximated by ``sum_ij P_ij |x_i - y_j|`` with a constant plan P.
+
+    P comes from ``sinkhorn_plan`` and is treated as a constant, so the
+    gradient w.r.t. x is ``sum_j P_ij (x_i - y_j) / |x_i - y_j|``: by the
+    envelope theorem this is the gradient of the OT cost when P is optimal.
+    It is cheap and NaN-free, unlike differentiating through ott (implicit
+    differentiation is ill-conditioned at small epsilon).  It is the primal
+    cost <P, C>, without the entropy term of ott's ``reg_ot_cost``.
+
+    Args:
+      x: (n, d) points.
+      y: (m, d) points (n == m for the paper's bijection meaning).
+      epsilon, iterations, anneal, relaxation: see ``sinkhorn_plan``.
+      reduction: "mean" -> per-point mean transport distance (with weights
+        1/n, <P, C> already is the mean); "sum" -> mean * n, the paper's
+        ``sum_x |x - lambda(x)|``.
+
+    Returns:
+      Scalar, in length units.
+    """
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
+    plan = sinkhorn_plan(x, y, epsilon, iterations, anneal, relaxation)
+    cost = jnp.sum(plan * _dists(x, y))
+    if reduction == "sum":
+        cost = cost * x.shape[0]
+    return cost
+
+
+def hybrid(
+    x,
+    y,
+    alpha=ALPHA,
+    beta=BETA,
+    epsilon=1e-3,
+    iterations=100,
+    reduction="mean",
+):
+    """Hybrid distance ``alpha * CD + beta * EMD``.
+
+    reduction="sum": the paper's form, ``alpha * chamfer + beta * EMD_sum``
+    (mixed units: squared metres + metres).  reduction="mean":
+    ``alpha * chamfer_mean(squared=True) + beta * EMD_mean``, scale-free in
+    the number of points; this is the training loss and planning cost.
+
+    Args:
+      x: (n, d) points.
+      y: (m, d) points.
+      alpha, beta: weights (defaults ALPHA=0.15, BETA=0.85).
+      epsilon, iterations: Sinkhorn settings, see ``sinkhorn_plan``.
+      reduction: "mean" or "sum".
+
+    Returns:
+      Scalar.
+    """
+    if reduction == "sum":
+        cd = chamfer(x, y)
+    elif reduction == "mean":
+        cd = chamfer_mean(x, y, squared=True)
+    else:
+        raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
+    emd = sinkhorn_emd(x, y, epsilon=epsilon, iterations=iterations, reduction=reduction)
+    return alpha * cd + beta * emd
+
+
+# ----------------------------------------------------------------------------
+# Host-side (NumPy / SciPy) metrics
+# ----------------------------------------------------------------------------
+
+
+def _check_cloud(a, name):
+    """Validate one host-side point set: (n, d) finite, non-empty -> float64."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D (n, d) array, got shape {a.shape}")
+    if a.shape[0] == 0:
+        raise ValueError(f"{name} is empty (shape {a.shape})")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return a
+
+
+def _check_pair(x, y, same_size):
+    """Validate a pair of point sets; same_size for bijection-based metrics."""
+    x = _check_cloud(x, "x")
+    y = _check_cloud(y, "y")
+    if x.shape[1] != y.shape[1]:
+        raise ValueError(f"x and y have different dimensions: {x.shape} vs {y.shape}")
+    if same_size and x.shape[0] != y.shape[0]:
+        raise ValueError(
+            "exact EMD needs a bijection, so x and y must have the same number "
+            f"of points; got {x.shape[0]} and {y.shape[0]}"
+        )
+    return x, y
+
+
+def _reduce(values, reduction):
+    if reduction == "mean":
+        return float(np.mean(values))
+    if reduction == "sum":
+        return float(np.sum(values))
+    raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
+
+
+def _assignment(x, y):
+    """Validated inputs -> (lambda, Euclidean distance matrix)."""
+    dist = scipy.spatial.distance.cdist(x, y)
+    rows, cols = scipy.optimize.linear_sum_assignment(dist)
+    lam = np.empty(x.shape[0], dtype=np.int64)
+    lam[rows] = cols
+    return lam, dist
+
+
+def exact_assignment(x, y):
+    """Optimal bijection lambda of the exact EMD (Hungarian algorithm).
+
+    Args:
+      x: (n, d) array.
+      y: (n, d) array.
+
+    Returns:
+      (n,) int array: x[i] is matched to y[lam[i]].
+
+    Raises:
+      ValueError: different sizes, empty sets, wrong rank or NaN/inf.
+    """
+    x, y = _check_pair(x, y, same_size=True)
+    return _assignment(x, y)[0]
+
+
+def exact_emd(x, y, reduction="mean"):
+    """Exact EMD, ``min_lambda sum_i |x_i - y_lambda(i)|``, over bijections.
+
+    Solved with ``scipy.optimize.linear_sum_assignment`` on the Euclidean
+    distance matrix.
+
+    Args:
+      x: (n, d) array.
+      y: (n, d) array (same n).
+      reduction: "mean" (per-point, length units) or "sum" (paper's EMD).
+
+    Returns:
+      Python float.
+
+    Raises:
+      ValueError: different sizes, empty sets, wrong rank or NaN/inf.
+    """
+    x, y = _check_pair(x, y, same_size=True)
+    lam, dist = _assignment(x, y)
+    return _reduce(dist[np.arange(x.shape[0]), lam], reduction)
+
+
+def _chamfer_mean_np(x, y, squared):
+    d = scipy.spatial.distance.cdist(x, y, "sqeuclidean" if squared else "euclidean")
+    return 0.5 * (d.min(axis=1).mean() + d.min(axis=0).mean())
+
+
+def hybrid_metric(x, y, alpha=ALPHA, beta=BETA):
+    """Host-side hybrid reporting metric, in metres.
+
+    ``alpha * chamfer_mean(x, y, squared=False) + beta * exact_emd(x, y, "mean")``:
+    both terms are per-point Euclidean lengths, so the result is a length.
+    This is what "hybrid distance in cm" means in reports (value x 100).
+
+    Args:
+      x: (n, d) array.
+      y: (n, d) array (same n, for the exact EMD).
+
+    Returns:
+      Python float, metres.
+    """
+    x, y = _check_pair(x, y, same_size=True)
+    return float(alpha * _chamfer_mean_np(x, y, squared=False) + beta * exact_emd(x, y, "mean"))
+
+
+def geodesic_distance(x, y, k=8):
+    """Geodesic distance GD between two particle sets on the same kind of surface.
+
+    Definition: the particles of both sets lie on the same kind of surface (a
+    loop).  Build the k-nearest-neighbour graph of the union X u Y (each point
+    linked to its k nearest other points, edge weight = Euclidean length,
+    symmetrised so an edge exists if either end chose it), compute shortest
+    path lengths g with Dijkstra (``scipy.sparse.csgraph``), take the exact
+    EMD bijection lambda between X and Y (Euclidean cost), and return
+
+        GD = mean_i g(x_i, y_lambda(i)).
+
+    If x_i and y_lambda(i) are in different components of the graph, the
+    Euclidean distance is used for that pair.  Since every graph path is at
+    least as long as the straight segment, GD >= the exact per-point EMD, with
+    equality when each matched segment is itself a graph path.
+
+    Args:
+      x: (n, d) array.
+      y: (n, d) array (same n).
+      k: neighbours per point (clipped to 2n - 1).
+
+    Returns:
+      Python float, length units.
+
+    Raises:
+      ValueError: different sizes, empty sets, NaN/inf or k < 1.
+    """
+    x, y = _check_pair(x, y, same_size=True)
+    if int(k) < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    n = x.shape[0]
+    lam, dist = _assignment(x, y)
+    euclid = dist[np.arange(n), lam]
+
+    pts = np.concatenate([x, y], axis=0)
+    kk = min(int(k), 2 * n - 1)
+    # k + 1 because each point's nearest neighbour is itself.
+    d_nn, i_nn = scipy.spatial.cKDTree(pts).query(pts, k=kk + 1)
+    rows = np.repeat(np.arange(2 * n), kk)
+    cols = i_nn[:, 1:].reshape(-1)
+    w = d_nn[:, 1:].reshape(-1)
+    # Duplicate particles give zero-length edges.  csgraph keeps explicitly
+    # stored zeros as edges, but sparse arithmetic (e.g. G.maximum(G.T))
+    # prunes them, so the kNN graph is passed as built and symmetrised by
+    # directed=False (an edge is usable both ways if either end chose it).
+    graph = scipy.sparse.csr_matrix((w, (rows, cols)), shape=(2 * n, 2 * n))
+    geo = scipy.sparse.csgraph.dijkstra(graph, directed=False, indices=np.arange(n))
+    g = geo[np.arange(n), n + lam]
+    g = np.where(np.isfinite(g), g, euclid)
+    # Dijkstra sums can undershoot the straight segment by rounding only.
+    return float(np.mean(np.maximum(g, euclid)))

@@ -1,0 +1,170 @@
+"""SOI neural dynamics: a particle-graph network ``y_{t+1} = f(y_{t-h:t}, a_t)``.
+
+The network follows the paper (and DPI-Net, which it builds on): particle and edge
+encoders (3-layer MLPs), a propagation module applied for several message-passing
+steps so that forces travel further than one edge per prediction, and a 3-layer
+motion predictor. Everything is translation invariant (no absolute positions enter
+the features) and permutation equivariant (no particle index does), because the
+particles of two frames have no correspondence.
+
+At the ``jit`` boundary the model is one pure function, :func:`step`:
+``(params, state, action) -> state``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from soijax import graph as graph_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture and graph settings (the paper's values by default).
+
+    Attributes:
+      hidden: width of every MLP layer and of the propagation module (300).
+      propagation_steps: message-passing steps per prediction.
+      history: number of past states ``h`` the model sees (current one included).
+      radius: graph connection distance ``d``, m (0.04).
+      max_neighbors: edge slots per particle in the fixed-capacity graph.
+      handle_radius: radius ``r`` of the open ball that makes a handle particle, m.
+      action_scale: normalisation of ``(dx, dy, dz, drz)`` in the features.
+      motion_scale: the predictor's output unit, m.
+    """
+
+    hidden: int = 300
+    propagation_steps: int = 3
+    history: int = 2
+    radius: float = 0.04
+    max_neighbors: int = 12
+    handle_radius: float = 0.03
+    action_scale: tuple = (0.02, 0.02, 0.02, 0.1)
+    motion_scale: float = 0.01
+
+
+class DynState(NamedTuple):
+    """What the model needs to predict the next frame.
+
+    Attributes:
+      particles: (h, n, 3) the last ``h`` particle sets, oldest first.
+      grippers: (2, 4) gripper poses ``(x, y, z, yaw)`` at the newest frame.
+    """
+
+    particles: jax.Array
+    grippers: jax.Array
+
+    @property
+    def current(self) -> jax.Array:
+        return self.particles[-1]
+
+
+def initial_state(particles: jax.Array, grippers: jax.Array, history: int) -> DynState:
+    """A state whose history repeats ``particles`` (n, 3): the scene at rest."""
+    return DynState(jnp.broadcast_to(particles, (history,) + particles.shape), grippers)
+
+
+def apply_action(grippers: jax.Array, action: jax.Array) -> jax.Array:
+    """Gripper poses (2, 4) after the bimanual action (8,): poses add."""
+    return grippers + action.reshape(2, 4)
+
+
+class MLP(nn.Module):
+    features: Sequence[int]
+    activate_last: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        for i, f in enumerate(self.features):
+            x = nn.Dense(f)(x)
+            if i < len(self.features) - 1 or self.activate_last:
+                x = nn.relu(x)
+        return x
+
+
+class ParticleGNN(nn.Module):
+    """Encoders, propagation with message passing, motion predictor. Outputs (n, 3) motion."""
+
+    config: ModelConfig
+
+    @nn.compact
+    def __call__(self, node_feat, edge_feat, senders, mask):
+        w = self.config.hidden
+        z_node = MLP((w, w, w), activate_last=True, name="particle_encoder")(node_feat)
+        z_edge = MLP((w, w, w), activate_last=True, name="edge_encoder")(edge_feat)
+        relation = nn.Dense(w, name="relation_propagator")
+        particle = nn.Dense(w, name="particle_propagator")
+        h = z_node
+        maskf = mask[..., None].astype(h.dtype)
+        for _ in range(self.config.propagation_steps):
+            # receivers are the rows; senders[i, k] sends along slot k of particle i
+            msg_in = jnp.concatenate(
+                [z_edge, jnp.broadcast_to(h[:, None, :], z_edge.shape), h[senders]], axis=-1
+            )
+            effect = nn.relu(relation(msg_in)) * maskf
+            agg = jnp.sum(effect, axis=1)
+            h = nn.relu(particle(jnp.concatenate([z_node, agg, h], axis=-1))) + h
+        return MLP((w, w, 3), name="motion_predictor")(h)
+
+
+def features(config: ModelConfig, state: DynState, action: jax.Array):
+    """Node and edge features and the graph of ``state`` under ``action``.
+
+    Returns ``(node_feat (n, F_n), edge_feat (n, k, F_e), graph)``.
+    """
+    p = state.current
+    grip = state.grippers[:, :3]
+    attrs = graph_lib.particle_attributes(p, grip, config.handle_radius)
+    g = graph_lib.radius_graph(p, attrs, config.radius, config.max_neighbors)
+    scale = jnp.tile(jnp.asarray(config.action_scale, p.dtype), 2)
+    a = action / scale
+    inv_len = 1.0 / config.radius
+    hist = state.particles
+    vel = (hist[1:] - hist[:-1]) / config.motion_scale  # (h-1, n, 3)
+    vel = jnp.moveaxis(vel, 0, 1).reshape(p.shape[0], -1)
+    offsets = (p[:, None, :] - grip[None]).reshape(p.shape[0], 6) * (inv_len / 4)
+    own = attrs[:, 1:2] * a[:4] + attrs[:, 2:3] * a[4:]  # the action of a particle's own arm
+    n = p.shape[0]
+    node = jnp.concatenate([attrs, vel, offsets, jnp.broadcast_to(a, (n, 8)), own], axis=-1)
+    rel = (p[g.senders] - p[:, None, :]) * inv_len
+    dist = jnp.linalg.norm(rel + 1e-9, axis=-1, keepdims=True)
+    edge = jnp.concatenate([rel, dist, g.edge_type], axis=-1) * g.mask[..., None]
+    return node, edge, g
+
+
+def init_params(config: ModelConfig, key: jax.Array, n_particles: int):
+    """Parameters for ``n_particles`` particles (the shapes don't depend on n)."""
+    p = jnp.zeros((config.history, n_particles, 3)).at[..., 0].set(jnp.linspace(0, 1, n_particles))
+    state = DynState(p, jnp.zeros((2, 4)))
+    node, edge, g = features(config, state, jnp.zeros(8))
+    return ParticleGNN(config).init(key, node, edge, g.senders, g.mask)["params"]
+
+
+def predict_motion(config: ModelConfig, params, state: DynState, action: jax.Array):
+    """(n, 3) predicted displacement of each particle, and the graph it used."""
+    node, edge, g = features(config, state, action)
+    out = ParticleGNN(config).apply({"params": params}, node, edge, g.senders, g.mask)
+    return out * config.motion_scale, g
+
+
+def step(config: ModelConfig, params, state: DynState, action: jax.Array) -> DynState:
+    """Predict the next state: ``(params, state, action) -> state``."""
+    motion, _ = predict_motion(config, params, state, action)
+    nxt = state.current + motion
+    particles = jnp.concatenate([state.particles[1:], nxt[None]], axis=0)
+    return DynState(particles, apply_action(state.grippers, action))
+
+
+def rollout(config: ModelConfig, params, state: DynState, actions: jax.Array):
+    """Predict ``T`` steps under ``actions`` (T, 8). Returns (final state, (T, n, 3) particles)."""
+
+    def body(s, a):
+        s = step(config, params, s, a)
+        return s, s.current
+
+    return jax.lax.scan(body, state, actions)

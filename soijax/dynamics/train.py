@@ -1,0 +1,264 @@
+"""Training the particle dynamics on a dataset: optax Adam on the hybrid loss.
+
+Samples are windows of an episode: ``h`` frames of history (the first frame repeated
+before the episode starts, the scene being at rest), the gripper poses, ``K`` actions
+and the ``K`` frames they lead to. The loss rolls the model out for ``K`` steps and
+averages the hybrid ``α·CD + β·EMD`` (per-point means, Sinkhorn EMD) over them.
+Episodes, not windows, are split 70/15/15, so no test frame shares an episode with
+a training frame. The weights of the best validation loss are kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from soijax import costs
+from soijax.dynamics import model as model_lib
+from soijax.dynamics.checkpoint import save_checkpoint
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training settings (the paper's Adam, lr 5e-4, batch 32, 120 epochs by default).
+
+    Attributes:
+      epochs: passes over the training windows.
+      batch_size: windows per optimiser step.
+      learning_rate: Adam learning rate.
+      alpha, beta: weights of Chamfer and EMD in the loss.
+      sinkhorn_epsilon, sinkhorn_iterations: Sinkhorn settings of the EMD term.
+      rollout_steps: ``K``, steps the loss rolls the model out for.
+      split: train / validation / test fractions of the episodes.
+      seed: initialisation, shuffling and split seed.
+      eval_batch: windows per validation call.
+    """
+
+    epochs: int = 120
+    batch_size: int = 32
+    learning_rate: float = 5e-4
+    alpha: float = costs.ALPHA
+    beta: float = costs.BETA
+    sinkhorn_epsilon: float = 2e-3
+    sinkhorn_iterations: int = 50
+    rollout_steps: int = 1
+    split: tuple = (0.7, 0.15, 0.15)
+    seed: int = 0
+    eval_batch: int = 64
+
+
+class TrainResult(NamedTuple):
+    params: Any
+    best_epoch: int
+    best_val: float
+    history: list  # one dict per epoch: epoch, train, val, seconds
+
+
+def split_episodes(n: int, fractions=(0.7, 0.15, 0.15), seed: int = 0):
+    """Disjoint train / validation / test episode indices, each non-empty."""
+    if n < 3:
+        raise ValueError(f"need at least 3 episodes to split into train/val/test, got {n}")
+    f = np.asarray(fractions, float)
+    if f.shape != (3,) or np.any(f <= 0):
+        raise ValueError(f"split fractions must be three positive numbers, got {fractions}")
+    f = f / f.sum()
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = max(1, int(round(f[1] * n)))
+    n_test = max(1, int(round(f[2] * n)))
+    n_train = n - n_val - n_test
+    if n_train < 1:
+        n_train, n_val = 1, n - 1 - n_test
+    return np.sort(perm[:n_train]), np.sort(perm[n_train : n_train + n_val]), np.sort(perm[n_train + n_val :])
+
+
+def windows(episodes: np.ndarray, n_frames: int, rollout_steps: int) -> np.ndarray:
+    """(W, 2) ``(episode, t)`` pairs: every start frame with ``K`` frames after it."""
+    ts = np.arange(n_frames - rollout_steps)
+    return np.stack(np.meshgrid(episodes, ts, indexing="ij"), -1).reshape(-1, 2)
+
+
+def fingerprint(arrays: dict) -> str:
+    """SHA-256 over the dataset's arrays: ties a checkpoint to the data it saw."""
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(k.encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _window_loss(mcfg, tcfg, params, data, e, t):
+    h, k = mcfg.history, tcfg.rollout_steps
+    hist = jax.lax.dynamic_slice_in_dim(data["padded"][e], t, h, axis=0)
+    state = model_lib.DynState(hist, data["grippers"][e, t])
+    acts = jax.lax.dynamic_slice_in_dim(data["actions"][e], t, k, axis=0)
+    target = jax.lax.dynamic_slice_in_dim(data["particles"][e], t + 1, k, axis=0)
+    _, pred = model_lib.rollout(mcfg, params, state, acts)
+    loss = jax.vmap(
+        lambda p, q: costs.hybrid(
+            p, q, tcfg.alpha, tcfg.beta, epsilon=tcfg.sinkhorn_epsilon, iterations=tcfg.sinkhorn_iterations
+        )
+    )(pred, target)
+    return jnp.mean(loss)
+
+
+def make_steps(mcfg: model_lib.ModelConfig, tcfg: TrainConfig, optimizer):
+    """Jitted ``train_step`` and ``eval_loss`` over batches of window indices."""
+
+    def batch_loss(params, data, idx, weight):
+        losses = jax.vmap(lambda e, t: _window_loss(mcfg, tcfg, params, data, e, t))(idx[:, 0], idx[:, 1])
+        return jnp.sum(losses * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+    @jax.jit
+    def train_step(params, opt_state, data, idx):
+        loss, grads = jax.value_and_grad(batch_loss)(params, data, idx, jnp.ones(idx.shape[0]))
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    @jax.jit
+    def eval_loss(params, data, idx, weight):
+        return batch_loss(params, data, idx, weight)
+
+    return train_step, eval_loss
+
+
+def device_data(particles, grippers, actions, history: int) -> dict:
+    """The arrays the jitted steps gather windows from, on the device."""
+    particles = np.asarray(particles, np.float32)
+    pad = np.repeat(particles[:, :1], history - 1, axis=1)
+    return {
+        "particles": jnp.asarray(particles),
+        "padded": jnp.asarray(np.concatenate([pad, particles], axis=1)),
+        "grippers": jnp.asarray(grippers, jnp.float32),
+        "actions": jnp.asarray(actions, jnp.float32),
+    }
+
+
+def evaluate(eval_loss, params, data, idx: np.ndarray, batch: int) -> float:
+    """Mean loss over windows ``idx`` in fixed-size, padded batches (one compile)."""
+    total, count = 0.0, 0
+    for s in range(0, len(idx), batch):
+        chunk = idx[s : s + batch]
+        w = np.zeros(batch, np.float32)
+        w[: len(chunk)] = 1
+        padded = np.concatenate([chunk, np.repeat(chunk[:1], batch - len(chunk), axis=0)])
+        total += float(eval_loss(params, data, jnp.asarray(padded), jnp.asarray(w))) * len(chunk)
+        count += len(chunk)
+    return total / max(count, 1)
+
+
+def train(
+    particles: np.ndarray,
+    grippers: np.ndarray,
+    actions: np.ndarray,
+    model_config: model_lib.ModelConfig = model_lib.ModelConfig(),
+    config: TrainConfig = TrainConfig(),
+    checkpoint: Optional[str | Path] = None,
+    progress: bool = True,
+    extra: Optional[dict] = None,
+) -> TrainResult:
+    """Train on episodes ``particles`` (E, F, N, 3), ``grippers`` (E, F, 2, 4), ``actions`` (E, F-1, 8).
+
+    Writes the best-validation weights to ``checkpoint`` (if given) whenever they
+    improve, with the configurations and the dataset's fingerprint inside.
+    """
+    particles = np.asarray(particles)
+    n_ep, n_frames, n_particles = particles.shape[:3]
+    if actions.shape[:2] != (n_ep, n_frames - 1) or grippers.shape[:2] != (n_ep, n_frames):
+        raise ValueError(
+            f"inconsistent episode arrays: particles {particles.shape}, grippers {grippers.shape}, actions {actions.shape}"
+        )
+    if n_frames <= config.rollout_steps:
+        raise ValueError(f"episodes of {n_frames} frames are too short for rollout_steps={config.rollout_steps}")
+    if not (np.all(np.isfinite(particles)) and np.all(np.isfinite(actions))):
+        raise ValueError("the dataset holds NaN or infinite values")
+    tr, va, _ = split_episodes(n_ep, config.split, config.seed)
+    w_train = windows(tr, n_frames, config.rollout_steps)
+    w_val = windows(va, n_frames, config.rollout_steps)
+    data = device_data(particles, grippers, actions, model_config.history)
+    fp = fingerprint({"particles": particles, "grippers": np.asarray(grippers), "actions": np.asarray(actions)})
+
+    key = jax.random.PRNGKey(config.seed)
+    params = model_lib.init_params(model_config, key, n_particles)
+    optimizer = optax.adam(config.learning_rate)
+    opt_state = optimizer.init(params)
+    train_step, eval_loss = make_steps(model_config, config, optimizer)
+    rng = np.random.default_rng(config.seed)
+    steps_per_epoch = max(1, len(w_train) // config.batch_size)
+
+    best = (np.inf, -1, params)
+    history = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=config.epochs * steps_per_epoch, desc="train", unit="step")
+    for epoch in range(config.epochs):
+        t0 = time.time()
+        order = rng.permutation(len(w_train))
+        if len(order) < steps_per_epoch * config.batch_size:  # fewer windows than a batch
+            order = rng.choice(len(w_train), steps_per_epoch * config.batch_size)
+        running = []
+        for s in range(steps_per_epoch):
+            idx = w_train[order[s * config.batch_size : (s + 1) * config.batch_size]]
+            params, opt_state, loss = train_step(params, opt_state, data, jnp.asarray(idx))
+            running.append(float(loss))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch, loss=f"{np.mean(running):.3e}", best_val=f"{best[0]:.3e}")
+        val = evaluate(eval_loss, params, data, w_val, config.eval_batch)
+        history.append({"epoch": epoch, "train": float(np.mean(running)), "val": val, "seconds": time.time() - t0})
+        if val < best[0]:
+            best = (val, epoch, params)
+            if checkpoint is not None:
+                save_checkpoint(
+                    checkpoint,
+                    params,
+                    model_config,
+                    {
+                        "train_config": dataclasses.asdict(config),
+                        "dataset_fingerprint": fp,
+                        "epoch": epoch,
+                        "val_loss": val,
+                        "history": history,
+                        **(extra or {}),
+                    },
+                )
+    if bar is not None:
+        bar.close()
+    return TrainResult(best[2], best[1], float(best[0]), history)
+
+
+def loss_curve_png(history: list, path) -> None:
+    """Train and validation loss per epoch, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.semilogy(ep, [h["train"] for h in history], label="train")
+    ax.semilogy(ep, [h["val"] for h in history], label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("hybrid loss")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+__all__ = [
+    "TrainConfig", "TrainResult", "device_data", "evaluate", "fingerprint", "loss_curve_png",
+    "make_steps", "split_episodes", "train", "windows",
+]

@@ -1,0 +1,20 @@
+"""Model predictive control: random shooting refined by L-BFGS, and the closed loop."""
+
+from soijax.planning.mpc import (
+    PlannerConfig,
+    PlanResult,
+    feasible_actions,
+    plan,
+    shift,
+    squash,
+    trajectory_cost,
+    unsquash,
+)
+
+__all__ = [
+    "PlanResult", "PlannerConfig", "feasible_actions", "plan", "shift", "squash",
+    "trajectory_cost", "unsquash",
+]
+from soijax.planning.closed_loop import Controller, CostConfig, EpisodeLog, particle_cost, run_closed_loop  # noqa: E402
+
+__all__ += ["Controller", "CostConfig", "EpisodeLog", "particle_cost", "run_closed_loop"]

@@ -1,0 +1,162 @@
+"""Receding-horizon control of the simulated loop with the learned dynamics.
+
+At each control step the controller observes particles (ground truth from the
+simulator, or any ``observe`` function, e.g. perception), plans ``T`` actions with
+:func:`soijax.planning.plan`, executes the first one in MJX and warm-starts the next
+solve with the rest. The solve is one jitted function whose shapes never change
+across the loop, so it compiles once; :attr:`Controller.traces` counts the times it
+was traced, which a test holds to one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from soijax import constraints as cons
+from soijax import costs
+from soijax import sim as sim_lib
+from soijax.dynamics import model as model_lib
+from soijax.planning.mpc import PlannerConfig, PlanResult, plan, shift
+
+
+@dataclasses.dataclass(frozen=True)
+class CostConfig:
+    """The planning cost ``α·CD + β·EMD`` (per-point means) and its Sinkhorn settings."""
+
+    alpha: float = costs.ALPHA
+    beta: float = costs.BETA
+    sinkhorn_epsilon: float = 2e-3
+    sinkhorn_iterations: int = 30
+
+
+def particle_cost(config: CostConfig):
+    """Stage cost ``(DynState, target (n, 3)) -> ()`` for the planner."""
+
+    def stage_cost(state: model_lib.DynState, target: jax.Array) -> jax.Array:
+        return costs.hybrid(
+            state.current, target, config.alpha, config.beta,
+            epsilon=config.sinkhorn_epsilon, iterations=config.sinkhorn_iterations,
+        )
+
+    return stage_cost
+
+
+class Controller:
+    """A jitted MPC solve for one learned model; ``solve`` never retraces for equal shapes."""
+
+    def __init__(
+        self,
+        model_config: model_lib.ModelConfig,
+        params,
+        planner: PlannerConfig = PlannerConfig(),
+        bounds: cons.Bounds = cons.Bounds(),
+        cost: CostConfig = CostConfig(),
+    ):
+        self.model_config, self.params = model_config, params
+        self.planner, self.bounds, self.cost = planner, bounds, cost
+        self.traces = 0
+        stage_cost = particle_cost(cost)
+
+        def _solve(params, state, grippers, target, key, warm):
+            self.traces += 1  # runs only while tracing
+            dynamics = lambda s, a: model_lib.step(model_config, params, s, a)  # noqa: E731
+            return plan(dynamics, stage_cost, state, grippers, target, key, planner, bounds, warm)
+
+        self._solve = jax.jit(_solve)
+
+    def solve(self, state: model_lib.DynState, target: jax.Array, key: jax.Array, warm: Optional[jax.Array] = None):
+        if warm is None:
+            warm = jnp.zeros((self.planner.horizon, 8), jnp.float32)
+        return self._solve(self.params, state, state.grippers, target, key, warm)
+
+
+class EpisodeLog(NamedTuple):
+    """A closed-loop episode, host-side numpy.
+
+    Attributes:
+      particles: (S+1, n, 3) observed particles, before each step and at the end.
+      grippers: (S+1, 2, 4) gripper poses.
+      actions: (S, 8) executed actions.
+      distance: (S+1,) hybrid metric to the target, m (:func:`soijax.costs.hybrid_metric`).
+      plan_cost: (S,) planner cost of each solution.
+      solve_ms: (S,) wall time of each solve, ms (the first includes compilation).
+      closing_residual: (S+1,) worst closing-constraint gap of the simulated loop, m.
+    """
+
+    particles: np.ndarray
+    grippers: np.ndarray
+    actions: np.ndarray
+    distance: np.ndarray
+    plan_cost: np.ndarray
+    solve_ms: np.ndarray
+    closing_residual: np.ndarray
+
+
+def run_closed_loop(
+    loop: sim_lib.Loop,
+    controller: Controller,
+    data,
+    target: np.ndarray,
+    steps: int,
+    n_particles: int,
+    seed: int = 0,
+    observe: Optional[Callable] = None,
+    progress: bool = False,
+) -> EpisodeLog:
+    """Servo the simulated loop from ``data`` towards ``target`` (n, 3) for ``steps`` steps.
+
+    Args:
+      observe: ``data -> (n, 3)`` particles; ground truth from the simulator when None.
+    """
+    h = controller.model_config.history
+    sim_step = _jitted_sim_step()
+    observe = observe or (lambda d: np.asarray(sim_lib.particles(loop, d, n_particles)))
+    target_j = jnp.asarray(target, jnp.float32)
+    key = jax.random.PRNGKey(seed)
+    warm = None
+    obs = [observe(data)]
+    hist = [obs[-1]] * h
+    grips = [np.asarray(sim_lib.gripper_pose(loop, data))]
+    resid = [float(np.max(np.asarray(sim_lib.closing_residual(loop, data))))]
+    actions, plan_cost, solve_ms = [], [], []
+    it = range(steps)
+    if progress:
+        from tqdm.auto import tqdm
+
+        it = tqdm(it, desc="servo", unit="step")
+    for _ in it:
+        key, sub = jax.random.split(key)
+        state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:]), jnp.float32), jnp.asarray(grips[-1], jnp.float32))
+        t0 = time.perf_counter()
+        res: PlanResult = controller.solve(state, target_j, sub, warm)
+        a = np.asarray(res.actions[0])
+        solve_ms.append((time.perf_counter() - t0) * 1e3)
+        warm = shift(res.actions)
+        data = sim_step(loop, data, jnp.asarray(a))
+        obs.append(observe(data))
+        hist.append(obs[-1])
+        grips.append(np.asarray(sim_lib.gripper_pose(loop, data)))
+        resid.append(float(np.max(np.asarray(sim_lib.closing_residual(loop, data)))))
+        actions.append(a)
+        plan_cost.append(float(res.cost))
+    distance = np.array([costs.hybrid_metric(p, target) for p in obs])
+    return EpisodeLog(
+        np.stack(obs), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
+        np.array(resid),
+    )
+
+
+_SIM_STEP = None
+
+
+def _jitted_sim_step():
+    global _SIM_STEP
+    if _SIM_STEP is None:
+        _SIM_STEP = jax.jit(sim_lib.step)
+    return _SIM_STEP

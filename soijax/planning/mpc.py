@@ -1,0 +1,253 @@
+"""Gradient-based MPC: random shooting, then L-BFGS on the best few samples.
+
+The planner knows nothing of GNNs or particles: it takes a dynamics function
+``dynamics(state, action) -> state`` and a stage cost ``stage_cost(state, target) ->
+()``, so any model (the learned GNN, a baseline, a linear system in a test) and any
+cost plug in unchanged. It minimises
+
+    J(a_{0:T-1}) = Σ_{t=1..T} L(x_t, x*)     (or L(x_T, x*) alone, ``terminal_only``)
+
+subject to ``‖a_t‖_w ≤ ε`` and ``d_lb ≤ ‖R0_t − R1_t‖ ≤ d_ub``. The constraints hold
+by construction: the optimiser works on unconstrained ``u``, squashed smoothly into
+the open step ball, then the translations are shortened where the gripper distance
+would leave its bounds (:func:`soijax.constraints.project_sequence`). Every action
+the planner can return is therefore feasible, whatever the cost or the optimiser does.
+
+One call of :func:`plan` is one ``jit``-able function of arrays: shooting, ranking,
+refinement and the final evaluation all happen inside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from soijax import constraints as cons
+
+Dynamics = Callable[[Any, jax.Array], Any]
+StageCost = Callable[[Any, Any], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Planner settings (the paper's horizon 6 and 11 gradient steps by default).
+
+    Attributes:
+      horizon: planning horizon ``T``.
+      samples: random-shooting samples.
+      refine: how many of the best samples L-BFGS refines (``M``).
+      lbfgs_steps: L-BFGS iterations per refined sample.
+      memory: L-BFGS memory size.
+      linesearch: ``"backtracking"``, ``"zoom"`` (optax's default, costly under
+        ``vmap``) or ``"none"`` (a fixed ``learning_rate`` along the L-BFGS direction).
+      learning_rate: step along the L-BFGS direction when ``linesearch="none"``.
+      terminal_only: cost on the last predicted state alone.
+      shoot_radius: random-shooting actions fill this fraction of the step ball.
+      tol: gradient-norm tolerance behind ``PlanResult.converged``.
+    """
+
+    horizon: int = 6
+    samples: int = 256
+    refine: int = 8
+    lbfgs_steps: int = 11
+    memory: int = 5
+    linesearch: str = "backtracking"
+    learning_rate: float = 0.5
+    terminal_only: bool = False
+    shoot_radius: float = 0.95
+    tol: float = 1e-6
+
+    def __post_init__(self):
+        if self.linesearch not in ("backtracking", "zoom", "none"):
+            raise ValueError(f"unknown linesearch {self.linesearch!r}")
+        if not (1 <= self.refine <= self.samples):
+            raise ValueError(f"need 1 <= refine <= samples, got refine={self.refine}, samples={self.samples}")
+        if self.horizon < 1 or self.lbfgs_steps < 0:
+            raise ValueError("horizon must be >= 1 and lbfgs_steps >= 0")
+        if not (0 < self.shoot_radius < 1):
+            raise ValueError("shoot_radius must lie in (0, 1)")
+
+
+class PlanResult(NamedTuple):
+    """What :func:`plan` returns.
+
+    Attributes:
+      actions: (T, 8) feasible actions; execute ``actions[0]``.
+      cost: () cost of ``actions`` (evaluated on exactly these actions).
+      shooting_cost: () best cost among the random-shooting samples.
+      grippers: (T, 2, 4) gripper poses the actions lead to.
+      converged: () bool, the refined solution's gradient norm is below ``tol``.
+      grad_norm: () gradient norm (w.r.t. ``u``) at the returned solution.
+      refined_costs: (M,) final cost of each refined candidate.
+    """
+
+    actions: jax.Array
+    cost: jax.Array
+    shooting_cost: jax.Array
+    grippers: jax.Array
+    converged: jax.Array
+    grad_norm: jax.Array
+    refined_costs: jax.Array
+
+
+def squash(bounds: cons.Bounds, u: jax.Array) -> jax.Array:
+    """Map unconstrained ``u`` (..., 8) into the open weighted step ball, smoothly."""
+    w = jnp.asarray(bounds.weights, u.dtype)
+    r2 = jnp.sum(u * u, axis=-1, keepdims=True)
+    return bounds.eps * u / jnp.sqrt(1.0 + r2) / w
+
+
+def unsquash(bounds: cons.Bounds, a: jax.Array, max_fraction: float = 0.999) -> jax.Array:
+    """Inverse of :func:`squash` for actions inside the ball (clamped to ``max_fraction``·ε)."""
+    w = jnp.asarray(bounds.weights, a.dtype)
+    v = a * w
+    n = jnp.linalg.norm(v, axis=-1, keepdims=True)
+    lim = max_fraction * bounds.eps
+    v = v * jnp.minimum(1.0, lim / jnp.maximum(n, 1e-12))
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    return v / jnp.sqrt(bounds.eps**2 - n2)
+
+
+def feasible_actions(bounds: cons.Bounds, grippers: jax.Array, u: jax.Array):
+    """Feasible actions (T, 8) and gripper poses (T, 2, 4) for unconstrained ``u`` (T, 8)."""
+    return cons.project_sequence(bounds, grippers, squash(bounds, u))
+
+
+def trajectory_cost(
+    dynamics: Dynamics, stage_cost: StageCost, state, target, actions: jax.Array, terminal_only: bool = False
+) -> jax.Array:
+    """``Σ_t L(x_t, x*)`` over the states that ``actions`` (T, 8) lead to from ``state``."""
+
+    def body(s, a):
+        s = dynamics(s, a)
+        return s, stage_cost(s, target)
+
+    _, stage = jax.lax.scan(body, state, actions)
+    return stage[-1] if terminal_only else jnp.sum(stage)
+
+
+def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
+    """Uniform samples in the weighted step ball (radius ``shoot_radius``·ε), as ``u``."""
+    shape = (config.samples, config.horizon, 8)
+    k1, k2 = jax.random.split(key)
+    direction = jax.random.normal(k1, shape, dtype)
+    direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+    radius = config.shoot_radius * bounds.eps * jax.random.uniform(k2, shape[:-1] + (1,), dtype) ** (1 / 8)
+    v = direction * radius
+    return v / jnp.sqrt(bounds.eps**2 - jnp.sum(v * v, axis=-1, keepdims=True))
+
+
+def _linesearch(config: PlannerConfig):
+    if config.linesearch == "zoom":
+        return optax.scale_by_zoom_linesearch(max_linesearch_steps=10)
+    if config.linesearch == "backtracking":
+        return optax.scale_by_backtracking_linesearch(max_backtracking_steps=6, store_grad=True)
+    return None
+
+
+def _refine(objective, u0, config: PlannerConfig):
+    """L-BFGS from ``u0`` (T, 8); returns the best (u, cost, grad_norm) seen."""
+    if config.linesearch == "none":
+        opt = optax.lbfgs(learning_rate=config.learning_rate, memory_size=config.memory, linesearch=None)
+    else:
+        opt = optax.lbfgs(memory_size=config.memory, linesearch=_linesearch(config))
+    if config.linesearch == "none":
+        value_and_grad = lambda u, state: jax.value_and_grad(objective)(u)  # noqa: E731
+    else:  # the line search stores the value and gradient of the accepted point
+        value_and_grad = optax.value_and_grad_from_state(objective)
+
+    def body(_, carry):
+        u, state, best_u, best_v, best_g = carry
+        v, g = value_and_grad(u, state=state)
+        gn = optax.tree.norm(g)
+        better = v < best_v
+        best_u = jnp.where(better, u, best_u)
+        best_g = jnp.where(better, gn, best_g)
+        best_v = jnp.where(better, v, best_v)
+        updates, state = opt.update(g, state, u, value=v, grad=g, value_fn=objective)
+        u = optax.apply_updates(u, updates)
+        u = jnp.where(jnp.all(jnp.isfinite(u)), u, best_u)  # a bad step never poisons the search
+        return u, state, best_u, best_v, best_g
+
+    init = (u0, opt.init(u0), u0, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(jnp.inf, u0.dtype))
+    u, state, best_u, best_v, best_g = jax.lax.fori_loop(0, config.lbfgs_steps, body, init)
+    # the last iterate has not been evaluated yet
+    v, g = jax.value_and_grad(objective)(u)
+    better = v < best_v
+    return (
+        jnp.where(better, u, best_u),
+        jnp.where(better, v, best_v),
+        jnp.where(better, optax.tree.norm(g), best_g),
+    )
+
+
+def plan(
+    dynamics: Dynamics,
+    stage_cost: StageCost,
+    state,
+    grippers: jax.Array,
+    target,
+    key: jax.Array,
+    config: PlannerConfig = PlannerConfig(),
+    bounds: cons.Bounds = cons.Bounds(),
+    warm_start: Optional[jax.Array] = None,
+) -> PlanResult:
+    """Plan ``config.horizon`` feasible actions from ``state`` towards ``target``.
+
+    Args:
+      dynamics: ``(state, action (8,)) -> state``, differentiable.
+      stage_cost: ``(state, target) -> ()``, differentiable.
+      state: the model's current state (any pytree).
+      grippers: (2, 4) current gripper poses, for the constraints.
+      target: whatever ``stage_cost`` compares against (e.g. (n, 3) particles).
+      key: PRNG key for random shooting.
+      config, bounds: planner settings and the constraint set (static under ``jit``).
+      warm_start: (T, 8) previous plan shifted by one step (:func:`shift`); it
+        replaces one random sample.
+
+    Returns:
+      :class:`PlanResult`.
+    """
+    dtype = grippers.dtype
+
+    def actions_of(u):
+        return feasible_actions(bounds, grippers, u)[0]
+
+    def objective(u):
+        return trajectory_cost(dynamics, stage_cost, state, target, actions_of(u), config.terminal_only)
+
+    u_samples = _sample_u(key, bounds, config, dtype)
+    if warm_start is not None:
+        u_samples = u_samples.at[0].set(unsquash(bounds, warm_start.astype(dtype)))
+    costs = jax.vmap(objective)(u_samples)
+    costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+    neg_best, idx = jax.lax.top_k(-costs, config.refine)
+    shooting_cost = -neg_best[0]
+    u_best, v_best, g_best = jax.vmap(lambda u0: _refine(objective, u0, config))(u_samples[idx])
+    v_best = jnp.where(jnp.isfinite(v_best), v_best, jnp.inf)
+    i = jnp.argmin(v_best)
+    # refinement starts from each sample, so it can only match or improve on it;
+    # still guard against a NaN objective by falling back to the best sample
+    use_refined = v_best[i] <= shooting_cost
+    u = jnp.where(use_refined, u_best[i], u_samples[idx[0]])
+    actions, grips = feasible_actions(bounds, grippers, u)
+    cost = trajectory_cost(dynamics, stage_cost, state, target, actions, config.terminal_only)
+    grad_norm = jnp.where(use_refined, g_best[i], jnp.inf)
+    return PlanResult(
+        actions=actions,
+        cost=cost,
+        shooting_cost=shooting_cost,
+        grippers=grips,
+        converged=grad_norm < config.tol,
+        grad_norm=grad_norm,
+        refined_costs=v_best,
+    )
+
+
+def shift(actions: jax.Array) -> jax.Array:
+    """Warm start for the next control step: drop the executed action, repeat zero at the end."""
+    return jnp.concatenate([actions[1:], jnp.zeros_like(actions[:1])], axis=0)

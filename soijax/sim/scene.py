@@ -1,0 +1,251 @@
+"""The MJCF scene: a closed loop of capsule links held at two handles by two mocap grippers.
+
+MJX's JAX backend has no flex objects, so the loop is rigid capsules joined by ball
+joints. MJX unrolls its per-level work over the depth of the kinematic tree and XLA's
+compile time grows with it, so the tree is kept shallow: each handle link is a root
+(free joint, welded to its gripper's mocap body) with two short chains hanging off it,
+one in each direction around the loop; the four chains meet in two closing ``connect``
+equalities. With ``n_links`` links the depth is about ``n_links / 4``.
+
+The loop starts as a horizontal circle. Ball-joint springs pull towards that rest shape,
+which is what the bending stiffness means here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopParams:
+    """Physical parameters of one loop object (the bag rim by default).
+
+    Attributes:
+      n_links: capsule links around the loop; a multiple of 4.
+      radius: radius of the rest circle, m (the loop length is ``2π·radius``).
+      capsule_radius: link thickness, m.
+      mass: mass of the whole loop, kg.
+      bend_stiffness: ball-joint spring stiffness, N·m/rad.
+      damping: ball-joint damping, N·m·s/rad.
+      height: height of the loop's rest plane above the floor, m.
+    """
+
+    n_links: int = 16
+    radius: float = 0.15
+    capsule_radius: float = 0.006
+    mass: float = 0.08
+    bend_stiffness: float = 0.02
+    damping: float = 0.004
+    height: float = 0.5
+
+    def __post_init__(self):
+        if self.n_links < 8 or self.n_links % 4:
+            raise ValueError(f"n_links must be a multiple of 4 and at least 8, got {self.n_links}")
+        if self.radius <= 0 or self.mass <= 0:
+            raise ValueError("radius and mass must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimParams:
+    """Integration settings (values measured stable for rings in C MuJoCo and MJX).
+
+    Attributes:
+      timestep: physics step, s.
+      move_steps: physics steps over which one action is interpolated.
+      settle_steps: physics steps the scene settles after the motion.
+      iterations / ls_iterations: constraint-solver iterations.
+      closing_solref: time constant of the closing ``connect`` (small: a tight loop).
+    """
+
+    timestep: float = 0.002
+    move_steps: int = 25
+    settle_steps: int = 25
+    iterations: int = 4
+    ls_iterations: int = 8
+    closing_solref: float = 0.01
+    weld_solref: float = 0.01
+
+    @property
+    def action_period(self) -> float:
+        return self.timestep * (self.move_steps + self.settle_steps)
+
+
+class LoopLayout(NamedTuple):
+    """Where the links are in the compiled model; host-side numpy.
+
+    Attributes:
+      link_body: (n_links,) body id of link ``i`` (links numbered around the loop).
+      link_start: (n_links, 3) local coordinates, in link ``i``'s body frame, of the
+        vertex that link ``i`` shares with link ``i - 1``.
+      handle_links: (2,) link index of each handle.
+      handle_body: (2,) body id of each handle.
+      mocap_body: (2,) body id of each gripper.
+      closing_eq: (2,) equality ids of the closing connects.
+    """
+
+    link_body: np.ndarray
+    link_start: np.ndarray
+    handle_links: np.ndarray
+    handle_body: np.ndarray
+    mocap_body: np.ndarray
+    closing_eq: np.ndarray
+
+
+def _frame(x_axis: np.ndarray) -> np.ndarray:
+    """Rotation whose x axis is ``x_axis`` (horizontal) and whose z axis points up."""
+    x = x_axis / np.linalg.norm(x_axis)
+    z = np.array([0.0, 0.0, 1.0])
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def _quat(rot: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, rot.reshape(-1))
+    return q
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(a):.9g}" for a in v)
+
+
+def rest_vertices(loop: LoopParams) -> np.ndarray:
+    """(n_links, 3) vertices of the rest polygon; link ``i`` runs from vertex i to i+1.
+
+    Handles sit on links 0 and n/2, centred on the x axis, so the grippers start at
+    ``(±radius·cos(π/n), 0, height)``.
+    """
+    n = loop.n_links
+    theta = 2 * np.pi * (np.arange(n) - 0.5) / n
+    return np.stack(
+        [loop.radius * np.cos(theta), loop.radius * np.sin(theta), np.full(n, loop.height)], axis=1
+    )
+
+
+def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) -> str:
+    """MJCF text of the scene (see the module docstring for the tree's shape)."""
+    n = loop.n_links
+    v = rest_vertices(loop)
+    seg = lambda i: (v[i % n], v[(i + 1) % n])  # noqa: E731
+    link_len = float(np.linalg.norm(v[1] - v[0]))
+    link_mass = loop.mass / n
+    handles = (0, n // 2)
+    q = n // 4  # links per chain (n/2 - 1 between handles, split between two chains)
+    cr = loop.capsule_radius
+
+    def geom(L0, L1):
+        return (
+            f'<geom type="capsule" fromto="{_fmt([L0, 0, 0])} {_fmt([L1, 0, 0])}" size="{cr}" '
+            f'mass="{link_mass:.9g}" material="rim"/>'
+        )
+
+    joint = (
+        f'<joint type="ball" stiffness="{loop.bend_stiffness:.9g}" damping="{loop.damping:.9g}" '
+        'armature="1e-5"/>'
+    )
+
+    def body(name, pos_w, rot_w, parent_pos, parent_rot, inner, extra=""):
+        rel_p = parent_rot.T @ (pos_w - parent_pos)
+        rel_q = _quat(parent_rot.T @ rot_w)
+        return f'<body name="{name}" pos="{_fmt(rel_p)}" quat="{_fmt(rel_q)}">{extra}{inner}</body>'
+
+    def chain(links, forward, parent_pos, parent_rot):
+        """Nested bodies for ``links`` (in order away from the handle)."""
+        if not links:
+            return ""
+        i = links[0]
+        a, b = seg(i)
+        if forward:  # frame at the shared start vertex, pointing along the loop
+            pos, rot = a, _frame(b - a)
+        else:  # frame at the end vertex, pointing back along the loop
+            pos, rot = b, _frame(a - b)
+        inner = joint + geom(0.0, link_len) + chain(links[1:], forward, pos, rot)
+        return body(f"link{i}", pos, rot, parent_pos, parent_rot, inner)
+
+    world_rot = np.eye(3)
+    bodies = []
+    for k, h in enumerate(handles):
+        a, b = seg(h)
+        pos, rot = 0.5 * (a + b), _frame(b - a)
+        fwd = [(h + 1 + j) % n for j in range(q)]
+        bwd = [(h - 1 - j) % n for j in range(q - 1)]
+        inner = (
+            '<freejoint/>'
+            + geom(-link_len / 2, link_len / 2).replace('material="rim"', 'material="handle"')
+            + chain(fwd, True, pos, rot)
+            + chain(bwd, False, pos, rot)
+        )
+        bodies.append(body(f"link{h}", pos, rot, np.zeros(3), world_rot, inner))
+        bodies.append(
+            f'<body name="grip{k}" mocap="true" pos="{_fmt(pos)}" quat="{_fmt(_quat(rot))}">'
+            f'<geom type="box" size="0.01 0.01 0.01" contype="0" conaffinity="0" material="grip"/>'
+            "</body>"
+        )
+
+    # Closing joints: forward chain of handle 0 ends at link q, backward chain of the
+    # other handle ends at link q + 1; the same on the far side.
+    closings = [(q, q + 1), (n // 2 + q, (n // 2 + q + 1) % n)]
+    eqs = []
+    for k, (i, j) in enumerate(closings):
+        eqs.append(
+            f'<connect name="close{k}" body1="link{i}" body2="link{j}" anchor="{link_len:.9g} 0 0" '
+            f'solref="{sim.closing_solref:.9g} 1"/>'
+        )
+    for k, h in enumerate(handles):
+        eqs.append(
+            f'<weld name="hold{k}" body1="grip{k}" body2="link{h}" solref="{sim.weld_solref:.9g} 1"/>'
+        )
+
+    return f"""<mujoco model="soi_loop">
+  <option timestep="{sim.timestep:.9g}" integrator="implicitfast" solver="Newton"
+          iterations="{sim.iterations}" ls_iterations="{sim.ls_iterations}">
+    <flag contact="disable"/>
+  </option>
+  <visual><quality shadowsize="0" offsamples="0"/></visual>
+  <asset>
+    <material name="rim" rgba="0.9 0.15 0.1 1"/>
+    <material name="handle" rgba="0.1 0.3 0.95 1"/>
+    <material name="grip" rgba="0.2 0.8 0.2 1"/>
+    <material name="floor" rgba="0.8 0.8 0.8 1"/>
+  </asset>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1"/>
+    <geom name="floor" type="plane" size="1 1 0.01" material="floor" contype="0" conaffinity="0"/>
+    {"".join(bodies)}
+  </worldbody>
+  <equality>{"".join(eqs)}</equality>
+</mujoco>
+"""
+
+
+def compile_model(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
+    """Compiled ``mujoco.MjModel`` and its :class:`LoopLayout`."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(build_mjcf(loop, sim))
+    n = loop.n_links
+    v = rest_vertices(loop)
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    link_body = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"link{i}") for i in range(n)])
+    # Local coordinates of each link's start vertex, from the rest pose.
+    starts = []
+    for i in range(n):
+        b = link_body[i]
+        rot = data.xmat[b].reshape(3, 3)
+        starts.append(rot.T @ (v[i] - data.xpos[b]))
+    handle_links = np.array([0, n // 2])
+    layout = LoopLayout(
+        link_body=link_body,
+        link_start=np.array(starts),
+        handle_links=handle_links,
+        handle_body=link_body[handle_links],
+        mocap_body=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"grip{k}") for k in range(2)]),
+        closing_eq=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, f"close{k}") for k in range(2)]),
+    )
+    return model, layout

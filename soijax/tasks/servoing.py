@@ -1,0 +1,123 @@
+"""Shape-servoing tasks: a target loop shape and a closed-loop episode towards it.
+
+A target is made by driving the simulator with a known action sequence, so it is
+always a shape the loop can really take; the controller then starts from the rest
+pose and has to find its own way there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from soijax import constraints as cons
+from soijax import sim as sim_lib
+from soijax.dynamics.checkpoint import load_checkpoint
+from soijax.planning.closed_loop import Controller, CostConfig, EpisodeLog, run_closed_loop
+from soijax.planning.mpc import PlannerConfig
+
+DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "demo_model.msgpack"
+
+
+def squeeze_and_turn(steps: int, approach: float = 0.01, lift: float = 0.004, turn: float = 0.08) -> np.ndarray:
+    """(steps, 8) a scripted feasible sequence: grippers approach, rise/fall and turn.
+
+    From the round rest shape it produces a narrower, tilted, twisted loop: a shape
+    change, not only a rigid motion.
+    """
+    a = np.array([-approach, approach / 2, lift, turn, approach, approach / 2, -lift, -turn], np.float32)
+    return np.tile(a, (steps, 1))
+
+
+def rollout_target(loop: sim_lib.Loop, actions: np.ndarray, n_particles: int):
+    """Target particles (n, 3) and gripper poses (2, 4) after ``actions`` from rest."""
+    step = jax.jit(sim_lib.step)
+    data = sim_lib.reset(loop)
+    for a in actions:
+        data = step(loop, data, jnp.asarray(a))
+    return np.asarray(sim_lib.particles(loop, data, n_particles)), np.asarray(sim_lib.gripper_pose(loop, data))
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """The closed-loop servoing demo.
+
+    Attributes:
+      checkpoint: model file; empty means the one shipped in the package.
+      steps: control steps of the closed loop (10 per second of simulated time).
+      target_steps: scripted actions that make the target shape.
+      threshold: success threshold on the hybrid distance, m.
+      out: where the figure goes.
+      seed: random-shooting seed.
+      planner, cost: the MPC's settings.
+    """
+
+    checkpoint: str = ""
+    steps: int = 20
+    target_steps: int = 7
+    threshold: float = 0.05
+    out: str = "soijax_demo.png"
+    seed: int = 0
+    planner: PlannerConfig = PlannerConfig(samples=128, refine=4, lbfgs_steps=11)
+    cost: CostConfig = CostConfig()
+
+
+class DemoResult(NamedTuple):
+    log: EpisodeLog
+    initial_cm: float
+    final_cm: float
+    success: bool
+    figure: Path
+    seconds: float
+
+
+def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=print) -> DemoResult:
+    """Servo the loop from its rest shape to a scripted target; print numbers, write a PNG."""
+    from soijax.data.dataset import config_from_dict
+    from soijax.viz import loops_png
+
+    t0 = time.time()
+    path = Path(config.checkpoint) if config.checkpoint else DEMO_CHECKPOINT
+    ckpt = load_checkpoint(path)
+    gen = ckpt.extra.get("generate_config")
+    if gen is None:
+        raise ValueError(f"{path} does not say which scene it was trained on (no generate_config)")
+    gcfg = config_from_dict(gen)
+    n = gcfg.n_particles
+    bounds = gcfg.bounds
+    echo(f"model: {path.name} (hidden {ckpt.model_config.hidden}, history {ckpt.model_config.history}), "
+         f"scene: {gcfg.loop.n_links}-link loop, {n} particles")
+    loop, _ = sim_lib.make_loop(gcfg.loop, gcfg.sim)
+    target_actions = squeeze_and_turn(config.target_steps)
+    start = sim_lib.reset(loop)
+    if not cons.is_feasible(bounds, np.asarray(sim_lib.gripper_pose(loop, start)), target_actions):
+        raise ValueError("the scripted target sequence breaks the constraint set; lower target_steps")
+    target, target_grip = rollout_target(loop, target_actions, n)
+    controller = Controller(ckpt.model_config, ckpt.params, config.planner, bounds, config.cost)
+    log = run_closed_loop(loop, controller, start, target, config.steps, n, config.seed, progress=progress)
+    initial_cm, final_cm = 100 * float(log.distance[0]), 100 * float(log.distance[-1])
+    success = bool(log.distance[-1] < config.threshold)
+    fig = loops_png(
+        config.out,
+        [log.particles[0], target, log.particles[-1]],
+        ["initial", "target", "achieved"],
+        [log.grippers[0], target_grip, log.grippers[-1]],
+        title=f"shape servoing: {initial_cm:.2f} cm → {final_cm:.2f} cm ({'success' if success else 'failure'})",
+        distances=log.distance,
+    )
+    seconds = time.time() - t0
+    echo(f"hybrid distance to target: initial {initial_cm:.2f} cm, final {final_cm:.2f} cm "
+         f"(threshold {100 * config.threshold:.0f} cm) -> {'SUCCESS' if success else 'FAILURE'}")
+    echo(f"solve time: first {log.solve_ms[0] / 1e3:.1f} s (compile), then median {np.median(log.solve_ms[1:]):.0f} ms "
+         f"on {jax.devices()[0].device_kind}; closing gap <= {1e3 * log.closing_residual.max():.2f} mm")
+    echo(f"figure: {fig}  ({seconds:.0f} s in all)")
+    return DemoResult(log, initial_cm, final_cm, success, fig, seconds)
+
+
+__all__ = ["DEMO_CHECKPOINT", "DemoConfig", "DemoResult", "rollout_target", "run_demo", "squeeze_and_turn"]

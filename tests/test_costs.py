@@ -1,0 +1,448 @@
+"""Tests for soijax.costs against independent NumPy / brute-force references.
+
+Shapes are kept to a few (mostly (64, 3) and batches of 4) so each jitted
+function compiles once per module.
+"""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from soijax import costs
+
+# ---------------------------------------------------------------------------
+# Jitted entry points, one compile per shape.
+# ---------------------------------------------------------------------------
+
+_chamfer = jax.jit(costs.chamfer)
+_chamfer_mean = jax.jit(costs.chamfer_mean, static_argnames="squared")
+# epsilon is traced, so the scale tests reuse the same executable.
+_emd_mean = jax.jit(lambda x, y, eps: costs.sinkhorn_emd(x, y, epsilon=eps, reduction="mean"))
+_emd_mean_b = jax.jit(jax.vmap(_emd_mean, in_axes=(0, 0, None)))
+_emd_sum = jax.jit(lambda x, y: costs.sinkhorn_emd(x, y, reduction="sum"))
+_hybrid = jax.jit(costs.hybrid)
+_hybrid_sum = jax.jit(lambda x, y: costs.hybrid(x, y, reduction="sum"))
+_hybrid_mean_b = jax.jit(jax.vmap(costs.hybrid))
+
+_grad_chamfer = jax.jit(jax.grad(costs.chamfer))
+_grad_chamfer_mean = jax.jit(jax.grad(costs.chamfer_mean), static_argnames="squared")
+_grad_emd_sum = jax.jit(jax.grad(lambda x, y: costs.sinkhorn_emd(x, y, reduction="sum")))
+_grad_hybrid = jax.jit(jax.grad(costs.hybrid))
+
+
+# ---------------------------------------------------------------------------
+# Data and float64 NumPy references (independent of soijax.costs).
+# ---------------------------------------------------------------------------
+
+
+def _loop(rng, n, radius, noise, shift=(0.0, 0.0, 0.0)):
+    """n particles on a noisy horizontal circle (a rope loop), (n, 3) float32."""
+    t = rng.uniform(0.0, 2.0 * np.pi, n)
+    p = np.stack([radius * np.cos(t), radius * np.sin(t), np.zeros(n)], axis=1)
+    return (p + noise * rng.normal(size=p.shape) + np.asarray(shift)).astype(np.float32)
+
+
+def _loops(seed, batch, n, radius, noise, shift):
+    rng = np.random.default_rng(seed)
+    x = np.stack([_loop(rng, n, radius, noise) for _ in range(batch)])
+    y = np.stack([_loop(rng, n, radius, noise, shift) for _ in range(batch)])
+    return x, y
+
+
+def _np_chamfer(x, y):
+    """Brute-force double loop: sum_x min_y |x-y|^2 + sum_y min_x |x-y|^2."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    a = sum(min(float(np.sum((xi - yj) ** 2)) for yj in y) for xi in x)
+    b = sum(min(float(np.sum((xi - yj) ** 2)) for xi in x) for yj in y)
+    return a + b
+
+
+def _np_chamfer_mean(x, y, squared):
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    d = np.linalg.norm(x[:, None] - y[None], axis=-1)
+    if squared:
+        d = d**2
+    return 0.5 * (d.min(axis=1).mean() + d.min(axis=0).mean())
+
+
+def _brute_emd(x, y):
+    """Per-point exact EMD by enumerating every permutation (small n only)."""
+    d = np.linalg.norm(np.asarray(x, np.float64)[:, None] - np.asarray(y, np.float64)[None], axis=-1)
+    n = len(x)
+    return min(d[np.arange(n), list(p)].sum() for p in itertools.permutations(range(n))) / n
+
+
+def _fd_grad(f, x, h=1e-6):
+    """Central finite differences of a float64 host function f(x) -> float."""
+    x = np.asarray(x, np.float64)
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[idx] = h
+        g[idx] = (f(x + e) - f(x - e)) / (2 * h)
+    return g
+
+
+def _rel_err(a, b):
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    return np.linalg.norm(a - b) / np.linalg.norm(b)
+
+
+@pytest.fixture(scope="module")
+def cloud_pair():
+    """Generic (16, 3) / (20, 3) clouds in the unit cube, different sizes."""
+    rng = np.random.default_rng(0)
+    return rng.uniform(size=(16, 3)).astype(np.float32), rng.uniform(size=(20, 3)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def equal_pair():
+    """Generic equal-size (16, 3) clouds in the unit cube."""
+    rng = np.random.default_rng(1)
+    return rng.uniform(size=(16, 3)).astype(np.float32), rng.uniform(size=(16, 3)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------
+# Chamfer
+# ---------------------------------------------------------------------------
+
+
+def test_chamfer_matches_brute_force_different_sizes(cloud_pair):
+    x, y = cloud_pair
+    np.testing.assert_allclose(float(_chamfer(x, y)), _np_chamfer(x, y), rtol=1e-5)
+    # Symmetric in its arguments although the sets differ in size.
+    np.testing.assert_allclose(float(_chamfer(y, x)), _np_chamfer(x, y), rtol=1e-5)
+
+
+@pytest.mark.parametrize("squared", [True, False])
+def test_chamfer_mean_matches_numpy(cloud_pair, squared):
+    x, y = cloud_pair
+    got = float(_chamfer_mean(x, y, squared=squared))
+    np.testing.assert_allclose(got, _np_chamfer_mean(x, y, squared), rtol=1e-5)
+
+
+def test_chamfer_zero_for_identical_sets(cloud_pair):
+    x, _ = cloud_pair
+    assert float(_chamfer(x, x)) == 0.0
+    assert float(_chamfer_mean(x, x, squared=False)) == 0.0
+
+
+# ---------------------------------------------------------------------------
+# Exact EMD (host)
+# ---------------------------------------------------------------------------
+
+
+def test_exact_emd_matches_permutation_brute_force():
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        x, y = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+        ref = _brute_emd(x, y)
+        np.testing.assert_allclose(costs.exact_emd(x, y), ref, rtol=1e-12)
+        np.testing.assert_allclose(costs.exact_emd(x, y, reduction="sum"), 6 * ref, rtol=1e-12)
+        lam = costs.exact_assignment(x, y)
+        assert sorted(lam.tolist()) == list(range(6))
+        np.testing.assert_allclose(np.linalg.norm(x - y[lam], axis=1).mean(), ref, rtol=1e-12)
+
+
+def test_exact_emd_recovers_a_permutation():
+    rng = np.random.default_rng(3)
+    x = rng.uniform(size=(20, 3))
+    perm = rng.permutation(20)
+    assert costs.exact_emd(x, x[perm]) == 0.0
+    np.testing.assert_array_equal(perm[costs.exact_assignment(x, x[perm])], np.arange(20))
+
+
+@pytest.mark.parametrize("fn", [costs.exact_emd, costs.exact_assignment, costs.geodesic_distance, costs.hybrid_metric])
+def test_host_metrics_reject_bad_input(fn):
+    x = np.zeros((5, 3))
+    with pytest.raises(ValueError, match="same number"):
+        fn(x, np.zeros((6, 3)))
+    bad = x.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        fn(bad, x)
+    with pytest.raises(ValueError, match="empty"):
+        fn(np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+def test_hybrid_metric_in_metres():
+    rng = np.random.default_rng(4)
+    x, y = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+    ref = 0.15 * _np_chamfer_mean(x, y, squared=False) + 0.85 * _brute_emd(x, y)
+    np.testing.assert_allclose(costs.hybrid_metric(x, y), ref, rtol=1e-12)
+    # A length: scaling the scene scales the metric.
+    np.testing.assert_allclose(costs.hybrid_metric(100 * x, 100 * y), 100 * ref, rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# Sinkhorn EMD accuracy (defaults: epsilon=1e-3 m, 100 iterations)
+# ---------------------------------------------------------------------------
+
+
+def _assert_within(batch_x, batch_y, got, rtol):
+    ref = np.array([costs.exact_emd(a, b) for a, b in zip(batch_x, batch_y)])
+    rel = np.abs(np.asarray(got) - ref) / ref
+    assert rel.max() < rtol, (rel, ref)
+
+
+def test_sinkhorn_emd_unit_cube_within_2_percent():
+    rng = np.random.default_rng(5)
+    x = rng.uniform(size=(4, 32, 3)).astype(np.float32)
+    y = rng.uniform(size=(4, 32, 3)).astype(np.float32)
+    _assert_within(x, y, _emd_mean_b(x, y, 1e-3), 0.02)
+
+
+@pytest.mark.parametrize(
+    "radius, noise, shift",
+    [
+        (0.3, 0.02, (0.0, 0.0, 0.0)),  # 0.3 m loops, interleaved
+        (0.3, 0.02, (0.05, 0.02, 0.0)),  # 0.3 m loops, offset 5 cm
+        (0.15, 0.01, (0.0, 0.0, 0.0)),  # cm scale: 0.15 m loop, 1 cm noise
+        (0.15, 0.01, (0.01, 0.02, 0.0)),
+    ],
+)
+def test_sinkhorn_emd_loops_within_2_percent(radius, noise, shift):
+    x, y = _loops(6, 4, 64, radius, noise, shift)
+    _assert_within(x, y, _emd_mean_b(x, y, 1e-3), 0.02)
+
+
+def test_sinkhorn_emd_absolute_epsilon_is_scale_equivariant():
+    # Same scene in centimetres with epsilon in centimetres: exactly 100x.
+    # (A relative epsilon would not scale like this.)
+    x, y = _loops(7, 4, 64, 0.15, 0.01, (0.01, 0.0, 0.0))
+    metres = np.asarray(_emd_mean_b(x, y, 1e-3))
+    cm = np.asarray(_emd_mean_b(100 * x, 100 * y, 0.1))
+    np.testing.assert_allclose(cm, 100 * metres, rtol=2e-3)
+    _assert_within(100 * x, 100 * y, cm, 0.02)
+    # A 10 cm epsilon on the metre scene is far too blurry: the test can
+    # tell epsilon values apart.  A far too sharp one must stay finite.
+    too_blurry = np.asarray(_emd_mean_b(x, y, 0.1))
+    assert np.max(np.abs(too_blurry / metres - 1)) > 0.05
+    assert np.all(np.isfinite(np.asarray(_emd_mean_b(100 * x, 100 * y, 1e-4))))
+
+
+def test_plain_sinkhorn_is_not_enough_at_100_iterations():
+    # Documents why sinkhorn_plan anneals and over-relaxes by default.
+    x, y = _loops(6, 4, 64, 0.3, 0.02, (0.0, 0.0, 0.0))
+    plain = jax.jit(
+        jax.vmap(lambda a, b: costs.sinkhorn_emd(a, b, reduction="mean", anneal=1.0, relaxation=1.0))
+    )(x, y)
+    ref = np.array([costs.exact_emd(a, b) for a, b in zip(x, y)])
+    assert np.max(np.abs(np.asarray(plain) / ref - 1)) > 0.05
+
+
+def _np_sinkhorn_plan(x, y, eps, iterations, anneal, relaxation):
+    """float64 re-implementation of the annealed, over-relaxed log-Sinkhorn."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    c = np.linalg.norm(x[:, None] - y[None], axis=-1)
+    n, m = c.shape
+    f, g = np.zeros(n), np.zeros(m)
+    decay = (1.0 / anneal) ** (1.0 / (0.7 * iterations))
+
+    def lse(a, axis):
+        mx = a.max(axis=axis, keepdims=True)
+        return (mx + np.log(np.exp(a - mx).sum(axis=axis, keepdims=True))).squeeze(axis)
+
+    for it in range(iterations):
+        e = eps * max(anneal * decay**it, 1.0)
+        g_new = e * np.log(1.0 / m) - e * lse((f[:, None] - c) / e, axis=0)
+        g = (1 - relaxation) * g + relaxation * g_new
+        f_new = e * np.log(1.0 / n) - e * lse((g[None, :] - c) / e, axis=1)
+        f = (1 - relaxation) * f + relaxation * f_new
+    # Final plain f-update at the target epsilon: rows sum to 1/n.
+    f = eps * np.log(1.0 / n) - eps * lse((g[None, :] - c) / eps, axis=1)
+    return np.exp((f[:, None] + g[None, :] - c) / eps)
+
+
+def test_sinkhorn_plan_runs_exactly_the_requested_iterations():
+    # 25 is not a multiple of ott's default inner_iterations (10), which
+    # would silently run 20: the plan must match a float64 25-iteration
+    # re-implementation (same update order, schedule and relaxation as ott).
+    rng = np.random.default_rng(8)
+    x = rng.uniform(size=(8, 3)).astype(np.float32)
+    y = rng.uniform(size=(8, 3)).astype(np.float32)
+    got = np.asarray(jax.jit(lambda a, b: costs.sinkhorn_plan(a, b, epsilon=0.02, iterations=25))(x, y))
+    ref25 = _np_sinkhorn_plan(x, y, 0.02, 25, 30.0, 1.7)
+    np.testing.assert_allclose(got, ref25, atol=2e-5)  # float32 vs float64
+    # The check can tell one iteration apart (observed 5e-4) and 20 (5e-3).
+    for other in (20, 24, 26):
+        assert np.abs(_np_sinkhorn_plan(x, y, 0.02, other, 30.0, 1.7) - ref25).max() > 1e-4
+    assert got.shape == (8, 8)
+
+
+def test_sinkhorn_plan_marginals():
+    x, y = _loops(9, 1, 64, 0.15, 0.01, (0.0, 0.0, 0.0))
+    plan = np.asarray(jax.jit(costs.sinkhorn_plan)(x[0], y[0]))
+    assert np.all(plan >= 0)
+    np.testing.assert_allclose(plan.sum(axis=1), 1 / 64, rtol=1e-4)
+    np.testing.assert_allclose(plan.sum(axis=0), 1 / 64, atol=0.1 / 64)
+
+
+# ---------------------------------------------------------------------------
+# Reductions and hybrid composition
+# ---------------------------------------------------------------------------
+
+
+def test_reductions_and_hybrid_composition():
+    x, y = _loops(10, 1, 64, 0.15, 0.01, (0.02, 0.0, 0.0))
+    x, y = x[0], y[0]
+    mean = float(_emd_mean(x, y, 1e-3))
+    total = float(_emd_sum(x, y))
+    np.testing.assert_allclose(total, 64 * mean, rtol=1e-5)
+    np.testing.assert_allclose(
+        float(_hybrid_sum(x, y)),
+        0.15 * _np_chamfer(x, y) + 0.85 * total,
+        rtol=1e-4,
+    )
+    np.testing.assert_allclose(
+        float(_hybrid(x, y)),
+        0.15 * _np_chamfer_mean(x, y, True) + 0.85 * mean,
+        rtol=1e-4,
+    )
+    with pytest.raises(ValueError):
+        costs.sinkhorn_emd(x, y, reduction="max")
+
+
+# ---------------------------------------------------------------------------
+# Gradients vs central finite differences of float64 references
+# ---------------------------------------------------------------------------
+
+
+def test_grad_chamfer(cloud_pair):
+    x, y = cloud_pair
+    fd = _fd_grad(lambda a: _np_chamfer(a, y), x)
+    assert _rel_err(_grad_chamfer(x, y), fd) < 1e-4
+
+
+@pytest.mark.parametrize("squared", [True, False])
+def test_grad_chamfer_mean(cloud_pair, squared):
+    x, y = cloud_pair
+    fd = _fd_grad(lambda a: _np_chamfer_mean(a, y, squared), x)
+    assert _rel_err(_grad_chamfer_mean(x, y, squared=squared), fd) < 1e-4
+
+
+def test_grad_sinkhorn_emd_is_envelope_gradient_of_exact_emd(equal_pair):
+    # Envelope gradient of the entropic plan vs FD of the EXACT EMD (sum):
+    # they agree when the plan is close to the optimal bijection.
+    x, y = equal_pair
+    fd = _fd_grad(lambda a: costs.exact_emd(a, y, reduction="sum"), x)
+    got = np.asarray(_grad_emd_sum(x, y))
+    assert _rel_err(got, fd) < 0.05
+    # Per point the exact gradient is a unit vector; so is the envelope one.
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=0.05)
+
+
+def test_grad_hybrid(equal_pair):
+    x, y = equal_pair
+
+    def ref(a):
+        return 0.15 * _np_chamfer_mean(a, y, True) + 0.85 * costs.exact_emd(a, y)
+
+    assert _rel_err(_grad_hybrid(x, y), _fd_grad(ref, x)) < 0.05
+
+
+def test_gradients_finite_at_coincident_points(equal_pair):
+    x, _ = equal_pair
+    y = x.copy()
+    y[3:] += 0.1  # first three points coincide exactly
+    for g in (
+        _grad_chamfer(x, y),
+        _grad_chamfer_mean(x, y, squared=False),
+        _grad_chamfer_mean(x, x, squared=False),
+        _grad_emd_sum(x, x),
+        _grad_emd_sum(x, y),
+        _grad_hybrid(x, x),
+    ):
+        assert np.all(np.isfinite(np.asarray(g)))
+
+
+# ---------------------------------------------------------------------------
+# jit / vmap
+# ---------------------------------------------------------------------------
+
+
+def test_jit_equals_eager(cloud_pair, equal_pair):
+    x, y = cloud_pair
+    np.testing.assert_allclose(float(_chamfer(x, y)), float(costs.chamfer(x, y)), rtol=1e-6)
+    np.testing.assert_allclose(
+        float(_chamfer_mean(x, y, squared=False)), float(costs.chamfer_mean(x, y, squared=False)), rtol=1e-6
+    )
+    x, y = equal_pair
+    np.testing.assert_allclose(
+        float(_emd_mean(x, y, 1e-3)), float(costs.sinkhorn_emd(x, y, reduction="mean")), rtol=1e-4
+    )
+
+
+def test_vmap_equals_loop():
+    x, y = _loops(11, 4, 64, 0.15, 0.01, (0.01, 0.0, 0.0))
+    batched = np.asarray(_hybrid_mean_b(x, y))
+    looped = np.array([float(_hybrid(a, b)) for a, b in zip(x, y)])
+    np.testing.assert_allclose(batched, looped, rtol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(_emd_mean_b(x, y, 1e-3)),
+        [float(_emd_mean(a, b, 1e-3)) for a, b in zip(x, y)],
+        rtol=1e-4,
+    )
+    cd = jax.jit(jax.vmap(costs.chamfer))(x, y)
+    np.testing.assert_allclose(np.asarray(cd), [_np_chamfer(a, b) for a, b in zip(x, y)], rtol=1e-4)
+
+
+# ---------------------------------------------------------------------------
+# Geodesic distance (host)
+# ---------------------------------------------------------------------------
+
+
+def _circle(angles, radius):
+    return np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros_like(angles)], axis=1)
+
+
+def test_geodesic_equals_emd_when_segments_are_edges():
+    # Dense circle and the same circle rotated by 0.3 spacing: every x_i is
+    # matched to its rotated copy, a direct kNN edge, so GD == EMD (chords).
+    n, r = 64, 0.15
+    theta = 2 * np.pi * np.arange(n) / n
+    phi = 0.3 * 2 * np.pi / n
+    x, y = _circle(theta, r), _circle(theta + phi, r)
+    emd = costs.exact_emd(x, y)
+    np.testing.assert_allclose(emd, 2 * r * np.sin(phi / 2), rtol=1e-9)
+    np.testing.assert_allclose(costs.geodesic_distance(x, y), emd, rtol=1e-9)
+
+
+def test_geodesic_follows_the_loop():
+    # X: half circle, Y: X rotated by pi -> the union is a dense full circle.
+    # GD must equal the arc length R * (angle between matched points) while
+    # the EMD is the (much shorter) chord.
+    n, r = 64, 0.15
+    theta = np.pi * (np.arange(n) + 0.5) / n
+    x, y = _circle(theta, r), _circle(theta + np.pi, r)
+    lam = costs.exact_assignment(x, y)
+    dtheta = np.abs(theta - (theta[lam] + np.pi)) % (2 * np.pi)
+    arc = r * np.minimum(dtheta, 2 * np.pi - dtheta)
+    chord = 2 * r * np.sin(np.minimum(dtheta, 2 * np.pi - dtheta) / 2)
+    emd = costs.exact_emd(x, y)
+    np.testing.assert_allclose(emd, chord.mean(), rtol=1e-9)
+    gd = costs.geodesic_distance(x, y)
+    np.testing.assert_allclose(gd, arc.mean(), rtol=5e-3)
+    assert gd > 1.1 * emd
+
+
+def test_geodesic_disconnected_falls_back_to_euclidean():
+    # Two far-apart clusters: with k=3 no kNN edge joins them.
+    rng = np.random.default_rng(12)
+    x = rng.normal(scale=0.01, size=(10, 3))
+    y = rng.normal(scale=0.01, size=(10, 3)) + np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(costs.geodesic_distance(x, y, k=3), costs.exact_emd(x, y), rtol=1e-12)
+
+
+def test_geodesic_at_least_emd_on_noisy_loops():
+    x, y = _loops(13, 4, 64, 0.15, 0.01, (0.03, 0.0, 0.0))
+    for a, b in zip(x, y):
+        assert costs.geodesic_distance(a, b) >= costs.exact_emd(a, b)
+    assert costs.geodesic_distance(x[0], x[0]) == 0.0
