@@ -30,7 +30,7 @@ class Bounds:
 
     eps: float = 0.03
     d_lb: float = 0.12
-    d_ub: float = 0.40
+    d_ub: float = 0.36
     rot_radius: float = 0.1
 
     def __post_init__(self):
@@ -65,24 +65,44 @@ def clip_norm(bounds: Bounds, action: jax.Array) -> jax.Array:
     return action * jnp.minimum(1.0, eps / jnp.maximum(n, 1e-12))
 
 
-def _first_exit(c0, c1, c2, r2):
-    """Smallest s in (0, 1] where the quadratic c0 + c1 s + c2 s² reaches r2, else 1.
+def _safe_sqrt(x):
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
+
+def _safe_div(num, den, ok):
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 2.0)
+
+
+# Below these, a motion is far too small to move the distance by the margin, so
+# treating it as "no crossing" is safe; above them the divisions and their
+# gradients stay finite.
+_TINY_DEN = 1e-12
+_TINY_C2 = 1e-16
+
+
+def _exit_upper(c0, c1, c2, r2):
+    """Smallest s in (0, 1] where q(s) = c0 + c1 s + c2 s² rises through r2 > c0, else 1.
+
+    That is the larger root of q = r2, written without cancellation for either sign
+    of ``c1`` (the textbook formula loses the root next to 0 in float32 when the
+    grippers sit right at the bound, which is where projected actions leave them).
     Every division and square root is guarded on both sides of its ``where`` so that
     the gradient stays finite on the branch that is not taken.
     """
+    sq = _safe_sqrt(c1 * c1 + 4 * c2 * (r2 - c0))  # disc >= c1^2 since r2 > c0
+    den = c1 + sq
+    root_pos = _safe_div(2 * (r2 - c0), den, den > _TINY_DEN)  # c1 >= 0
+    root_neg = _safe_div(sq - c1, 2 * c2, c2 > _TINY_C2)  # c1 < 0
+    return jnp.minimum(1.0, jnp.where(c1 >= 0, root_pos, root_neg))
+
+
+def _exit_lower(c0, c1, c2, r2):
+    """Smallest s in (0, 1] where q(s) falls through r2 < c0, else 1 (the smaller root, stably)."""
     disc = c1 * c1 - 4 * c2 * (c0 - r2)
-    has_real = disc > 0
-    sq = jnp.where(has_real, jnp.sqrt(jnp.where(has_real, disc, 1.0)), 0.0)
-    quad = c2 > 1e-16
-    safe_c2 = jnp.where(quad, c2, 1.0)
-    lin_ok = jnp.abs(c1) > 1e-16
-    lin = (r2 - c0) / jnp.where(lin_ok, c1, 1.0)
-    roots = jnp.stack([(-c1 - sq) / (2 * safe_c2), (-c1 + sq) / (2 * safe_c2)])
-    valid = jnp.where(quad, has_real, lin_ok) & (jnp.where(quad, roots, lin) > 0)
-    roots = jnp.where(quad, roots, jnp.stack([lin, lin]))
-    roots = jnp.where(valid, roots, 2.0)
-    return jnp.minimum(1.0, jnp.min(roots))
+    den = _safe_sqrt(disc) - c1
+    ok = (c1 < 0) & (disc >= 0) & (den > _TINY_DEN)
+    return jnp.minimum(1.0, _safe_div(2 * (c0 - r2), den, ok))
 
 
 def feasible_fraction(bounds: Bounds, grippers: jax.Array, action: jax.Array) -> jax.Array:
@@ -99,9 +119,15 @@ def feasible_fraction(bounds: Bounds, grippers: jax.Array, action: jax.Array) ->
     c0, c1, c2 = r @ r, 2 * (r @ v), v @ v
     lb = (bounds.d_lb * (1 + _MARGIN)) ** 2
     ub = (bounds.d_ub * (1 - _MARGIN)) ** 2
-    s_ub = jnp.where(c0 < ub, _first_exit(c0, c1, c2, ub), jnp.where(c1 < 0, 1.0, 0.0))
-    # leaving the lower bound: the squared distance decreases through lb
-    s_lb = jnp.where(c0 > lb, _first_exit(c0, c1, c2, lb), jnp.where(c1 > 0, 1.0, 0.0))
+    # At or above the (tightened) upper bound, an inward first-order motion (c1 < 0) may
+    # still end further apart than it started when it also moves sideways (convex q):
+    # allow it only up to where q(s) comes back to c0, i.e. s < -c1/c2 (shrunk by the
+    # margin so that q stays strictly below c0).
+    back = jnp.where(c2 > _TINY_C2, -c1 / jnp.where(c2 > _TINY_C2, c2, 1.0), 1.0) * (1 - _MARGIN)
+    s_ub = jnp.where(c0 < ub, _exit_upper(c0, c1, c2, ub), jnp.where(c1 < 0, jnp.minimum(1.0, back), 0.0))
+    # leaving the lower bound: the squared distance decreases through lb (below lb with
+    # c1 > 0, q only grows for s > 0, so any s is fine)
+    s_lb = jnp.where(c0 > lb, _exit_lower(c0, c1, c2, lb), jnp.where(c1 > 0, 1.0, 0.0))
     return jnp.clip(jnp.minimum(s_ub, s_lb), 0.0, 1.0)
 
 

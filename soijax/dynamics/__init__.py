@@ -13,7 +13,7 @@ from soijax.dynamics.model import (
     rollout,
     step,
 )
-from soijax.dynamics.train import TrainConfig, TrainResult, loss_curve_png, train
+from soijax.dynamics.training import TrainConfig, TrainResult, loss_curve_png, train
 
 __all__ = [
     "Checkpoint", "DynState", "ModelConfig", "ParticleGNN", "TrainConfig", "TrainResult",

@@ -2,8 +2,8 @@
 
 At each control step the controller observes particles (ground truth from the
 simulator, or any ``observe`` function, e.g. perception), plans ``T`` actions with
-:func:`soijax.planning.plan`, executes the first one in MJX and warm-starts the next
-solve with the rest. The solve is one jitted function whose shapes never change
+:func:`soijax.planning.plan`, executes the first one in the plant (C MuJoCo or MJX,
+see :func:`soijax.sim.make_plant`) and warm-starts the next solve with the rest. The solve is one jitted function whose shapes never change
 across the loop, so it compiles once; :attr:`Controller.traces` counts the times it
 was traced, which a test holds to one.
 """
@@ -20,7 +20,6 @@ import numpy as np
 
 from soijax import constraints as cons
 from soijax import costs
-from soijax import sim as sim_lib
 from soijax.dynamics import model as model_lib
 from soijax.planning.mpc import PlannerConfig, PlanResult, plan, shift
 
@@ -99,9 +98,8 @@ class EpisodeLog(NamedTuple):
 
 
 def run_closed_loop(
-    loop: sim_lib.Loop,
+    plant,
     controller: Controller,
-    data,
     target: np.ndarray,
     steps: int,
     n_particles: int,
@@ -109,21 +107,25 @@ def run_closed_loop(
     observe: Optional[Callable] = None,
     progress: bool = False,
 ) -> EpisodeLog:
-    """Servo the simulated loop from ``data`` towards ``target`` (n, 3) for ``steps`` steps.
+    """Servo ``plant`` from its current state towards ``target`` (n, 3) for ``steps`` steps.
 
     Args:
-      observe: ``data -> (n, 3)`` particles; ground truth from the simulator when None.
+      plant: a stateful scene, :class:`soijax.sim.HostLoop` (C MuJoCo) or
+        :class:`soijax.sim.MjxLoop`; it is advanced in place.
+      controller: the jitted MPC.
+      target: (n, 3) target particles.
+      observe: ``plant -> (n, 3)`` particles (e.g. perception); the simulator's
+        ground truth when None.
     """
     h = controller.model_config.history
-    sim_step = _jitted_sim_step()
-    observe = observe or (lambda d: np.asarray(sim_lib.particles(loop, d, n_particles)))
+    observe = observe or (lambda p: p.particles(n_particles))
     target_j = jnp.asarray(target, jnp.float32)
     key = jax.random.PRNGKey(seed)
     warm = None
-    obs = [observe(data)]
+    obs = [np.asarray(observe(plant))]
     hist = [obs[-1]] * h
-    grips = [np.asarray(sim_lib.gripper_pose(loop, data))]
-    resid = [float(np.max(np.asarray(sim_lib.closing_residual(loop, data))))]
+    grips = [plant.gripper_pose()]
+    resid = [float(np.max(plant.closing_residual()))]
     actions, plan_cost, solve_ms = [], [], []
     it = range(steps)
     if progress:
@@ -138,11 +140,11 @@ def run_closed_loop(
         a = np.asarray(res.actions[0])
         solve_ms.append((time.perf_counter() - t0) * 1e3)
         warm = shift(res.actions)
-        data = sim_step(loop, data, jnp.asarray(a))
-        obs.append(observe(data))
+        plant.step(a)
+        obs.append(np.asarray(observe(plant)))
         hist.append(obs[-1])
-        grips.append(np.asarray(sim_lib.gripper_pose(loop, data)))
-        resid.append(float(np.max(np.asarray(sim_lib.closing_residual(loop, data)))))
+        grips.append(plant.gripper_pose())
+        resid.append(float(np.max(plant.closing_residual())))
         actions.append(a)
         plan_cost.append(float(res.cost))
     distance = np.array([costs.hybrid_metric(p, target) for p in obs])
@@ -150,13 +152,3 @@ def run_closed_loop(
         np.stack(obs), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
         np.array(resid),
     )
-
-
-_SIM_STEP = None
-
-
-def _jitted_sim_step():
-    global _SIM_STEP
-    if _SIM_STEP is None:
-        _SIM_STEP = jax.jit(sim_lib.step)
-    return _SIM_STEP

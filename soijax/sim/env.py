@@ -75,7 +75,11 @@ jax.tree_util.register_pytree_node(
 
 
 def reset(loop: Loop):
-    """``mjx.Data`` at the rest pose, kinematics computed."""
+    """``mjx.Data`` at the built pose (the flat circle), kinematics computed.
+
+    The settled rest pose that episodes start from is
+    :func:`soijax.sim.host.rest_mjx_data`.
+    """
     from mujoco import mjx
 
     data = mjx.make_data(loop.model)
@@ -199,3 +203,58 @@ def step_reference(mj_model, mj_data, action, move_steps: int, settle_steps: int
         yaw = yaw0 + frac * action[:, 3]
         mj_data.mocap_quat[:] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
         mujoco.mj_step(mj_model, mj_data)
+
+
+class MjxLoop:
+    """A stateful MJX scene with the interface of :class:`soijax.sim.host.HostLoop`.
+
+    The closed loop drives either one; this one keeps an ``mjx.Data`` and a jitted
+    :func:`step` (compiled once per process for a given scene).
+    """
+
+    def __init__(self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
+        self.params, self.sim = loop, sim
+        self.loop, self.model = make_loop(loop, sim)
+        self._step = _jit_step()
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the settled rest pose (computed once in C MuJoCo, as :class:`HostLoop` does)."""
+        from soijax.sim.host import rest_mjx_data
+
+        if getattr(self, "_rest", None) is None:
+            self._rest = rest_mjx_data(self.params, self.sim, self.model)
+        self.data = self._rest
+
+    def gripper_pose(self) -> np.ndarray:
+        return np.asarray(gripper_pose(self.loop, self.data), np.float64)
+
+    def step(self, action) -> None:
+        self.data = self._step(self.loop, self.data, jnp.asarray(action, jnp.float32))
+
+    def particles(self, n: int = 64) -> np.ndarray:
+        return np.asarray(_particles_jit(self.loop, self.data, n), np.float64)
+
+    def handle_positions(self) -> np.ndarray:
+        return np.asarray(handle_positions(self.loop, self.data), np.float64)
+
+    def closing_residual(self) -> np.ndarray:
+        return np.asarray(closing_residual(self.loop, self.data), np.float64)
+
+
+@functools.lru_cache(maxsize=1)
+def _jit_step():
+    return jax.jit(step)
+
+
+def make_plant(backend: str, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
+    """A stateful scene: ``"mujoco"`` (C, host), ``"mjx"``, or ``"auto"`` (MJX on an accelerator, else C)."""
+    from soijax.sim.host import HostLoop
+
+    if backend == "auto":
+        backend = "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    if backend == "mujoco":
+        return HostLoop(loop, sim)
+    if backend == "mjx":
+        return MjxLoop(loop, sim)
+    raise ValueError(f"unknown simulator backend {backend!r} (want 'auto', 'mujoco' or 'mjx')")

@@ -58,6 +58,10 @@ class SimParams:
       settle_steps: physics steps the scene settles after the motion.
       iterations / ls_iterations: constraint-solver iterations.
       closing_solref: time constant of the closing ``connect`` (small: a tight loop).
+      weld_solref: time constant of the gripper–handle welds.
+      rest_actions: zero actions (of ``move_steps + settle_steps`` each) that the
+        scene settles for on reset, so that episodes start from the loop hanging
+        at rest under gravity rather than from the flat circle it is built as.
     """
 
     timestep: float = 0.002
@@ -65,8 +69,9 @@ class SimParams:
     settle_steps: int = 25
     iterations: int = 4
     ls_iterations: int = 8
-    closing_solref: float = 0.01
-    weld_solref: float = 0.01
+    closing_solref: float = 0.004
+    weld_solref: float = 0.004
+    rest_actions: int = 20
 
     @property
     def action_period(self) -> float:

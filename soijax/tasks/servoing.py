@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from soijax import constraints as cons
@@ -35,13 +34,17 @@ def squeeze_and_turn(steps: int, approach: float = 0.01, lift: float = 0.004, tu
     return np.tile(a, (steps, 1))
 
 
-def rollout_target(loop: sim_lib.Loop, actions: np.ndarray, n_particles: int):
-    """Target particles (n, 3) and gripper poses (2, 4) after ``actions`` from rest."""
-    step = jax.jit(sim_lib.step)
-    data = sim_lib.reset(loop)
+def rollout_target(plant, actions: np.ndarray, n_particles: int):
+    """Target particles (n, 3) and gripper poses (2, 4) after ``actions`` from rest.
+
+    ``plant`` is reset before and after, so it is left at the rest pose.
+    """
+    plant.reset()
     for a in actions:
-        data = step(loop, data, jnp.asarray(a))
-    return np.asarray(sim_lib.particles(loop, data, n_particles)), np.asarray(sim_lib.gripper_pose(loop, data))
+        plant.step(a)
+    out = plant.particles(n_particles), plant.gripper_pose()
+    plant.reset()
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +58,8 @@ class DemoConfig:
       threshold: success threshold on the hybrid distance, m.
       out: where the figure goes.
       seed: random-shooting seed.
+      backend: simulator, ``"auto"`` (MJX on an accelerator, C MuJoCo on a CPU),
+        ``"mujoco"`` or ``"mjx"``.
       planner, cost: the MPC's settings.
     """
 
@@ -64,6 +69,7 @@ class DemoConfig:
     threshold: float = 0.05
     out: str = "soijax_demo.png"
     seed: int = 0
+    backend: str = "auto"
     planner: PlannerConfig = PlannerConfig(samples=128, refine=4, lbfgs_steps=11)
     cost: CostConfig = CostConfig()
 
@@ -92,15 +98,14 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     n = gcfg.n_particles
     bounds = gcfg.bounds
     echo(f"model: {path.name} (hidden {ckpt.model_config.hidden}, history {ckpt.model_config.history}), "
-         f"scene: {gcfg.loop.n_links}-link loop, {n} particles")
-    loop, _ = sim_lib.make_loop(gcfg.loop, gcfg.sim)
+         f"scene: {gcfg.loop.n_links}-link loop, {n} particles, simulator: {config.backend}")
+    plant = sim_lib.make_plant(config.backend, gcfg.loop, gcfg.sim)
     target_actions = squeeze_and_turn(config.target_steps)
-    start = sim_lib.reset(loop)
-    if not cons.is_feasible(bounds, np.asarray(sim_lib.gripper_pose(loop, start)), target_actions):
+    if not cons.is_feasible(bounds, plant.gripper_pose(), target_actions):
         raise ValueError("the scripted target sequence breaks the constraint set; lower target_steps")
-    target, target_grip = rollout_target(loop, target_actions, n)
+    target, target_grip = rollout_target(plant, target_actions, n)
     controller = Controller(ckpt.model_config, ckpt.params, config.planner, bounds, config.cost)
-    log = run_closed_loop(loop, controller, start, target, config.steps, n, config.seed, progress=progress)
+    log = run_closed_loop(plant, controller, target, config.steps, n, config.seed, progress=progress)
     initial_cm, final_cm = 100 * float(log.distance[0]), 100 * float(log.distance[-1])
     success = bool(log.distance[-1] < config.threshold)
     fig = loops_png(

@@ -72,11 +72,11 @@ def split_episodes(n: int, fractions=(0.7, 0.15, 0.15), seed: int = 0):
         raise ValueError(f"split fractions must be three positive numbers, got {fractions}")
     f = f / f.sum()
     perm = np.random.default_rng(seed).permutation(n)
-    n_val = max(1, int(round(f[1] * n)))
-    n_test = max(1, int(round(f[2] * n)))
+    # clamp so that every part keeps at least one episode (a large test fraction
+    # used to leave validation empty and the test set overlapping the training set)
+    n_test = min(max(1, int(round(f[2] * n))), n - 2)
+    n_val = min(max(1, int(round(f[1] * n))), n - 1 - n_test)
     n_train = n - n_val - n_test
-    if n_train < 1:
-        n_train, n_val = 1, n - 1 - n_test
     return np.sort(perm[:n_train]), np.sort(perm[n_train : n_train + n_val]), np.sort(perm[n_train + n_val :])
 
 
@@ -217,6 +217,11 @@ def train(
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{np.mean(running):.3e}", best_val=f"{best[0]:.3e}")
         val = evaluate(eval_loss, params, data, w_val, config.eval_batch)
+        if not np.isfinite(val):
+            raise FloatingPointError(
+                f"validation loss is {val} at epoch {epoch}: training diverged (lower train.learning_rate?); "
+                f"the best checkpoint so far is kept"
+            )
         history.append({"epoch": epoch, "train": float(np.mean(running)), "val": val, "seconds": time.time() - t0})
         if val < best[0]:
             best = (val, epoch, params)

@@ -1,0 +1,136 @@
+"""Time one MPC solve (random shooting + L-BFGS through the GNN) against the 20 ms budget.
+
+Compile time is reported apart from run time; the device, versions and date go with
+every number, and the result is written to ``benchmarks/RESULTS.md`` (one row per
+configuration and device, replaced when rerun) and as JSON to ``--json``.
+
+    python benchmarks/bench_planner.py                       # the paper's configuration
+    python benchmarks/bench_planner.py --preset demo         # the demo's configuration
+    python benchmarks/bench_planner.py --samples 1024 --repeats 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import soijax  # noqa: F401  (XLA settings before JAX starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from soijax.dynamics import DynState, ModelConfig, init_params
+from soijax.planning import Controller, CostConfig, PlannerConfig
+
+PRESETS = {
+    # the paper: horizon 6, 11 L-BFGS steps, 300-unit GNN; 128 particles, 256 samples
+    "paper": dict(hidden=300, particles=128, samples=256, refine=8, horizon=6, lbfgs_steps=11, sinkhorn=30),
+    "demo": dict(hidden=64, particles=64, samples=128, refine=4, horizon=6, lbfgs_steps=11, sinkhorn=30),
+}
+
+RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+HEADER = (
+    "| configuration | device | median ms | p90 ms | compile s | jax | date |\n"
+    "|---|---|---|---|---|---|---|\n"
+)
+
+
+def versions() -> str:
+    import flax
+    import optax
+    import ott
+
+    return f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}"
+
+
+def scene(n: int, key):
+    """A loop of ``n`` particles at rest and a squeezed target (shapes are what matter)."""
+    t = jnp.linspace(0, 2 * jnp.pi, n, endpoint=False)
+    p = jnp.stack([0.15 * jnp.cos(t), 0.15 * jnp.sin(t), 0.5 + 0.0 * t], -1)
+    target = p * jnp.array([0.7, 1.1, 1.0]) + 0.01 * jax.random.normal(key, p.shape)
+    grippers = jnp.array([[0.147, 0.0, 0.5, 1.5708], [-0.147, 0.0, 0.5, -1.5708]])
+    return p, target, grippers
+
+
+def run(cfg: dict, repeats: int, linesearch: str) -> dict:
+    mcfg = ModelConfig(hidden=cfg["hidden"])
+    params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
+    planner = PlannerConfig(
+        horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"], lbfgs_steps=cfg["lbfgs_steps"],
+        linesearch=linesearch,
+    )
+    controller = Controller(mcfg, params, planner, cost=CostConfig(sinkhorn_iterations=cfg["sinkhorn"]))
+    p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
+    state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
+    t0 = time.perf_counter()
+    jax.block_until_ready(controller.solve(state, target, jax.random.PRNGKey(2)).actions)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(controller.solve(state, target, jax.random.PRNGKey(3 + i)).actions)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "config": cfg, "linesearch": linesearch, "median_ms": statistics.median(times),
+        "p90_ms": float(np.percentile(times, 90)), "compile_s": compile_s, "repeats": repeats,
+        "device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
+        "versions": versions(), "python": platform.python_version(),
+        "date": datetime.date.today().isoformat(), "traces": controller.traces,
+    }
+
+
+def describe(r: dict) -> str:
+    c = r["config"]
+    return (f"hidden {c['hidden']}, {c['particles']} particles, {c['samples']} samples, best {c['refine']} refined, "
+            f"T={c['horizon']}, {c['lbfgs_steps']} L-BFGS steps ({r['linesearch']}), Sinkhorn {c['sinkhorn']} it.")
+
+
+def write_results(r: dict) -> None:
+    key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"
+    jax_version = r["versions"].split(",")[0].removeprefix("jax ")
+    row = (f"{key} {r['median_ms']:.1f} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {jax_version} | {r['date']} |\n")
+    text = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
+    section = "## MPC solve (`benchmarks/bench_planner.py`)\n\n"
+    if section not in text:
+        text = text.rstrip("\n") + "\n\n" + section + HEADER
+    lines = [ln for ln in text.splitlines(keepends=True) if not ln.startswith(key)]
+    text = "".join(lines)
+    i = text.index(HEADER, text.index(section)) + len(HEADER)
+    RESULTS.write_text(text[:i] + row + text[i:])
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    for k in PRESETS["paper"]:
+        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
+    ap.add_argument("--linesearch", default="backtracking", choices=["backtracking", "zoom", "none"])
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--json", default=None, help="also write the result here")
+    ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")
+    ap.add_argument("--from-json", nargs="+", default=None,
+                    help="only record results measured elsewhere (e.g. on a GPU machine) into RESULTS.md")
+    args = ap.parse_args(argv)
+    if args.from_json:
+        for f in args.from_json:
+            write_results(json.loads(Path(f).read_text()))
+        return
+    cfg = dict(PRESETS[args.preset])
+    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
+    r = run(cfg, args.repeats, args.linesearch)
+    print(f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
+          f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(r, indent=2))
+    if not args.no_write:
+        write_results(r)
+
+
+if __name__ == "__main__":
+    main()
+

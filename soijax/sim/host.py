@@ -1,0 +1,114 @@
+"""The same loop simulator in C MuJoCo, host side: the CPU backend and the reference.
+
+MJX pays off on a GPU (batches) and for gradients; on a CPU, C MuJoCo steps these
+rings many times faster, and it also sidesteps a wedge of XLA's CPU runtime that was
+seen here on long vmapped while-loops (every thread asleep, the result never ready).
+:class:`HostLoop` mirrors :mod:`soijax.sim.env` function for function — same scene,
+same action semantics, same particle read-out — so data and closed loops can run on
+either backend, and tests hold the two to each other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from soijax.sim.scene import LoopParams, SimParams, compile_model
+
+
+def _yaw(q: np.ndarray) -> np.ndarray:
+    return 2.0 * np.arctan2(q[:, 3], q[:, 0])
+
+
+def resample_closed_np(vertices: np.ndarray, n: int) -> np.ndarray:
+    """numpy twin of :func:`soijax.sim.env.resample_closed`."""
+    nxt = np.roll(vertices, -1, axis=0)
+    seg = np.linalg.norm(nxt - vertices, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.arange(n) * (cum[-1] / n)
+    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(vertices) - 1)
+    t = (s - cum[idx]) / np.maximum(seg[idx], 1e-12)
+    return vertices[idx] + t[:, None] * (nxt[idx] - vertices[idx])
+
+
+class HostLoop:
+    """One scene in C MuJoCo. Mutable: :meth:`step` advances ``self.data`` in place."""
+
+    def __init__(self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
+        import mujoco
+
+        self._mj = mujoco
+        self.params, self.sim = loop, sim
+        self.model, self.layout = compile_model(loop, sim)
+        eq = self.layout.closing_eq
+        self._closing = np.stack([self.model.eq_obj1id[eq], self.model.eq_obj2id[eq]], axis=1)
+        self._anchors = np.stack([self.model.eq_data[eq, 0:3], self.model.eq_data[eq, 3:6]], axis=1)
+        self.data = mujoco.MjData(self.model)
+        self._rest = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the loop hanging at rest (``sim.rest_actions`` zero actions from the flat circle)."""
+        if getattr(self, "_rest", None) is None:
+            self._mj.mj_resetData(self.model, self.data)
+            self._mj.mj_forward(self.model, self.data)
+            for _ in range(self.sim.rest_actions):
+                self.step(np.zeros(8))
+            self.data.time = 0.0
+            self._rest = self.state()
+        self.set_state(self._rest)
+
+    def gripper_pose(self) -> np.ndarray:
+        """(2, 4) ``(x, y, z, yaw)`` of the grippers."""
+        return np.concatenate([self.data.mocap_pos, _yaw(self.data.mocap_quat)[:, None]], axis=1)
+
+    def step(self, action) -> None:
+        """Apply one bimanual action (8,) and let the loop settle (as :func:`soijax.sim.step`)."""
+        action = np.asarray(action, np.float64).reshape(2, 4)
+        start = self.gripper_pose()
+        n_move = self.sim.move_steps
+        for i in range(n_move + self.sim.settle_steps):
+            pose = start + min((i + 1) / n_move, 1.0) * action
+            self.data.mocap_pos[:] = pose[:, :3]
+            half = pose[:, 3] / 2
+            self.data.mocap_quat[:] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
+            self._mj.mj_step(self.model, self.data)
+
+    def loop_vertices(self) -> np.ndarray:
+        b = self.layout.link_body
+        xmat = self.data.xmat[b].reshape(-1, 3, 3)
+        return self.data.xpos[b] + np.einsum("nij,nj->ni", xmat, self.layout.link_start)
+
+    def particles(self, n: int = 64) -> np.ndarray:
+        """(n, 3) particles evenly spaced along the centre line (as :func:`soijax.sim.particles`)."""
+        return resample_closed_np(self.loop_vertices(), n)
+
+    def handle_positions(self) -> np.ndarray:
+        return self.data.xpos[self.layout.handle_body].copy()
+
+    def closing_residual(self) -> np.ndarray:
+        pos = self.data.xpos[self._closing]
+        mat = self.data.xmat[self._closing].reshape(2, 2, 3, 3)
+        anchors = pos + np.einsum("abij,abj->abi", mat, self._anchors)
+        return np.linalg.norm(anchors[:, 0] - anchors[:, 1], axis=-1)
+
+    def state(self) -> np.ndarray:
+        """Full physics state (qpos, qvel, mocap), enough to restore the scene exactly."""
+        d = self.data
+        return np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()])
+
+    def set_state(self, state: np.ndarray) -> None:
+        d, m = self.data, self.model
+        self._mj.mj_resetData(m, d)  # clears warm starts and forces, so a state replays exactly
+        i = 0
+        for arr, size in ((d.qpos, m.nq), (d.qvel, m.nv), (d.mocap_pos, 6), (d.mocap_quat, 8)):
+            arr.reshape(-1)[:] = state[i : i + size]
+            i += size
+        self._mj.mj_forward(m, d)
+
+
+def rest_mjx_data(loop: LoopParams = LoopParams(), sim: SimParams = SimParams(), mj_model=None):
+    """``mjx.Data`` of the settled rest pose, computed in C MuJoCo (no XLA compile)."""
+    from mujoco import mjx
+
+    host = HostLoop(loop, sim)
+    return mjx.put_data(mj_model if mj_model is not None else host.model, host.data)
