@@ -19,7 +19,7 @@ import statistics
 import time
 from pathlib import Path
 
-import soijax  # noqa: F401  (XLA settings before JAX starts)
+import soijax  # noqa: F401
 import jax
 import jax.numpy as jnp
 import numpy as np

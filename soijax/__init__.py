@@ -6,10 +6,6 @@ Flax GNN dynamics model (:mod:`soijax.graph`, :mod:`soijax.dynamics`), point-set
 :mod:`soijax.planning`), tasks (:mod:`soijax.tasks`).
 """
 
-from soijax import _xla
-
-_xla.configure()
-
 __version__ = "0.1.0"
 
 from soijax import config, constraints, costs, graph  # noqa: E402

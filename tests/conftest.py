@@ -2,10 +2,6 @@
 
 import os
 
-import soijax._xla as _xla
-
-_xla.configure()
-
 import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache"))

@@ -56,7 +56,9 @@ name               dtype      shape           meaning
 ``episode_index``  int64      (E,)            global index of each episode
 =================  =========  ==============  ==================================================
 
-Frame 0 is the rest state. Each chunk is written to a temporary file in the same
+Frame 0 is the rest state: the loop hanging settled under gravity
+(``SimParams.rest_actions`` zero actions from the flat circle it is built as). Each
+chunk is written to a temporary file in the same
 directory and moved into place with ``os.replace``, so a killed run never leaves a
 partial ``episodes_*.npz``. A rerun into the same directory with the same config
 keeps the chunks that already exist and load cleanly and only computes the rest (the
@@ -200,7 +202,9 @@ def generate_episode(
       n_actions: actions in the episode (frames = ``n_actions + 1``).
       n_particles: particles per frame.
       bounds, policy: constraints and settings of :func:`random_action`.
-      data0: start state; ``None`` for :func:`soijax.sim.reset` (computed inside).
+      data0: start state. :func:`generate` passes the settled rest pose
+        (:func:`rest_data`); ``None`` starts from :func:`soijax.sim.reset`, the flat
+        circle the scene is built as (traceable, but not where episodes start).
 
     Returns:
       dict of ``particles (F, N, 3)``, ``grippers (F, 2, 4)``, ``handles (F, 2, 3)``,
@@ -345,9 +349,11 @@ def generate(
 ) -> str:
     """Generate ``config.n_episodes`` episodes into ``out_dir`` (see the module docstring).
 
-    Compiles one jitted batch function and calls it once per ``batch_size`` episodes
-    (the last batch padded). Chunks already present and valid from an earlier run with
-    the same config are kept. Returns ``out_dir``.
+    One chunk per ``batch_size`` episodes. On the MJX backend one jitted batch function
+    (memoised, :func:`make_batch_fn`) is compiled once and called per chunk, the last
+    chunk padded rather than recompiled; on the C MuJoCo backend only the policy is
+    jitted (:func:`soijax.data.host.generate_batch_host`). Chunks already present and
+    valid from an earlier run with the same config are kept. Returns ``out_dir``.
 
     Raises:
       ValueError: ``out_dir`` holds a dataset with another config and not ``overwrite``.

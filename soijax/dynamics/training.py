@@ -23,6 +23,7 @@ import numpy as np
 import optax
 
 from soijax import costs
+from soijax.data.dataset import split_episodes
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
 
@@ -61,23 +62,6 @@ class TrainResult(NamedTuple):
     best_epoch: int
     best_val: float
     history: list  # one dict per epoch: epoch, train, val, seconds
-
-
-def split_episodes(n: int, fractions=(0.7, 0.15, 0.15), seed: int = 0):
-    """Disjoint train / validation / test episode indices, each non-empty."""
-    if n < 3:
-        raise ValueError(f"need at least 3 episodes to split into train/val/test, got {n}")
-    f = np.asarray(fractions, float)
-    if f.shape != (3,) or np.any(f <= 0):
-        raise ValueError(f"split fractions must be three positive numbers, got {fractions}")
-    f = f / f.sum()
-    perm = np.random.default_rng(seed).permutation(n)
-    # clamp so that every part keeps at least one episode (a large test fraction
-    # used to leave validation empty and the test set overlapping the training set)
-    n_test = min(max(1, int(round(f[2] * n))), n - 2)
-    n_val = min(max(1, int(round(f[1] * n))), n - 1 - n_test)
-    n_train = n - n_val - n_test
-    return np.sort(perm[:n_train]), np.sort(perm[n_train : n_train + n_val]), np.sort(perm[n_train + n_val :])
 
 
 def windows(episodes: np.ndarray, n_frames: int, rollout_steps: int) -> np.ndarray:

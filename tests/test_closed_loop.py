@@ -1,0 +1,102 @@
+"""Closed-loop MPC on the real MJX loop with a small, randomly initialised GNN.
+
+The model is untrained, so nothing is asserted about reaching the target; what is
+held is the machinery: the solve compiles once for the whole episode, every
+executed action is feasible, the log is shaped and consistent, the simulated loop
+stays closed. One episode (20 steps) is run for the module.
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from soijax import costs
+from soijax import sim as sim_lib
+from soijax.constraints import Bounds, is_feasible
+from soijax.dynamics import model as model_lib
+from soijax.planning import Controller, CostConfig, PlannerConfig, run_closed_loop
+
+STEPS = 20
+N_PARTICLES = 32
+MODEL = model_lib.ModelConfig(hidden=32, propagation_steps=1, history=2)
+PLANNER = PlannerConfig(samples=16, refine=2, lbfgs_steps=2, horizon=3)
+COST = CostConfig(sinkhorn_iterations=10)
+BOUNDS = Bounds()
+SHIFT = np.array([0.02, 0.0, 0.0])  # the target: the rest pose moved 2 cm along x
+
+
+@pytest.fixture(scope="module")
+def episode():
+    plant = sim_lib.MjxLoop()  # the real MJX scene (sim.make_loop), default 16 links, at rest
+    assert plant.params.n_links == 16
+    params = model_lib.init_params(MODEL, jax.random.PRNGKey(0), N_PARTICLES)
+    controller = Controller(MODEL, params, PLANNER, BOUNDS, COST)
+    start_particles = np.asarray(plant.particles(N_PARTICLES))
+    start_grippers = np.asarray(plant.gripper_pose())
+    target = start_particles + SHIFT
+    t0 = time.perf_counter()
+    log = run_closed_loop(plant, controller, target, STEPS, N_PARTICLES, seed=0)
+    wall = time.perf_counter() - t0
+    return dict(log=log, controller=controller, target=target, start_particles=start_particles,
+                start_grippers=start_grippers, wall=wall, plant=plant)
+
+
+def test_compiled_once(episode):
+    assert episode["controller"].traces == 1
+    # later solves are far cheaper than the first one, which compiled
+    ms = episode["log"].solve_ms
+    assert np.median(ms[1:]) < ms[0]
+
+
+def test_log_shapes(episode):
+    log = episode["log"]
+    assert log.particles.shape == (STEPS + 1, N_PARTICLES, 3)
+    assert log.grippers.shape == (STEPS + 1, 2, 4)
+    assert log.actions.shape == (STEPS, 8)
+    assert log.distance.shape == (STEPS + 1,)
+    assert log.plan_cost.shape == (STEPS,)
+    assert log.solve_ms.shape == (STEPS,)
+    assert log.closing_residual.shape == (STEPS + 1,)
+    for field in log:
+        assert np.all(np.isfinite(field))
+
+
+def test_log_is_consistent(episode):
+    log = episode["log"]
+    np.testing.assert_allclose(log.particles[0], episode["start_particles"], atol=1e-6)
+    np.testing.assert_allclose(log.grippers[0], episode["start_grippers"], atol=1e-6)
+    # the grippers did what the log says was executed (mocap bodies follow exactly)
+    expected = episode["start_grippers"][None] + np.concatenate(
+        [np.zeros((1, 8)), np.cumsum(log.actions.astype(np.float64), axis=0)]
+    ).reshape(STEPS + 1, 2, 4)
+    np.testing.assert_allclose(log.grippers, expected, atol=2e-5)
+    # the loop moved, and the distance column is the hybrid metric of the particles
+    assert np.abs(log.particles[-1] - log.particles[0]).max() > 1e-3
+    for i in (0, STEPS // 2, STEPS):
+        np.testing.assert_allclose(log.distance[i], costs.hybrid_metric(log.particles[i], episode["target"]),
+                                   rtol=1e-5)
+    assert np.all(log.distance > 0) and np.all(log.plan_cost > 0)
+
+
+def test_executed_actions_feasible(episode):
+    log = episode["log"]
+    assert is_feasible(BOUNDS, episode["start_grippers"], log.actions)
+    assert np.abs(log.actions).max() > 1e-4  # the controller did act
+
+
+def test_loop_stays_closed(episode):
+    assert episode["log"].closing_residual.max() < 1e-3
+    # the log's last row is the plant's final state
+    np.testing.assert_allclose(episode["log"].closing_residual[-1], episode["plant"].closing_residual().max())
+    np.testing.assert_allclose(episode["log"].grippers[-1], episode["plant"].gripper_pose())
+
+
+def test_episode_time(episode):
+    print(f"closed loop: {STEPS} steps in {episode['wall']:.1f} s, first solve {episode['log'].solve_ms[0]:.0f} ms, "
+          f"then median {np.median(episode['log'].solve_ms[1:]):.1f} ms; closing residual max "
+          f"{episode['log'].closing_residual.max() * 1e3:.3f} mm; actions sum {np.abs(episode['log'].actions).sum():.6f}")
+    assert episode["wall"] < 120

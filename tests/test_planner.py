@@ -1,0 +1,386 @@
+"""The MPC planner on dynamics whose answers are known.
+
+* A linear system ``x_{t+1} = A x_t + B a_t`` (``x`` ∈ R^12, not the grippers: the planner
+  takes the grippers separately, for the constraints) with the quadratic stage cost
+  ``‖x_t − y_t‖²`` towards a target trajectory ``y``. The unconstrained optimum is a
+  linear least-squares problem, solved in closed form; the target is built so that
+  it lies well inside the feasible set. The planner must reach that optimum, and so
+  must scipy's L-BFGS-B on the very same squashed/projected parameterisation.
+* Gripper dynamics ``g_{t+1} = g_t + a_t`` with targets beyond the distance bounds:
+  the planner must stay feasible while pressing against them.
+
+Each planner variant is jitted once for the module and reused by all its tests.
+"""
+
+import numpy as np
+import pytest
+import scipy.optimize
+
+import jax
+import jax.numpy as jnp
+
+from soijax.constraints import Bounds, is_feasible
+from soijax.planning.mpc import (
+    PlannerConfig,
+    feasible_actions,
+    plan,
+    shift,
+    squash,
+    trajectory_cost,
+    unsquash,
+)
+
+BOUNDS = Bounds()
+T = 3  # horizon of the linear problem
+NX = 12  # state size of the linear problem (> 8: the optimum has a non-zero cost)
+LQ_STEPS = 30
+LINESEARCHES = ("backtracking", "zoom", "none")
+GRIP_T = 5  # horizon of the gripper problem: enough to reach either distance bound
+GRIP_CONFIG = PlannerConfig(horizon=GRIP_T, samples=32, refine=3, lbfgs_steps=8)
+GRIPPERS = np.array([[0.13, 0.0, 0.5, 0.1], [-0.13, 0.0, 0.5, -0.2]], np.float32)  # 0.26 apart
+
+
+# ---------------------------------------------------------------------------- linear problem
+
+
+class LQ:
+    """``x_{t+1} = A x_t + B a_t``, cost ``Σ_t ‖x_t − y_t‖²``, solved in closed form."""
+
+    def __init__(self, seed=0):
+        rng = np.random.default_rng(seed)
+        w = np.tile(BOUNDS.weights, 1)
+        self.A = 0.9 * np.eye(NX) + 0.03 * rng.normal(size=(NX, NX))
+        # orthonormal columns, scaled like the action norm: a well-conditioned problem
+        self.B = np.linalg.qr(rng.normal(size=(NX, NX)))[0][:, :8] * w * 10
+        self.x0 = 0.1 * rng.normal(size=NX)
+        a_ref = rng.normal(size=(T, 8))
+        a_ref *= 0.2 * BOUNDS.eps / np.linalg.norm(a_ref * w, axis=1, keepdims=True)
+        xs, x = [], self.x0
+        for t in range(T):
+            x = self.A @ x + self.B @ a_ref[t]
+            xs.append(x)
+        # the reference trajectory plus noise that no action sequence can follow
+        self.target = np.stack(xs) + 0.01 * rng.normal(size=(T, NX))
+        # x_t = A^t x0 + Σ_{k<t} A^{t-1-k} B a_k: the cost is ‖M a − r‖²
+        M = np.zeros((T * NX, T * 8))
+        r = np.zeros(T * NX)
+        for t in range(T):
+            r[t * NX : (t + 1) * NX] = self.target[t] - np.linalg.matrix_power(self.A, t + 1) @ self.x0
+            for k in range(t + 1):
+                M[t * NX : (t + 1) * NX, k * 8 : (k + 1) * 8] = np.linalg.matrix_power(self.A, t - k) @ self.B
+        a_star = np.linalg.lstsq(M, r, rcond=None)[0]
+        self.a_star = a_star.reshape(T, 8)
+        self.j_star = float(np.sum((M @ a_star - r) ** 2))
+        self.grippers = GRIPPERS
+
+        A_j, B_j = jnp.asarray(self.A, jnp.float32), jnp.asarray(self.B, jnp.float32)
+
+        def dynamics(s, a):
+            x, t = s
+            return A_j @ x + B_j @ a, t + 1
+
+        def stage_cost(s, target):
+            x, t = s
+            return jnp.sum((x - target[t - 1]) ** 2)
+
+        self.dynamics, self.stage_cost = dynamics, stage_cost
+        self.state = (jnp.asarray(self.x0, jnp.float32), jnp.int32(0))
+
+    def cost_np(self, actions):
+        """float64 cost of ``actions`` (T, 8) by a plain loop."""
+        x, c = self.x0, 0.0
+        for t, a in enumerate(np.asarray(actions, np.float64)):
+            x = self.A @ x + self.B @ a
+            c += np.sum((x - self.target[t]) ** 2)
+        return c
+
+
+@pytest.fixture(scope="module")
+def lq():
+    p = LQ()
+    # the premise of the comparison: the unconstrained optimum is strictly feasible
+    assert np.all(np.linalg.norm(p.a_star * BOUNDS.weights, axis=1) < 0.5 * BOUNDS.eps)
+    assert is_feasible(BOUNDS, p.grippers, p.a_star)
+    assert p.j_star > 1e-4  # and not trivially zero
+    return p
+
+
+@pytest.fixture(scope="module")
+def lq_planners(lq):
+    """One jitted plan per line search (compiled on first use)."""
+    fns = {}
+
+    def get(linesearch):
+        if linesearch not in fns:
+            cfg = PlannerConfig(horizon=T, samples=64, refine=4, lbfgs_steps=LQ_STEPS, linesearch=linesearch)
+            fns[linesearch] = jax.jit(
+                lambda state, grippers, target, key, warm: plan(
+                    lq.dynamics, lq.stage_cost, state, grippers, target, key, cfg, BOUNDS, warm
+                )
+            )
+        return fns[linesearch]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def lq_results(lq, lq_planners):
+    cache = {}
+
+    def get(linesearch):
+        if linesearch not in cache:
+            cache[linesearch] = lq_planners(linesearch)(
+                lq.state, jnp.asarray(lq.grippers), jnp.asarray(lq.target, jnp.float32), jax.random.PRNGKey(0),
+                jnp.zeros((T, 8), jnp.float32),
+            )
+        return cache[linesearch]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def scipy_optimum(lq):
+    """L-BFGS-B on J(u) = cost(feasible_actions(u)), the planner's own parameterisation."""
+    target = jnp.asarray(lq.target, jnp.float32)
+    grippers = jnp.asarray(lq.grippers)
+
+    def objective(u):
+        actions = feasible_actions(BOUNDS, grippers, u.reshape(T, 8))[0]
+        return trajectory_cost(lq.dynamics, lq.stage_cost, lq.state, target, actions)
+
+    vg = jax.jit(jax.value_and_grad(objective))
+
+    def fun(u):
+        v, g = vg(jnp.asarray(u, jnp.float32))
+        return float(v), np.asarray(g, np.float64)
+
+    res = scipy.optimize.minimize(
+        fun, np.zeros(T * 8), jac=True, method="L-BFGS-B", options=dict(maxiter=2000, ftol=1e-13, gtol=1e-10)
+    )
+    u = jnp.asarray(res.x.reshape(T, 8), jnp.float32)
+    return float(res.fun), np.asarray(feasible_actions(BOUNDS, grippers, u)[0])
+
+
+def test_scipy_reaches_the_analytic_optimum(lq, scipy_optimum):
+    """Sanity of the reference: inside the feasible set, the parameterisation loses nothing."""
+    j, actions = scipy_optimum
+    np.testing.assert_allclose(j, lq.j_star, rtol=1e-4)
+    np.testing.assert_allclose(actions, lq.a_star, atol=2e-5)
+
+
+@pytest.mark.parametrize("linesearch", LINESEARCHES)
+def test_planner_matches_scipy_optimum(lq, lq_results, scipy_optimum, linesearch):
+    res = lq_results(linesearch)
+    j_scipy, a_scipy = scipy_optimum
+    shooting_gap = float(res.shooting_cost) - j_scipy
+    assert shooting_gap > 10 * j_scipy  # random shooting alone is far from the optimum
+    np.testing.assert_allclose(float(res.cost), j_scipy, rtol=1e-3)
+    np.testing.assert_allclose(float(res.cost), lq.j_star, rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(res.actions), lq.a_star, atol=3e-4)
+    assert np.isfinite(float(res.grad_norm))
+
+
+@pytest.mark.parametrize("linesearch", LINESEARCHES)
+def test_refined_cost_not_above_shooting_cost(lq_results, linesearch):
+    res = lq_results(linesearch)
+    assert float(res.cost) <= float(res.shooting_cost) + 1e-7
+    # the returned plan is the best refined candidate, and every candidate improved
+    # on (or matched) the sample it started from
+    refined = np.asarray(res.refined_costs)
+    assert np.all(np.isfinite(refined))
+    np.testing.assert_allclose(float(res.cost), refined.min(), rtol=1e-5)
+    assert refined.min() <= float(res.shooting_cost) + 1e-7
+
+
+@pytest.mark.parametrize("linesearch", LINESEARCHES)
+def test_lq_cost_is_the_cost_of_the_actions(lq, lq_results, linesearch):
+    res = lq_results(linesearch)
+    assert is_feasible(BOUNDS, lq.grippers, np.asarray(res.actions))
+    np.testing.assert_allclose(float(res.cost), lq.cost_np(res.actions), rtol=1e-4)
+
+
+def test_warm_start_at_the_optimum(lq, lq_planners):
+    """Seeded with the analytic optimum, the planner returns something at least as good."""
+    warm = jnp.asarray(lq.a_star, jnp.float32)
+    target = jnp.asarray(lq.target, jnp.float32)
+    # the warm start survives the unsquash -> squash -> project round trip
+    np.testing.assert_allclose(
+        np.asarray(feasible_actions(BOUNDS, jnp.asarray(lq.grippers), unsquash(BOUNDS, warm))[0]), lq.a_star,
+        atol=1e-7,
+    )
+    warm_cost = float(trajectory_cost(lq.dynamics, lq.stage_cost, lq.state, target, warm))
+    # a key whose shooting alone is poor: only the warm start can bring it this low
+    res = lq_planners("backtracking")(lq.state, jnp.asarray(lq.grippers), target, jax.random.PRNGKey(7), warm)
+    assert float(res.shooting_cost) <= warm_cost * (1 + 1e-5)  # the warm start was ranked first
+    assert float(res.cost) <= warm_cost * (1 + 1e-5)
+    np.testing.assert_allclose(float(res.cost), lq.j_star, rtol=1e-4)
+
+
+# ---------------------------------------------------------------------------- gripper problem
+
+_W = jnp.asarray([1.0, 1.0, 1.0, 0.01])
+
+
+def grip_dynamics(g, a):
+    return g + a.reshape(2, 4)
+
+
+def grip_cost(g, target):
+    return jnp.sum(_W * (g - target) ** 2)
+
+
+@pytest.fixture(scope="module")
+def grip_plan():
+    return jax.jit(
+        lambda g, target, key, warm: plan(grip_dynamics, grip_cost, g, g, target, key, GRIP_CONFIG, BOUNDS, warm)
+    )
+
+
+def _target_at_distance(d, direction=(1.0, 0.0, 0.0), centre=(0.0, 0.0, 0.5), yaw=(0.1, -0.2)):
+    u = np.asarray(direction, np.float64)
+    u /= np.linalg.norm(u)
+    c = np.asarray(centre)
+    t = np.zeros((2, 4), np.float32)
+    t[0, :3], t[1, :3] = c + 0.5 * d * u, c - 0.5 * d * u
+    t[:, 3] = yaw
+    return t
+
+
+def _dist(g):
+    g = np.asarray(g, np.float64)
+    return np.linalg.norm(g[..., 0, :3] - g[..., 1, :3], axis=-1)
+
+
+ADVERSARIAL = {
+    "far_apart": (_target_at_distance(1.0), "ub"),
+    "far_apart_diagonal": (_target_at_distance(0.9, direction=(1.0, 1.0, 0.3), centre=(0.02, -0.03, 0.52)), "ub"),
+    "together": (_target_at_distance(0.0), "lb"),
+    "crossed": (_target_at_distance(-0.3), "lb"),  # swap the grippers: they must pass each other
+}
+
+
+@pytest.fixture(scope="module")
+def grip_results(grip_plan):
+    out = {}
+    for name, (target, _) in ADVERSARIAL.items():
+        out[name] = grip_plan(jnp.asarray(GRIPPERS), jnp.asarray(target), jax.random.PRNGKey(1), jnp.zeros((GRIP_T, 8)))
+    return out
+
+
+@pytest.mark.parametrize("name", list(ADVERSARIAL))
+def test_adversarial_targets_stay_feasible(grip_results, name):
+    res = grip_results[name]
+    _, side = ADVERSARIAL[name]
+    actions = np.asarray(res.actions)
+    assert np.all(np.isfinite(actions))
+    assert is_feasible(BOUNDS, GRIPPERS, actions)
+    d = _dist(np.asarray(res.grippers))
+    assert np.all(d >= BOUNDS.d_lb * (1 - 1e-6)) and np.all(d <= BOUNDS.d_ub * (1 + 1e-6))
+    # and the planner does press against the bound the target lies beyond
+    if side == "ub":
+        assert d[-1] > BOUNDS.d_ub - 0.01, d
+    else:
+        assert d[-1] < BOUNDS.d_lb + 0.01, d
+
+
+def test_random_adversarial_targets_stay_feasible(grip_plan):
+    rng = np.random.default_rng(5)
+    for i in range(6):
+        d = rng.choice([rng.uniform(0.5, 1.5), rng.uniform(-0.1, 0.08)])
+        t = _target_at_distance(d, direction=rng.normal(size=3), centre=rng.normal(size=3) * 0.05 + [0, 0, 0.5],
+                                yaw=rng.uniform(-1, 1, size=2))
+        res = grip_plan(jnp.asarray(GRIPPERS), jnp.asarray(t), jax.random.PRNGKey(10 + i), jnp.zeros((GRIP_T, 8)))
+        assert is_feasible(BOUNDS, GRIPPERS, np.asarray(res.actions)), (i, d)
+        assert float(res.cost) <= float(res.shooting_cost) + 1e-7
+
+
+@pytest.mark.parametrize("name", list(ADVERSARIAL))
+def test_returned_cost_is_cost_of_returned_actions(grip_results, name):
+    res = grip_results[name]
+    target = ADVERSARIAL[name][0]
+    actions = np.asarray(res.actions)
+    g0 = jnp.asarray(GRIPPERS)
+    # the library's own evaluation, called independently
+    j = trajectory_cost(grip_dynamics, grip_cost, g0, jnp.asarray(target), res.actions)
+    np.testing.assert_allclose(float(res.cost), float(j), rtol=1e-5)
+    # a plain python loop of dynamics and cost calls
+    g, c = g0, 0.0
+    for a in res.actions:
+        g = grip_dynamics(g, a)
+        c += float(grip_cost(g, jnp.asarray(target)))
+    np.testing.assert_allclose(float(res.cost), c, rtol=1e-5)
+    # and float64 numpy, from scratch
+    g, c = GRIPPERS.astype(np.float64), 0.0
+    w = np.array([1.0, 1.0, 1.0, 0.01])
+    poses = []
+    for a in actions.astype(np.float64):
+        g = g + a.reshape(2, 4)
+        poses.append(g)
+        c += np.sum(w * (g - target) ** 2)
+    np.testing.assert_allclose(float(res.cost), c, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(res.grippers), np.stack(poses), atol=1e-6)
+
+
+def test_warm_start_is_never_worse(grip_plan, grip_results):
+    target = jnp.asarray(ADVERSARIAL["far_apart_diagonal"][0])
+    first = grip_results["far_apart_diagonal"]
+    g0 = jnp.asarray(GRIPPERS)
+    # re-plan from the same state, seeded with the previous answer
+    again = grip_plan(g0, target, jax.random.PRNGKey(99), first.actions)
+    prev_cost = float(trajectory_cost(grip_dynamics, grip_cost, g0, target, first.actions))
+    assert float(again.cost) <= prev_cost * (1 + 1e-5)
+    # one MPC step later: execute actions[0], warm-start with the shifted plan
+    g1 = g0 + first.actions[0].reshape(2, 4)
+    warm = shift(first.actions)
+    warm_feasible = feasible_actions(BOUNDS, g1, unsquash(BOUNDS, warm))[0]
+    warm_cost = float(trajectory_cost(grip_dynamics, grip_cost, g1, target, warm_feasible))
+    nxt = grip_plan(g1, target, jax.random.PRNGKey(100), warm)
+    assert float(nxt.cost) <= warm_cost * (1 + 1e-5)
+    assert is_feasible(BOUNDS, np.asarray(g1), np.asarray(nxt.actions))
+
+
+def test_shift():
+    a = jnp.arange(5 * 8, dtype=jnp.float32).reshape(5, 8) + 1
+    s = np.asarray(shift(a))
+    assert s.shape == (5, 8)
+    np.testing.assert_array_equal(s[:-1], np.asarray(a)[1:])
+    np.testing.assert_array_equal(s[-1], 0.0)
+
+
+def test_squash_roundtrip_and_inside_ball():
+    rng = np.random.default_rng(6)
+    u = jnp.asarray(rng.normal(size=(100, 8)) * rng.choice([0.1, 1.0, 100.0], size=(100, 1)), jnp.float32)
+    a = squash(BOUNDS, u)
+    norms = np.linalg.norm(np.asarray(a) * BOUNDS.weights, axis=-1)
+    assert np.all(norms < BOUNDS.eps)
+    small = np.linalg.norm(np.asarray(u), axis=-1) < 5
+    np.testing.assert_allclose(np.asarray(unsquash(BOUNDS, a))[small], np.asarray(u)[small], rtol=1e-3, atol=1e-5)
+
+
+def test_plan_is_deterministic_and_jit_matches_eager(grip_plan):
+    target = jnp.asarray(ADVERSARIAL["far_apart"][0])
+    g0 = jnp.asarray(GRIPPERS)
+    key = jax.random.PRNGKey(3)
+    warm = jnp.zeros((GRIP_T, 8))
+    r1 = grip_plan(g0, target, key, warm)
+    r2 = grip_plan(g0, target, key, warm)
+    for a, b in zip(r1, r2):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the same plan, not jitted (op by op)
+    r3 = plan(grip_dynamics, grip_cost, g0, g0, target, key, GRIP_CONFIG, BOUNDS, warm)
+    np.testing.assert_allclose(float(r3.shooting_cost), float(r1.shooting_cost), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(r3.actions), np.asarray(r1.actions), atol=2e-5)
+    np.testing.assert_allclose(float(r3.cost), float(r1.cost), rtol=1e-4)
+    # while another key gives another shooting set
+    r4 = grip_plan(g0, target, jax.random.PRNGKey(4), warm)
+    assert float(r4.shooting_cost) != float(r1.shooting_cost)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(linesearch="wolfe"), dict(refine=0), dict(samples=4, refine=5), dict(horizon=0), dict(lbfgs_steps=-1),
+     dict(shoot_radius=1.0)],
+)
+def test_invalid_planner_config_raises(kwargs):
+    with pytest.raises(ValueError):
+        PlannerConfig(**kwargs)
