@@ -68,3 +68,38 @@ def loops_png(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def loops_gif(path, frames: np.ndarray, target: np.ndarray, distances: np.ndarray, fps: int = 4) -> Path:
+    """An animation of a closed-loop episode: ``frames`` (S, n, 3) against ``target`` (n, 3), top and side views."""
+    plt = _plt()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    frames, target = np.asarray(frames), np.asarray(target)
+    allp = np.concatenate([frames.reshape(-1, 3), target], axis=0)
+    lo, hi = allp.min(0) - 0.02, allp.max(0) + 0.02
+    fig, axes = plt.subplots(1, 2, figsize=(8, 4))
+    arts = []
+    for ax, (i, j), name in zip(axes, [(0, 1), (0, 2)], ["top view", "side view"]):
+        ax.plot(target[:, i], target[:, j], "s", ms=3.5, color="tab:green", label="target", alpha=0.8)
+        (line,) = ax.plot([], [], "^", ms=3.5, color="tab:red", label="loop")
+        arts.append((line, i, j))
+        ax.set_xlim(lo[i], hi[i])
+        ax.set_ylim(lo[j], hi[j])
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    title = fig.suptitle("")
+
+    def draw(k):
+        for line, i, j in arts:
+            line.set_data(frames[k, :, i], frames[k, :, j])
+        title.set_text(f"step {k}: hybrid distance {100 * distances[k]:.2f} cm")
+        return [a[0] for a in arts] + [title]
+
+    anim = FuncAnimation(fig, draw, frames=len(frames), blit=False)
+    path = Path(path)
+    anim.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path

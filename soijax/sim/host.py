@@ -1,8 +1,11 @@
 """The same loop simulator in C MuJoCo, host side: the CPU backend and the reference.
 
 MJX pays off on a GPU (batches) and for gradients; on a CPU, C MuJoCo steps these
-rings many times faster, and it also sidesteps a wedge of XLA's CPU runtime that was
-seen here on long vmapped while-loops (every thread asleep, the result never ready).
+rings many times faster, and it also sidesteps a deadlock of jaxlib 0.10's CPU
+runtime: MJX vmapped over more than a few scenes factorises batched matrices with
+LAPACK's Cholesky split over the 2-thread pool, and both pool threads can end up
+waiting on each other (seen here, every thread asleep, the result never ready; the
+MJX generator maps over groups narrow enough to avoid it).
 :class:`HostLoop` mirrors :mod:`soijax.sim.env` function for function — same scene,
 same action semantics, same particle read-out — so data and closed loops can run on
 either backend, and tests hold the two to each other.

@@ -56,7 +56,7 @@ class DemoConfig:
       steps: control steps of the closed loop (10 per second of simulated time).
       target_steps: scripted actions that make the target shape.
       threshold: success threshold on the hybrid distance, m.
-      out: where the figure goes.
+      out: where the figure goes (PNG); an animation goes beside it (GIF).
       seed: random-shooting seed.
       backend: simulator, ``"auto"`` (MJX on an accelerator, C MuJoCo on a CPU),
         ``"mujoco"`` or ``"mjx"``.
@@ -65,12 +65,14 @@ class DemoConfig:
 
     checkpoint: str = ""
     steps: int = 20
-    target_steps: int = 7
+    target_steps: int = 10
     threshold: float = 0.05
     out: str = "soijax_demo.png"
     seed: int = 0
     backend: str = "auto"
-    planner: PlannerConfig = PlannerConfig(samples=128, refine=4, lbfgs_steps=11)
+    # lighter than the paper's solve (256 samples, 11 L-BFGS steps) so that the demo
+    # stays well under a minute on two CPU cores; the GPU benchmarks use the paper's
+    planner: PlannerConfig = PlannerConfig(samples=64, refine=2, lbfgs_steps=6)
     cost: CostConfig = CostConfig()
 
 
@@ -86,7 +88,7 @@ class DemoResult(NamedTuple):
 def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=print) -> DemoResult:
     """Servo the loop from its rest shape to a scripted target; print numbers, write a PNG."""
     from soijax.data.dataset import config_from_dict
-    from soijax.viz import loops_png
+    from soijax.viz import loops_gif, loops_png
 
     t0 = time.time()
     path = Path(config.checkpoint) if config.checkpoint else DEMO_CHECKPOINT
@@ -116,12 +118,13 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         title=f"shape servoing: {initial_cm:.2f} cm → {final_cm:.2f} cm ({'success' if success else 'failure'})",
         distances=log.distance,
     )
+    gif = loops_gif(Path(config.out).with_suffix(".gif"), log.particles, target, log.distance)
     seconds = time.time() - t0
     echo(f"hybrid distance to target: initial {initial_cm:.2f} cm, final {final_cm:.2f} cm "
          f"(threshold {100 * config.threshold:.0f} cm) -> {'SUCCESS' if success else 'FAILURE'}")
     echo(f"solve time: first {log.solve_ms[0] / 1e3:.1f} s (compile), then median {np.median(log.solve_ms[1:]):.0f} ms "
          f"on {jax.devices()[0].device_kind}; closing gap <= {1e3 * log.closing_residual.max():.2f} mm")
-    echo(f"figure: {fig}  ({seconds:.0f} s in all)")
+    echo(f"figure: {fig}, animation: {gif}  ({seconds:.0f} s in all)")
     return DemoResult(log, initial_cm, final_cm, success, fig, seconds)
 
 

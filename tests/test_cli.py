@@ -1,0 +1,89 @@
+"""The `soijax` command end to end: generate → inspect → train, bad input, and the demo."""
+
+import argparse
+
+import pytest
+
+from soijax import cli
+from soijax.config import add_options, from_dict, from_options, to_dict
+from soijax.dynamics import load_checkpoint
+from soijax.planning import PlannerConfig
+from soijax.tasks.servoing import DemoConfig
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "data"
+    rc = cli.main(["--quiet", "generate", str(out), "--data.n_episodes", "4", "--data.actions_per_episode", "3",
+                   "--data.batch_size", "3", "--data.seed", "7"])
+    assert rc == 0
+    return out
+
+
+def test_generate_writes_a_loadable_dataset(dataset, capsys):
+    assert (dataset / "meta.json").is_file()
+    assert sorted(p.name for p in dataset.glob("episodes_*.npz")) == ["episodes_00000.npz", "episodes_00001.npz"]
+    assert cli.main(["inspect", str(dataset)]) == 0
+    out = capsys.readouterr().out
+    assert "4 episodes × 4 frames × 64 particles" in out
+    assert "particles" in out and "actions" in out
+
+
+def test_train_writes_checkpoint_and_curve(dataset, tmp_path):
+    ckpt = tmp_path / "m.msgpack"
+    rc = cli.main(["--quiet", "train", str(dataset), "--out", str(ckpt), "--model.hidden", "16",
+                   "--model.propagation_steps", "1", "--train.epochs", "2", "--train.batch_size", "4",
+                   "--train.sinkhorn_iterations", "5", "--train.eval_batch", "4"])
+    assert rc == 0
+    restored = load_checkpoint(ckpt)
+    assert restored.model_config.hidden == 16 and restored.model_config.propagation_steps == 1
+    assert restored.extra["train_config"]["epochs"] == 2
+    assert restored.extra["generate_config"]["seed"] == 7  # the demo needs the scene it was trained on
+    assert ckpt.with_suffix(".png").stat().st_size > 1000
+
+
+def test_corrupted_dataset_is_refused_with_a_clear_message(dataset, tmp_path, capsys):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in dataset.iterdir():
+        (bad / f.name).write_bytes(f.read_bytes())
+    chunk = bad / "episodes_00001.npz"
+    chunk.write_bytes(chunk.read_bytes()[:200])
+    assert cli.main(["inspect", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "episodes_00001.npz" in err and "error" in err
+    assert cli.main(["inspect", str(tmp_path / "missing")]) == 2
+
+
+def test_config_overrides_reach_nested_dataclasses():
+    parser = argparse.ArgumentParser()
+    add_options(parser, "demo", DemoConfig())
+    args = parser.parse_args(["--demo.planner.samples", "32", "--demo.planner.terminal_only", "true",
+                              "--demo.steps", "5"])
+    cfg = from_options(args, "demo", DemoConfig())
+    assert cfg.planner == PlannerConfig(samples=32, refine=2, lbfgs_steps=6, terminal_only=True)
+    assert cfg.steps == 5 and cfg.cost == DemoConfig().cost
+    assert from_dict(DemoConfig, to_dict(cfg)) == cfg
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--demo.planner.terminal_only", "maybe"])
+    with pytest.raises(ValueError):  # validation re-runs on the overridden config
+        from_options(parser.parse_args(["--demo.planner.refine", "999"]), "demo", DemoConfig())
+
+
+def test_demo_succeeds_and_writes_its_figures(tmp_path, capsys):
+    png = tmp_path / "demo.png"
+    assert cli.main(["--quiet", "demo", "--demo.out", str(png), "--strict"]) == 0
+    out = capsys.readouterr().out
+    assert "SUCCESS" in out and "initial" in out and "final" in out
+    assert png.stat().st_size > 10_000
+    assert png.with_suffix(".gif").stat().st_size > 10_000
+    # the numbers it prints are the hybrid metric in cm, and the final one is below 5 cm
+    final = float(out.split("final ")[1].split(" cm")[0])
+    initial = float(out.split("initial ")[1].split(" cm")[0])
+    assert final < 5.0 < initial
+
+
+def test_demo_reports_a_missing_checkpoint(tmp_path, capsys):
+    assert cli.main(["--quiet", "demo", "--demo.checkpoint", str(tmp_path / "nope.msgpack")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
