@@ -34,7 +34,8 @@ BOUNDS = Bounds()
 T = 3  # horizon of the linear problem
 NX = 12  # state size of the linear problem (> 8: the optimum has a non-zero cost)
 LQ_STEPS = 30
-LINESEARCHES = ("backtracking", "zoom", "none")
+# optax.lbfgs with each line search, and jaxopt.LBFGS (the selectable backend)
+LINESEARCHES = ("backtracking", "zoom", "none", "jaxopt-backtracking", "jaxopt-zoom")
 GRIP_T = 5  # horizon of the gripper problem: enough to reach either distance bound
 GRIP_CONFIG = PlannerConfig(horizon=GRIP_T, samples=32, refine=3, lbfgs_steps=8)
 GRIPPERS = np.array([[0.13, 0.0, 0.5, 0.1], [-0.13, 0.0, 0.5, -0.2]], np.float32)  # 0.26 apart
@@ -112,7 +113,9 @@ def lq_planners(lq):
 
     def get(linesearch):
         if linesearch not in fns:
-            cfg = PlannerConfig(horizon=T, samples=64, refine=4, lbfgs_steps=LQ_STEPS, linesearch=linesearch)
+            optimizer, _, ls = linesearch.rpartition("-")
+            cfg = PlannerConfig(horizon=T, samples=64, refine=4, lbfgs_steps=LQ_STEPS, linesearch=ls,
+                                optimizer=optimizer or "optax")
             fns[linesearch] = jax.jit(
                 lambda state, grippers, target, key, warm: plan(
                     lq.dynamics, lq.stage_cost, state, grippers, target, key, cfg, BOUNDS, warm

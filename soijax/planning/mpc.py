@@ -48,6 +48,8 @@ class PlannerConfig:
       terminal_only: cost on the last predicted state alone.
       shoot_radius: random-shooting actions fill this fraction of the step ball.
       tol: gradient-norm tolerance behind ``PlanResult.converged``.
+      optimizer: ``"optax"`` (``optax.lbfgs``, maintained) or ``"jaxopt"``
+        (``jaxopt.LBFGS``, unmaintained upstream but still selectable).
     """
 
     horizon: int = 6
@@ -60,8 +62,11 @@ class PlannerConfig:
     terminal_only: bool = False
     shoot_radius: float = 0.95
     tol: float = 1e-6
+    optimizer: str = "optax"
 
     def __post_init__(self):
+        if self.optimizer not in ("optax", "jaxopt"):
+            raise ValueError(f"unknown optimizer {self.optimizer!r} (want 'optax' or 'jaxopt')")
         if self.linesearch not in ("backtracking", "zoom", "none"):
             raise ValueError(f"unknown linesearch {self.linesearch!r}")
         if not (1 <= self.refine <= self.samples):
@@ -149,8 +154,31 @@ def _linesearch(config: PlannerConfig):
     return None
 
 
+def _refine_jaxopt(objective, u0, config: PlannerConfig):
+    """``jaxopt.LBFGS`` from ``u0``; returns (u, cost, grad_norm), never worse than ``u0``."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import jaxopt
+
+    kwargs = dict(fun=objective, maxiter=config.lbfgs_steps, history_size=config.memory, tol=config.tol,
+                  implicit_diff=False)
+    if config.linesearch == "none":
+        kwargs["stepsize"] = config.learning_rate
+    else:
+        kwargs["linesearch"] = config.linesearch
+    u, _ = jaxopt.LBFGS(**kwargs).run(u0)
+    v, g = jax.value_and_grad(objective)(u)
+    v0, g0 = jax.value_and_grad(objective)(u0)
+    better = jnp.isfinite(v) & (v <= v0)
+    return jnp.where(better, u, u0), jnp.where(better, v, v0), jnp.where(better, optax.tree.norm(g), optax.tree.norm(g0))
+
+
 def _refine(objective, u0, config: PlannerConfig):
     """L-BFGS from ``u0`` (T, 8); returns the best (u, cost, grad_norm) seen."""
+    if config.optimizer == "jaxopt":
+        return _refine_jaxopt(objective, u0, config)
     if config.linesearch == "none":
         opt = optax.lbfgs(learning_rate=config.learning_rate, memory_size=config.memory, linesearch=None)
     else:
