@@ -57,25 +57,33 @@ def scene(n: int, key):
     return p, target, grippers
 
 
-def run(cfg: dict, repeats: int, linesearch: str) -> dict:
+def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str = "optax") -> dict:
     mcfg = ModelConfig(hidden=cfg["hidden"])
     params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
     planner = PlannerConfig(
         horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"], lbfgs_steps=cfg["lbfgs_steps"],
-        linesearch=linesearch,
+        linesearch=linesearch, optimizer=optimizer,
     )
     controller = Controller(mcfg, params, planner, cost=CostConfig(sinkhorn_iterations=cfg["sinkhorn"]))
     p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
     state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
+    if batch:
+        states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
+        targets = target[None] + 0.01 * jax.random.normal(jax.random.PRNGKey(4), (batch,) + target.shape)
+        solve = lambda k: controller.solve_batch(states, targets, jax.random.split(k, batch))  # noqa: E731
+    else:
+        solve = lambda k: controller.solve(state, target, k)  # noqa: E731
     t0 = time.perf_counter()
-    jax.block_until_ready(controller.solve(state, target, jax.random.PRNGKey(2)).actions)
+    jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
     compile_s = time.perf_counter() - t0
     times = []
     for i in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(controller.solve(state, target, jax.random.PRNGKey(3 + i)).actions)
+        jax.block_until_ready(solve(jax.random.PRNGKey(3 + i)).actions)
         times.append((time.perf_counter() - t0) * 1e3)
     return {
+        "batch": batch, "optimizer": optimizer,
+        "scenes_per_s": (batch or 1) / (statistics.median(times) / 1e3),
         "config": cfg, "linesearch": linesearch, "median_ms": statistics.median(times),
         "p90_ms": float(np.percentile(times, 90)), "compile_s": compile_s, "repeats": repeats,
         "device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
@@ -86,8 +94,12 @@ def run(cfg: dict, repeats: int, linesearch: str) -> dict:
 
 def describe(r: dict) -> str:
     c = r["config"]
-    return (f"hidden {c['hidden']}, {c['particles']} particles, {c['samples']} samples, best {c['refine']} refined, "
-            f"T={c['horizon']}, {c['lbfgs_steps']} L-BFGS steps ({r['linesearch']}), Sinkhorn {c['sinkhorn']} it.")
+    opt = "jaxopt" if r.get("optimizer") == "jaxopt" else "optax"
+    text = (f"hidden {c['hidden']}, {c['particles']} particles, {c['samples']} samples, best {c['refine']} refined, "
+            f"T={c['horizon']}, {c['lbfgs_steps']} L-BFGS steps ({opt}, {r['linesearch']}), Sinkhorn {c['sinkhorn']} it.")
+    if r.get("batch"):
+        text += f"; batch of {r['batch']} scenes ({r['scenes_per_s']:.0f} scenes/s)"
+    return text
 
 
 def write_results(r: dict) -> None:
@@ -110,6 +122,8 @@ def main(argv=None) -> None:
     for k in PRESETS["paper"]:
         ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
     ap.add_argument("--linesearch", default="backtracking", choices=["backtracking", "zoom", "none"])
+    ap.add_argument("--optimizer", default="optax", choices=["optax", "jaxopt"])
+    ap.add_argument("--batch", type=int, default=0, help="solve this many independent scenes in one call")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", default=None, help="also write the result here")
     ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")
@@ -122,7 +136,7 @@ def main(argv=None) -> None:
         return
     cfg = dict(PRESETS[args.preset])
     cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
-    r = run(cfg, args.repeats, args.linesearch)
+    r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer)
     print(f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
           f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")
     if args.json:

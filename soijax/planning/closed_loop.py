@@ -68,11 +68,21 @@ class Controller:
             return plan(dynamics, stage_cost, state, grippers, target, key, planner, bounds, warm)
 
         self._solve = jax.jit(_solve)
+        # many independent scenes at once (experiments, benchmarks): vmap over scenes
+        self._batched = jax.jit(jax.vmap(_solve, in_axes=(None, 0, 0, 0, 0, 0)))
 
     def solve(self, state: model_lib.DynState, target: jax.Array, key: jax.Array, warm: Optional[jax.Array] = None):
         if warm is None:
             warm = jnp.zeros((self.planner.horizon, 8), jnp.float32)
         return self._solve(self.params, state, state.grippers, target, key, warm)
+
+
+    def solve_batch(self, states: model_lib.DynState, targets: jax.Array, keys: jax.Array, warm=None):
+        """Solve ``B`` independent scenes in one call: every argument has a leading axis ``B``."""
+        b = targets.shape[0]
+        if warm is None:
+            warm = jnp.zeros((b, self.planner.horizon, 8), jnp.float32)
+        return self._batched(self.params, states, states.grippers, targets, keys, warm)
 
 
 class EpisodeLog(NamedTuple):

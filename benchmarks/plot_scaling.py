@@ -1,0 +1,54 @@
+"""Solve time against samples, particles, horizon and L-BFGS steps, from bench_planner JSONs.
+
+    python benchmarks/plot_scaling.py results/*.json [--out benchmarks/planner_scaling.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+BASE = dict(samples=256, particles=128, horizon=6, lbfgs_steps=11)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("files", nargs="+")
+    ap.add_argument("--out", default=str(Path(__file__).with_name("planner_scaling.png")))
+    ap.add_argument("--linesearch", default="none")
+    args = ap.parse_args(argv)
+    runs = [json.loads(Path(f).read_text()) for f in args.files]
+    runs = [r for r in runs if not r.get("batch") and r["linesearch"] == args.linesearch and r.get("optimizer", "optax") == "optax"]
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
+    device = runs[0]["device"] if runs else "?"
+    for ax, key in zip(axes, BASE):
+        pts = sorted(
+            (r["config"][key], r["median_ms"], r["p90_ms"]) for r in runs
+            if all(r["config"][k] == v for k, v in BASE.items() if k != key)
+        )
+        if pts:
+            x, med, p90 = zip(*pts)
+            ax.plot(x, med, "o-", label="median")
+            ax.plot(x, p90, "s--", alpha=0.6, label="p90")
+        ax.axhline(20, color="tab:red", ls=":", label="20 ms budget")
+        ax.set_xlabel(key.replace("_", " "))
+        ax.set_ylabel("solve time [ms]")
+        if key in ("samples", "particles"):
+            ax.set_xscale("log", base=2)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"MPC solve time on {device} (others at the paper's values: {BASE}; line search {args.linesearch})",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=120)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
