@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_libs=0
-for lib in libusb-1.0.so.0 libGL.so.1 libEGL.so.1; do
+for lib in libusb-1.0.so.0 libGL.so.1 libEGL.so.1 libOSMesa.so; do
   ldconfig -p 2>/dev/null | grep -q "$lib" || need_libs=1
 done
 PY=${PYTHON:-python3}
@@ -14,9 +14,11 @@ $PY -c 'import venv, ensurepip' 2>/dev/null || need_libs=1
 if [ "$need_libs" = 1 ]; then
   SUDO=""
   [ "$(id -u)" -ne 0 ] && SUDO=sudo
-  echo "setup: installing system packages (libusb-1.0-0 libgl1 libegl1 python3-venv)"
+  # Open3D needs libusb and libGL; MuJoCo's offscreen cameras render through EGL
+  # (Mesa's software renderer without a GPU) or, failing that, OSMesa
+  echo "setup: installing system packages (libusb-1.0-0 libgl1 libegl1 libegl-mesa0 libosmesa6 python3-venv)"
   $SUDO apt-get update -qq
-  $SUDO apt-get install -y -qq libusb-1.0-0 libgl1 libegl1 >/dev/null
+  $SUDO apt-get install -y -qq libusb-1.0-0 libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 >/dev/null
   $PY -c 'import venv, ensurepip' 2>/dev/null || $SUDO apt-get install -y -qq python3-venv >/dev/null
 fi
 
