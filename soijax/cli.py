@@ -35,7 +35,15 @@ def _generate(args) -> int:
     from soijax.config import from_options
     from soijax.data.dataset import GenerateConfig, generate
 
-    cfg = from_options(args, "data", GenerateConfig())
+    cfg = GenerateConfig()
+    if args.object:  # the preset's scene and bounds first, then the --data.* overrides on top
+        import dataclasses
+
+        from soijax.sim.objects import preset
+
+        obj = preset(args.object)
+        cfg = dataclasses.replace(cfg, loop=obj.loop, sim=obj.sim, bounds=obj.bounds)
+    cfg = from_options(args, "data", cfg)
     out = generate(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
     print(f"wrote {cfg.n_episodes} episodes × {cfg.n_frames} frames to {out}")
     return 0
@@ -61,15 +69,32 @@ def _train(args) -> int:
 
 
 def _inspect(args) -> int:
+    import numpy as np
+
     from soijax.data.dataset import load_dataset
+    from soijax.viz import loops_png
 
     ds = load_dataset(args.dataset)
-    cfg = ds.meta["config"]
-    print(f"{args.dataset}: {ds.n_episodes} episodes × {ds.n_frames} frames × {ds.n_particles} particles")
-    print(f"loop: {json.dumps(cfg['loop'])}")
+    meta, cfg = ds.meta, ds.meta["config"]
+    print(f"{args.dataset}: {ds.n_episodes} episodes × {ds.n_frames} frames × {ds.n_particles} particles "
+          f"({ds.n_episodes * ds.n_frames} frames; backend {meta.get('backend', '?')}, "
+          f"created {meta.get('created', '?')}, soijax {meta.get('soijax_version', '?')})")
+    print(f"object: {cfg.get('object') or 'custom'}; loop {json.dumps(cfg['loop'])}")
+    print(f"bounds: {json.dumps(cfg['bounds'])}; seed {cfg['seed']}")
     for name, arr in ds.arrays().items():
         if arr.dtype.kind == "f":
-            print(f"  {name:10s} {str(arr.shape):22s} min {arr.min():+.4f} max {arr.max():+.4f}")
+            print(f"  {name:10s} {str(arr.shape):22s} min {arr.min():+.4f}  max {arr.max():+.4f}  "
+                  f"mean {arr.mean():+.4f}")
+    g = ds.grippers
+    d = np.linalg.norm(g[..., 0, :3] - g[..., 1, :3], axis=-1)
+    print(f"  gripper distance  min {d.min():.4f}  max {d.max():.4f} m; "
+          f"worst closing gap {1e3 * ds.residual.max():.3f} mm")
+    frames = sorted({0, ds.n_frames // 2, ds.n_frames - 1})
+    fig = loops_png(
+        args.figure, [ds.particles[0, t] for t in frames], [f"episode 0, frame {t}" for t in frames],
+        [ds.grippers[0, t] for t in frames], title=f"{args.dataset}: episode 0",
+    )
+    print(f"figure: {fig}")
     return 0
 
 
@@ -91,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("generate", help="collect random-policy episodes in MJX and write a dataset")
     p.add_argument("out", help="dataset directory")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset with another configuration")
+    from soijax.sim.objects import PRESETS
+
+    p.add_argument("--object", default="", metavar="NAME",
+                   help=f"object preset ({', '.join(PRESETS)}; see soijax.sim.objects): sets data.loop, data.sim "
+                        "and data.bounds before the --data.* options apply")
     add_options(p, "data", GenerateConfig())
     p.set_defaults(func=_generate)
 
@@ -101,8 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(p, "train", TrainConfig())
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("inspect", help="summarise a dataset")
+    p = sub.add_parser("inspect", help="summarise a dataset, write a figure of a few frames; refuses damaged files")
     p.add_argument("dataset")
+    p.add_argument("--figure", default="soijax_inspect.png", help="where the figure goes")
     p.set_defaults(func=_inspect)
     return parser
 
