@@ -58,8 +58,9 @@ def _train(args) -> int:
     mcfg = from_options(args, "model", ModelConfig())
     tcfg = from_options(args, "train", TrainConfig())
     out = Path(args.out)
+    particles, grippers, actions = ds.action_frames()  # the action boundaries, whatever frames_per_action
     result = train(
-        ds.particles, ds.grippers, ds.actions, mcfg, tcfg, checkpoint=out, progress=not args.quiet,
+        particles, grippers, actions, mcfg, tcfg, checkpoint=out, progress=not args.quiet,
         extra={"generate_config": ds.meta["config"], "dataset": str(args.dataset)},
     )
     curve = out.with_suffix(".png")

@@ -4,6 +4,10 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -23,10 +27,13 @@ from soijax.data import (
     generate,
     load_dataset,
     random_action,
+    render_observations,
     sample_ball,
     cholesky_safe_width,
     split_episodes,
 )
+from soijax.sim.cameras import CameraConfig, camera_rig
+from soijax.sim.host import HostLoop
 
 BOUNDS = Bounds()
 POLICY = PolicyConfig()
@@ -172,8 +179,11 @@ def test_policy_config_validation():
 # ----------------------------------------------------------------------------- dataset
 
 # MJX backend: one jitted, vmapped batch function, 2 episodes a call padded to the
-# vmap width 4, the last call (1 episode) padded the same way.
-CFG = GenerateConfig(n_episodes=3, actions_per_episode=4, n_particles=32, seed=7, batch_size=2, backend="mjx")
+# vmap width 4, the last call (1 episode) padded the same way; two frames per action
+# (the only MJX compile of this file: every MJX test shares it).
+CFG = GenerateConfig(n_episodes=3, actions_per_episode=4, n_particles=32, seed=7, batch_size=2, backend="mjx",
+                     frames_per_action=2)
+F_CFG, S_CFG = 4 * 2 + 1, 70 + 54 + 14  # frames; state size of the 16-link loop (nq + nv + mocap)
 
 
 def _load_chunks(path):
@@ -202,18 +212,24 @@ def test_generate_writes_the_format(generated):
         meta = json.load(f)
     assert meta["format"] == FORMAT_NAME and meta["version"] == FORMAT_VERSION
     assert meta["complete"] is True
-    assert (meta["n_episodes"], meta["n_frames"], meta["n_particles"], meta["n_actions"]) == (3, 5, 32, 4)
+    assert (meta["n_episodes"], meta["n_frames"], meta["n_particles"], meta["n_actions"]) == (3, F_CFG, 32, 4)
+    assert meta["frames_per_action"] == 2 and meta["action_frame"] == [0, 2, 4, 6]
+    assert meta["frame_steps"] == [25, 50]  # halfway (the end of the motion) and the end of the settling
+    assert meta["state_size"] == S_CFG and meta["state_layout"]["mocap_quat"] == [S_CFG - 8, S_CFG]
+    assert meta["observations"] is None and len(meta["cameras"]) == 4
+    np.testing.assert_allclose(meta["cameras"][0]["K"], camera_rig(CFG.cameras)[0].K)
     assert meta["config"] == json.loads(json.dumps(config_to_dict(CFG)))
     assert config_from_dict(meta["config"]) == CFG
     assert meta["config"]["loop"]["n_links"] == 16 and meta["config"]["policy"]["z_min"] == 0.2
     assert "created" in meta and "soijax_version" in meta
     assert meta["backend"] == "mjx" and meta["vmap_width"] == cholesky_safe_width(54) == 4
     assert [c["n_episodes"] for c in meta["chunks"]] == [2, 1]  # last batch padded, written unpadded
-    F, N = 5, 32
+    F, N = F_CFG, 32
     expected = {
         "particles": ((2, F, N, 3), np.float32), "grippers": ((2, F, 2, 4), np.float32),
-        "handles": ((2, F, 2, 3), np.float32), "actions": ((2, F - 1, 8), np.float32),
-        "residual": ((2, F, 2), np.float32), "episode_index": ((2,), np.int64),
+        "handles": ((2, F, 2, 3), np.float32), "actions": ((2, 4, 8), np.float32),
+        "residual": ((2, F, 2), np.float32), "state": ((2, F, S_CFG), np.float64),
+        "episode_index": ((2,), np.int64),
     }
     with np.load(os.path.join(a, "episodes_00000.npz")) as z:
         assert sorted(z.files) == sorted(expected)
@@ -232,19 +248,29 @@ def test_load_round_trips_and_content_is_sane(generated):
     for k, v in ds.arrays().items():
         np.testing.assert_array_equal(v, raw[k])
         assert v.dtype == raw[k].dtype
-    assert (ds.n_episodes, ds.n_frames, ds.n_particles) == (3, 5, 32)
-    assert ds.config == CFG
+    assert (ds.n_episodes, ds.n_frames, ds.n_particles, ds.n_actions) == (3, F_CFG, 32, 4)
+    assert ds.config == CFG and ds.frames_per_action == 2
+    np.testing.assert_array_equal(ds.action_frame, [0, 2, 4, 6])
     np.testing.assert_array_equal(ds.episode_index, [0, 1, 2])
+    particles, grippers, actions = ds.action_frames()
+    assert particles.shape == (3, 5, 32, 3) and grippers.shape == (3, 5, 2, 4) and actions is ds.actions
+    np.testing.assert_array_equal(particles, ds.particles[:, ::2])
     for e in range(3):
-        assert is_feasible(CFG.bounds, ds.grippers[e, 0], ds.actions[e])
-        # the grippers moved by exactly the recorded actions
-        np.testing.assert_allclose(ds.grippers[e, 1:] - ds.grippers[e, :-1], ds.actions[e].reshape(-1, 2, 4),
-                                   atol=1e-5)
+        assert is_feasible(CFG.bounds, grippers[e, 0], ds.actions[e])
+        # the grippers moved by exactly the recorded actions, from boundary to boundary
+        np.testing.assert_allclose(grippers[e, 1:] - grippers[e, :-1], ds.actions[e].reshape(-1, 2, 4), atol=1e-5)
+        # the frame inside each action is at physics step 25 = move_steps: the motion is over, the loop settling
+        np.testing.assert_allclose(ds.grippers[e, 1::2], grippers[e, 1:], atol=1e-6)
+        assert np.abs(ds.particles[e, 1::2] - particles[e, 1:]).max() > 1e-5
+    # the saved state holds the mocap poses (float32 widened)
+    np.testing.assert_allclose(ds.state[..., S_CFG - 14:S_CFG - 8].reshape(3, F_CFG, 2, 3), ds.grippers[..., :3],
+                               atol=1e-7)
     np.testing.assert_allclose(ds.grippers[:, 0], np.broadcast_to(ds.grippers[0, 0], (3, 2, 4)))  # frame 0 = rest
     assert not np.array_equal(ds.actions[0], ds.actions[1])  # episodes differ
     assert np.all(np.any(ds.actions != 0, axis=-1))
     assert ds.residual.max() < 5e-3
-    np.testing.assert_allclose(ds.handles, ds.grippers[..., :3], atol=2e-3)
+    np.testing.assert_allclose(ds.handles[:, ::2], ds.grippers[:, ::2, :, :3], atol=2e-3)  # settled
+    np.testing.assert_allclose(ds.handles, ds.grippers[..., :3], atol=5e-3)  # the welds lag mid-action
     # particle 0 is the start of link 0, half a link from handle 0's centre
     half_link = CFG.loop.radius * np.sin(np.pi / CFG.loop.n_links)
     np.testing.assert_allclose(np.linalg.norm(ds.particles[:, :, 0] - ds.handles[:, :, 0], axis=-1),
@@ -269,22 +295,174 @@ def test_same_seed_same_data_any_batch_size(generated):
         np.testing.assert_array_equal(other.arrays()[k], v)
 
 
-def test_mujoco_backend_matches_mjx(generated):
+@pytest.fixture(scope="module")
+def host_sets(generated):
+    """C MuJoCo datasets of CFG's seed: 1, 2 (as CFG) and 3 frames per action."""
+    root, _ = generated
+    out = {}
+    for fpa in (1, 2, 3):
+        d = str(root / f"host_fpa{fpa}")
+        generate(dataclasses.replace(CFG, backend="mujoco", frames_per_action=fpa), d, progress=False)
+        out[fpa] = load_dataset(d)
+    return out
+
+
+def test_mujoco_backend_matches_mjx(generated, host_sets):
     """The C MuJoCo backend writes the same format, the same actions and nearly the same loop."""
     root, a = generated
-    h = str(root / "host")
-    generate(dataclasses.replace(CFG, backend="mujoco"), h, progress=False)
-    host, mjx_ds = load_dataset(h), load_dataset(a)
+    host, mjx_ds = host_sets[2], load_dataset(a)
     assert host.meta["backend"] == "mujoco"
     for k, v in mjx_ds.arrays().items():
         assert host.arrays()[k].shape == v.shape and host.arrays()[k].dtype == v.dtype, k
     np.testing.assert_allclose(host.actions, mjx_ds.actions, atol=1e-6)  # same random streams
     np.testing.assert_allclose(host.grippers, mjx_ds.grippers, atol=1e-5)
     np.testing.assert_allclose(host.particles, mjx_ds.particles, atol=1e-3)  # float64 vs float32 physics
+    np.testing.assert_allclose(host.state, mjx_ds.state, atol=5e-2)  # velocities are the loosest
+    np.testing.assert_allclose(host.state[..., :70], mjx_ds.state[..., :70], atol=1e-3)  # positions
     h3 = str(root / "host3")
     generate(dataclasses.replace(CFG, backend="mujoco", batch_size=3), h3, progress=False)
     for k, v in host.arrays().items():
         np.testing.assert_allclose(load_dataset(h3).arrays()[k], v, rtol=0, atol=1e-6)
+
+
+def test_more_frames_per_action_only_adds_frames(host_sets):
+    """Same seed, C MuJoCo: 1 or 3 frames per action run the same physics, bit for bit."""
+    one, three = host_sets[1], host_sets[3]
+    assert (one.n_frames, three.n_frames) == (5, 13) and three.meta["frame_steps"] == [16, 33, 50]
+    np.testing.assert_array_equal(three.action_frame, [0, 3, 6, 9])
+    for k, v in one.arrays().items():
+        if k in ("actions", "episode_index"):
+            np.testing.assert_array_equal(three.arrays()[k], v)
+        else:  # the action boundaries
+            np.testing.assert_array_equal(three.arrays()[k][:, ::3], v, err_msg=k)
+    p3, g3, a3 = three.action_frames()
+    p1, g1, a1 = one.action_frames()
+    np.testing.assert_array_equal(p3, p1)
+    np.testing.assert_array_equal(g3, g1)
+    # the frames in between follow the gripper interpolation: min(step / move_steps, 1) of the action
+    frac = np.minimum(np.array([16, 33]) / CFG.sim.move_steps, 1.0)
+    for j, f in enumerate(frac, start=1):
+        expect = g1[:, :-1] + f * one.actions.reshape(3, 4, 2, 4)
+        np.testing.assert_allclose(three.grippers[:, j::3][:, :4], expect, atol=1e-5)
+    assert np.abs(three.particles[:, 1::3] - three.particles[:, 3::3]).max() > 1e-3  # the loop moves
+
+
+def test_saved_state_reproduces_its_frame(host_sets, generated):
+    """set_state of a saved frame gives back exactly that frame (C MuJoCo); the MJX states to float32."""
+    ds = host_sets[3]
+    host = HostLoop(CFG.loop, CFG.sim)
+    for e in range(ds.n_episodes):
+        for t in range(ds.n_frames):
+            host.set_state(ds.state[e, t])
+            np.testing.assert_array_equal(host.state(), ds.state[e, t])
+            np.testing.assert_array_equal(host.particles(32).astype(np.float32), ds.particles[e, t])
+            np.testing.assert_array_equal(host.gripper_pose().astype(np.float32), ds.grippers[e, t])
+            np.testing.assert_array_equal(host.handle_positions().astype(np.float32), ds.handles[e, t])
+            np.testing.assert_array_equal(host.closing_residual().astype(np.float32), ds.residual[e, t])
+    mjx_ds = load_dataset(generated[1])
+    for t in (0, 3, F_CFG - 1):
+        host.set_state(mjx_ds.state[1, t])
+        np.testing.assert_allclose(host.particles(32), mjx_ds.particles[1, t], atol=2e-6)
+
+
+SMALL_CAMS = CameraConfig(width=40, height=30)
+
+
+@pytest.fixture(scope="module")
+def with_images(generated):
+    root, _ = generated
+    cfg = dataclasses.replace(CFG, backend="auto", camera_every=3, cameras=SMALL_CAMS)
+    d = str(root / "images")
+    t0 = time.perf_counter()
+    generate(cfg, d, progress=False)
+    return cfg, load_dataset(d), time.perf_counter() - t0
+
+
+def test_camera_observations(with_images, host_sets):
+    cfg, ds, _ = with_images
+    assert ds.meta["backend"] == "mujoco"  # auto picks the backend that renders
+    np.testing.assert_array_equal(ds.obs_frame, [0, 3, 6])  # every 3rd of the 9 frames
+    obs = ds.meta["observations"]
+    assert obs == {"camera_every": 3, "obs_frame": [0, 3, 6], "n_views": 4, "height": 30, "width": 40,
+                   "depth_dtype": "float16"}
+    for cam, m in zip(camera_rig(SMALL_CAMS), ds.meta["cameras"]):
+        np.testing.assert_allclose(m["K"], cam.K)
+        np.testing.assert_allclose(m["T_world_cam"], cam.T_world_cam)
+    # images do not change the physics
+    for k, v in host_sets[2].arrays().items():
+        np.testing.assert_array_equal(ds.arrays()[k], v, err_msg=k)
+    with np.load(os.path.join(ds.path, "episodes_00000.npz")) as z:
+        assert z["rgb"].shape == (2, 3, 4, 30, 40, 3) and z["rgb"].dtype == np.uint8
+        assert z["depth"].shape == (2, 3, 4, 30, 40) and z["depth"].dtype == np.float16
+        np.testing.assert_array_equal(z["obs_frame"], [0, 3, 6])
+    o = ds.observations(2)
+    rgb, depth = o["rgb"], o["depth"]
+    assert rgb.shape == (3, 4, 30, 40, 3) and depth.shape == (3, 4, 30, 40)
+    seen = depth[depth > 0].astype(np.float32)
+    assert seen.size > 0.1 * depth.size and 0.2 <= seen.min() and seen.max() <= 4.0
+    assert rgb.std() > 5  # not a blank image
+    assert not np.array_equal(rgb[0], rgb[2])  # the loop moved
+    # regenerated from the saved state: the stored images exactly, noise included
+    for e, j in ((2, 0), (2, 2), (0, 1)):
+        r = render_observations(ds, e, int(ds.obs_frame[j]))
+        np.testing.assert_array_equal(r["rgb"], ds.observations(e)["rgb"][j])
+        np.testing.assert_array_equal(r["depth"], ds.observations(e)["depth"][j])
+    # the noise stream depends on episode and frame; a frame without stored images renders too
+    a, b = render_observations(ds, 0, 0), render_observations(ds, 1, 0)
+    np.testing.assert_array_equal(a["rgb"], b["rgb"])  # the same rest state
+    assert not np.array_equal(a["depth"], b["depth"])
+    assert render_observations(ds, 0, 1, CameraConfig(width=20, height=16))["rgb"].shape == (4, 16, 20, 3)
+    sub = ds.subset([2, 0])  # a subset still finds its episodes' images
+    np.testing.assert_array_equal(sub.observations(0)["rgb"], rgb)
+
+
+def test_observations_are_refused_on_mjx_and_need_states(generated, tmp_path):
+    with pytest.raises(ValueError, match="C MuJoCo"):
+        dataclasses.replace(CFG, camera_every=2)
+    ds = load_dataset(generated[1])
+    with pytest.raises(ValueError, match="no camera observations"):
+        ds.observations(0)
+    r = render_observations(ds, 1, 4, SMALL_CAMS)  # an MJX dataset renders from its states
+    assert r["rgb"].shape == (4, 30, 40, 3) and r["depth"].dtype == np.float16
+
+
+def test_chunk_with_wrong_image_shape(with_images, tmp_path):
+    _, ds, _ = with_images
+    d = str(tmp_path / "bad_images")
+    shutil.copytree(ds.path, d)
+    p = os.path.join(d, "episodes_00001.npz")
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(p, **dict(arrays, rgb=arrays["rgb"][:, :, :, :-1]))
+    with pytest.raises(ValueError, match="episodes_00001.npz.*rgb"):
+        load_dataset(d)
+
+
+def test_version1_dataset_loads_as_one_frame_per_action(host_sets, tmp_path):
+    """A dataset written before frames per action and states existed."""
+    src = host_sets[1]
+    d = tmp_path / "v1"
+    d.mkdir()
+    meta = {k: v for k, v in src.meta.items() if k in (
+        "format", "n_episodes", "n_frames", "n_particles", "n_actions", "created", "soijax_version",
+        "complete", "chunks", "backend")}
+    meta["version"] = 1
+    meta["config"] = {k: v for k, v in src.meta["config"].items()
+                      if k not in ("frames_per_action", "camera_every", "cameras")}
+    (d / "meta.json").write_text(json.dumps(meta))
+    for name in sorted(os.listdir(src.path)):
+        if name.endswith(".npz"):
+            with np.load(os.path.join(src.path, name)) as z:
+                np.savez(d / name, **{k: z[k] for k in z.files if k != "state"})
+    old = load_dataset(str(d))
+    assert old.state is None and old.frames_per_action == 1 and old.config == dataclasses.replace(
+        src.config, frames_per_action=1)
+    assert "state" not in old.arrays()
+    p, g, a = old.action_frames()
+    np.testing.assert_array_equal(p, src.particles)
+    np.testing.assert_array_equal(a, src.actions)
+    with pytest.raises(ValueError, match="no saved states"):
+        render_observations(old, 0, 0)
 
 
 def test_generate_keeps_valid_chunks_and_redoes_broken_ones(generated):
@@ -386,6 +564,64 @@ def test_wrong_format_or_version(copy):
         f.write("{not json")
     with pytest.raises(ValueError):
         load_dataset(copy)
+
+
+# ----------------------------------------------------------------------------- kill and resume
+
+KILL_OPTS = ["--data.n_episodes", "6", "--data.actions_per_episode", "3", "--data.batch_size", "2",
+             "--data.backend", "mujoco", "--data.n_particles", "16", "--data.seed", "3",
+             "--data.frames_per_action", "2", "--data.camera_every", "2",
+             "--data.cameras.width", "32", "--data.cameras.height", "24"]
+KILL_CFG = GenerateConfig(n_episodes=6, actions_per_episode=3, batch_size=2, backend="mujoco", n_particles=16,
+                          seed=3, frames_per_action=2, camera_every=2, cameras=CameraConfig(width=32, height=24))
+
+
+def _cli(out, cwd, sleep=None):
+    env = {k: v for k, v in os.environ.items() if k != "SOIJAX_GENERATE_SLEEP"}
+    env.setdefault("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache")
+    if sleep is not None:
+        env["SOIJAX_GENERATE_SLEEP"] = str(sleep)  # test-only: pause after each chunk
+    log = open(os.path.join(cwd, "stderr.log"), "ab")
+    return subprocess.Popen([sys.executable, "-m", "soijax.cli", "--quiet", "generate", str(out), *KILL_OPTS],
+                            cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=log)
+
+
+def test_killed_run_resumes_to_the_same_dataset(tmp_path):
+    out = tmp_path / "killed"
+    proc = _cli(out, tmp_path, sleep=60)
+    first = out / "episodes_00000.npz"
+    deadline = time.monotonic() + 120
+    while not first.exists():
+        assert proc.poll() is None, (tmp_path / "stderr.log").read_text()
+        assert time.monotonic() < deadline, "no chunk written in 120 s"
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["complete"] is False and meta["config"] == json.loads(json.dumps(config_to_dict(KILL_CFG)))
+    assert sorted(p.name for p in out.glob("episodes_*.npz")) == ["episodes_00000.npz"]
+    with pytest.raises(ValueError, match="missing.*did not complete"):
+        load_dataset(str(out))
+    (out / ".episodes_00001.npz.x1y2.tmp").write_bytes(b"half a chunk")  # as if killed mid-write
+    kept = first.stat().st_mtime_ns
+
+    assert _cli(out, tmp_path).wait(timeout=300) == 0, (tmp_path / "stderr.log").read_text()
+    assert first.stat().st_mtime_ns == kept  # the finished chunk was kept, not recomputed
+    assert sorted(p.name for p in out.iterdir()) == [f"episodes_0000{i}.npz" for i in range(3)] + ["meta.json"]
+    resumed = load_dataset(str(out))  # validates: no episode missing or duplicated
+    assert resumed.meta["complete"] is True
+    np.testing.assert_array_equal(resumed.episode_index, np.arange(6))
+
+    ref_dir = str(tmp_path / "uninterrupted")
+    generate(KILL_CFG, ref_dir, progress=False)  # the same seed, in one go, in this process
+    ref = load_dataset(ref_dir)
+    assert resumed.config == ref.config == KILL_CFG
+    for k, v in ref.arrays().items():
+        np.testing.assert_array_equal(resumed.arrays()[k], v, err_msg=k)
+    for e in range(6):
+        for k in ("rgb", "depth"):
+            np.testing.assert_array_equal(resumed.observations(e)[k], ref.observations(e)[k])
 
 
 # ----------------------------------------------------------------------------- splits

@@ -6,6 +6,20 @@ CPU wedge that long vmapped while-loops hit); only the physics runs in C. Episod
 ``i`` draws its actions from ``fold_in(PRNGKey(seed), i)`` as on MJX, so the two
 backends see the same random streams; their trajectories differ only by the
 physics' float32 (MJX) against float64 (C) rounding.
+
+Each action's ``move_steps + settle_steps`` physics steps are split into
+``frames_per_action`` chunks (:func:`soijax.sim.env.frame_boundaries`), exactly as
+:meth:`HostLoop.step` runs them; a frame is recorded after each chunk. Before a frame
+is read the kinematics are recomputed from the new state (``mj_kinematics``: after
+``mj_step`` the body poses are those of the state before the integration), so every
+recorded array is a function of that frame's saved ``state`` (the
+:meth:`HostLoop.state` vector) and ``HostLoop.set_state(state)`` reproduces it. That
+extra read does not change the physics: a run with more frames per action passes
+through bit-identical states at the action boundaries.
+
+Camera observations (``config.camera_every > 0``) are rendered from the saved state on
+one shared render scene (:func:`render_frame`), the same function that
+:func:`soijax.data.dataset.render_observations` regenerates them with.
 """
 
 from __future__ import annotations
@@ -17,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from soijax.data.policy import random_action
+from soijax.sim.env import frame_boundaries
 from soijax.sim.host import HostLoop
 
 
@@ -35,36 +50,121 @@ def _episode_step_keys(seed: int, indices: np.ndarray, n_actions: int) -> np.nda
     return jax.vmap(lambda k: jax.random.split(k, n_actions))(ep)
 
 
+def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
+    """Frames that get camera observations: ``0, k, 2k, ... < n_frames`` (none for ``k = 0``)."""
+    if camera_every <= 0:
+        return np.zeros((0,), np.int64)
+    return np.arange(0, n_frames, camera_every, dtype=np.int64)
+
+
+@functools.lru_cache(maxsize=2)
+def render_host(loop, sim) -> HostLoop:
+    """The shared scene that observations are rendered on (one per scene, one renderer)."""
+    return HostLoop(loop, sim)
+
+
+def noise_stream(data_seed: int, episode: int, frame: int, view: int) -> tuple:
+    """Depth-noise sub-stream of one view: fixed by the dataset seed, episode and frame."""
+    return (int(data_seed) & 0xFFFFFFFF, int(episode), int(frame), int(view))
+
+
+def render_frame(config, state: np.ndarray, episode: int, frame: int, depth_dtype=np.float16):
+    """Noisy RGB-D views of one saved state: ``rgb (V, H, W, 3) uint8``, ``depth (V, H, W)``.
+
+    ``config`` is the :class:`~soijax.data.dataset.GenerateConfig`; its ``cameras``
+    give the rig and the noise, whose seed is ``cameras.seed`` on the sub-stream
+    :func:`noise_stream` ``(config.seed, episode, frame, view)``. Deterministic: the
+    same state, episode and frame give the same images.
+    """
+    from soijax.sim.cameras import apply_depth_noise, camera_rig, render_state
+
+    cams = config.cameras
+    host = render_host(config.loop, config.sim)
+    frames = render_state(host, state, camera_rig(cams))
+    rgb = np.stack([f.rgb for f in frames])
+    depth = np.stack([
+        apply_depth_noise(f.depth, cams.seed, cams, stream=noise_stream(config.seed, episode, frame, v))
+        for v, f in enumerate(frames)
+    ])
+    return rgb, depth.astype(depth_dtype)
+
+
+def _state_size(lp: HostLoop) -> int:
+    return lp.model.nq + lp.model.nv + 14
+
+
 def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | None = None) -> dict:
-    """Episodes ``indices`` in C MuJoCo; arrays shaped like the MJX generator's (B, ...)."""
+    """Episodes ``indices`` in C MuJoCo; arrays shaped like the MJX generator's (B, ...).
+
+    Returns ``particles (B, F, N, 3)``, ``grippers (B, F, 2, 4)``, ``handles (B, F, 2, 3)``,
+    ``residual (B, F, 2)`` (float32), ``state (B, F, S)`` float64, ``actions (B, A, 8)``
+    with ``F = A · frames_per_action + 1``; with ``config.camera_every > 0`` also
+    ``rgb (B, F_obs, V, H, W, 3)`` uint8 and ``depth (B, F_obs, V, H, W)`` float16 at the
+    frames :func:`obs_frames`.
+    """
+    import mujoco
+
     indices = np.asarray(indices)
     b, n_act, n = len(indices), config.actions_per_episode, config.n_particles
+    fpa = int(getattr(config, "frames_per_action", 1))
+    n_frames = n_act * fpa + 1
     loops = loops or [HostLoop(config.loop, config.sim) for _ in range(b)]
+    loops = loops[:b]
     policy = _batched_policy(config.bounds, config.policy)
     keys = _episode_step_keys(config.seed, indices, n_act)
+    sim = config.sim
+    n_move = sim.move_steps
+    ends = frame_boundaries(n_move + sim.settle_steps, fpa)
+    every = int(getattr(config, "camera_every", 0))
+    obs_at = {int(t): j for j, t in enumerate(obs_frames(n_frames, every))}
     out = {
-        "particles": np.zeros((b, n_act + 1, n, 3), np.float32),
-        "grippers": np.zeros((b, n_act + 1, 2, 4), np.float32),
-        "handles": np.zeros((b, n_act + 1, 2, 3), np.float32),
-        "residual": np.zeros((b, n_act + 1, 2), np.float32),
+        "particles": np.zeros((b, n_frames, n, 3), np.float32),
+        "grippers": np.zeros((b, n_frames, 2, 4), np.float32),
+        "handles": np.zeros((b, n_frames, 2, 3), np.float32),
+        "residual": np.zeros((b, n_frames, 2), np.float32),
+        "state": np.zeros((b, n_frames, _state_size(loops[0])), np.float64),
         "actions": np.zeros((b, n_act, 8), np.float32),
     }
+    if obs_at:
+        c = config.cameras
+        n_views = len(c.azimuths)
+        out["rgb"] = np.zeros((b, len(obs_at), n_views, c.height, c.width, 3), np.uint8)
+        out["depth"] = np.zeros((b, len(obs_at), n_views, c.height, c.width), np.float16)
 
-    def record(t):
-        for e, lp in enumerate(loops[:b]):
-            out["particles"][e, t] = lp.particles(n)
-            out["grippers"][e, t] = lp.gripper_pose()
-            out["handles"][e, t] = lp.handle_positions()
-            out["residual"][e, t] = lp.closing_residual()
+    def record(e, lp, t):
+        mujoco.mj_kinematics(lp.model, lp.data)  # positions of the state just integrated
+        out["particles"][e, t] = lp.particles(n)
+        out["grippers"][e, t] = lp.gripper_pose()
+        out["handles"][e, t] = lp.handle_positions()
+        out["residual"][e, t] = lp.closing_residual()
+        out["state"][e, t] = lp.state()
+        if t in obs_at:
+            out["rgb"][e, obs_at[t]], out["depth"][e, obs_at[t]] = render_frame(
+                config, out["state"][e, t], int(indices[e]), t
+            )
 
-    for lp in loops[:b]:
+    def act(e, lp, action, t0):
+        # HostLoop.step's physics, stopping at the frame boundaries
+        action = np.asarray(action, np.float64).reshape(2, 4)
+        start = lp.gripper_pose()
+        i = 0
+        for j, end in enumerate(ends):
+            for i in range(i, end):
+                pose = start + min((i + 1) / n_move, 1.0) * action
+                lp.data.mocap_pos[:] = pose[:, :3]
+                half = pose[:, 3] / 2
+                lp.data.mocap_quat[:] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
+                mujoco.mj_step(lp.model, lp.data)
+            i = end
+            record(e, lp, t0 + j + 1)
+
+    for e, lp in enumerate(loops):
         lp.reset()
-    record(0)
+        record(e, lp, 0)
     for t in range(n_act):
-        grips = jnp.asarray(out["grippers"][:, t])
+        grips = jnp.asarray(out["grippers"][:, t * fpa])
         acts = np.asarray(policy(keys[:, t], grips))
         out["actions"][:, t] = acts
-        for e, lp in enumerate(loops[:b]):
-            lp.step(acts[e])
-        record(t + 1)
+        for e, lp in enumerate(loops):
+            act(e, lp, acts[e], t * fpa)
     return out

@@ -162,9 +162,6 @@ def ensure_gl(backends: Sequence[str] = _GL_BACKENDS) -> str:
     return _gl_backend
 
 
-ensure_gl()
-
-
 # ------------------------------------------------------------------------------ the rig
 
 

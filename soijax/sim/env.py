@@ -133,6 +133,48 @@ def step(loop: Loop, data, action: jax.Array):
     return jax.lax.fori_loop(0, n_move + loop.settle_steps, physics, data)
 
 
+def frame_boundaries(n_steps: int, frames: int) -> tuple[int, ...]:
+    """Physics steps into an action after which each of its ``frames`` frames is taken.
+
+    ``floor(j · n_steps / frames)`` for ``j = 1 .. frames``: evenly spaced, the last one
+    at the action's end (``n_steps = move_steps + settle_steps``).
+    """
+    n_steps, frames = int(n_steps), int(frames)
+    if not 1 <= frames <= n_steps:
+        raise ValueError(f"frames per action must be in [1, {n_steps}] (the physics steps of an action), got {frames}")
+    return tuple((j * n_steps) // frames for j in range(1, frames + 1))
+
+
+def step_frames(loop: Loop, data, action: jax.Array, frames: int, observe=None):
+    """:func:`step`, stopping ``frames`` times on the way (``frames`` static).
+
+    The same physics steps as :func:`step`, split into ``frames`` chunks ending at
+    :func:`frame_boundaries`; the last chunk ends where :func:`step` does. Returns
+    ``(data, per_frame)``: the data after the action and ``observe(d)`` of the data ``d``
+    after each chunk, stacked on a leading axis of length ``frames`` (``observe=None``:
+    the ``mjx.Data`` itself). Note that after ``mjx.step`` the kinematics (``xpos``,
+    ``xmat``, ...) are those of the state *before* its integration; ``observe`` may call
+    ``mjx.kinematics`` first to read positions of the state it is given.
+    """
+    from mujoco import mjx
+
+    action = jnp.asarray(action).reshape(2, 4)
+    start = gripper_pose(loop, data)
+    n_move = loop.move_steps
+    ends = jnp.asarray((0,) + frame_boundaries(n_move + loop.settle_steps, frames), jnp.int32)
+
+    def physics(i, d):
+        frac = jnp.minimum((i + 1) / n_move, 1.0)
+        d = set_grippers(d, start + frac * action)
+        return mjx.step(loop.model, d)
+
+    def chunk(d, j):
+        d = jax.lax.fori_loop(ends[j], ends[j + 1], physics, d)
+        return d, (d if observe is None else observe(d))
+
+    return jax.lax.scan(chunk, data, jnp.arange(frames))
+
+
 def rollout(loop: Loop, data, actions: jax.Array):
     """Apply ``actions`` (T, 8) in turn; returns the final data and the states after each."""
 
@@ -231,6 +273,7 @@ class MjxLoop:
 
     def step(self, action) -> None:
         self.data = self._step(self.loop, self.data, jnp.asarray(action, jnp.float32))
+        self.data = _jit_kinematics()(self.loop.model, self.data)  # positions of the new state
 
     def particles(self, n: int = 64) -> np.ndarray:
         return np.asarray(_particles_jit(self.loop, self.data, n), np.float64)
@@ -245,6 +288,13 @@ class MjxLoop:
 @functools.lru_cache(maxsize=1)
 def _jit_step():
     return jax.jit(step)
+
+
+@functools.lru_cache(maxsize=1)
+def _jit_kinematics():
+    from mujoco import mjx
+
+    return jax.jit(mjx.kinematics)
 
 
 def make_plant(backend: str, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):

@@ -75,6 +75,8 @@ class HostLoop:
             half = pose[:, 3] / 2
             self.data.mocap_quat[:] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
             self._mj.mj_step(self.model, self.data)
+        # mj_step leaves positions from before its last step; read-outs want the new state
+        self._mj.mj_kinematics(self.model, self.data)
 
     def loop_vertices(self) -> np.ndarray:
         b = self.layout.link_body
