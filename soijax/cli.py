@@ -42,7 +42,7 @@ def _generate(args) -> int:
         from soijax.sim.objects import preset
 
         obj = preset(args.object)
-        cfg = dataclasses.replace(cfg, loop=obj.loop, sim=obj.sim, bounds=obj.bounds)
+        cfg = dataclasses.replace(cfg, loop=obj.loop, sim=obj.sim, bounds=obj.bounds, object=obj.name)
     cfg = from_options(args, "data", cfg)
     out = generate(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
     print(f"wrote {cfg.n_episodes} episodes × {cfg.n_frames} frames to {out}")

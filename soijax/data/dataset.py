@@ -194,6 +194,8 @@ class GenerateConfig:
         :func:`render_observations`); ``k``: store the RGB-D views of ``cameras`` at
         every ``k``-th frame (C MuJoCo backend only).
       cameras: the camera rig and depth noise (:class:`soijax.sim.cameras.CameraConfig`).
+      object: name of the preset (:mod:`soijax.sim.objects`) the scene came from, if any;
+        informational, the scene itself is ``loop``/``sim``/``bounds``.
     """
 
     n_episodes: int = 8
@@ -206,6 +208,7 @@ class GenerateConfig:
     bounds: Bounds = Bounds()
     policy: PolicyConfig = PolicyConfig()
     backend: str = "auto"
+    object: str = ""
     vmap_width: Optional[int] = None
     frames_per_action: int = 1
     camera_every: int = 0
