@@ -20,12 +20,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import soijax  # noqa: F401
 import jax
+from _common import device_name, finish, record_row
 
 from soijax.data.dataset import GenerateConfig, generate
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 SECTION = "## Data generation (`benchmarks/bench_generate.py`)\n\n"
 HEADER = (
     "| configuration | device | frames/s | run s | compile s | jax | date |\n"
@@ -49,7 +48,7 @@ def run(config: GenerateConfig) -> dict:
         "backend": meta.get("backend"), "episodes": config.n_episodes, "frames_per_episode": meta["n_frames"],
         "batch": config.batch_size, "vmap_width": meta.get("vmap_width"), "links": config.loop.n_links,
         "run_s": times[1], "compile_s": max(times[0] - times[1], 0.0), "frames_per_s": frames / times[1],
-        "device": jax.devices()[0].device_kind, "platform": jax.default_backend(), "jax": jax.__version__,
+        "device": device_name(), "platform": jax.default_backend(), "jax": jax.__version__,
         "date": datetime.date.today().isoformat(),
     }
 
@@ -61,13 +60,8 @@ def describe(r: dict) -> str:
 
 def write_results(r: dict) -> None:
     key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"
-    row = f"{key} {r['frames_per_s']:.0f} | {r['run_s']:.1f} | {r['compile_s']:.1f} | {r['jax']} | {r['date']} |\n"
-    text = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    if SECTION not in text:
-        text = text.rstrip("\n") + "\n\n" + SECTION + HEADER
-    text = "".join(ln for ln in text.splitlines(keepends=True) if not ln.startswith(key))
-    i = text.index(HEADER, text.index(SECTION)) + len(HEADER)
-    RESULTS.write_text(text[:i] + row + text[i:])
+    record_row(SECTION, HEADER, key,
+               f" {r['frames_per_s']:.0f} | {r['run_s']:.1f} | {r['compile_s']:.1f} | {r['jax']} | {r['date']} |\n")
 
 
 def main(argv=None) -> None:
@@ -90,12 +84,9 @@ def main(argv=None) -> None:
     if args.frames_per_action is not None:
         cfg = dataclasses.replace(cfg, frames_per_action=args.frames_per_action)
     r = run(cfg)
-    print(f"{describe(r)} on {r['device']}: {r['frames_per_s']:.0f} frames/s "
-          f"(run {r['run_s']:.1f} s, compile {r['compile_s']:.1f} s; jax {r['jax']}, {r['date']})")
-    if args.json:
-        Path(args.json).write_text(json.dumps(r, indent=2))
-    if not args.no_write:
-        write_results(r)
+    finish(args, r, describe, write_results,
+           f"{describe(r)} on {r['device']}: {r['frames_per_s']:.0f} frames/s "
+           f"(run {r['run_s']:.1f} s, compile {r['compile_s']:.1f} s; jax {r['jax']}, {r['date']})")
 
 
 if __name__ == "__main__":

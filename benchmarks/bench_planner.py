@@ -19,8 +19,8 @@ import statistics
 import time
 from pathlib import Path
 
-import soijax  # noqa: F401
 import jax
+from _common import device_name, finish, record_row
 import jax.numpy as jnp
 import numpy as np
 
@@ -33,7 +33,7 @@ PRESETS = {
     "demo": dict(hidden=64, particles=64, samples=128, refine=4, horizon=6, lbfgs_steps=11, sinkhorn=30),
 }
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+SECTION = "## MPC solve (`benchmarks/bench_planner.py`)\n\n"
 HEADER = (
     "| configuration | device | median ms | p90 ms | compile s | jax | date |\n"
     "|---|---|---|---|---|---|---|\n"
@@ -86,7 +86,7 @@ def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str
         "scenes_per_s": (batch or 1) / (statistics.median(times) / 1e3),
         "config": cfg, "linesearch": linesearch, "median_ms": statistics.median(times),
         "p90_ms": float(np.percentile(times, 90)), "compile_s": compile_s, "repeats": repeats,
-        "device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
+        "device": device_name(), "platform": jax.default_backend(),
         "versions": versions(), "python": platform.python_version(),
         "date": datetime.date.today().isoformat(), "traces": controller.traces,
     }
@@ -105,15 +105,8 @@ def describe(r: dict) -> str:
 def write_results(r: dict) -> None:
     key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"
     jax_version = r["versions"].split(",")[0].removeprefix("jax ")
-    row = (f"{key} {r['median_ms']:.1f} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {jax_version} | {r['date']} |\n")
-    text = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    section = "## MPC solve (`benchmarks/bench_planner.py`)\n\n"
-    if section not in text:
-        text = text.rstrip("\n") + "\n\n" + section + HEADER
-    lines = [ln for ln in text.splitlines(keepends=True) if not ln.startswith(key)]
-    text = "".join(lines)
-    i = text.index(HEADER, text.index(section)) + len(HEADER)
-    RESULTS.write_text(text[:i] + row + text[i:])
+    record_row(SECTION, HEADER, key,
+               f" {r['median_ms']:.1f} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {jax_version} | {r['date']} |\n")
 
 
 def main(argv=None) -> None:
@@ -137,12 +130,9 @@ def main(argv=None) -> None:
     cfg = dict(PRESETS[args.preset])
     cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
     r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer)
-    print(f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
-          f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")
-    if args.json:
-        Path(args.json).write_text(json.dumps(r, indent=2))
-    if not args.no_write:
-        write_results(r)
+    finish(args, r, describe, write_results,
+           f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
+           f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")
 
 
 if __name__ == "__main__":

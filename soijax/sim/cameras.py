@@ -431,8 +431,6 @@ def render(model, data, rig: Sequence[Camera], renderer=None) -> list[Frame]:
     ``data`` must be up to date (``mj_forward`` or a step); ``renderer`` (optional) is
     used for cameras of its size, a cached one per size otherwise.
     """
-    import mujoco
-
     frames = []
     for cam in rig:
         r = renderer

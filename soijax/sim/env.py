@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.sim.scene import LoopLayout, LoopParams, SimParams, compile_model
+from soijax.sim.scene import LoopParams, SimParams, compile_model
 
 ACTION_DIM = 8  # (dx, dy, dz, drz) for each of the two arms
 
