@@ -1,5 +1,16 @@
 """MJX simulation of a closed loop held by two grippers."""
 
+import contextlib as _contextlib
+import io as _io
+
+# mujoco.mjx prints "Failed to import warp" lines when its optional GPU backend is
+# absent; import it once here with stdout captured so that they never reach a user
+try:
+    with _contextlib.redirect_stdout(_io.StringIO()):
+        import mujoco.mjx  # noqa: F401
+except ImportError:  # mujoco missing: the planner and costs still work
+    pass
+
 from soijax.sim.env import (
     ACTION_DIM,
     Loop,
