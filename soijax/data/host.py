@@ -30,8 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.data.policy import random_action
-from soijax.sim.env import frame_boundaries
+from soijax.data.policy import episode_keys, random_action
 from soijax.sim.host import HostLoop
 
 
@@ -45,9 +44,7 @@ def _batched_policy(bounds, policy):
 
 def _episode_step_keys(seed: int, indices: np.ndarray, n_actions: int) -> np.ndarray:
     """(B, n_actions) keys, as :func:`soijax.data.dataset.generate_episode` splits them."""
-    base = jax.random.PRNGKey(seed)
-    ep = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))
-    return jax.vmap(lambda k: jax.random.split(k, n_actions))(ep)
+    return jax.vmap(lambda k: jax.random.split(k, n_actions))(episode_keys(seed, indices))
 
 
 def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
@@ -89,10 +86,6 @@ def render_frame(config, state: np.ndarray, episode: int, frame: int, depth_dtyp
     return rgb, depth.astype(depth_dtype)
 
 
-def _state_size(lp: HostLoop) -> int:
-    return lp.model.nq + lp.model.nv + 14
-
-
 def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | None = None) -> dict:
     """Episodes ``indices`` in C MuJoCo; arrays shaped like the MJX generator's (B, ...).
 
@@ -102,8 +95,6 @@ def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | Non
     ``rgb (B, F_obs, V, H, W, 3)`` uint8 and ``depth (B, F_obs, V, H, W)`` float16 at the
     frames :func:`obs_frames`.
     """
-    import mujoco
-
     indices = np.asarray(indices)
     b, n_act, n = len(indices), config.actions_per_episode, config.n_particles
     fpa = int(getattr(config, "frames_per_action", 1))
@@ -112,9 +103,6 @@ def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | Non
     loops = loops[:b]
     policy = _batched_policy(config.bounds, config.policy)
     keys = _episode_step_keys(config.seed, indices, n_act)
-    sim = config.sim
-    n_move = sim.move_steps
-    ends = frame_boundaries(n_move + sim.settle_steps, fpa)
     every = int(getattr(config, "camera_every", 0))
     obs_at = {int(t): j for j, t in enumerate(obs_frames(n_frames, every))}
     out = {
@@ -122,7 +110,7 @@ def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | Non
         "grippers": np.zeros((b, n_frames, 2, 4), np.float32),
         "handles": np.zeros((b, n_frames, 2, 3), np.float32),
         "residual": np.zeros((b, n_frames, 2), np.float32),
-        "state": np.zeros((b, n_frames, _state_size(loops[0])), np.float64),
+        "state": np.zeros((b, n_frames, loops[0].state().size), np.float64),
         "actions": np.zeros((b, n_act, 8), np.float32),
     }
     if obs_at:
@@ -132,7 +120,6 @@ def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | Non
         out["depth"] = np.zeros((b, len(obs_at), n_views, c.height, c.width), np.float16)
 
     def record(e, lp, t):
-        mujoco.mj_kinematics(lp.model, lp.data)  # positions of the state just integrated
         out["particles"][e, t] = lp.particles(n)
         out["grippers"][e, t] = lp.gripper_pose()
         out["handles"][e, t] = lp.handle_positions()
@@ -143,21 +130,6 @@ def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | Non
                 config, out["state"][e, t], int(indices[e]), t
             )
 
-    def act(e, lp, action, t0):
-        # HostLoop.step's physics, stopping at the frame boundaries
-        action = np.asarray(action, np.float64).reshape(2, 4)
-        start = lp.gripper_pose()
-        i = 0
-        for j, end in enumerate(ends):
-            for i in range(i, end):
-                pose = start + min((i + 1) / n_move, 1.0) * action
-                lp.data.mocap_pos[:] = pose[:, :3]
-                half = pose[:, 3] / 2
-                lp.data.mocap_quat[:] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
-                mujoco.mj_step(lp.model, lp.data)
-            i = end
-            record(e, lp, t0 + j + 1)
-
     for e, lp in enumerate(loops):
         lp.reset()
         record(e, lp, 0)
@@ -166,5 +138,6 @@ def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | Non
         acts = np.asarray(policy(keys[:, t], grips))
         out["actions"][:, t] = acts
         for e, lp in enumerate(loops):
-            act(e, lp, acts[e], t * fpa)
+            for j, _ in enumerate(lp.step_frames(acts[e], fpa)):
+                record(e, lp, t * fpa + j + 1)
     return out

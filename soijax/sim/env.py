@@ -17,7 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.sim.scene import LoopParams, SimParams, compile_model
+from soijax.sim.host import drive
+from soijax.sim.scene import LoopParams, SimParams, compile_model, frame_boundaries
 
 ACTION_DIM = 8  # (dx, dy, dz, drz) for each of the two arms
 
@@ -117,8 +118,11 @@ def set_grippers(data, pose: jax.Array):
     return data.replace(mocap_pos=pose[:, :3], mocap_quat=_yaw_quat(pose[:, 3]))
 
 
-def step(loop: Loop, data, action: jax.Array):
-    """Apply one bimanual action ``(8,)`` and let the loop settle. Returns the new data."""
+def _action_physics(loop: Loop, data, action: jax.Array):
+    """``physics(i, d)``: physics step ``i`` of ``action`` (8,) from the grippers of ``data``.
+
+    The grippers move linearly over ``move_steps`` steps, then hold for ``settle_steps``.
+    """
     from mujoco import mjx
 
     action = jnp.asarray(action).reshape(2, 4)
@@ -130,19 +134,13 @@ def step(loop: Loop, data, action: jax.Array):
         d = set_grippers(d, start + frac * action)
         return mjx.step(loop.model, d)
 
-    return jax.lax.fori_loop(0, n_move + loop.settle_steps, physics, data)
+    return physics
 
 
-def frame_boundaries(n_steps: int, frames: int) -> tuple[int, ...]:
-    """Physics steps into an action after which each of its ``frames`` frames is taken.
-
-    ``floor(j · n_steps / frames)`` for ``j = 1 .. frames``: evenly spaced, the last one
-    at the action's end (``n_steps = move_steps + settle_steps``).
-    """
-    n_steps, frames = int(n_steps), int(frames)
-    if not 1 <= frames <= n_steps:
-        raise ValueError(f"frames per action must be in [1, {n_steps}] (the physics steps of an action), got {frames}")
-    return tuple((j * n_steps) // frames for j in range(1, frames + 1))
+def step(loop: Loop, data, action: jax.Array):
+    """Apply one bimanual action ``(8,)`` and let the loop settle. Returns the new data."""
+    physics = _action_physics(loop, data, action)
+    return jax.lax.fori_loop(0, loop.move_steps + loop.settle_steps, physics, data)
 
 
 def step_frames(loop: Loop, data, action: jax.Array, frames: int, observe=None):
@@ -156,17 +154,8 @@ def step_frames(loop: Loop, data, action: jax.Array, frames: int, observe=None):
     ``xmat``, ...) are those of the state *before* its integration; ``observe`` may call
     ``mjx.kinematics`` first to read positions of the state it is given.
     """
-    from mujoco import mjx
-
-    action = jnp.asarray(action).reshape(2, 4)
-    start = gripper_pose(loop, data)
-    n_move = loop.move_steps
-    ends = jnp.asarray((0,) + frame_boundaries(n_move + loop.settle_steps, frames), jnp.int32)
-
-    def physics(i, d):
-        frac = jnp.minimum((i + 1) / n_move, 1.0)
-        d = set_grippers(d, start + frac * action)
-        return mjx.step(loop.model, d)
+    physics = _action_physics(loop, data, action)
+    ends = jnp.asarray((0,) + frame_boundaries(loop.move_steps + loop.settle_steps, frames), jnp.int32)
 
     def chunk(d, j):
         d = jax.lax.fori_loop(ends[j], ends[j + 1], physics, d)
@@ -232,19 +221,13 @@ def closing_residual(loop: Loop, data) -> jax.Array:
 
 
 def step_reference(mj_model, mj_data, action, move_steps: int, settle_steps: int) -> None:
-    """:func:`step` in C MuJoCo, in place on ``mj_data``: the reference for MJX."""
-    import mujoco
+    """:func:`step` in C MuJoCo, in place on ``mj_data``: the reference for MJX.
 
-    action = np.asarray(action, dtype=np.float64).reshape(2, 4)
-    pos0 = mj_data.mocap_pos.copy()
+    Like :func:`step`, it leaves the kinematics of the state before the last physics step.
+    """
     q = mj_data.mocap_quat
-    yaw0 = 2.0 * np.arctan2(q[:, 3], q[:, 0])
-    for i in range(move_steps + settle_steps):
-        frac = min((i + 1) / move_steps, 1.0)
-        mj_data.mocap_pos[:] = pos0 + frac * action[:, :3]
-        yaw = yaw0 + frac * action[:, 3]
-        mj_data.mocap_quat[:] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
-        mujoco.mj_step(mj_model, mj_data)
+    start = np.concatenate([mj_data.mocap_pos, 2.0 * np.arctan2(q[:, 3], q[:, 0])[:, None]], axis=1)
+    drive(mj_model, mj_data, start, action, move_steps, 0, move_steps + settle_steps)
 
 
 class MjxLoop:
@@ -273,7 +256,6 @@ class MjxLoop:
 
     def step(self, action) -> None:
         self.data = self._step(self.loop, self.data, jnp.asarray(action, jnp.float32))
-        self.data = _jit_kinematics()(self.loop.model, self.data)  # positions of the new state
 
     def particles(self, n: int = 64) -> np.ndarray:
         return np.asarray(_particles_jit(self.loop, self.data, n), np.float64)
@@ -287,14 +269,10 @@ class MjxLoop:
 
 @functools.lru_cache(maxsize=1)
 def _jit_step():
-    return jax.jit(step)
-
-
-@functools.lru_cache(maxsize=1)
-def _jit_kinematics():
     from mujoco import mjx
 
-    return jax.jit(mjx.kinematics)
+    # mjx.step leaves the kinematics of the state before it; read-outs want the new one
+    return jax.jit(lambda loop, data, action: mjx.kinematics(loop.model, step(loop, data, action)))
 
 
 def make_plant(backend: str, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):

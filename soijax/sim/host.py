@@ -15,11 +15,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from soijax.sim.scene import LoopParams, SimParams, compile_model
+from soijax.sim.scene import LoopParams, SimParams, compile_model, frame_boundaries
 
 
 def _yaw(q: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(q[:, 3], q[:, 0])
+
+
+def drive(model, data, start: np.ndarray, action, move_steps: int, first: int, last: int) -> None:
+    """Physics steps ``first .. last-1`` of one action, in place on ``data``.
+
+    The grippers move linearly from ``start`` (2, 4) by ``action`` (8,) over ``move_steps``
+    steps, then hold: the C MuJoCo twin of :func:`soijax.sim.env.step`'s loop.
+    """
+    import mujoco
+
+    action = np.asarray(action, np.float64).reshape(2, 4)
+    for i in range(first, last):
+        pose = start + min((i + 1) / move_steps, 1.0) * action
+        data.mocap_pos[:] = pose[:, :3]
+        half = pose[:, 3] / 2
+        data.mocap_quat[:] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
+        mujoco.mj_step(model, data)
 
 
 def resample_closed_np(vertices: np.ndarray, n: int) -> np.ndarray:
@@ -64,19 +81,24 @@ class HostLoop:
         """(2, 4) ``(x, y, z, yaw)`` of the grippers."""
         return np.concatenate([self.data.mocap_pos, _yaw(self.data.mocap_quat)[:, None]], axis=1)
 
+    def step_frames(self, action, frames: int = 1):
+        """Apply one action (8,) in ``frames`` chunks (:func:`frame_boundaries`); a generator.
+
+        It yields after each chunk with the kinematics of the state just integrated
+        (``mj_step`` leaves those of the state before it), so read-outs see the new state.
+        """
+        start = self.gripper_pose()
+        first = 0
+        for end in frame_boundaries(self.sim.move_steps + self.sim.settle_steps, frames):
+            drive(self.model, self.data, start, action, self.sim.move_steps, first, end)
+            self._mj.mj_kinematics(self.model, self.data)
+            first = end
+            yield
+
     def step(self, action) -> None:
         """Apply one bimanual action (8,) and let the loop settle (as :func:`soijax.sim.step`)."""
-        action = np.asarray(action, np.float64).reshape(2, 4)
-        start = self.gripper_pose()
-        n_move = self.sim.move_steps
-        for i in range(n_move + self.sim.settle_steps):
-            pose = start + min((i + 1) / n_move, 1.0) * action
-            self.data.mocap_pos[:] = pose[:, :3]
-            half = pose[:, 3] / 2
-            self.data.mocap_quat[:] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
-            self._mj.mj_step(self.model, self.data)
-        # mj_step leaves positions from before its last step; read-outs want the new state
-        self._mj.mj_kinematics(self.model, self.data)
+        for _ in self.step_frames(action):
+            pass
 
     def loop_vertices(self) -> np.ndarray:
         b = self.layout.link_body

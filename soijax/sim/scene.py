@@ -254,3 +254,15 @@ def compile_model(loop: LoopParams = LoopParams(), sim: SimParams = SimParams())
         closing_eq=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, f"close{k}") for k in range(2)]),
     )
     return model, layout
+
+
+def frame_boundaries(n_steps: int, frames: int) -> tuple[int, ...]:
+    """Physics steps into an action after which each of its ``frames`` frames is taken.
+
+    ``floor(j · n_steps / frames)`` for ``j = 1 .. frames``: evenly spaced, the last one
+    at the action's end (``n_steps = move_steps + settle_steps``).
+    """
+    n_steps, frames = int(n_steps), int(frames)
+    if not 1 <= frames <= n_steps:
+        raise ValueError(f"frames per action must be in [1, {n_steps}] (the physics steps of an action), got {frames}")
+    return tuple((j * n_steps) // frames for j in range(1, frames + 1))
