@@ -140,9 +140,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax.config import from_dict
 from soijax.constraints import Bounds
 from soijax.data.host import generate_batch_host, obs_frames, render_frame
-from soijax.data.policy import PolicyConfig, random_action
+from soijax.data.policy import PolicyConfig, episode_keys, random_action
 from soijax.sim import env as sim_env
 from soijax.sim.cameras import CameraConfig, camera_rig
 from soijax.sim.scene import LoopParams, SimParams
@@ -251,24 +252,9 @@ def config_to_dict(config: GenerateConfig) -> Dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-def _sub_config(cls, d):
-    """``cls(**d)`` with JSON lists turned back into the tuples the dataclass holds."""
-    d = dict(d or {})
-    for f in dataclasses.fields(cls):
-        if f.name in d and isinstance(d[f.name], list):
-            d[f.name] = tuple(d[f.name])
-    return cls(**d)
-
-
 def config_from_dict(d: Dict[str, Any]) -> GenerateConfig:
     """Inverse of :func:`config_to_dict` (fields missing from older datasets take their defaults)."""
-    d = dict(d)
-    d["loop"] = _sub_config(LoopParams, d.get("loop"))
-    d["sim"] = _sub_config(SimParams, d.get("sim"))
-    d["bounds"] = _sub_config(Bounds, d.get("bounds"))
-    d["policy"] = _sub_config(PolicyConfig, d.get("policy"))
-    d["cameras"] = _sub_config(CameraConfig, d.get("cameras"))
-    return GenerateConfig(**d)
+    return from_dict(GenerateConfig, d)
 
 
 # ----------------------------------------------------------------------------- generation
@@ -369,15 +355,6 @@ def generate_episode(
     }
     out["actions"] = actions
     return out
-
-
-def episode_keys(seed, indices) -> jax.Array:
-    """Keys of episodes ``indices``: ``fold_in(PRNGKey(seed), i)`` each.
-
-    ``seed`` is an int or an already made base key (traceable then).
-    """
-    base = jax.random.PRNGKey(seed) if isinstance(seed, (int, np.integer)) else seed
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))
 
 
 # jaxlib 0.10.x on CPU runs a batched Cholesky (``lapack_?potrf_ffi``; MJX factors the

@@ -36,6 +36,7 @@ from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from soijax.constraints import Bounds
 
@@ -150,3 +151,12 @@ def random_action(
     ok = feasible_mask(bounds, policy, grippers, cand, check)
     first = jnp.argmax(ok)  # first True (0 if none, then masked below)
     return jnp.where(ok[first], cand[first], jnp.zeros_like(cand[first]))
+
+
+def episode_keys(seed, indices) -> jax.Array:
+    """Keys of episodes ``indices``: ``fold_in(PRNGKey(seed), i)`` each.
+
+    ``seed`` is an int or an already made base key (traceable then).
+    """
+    base = jax.random.PRNGKey(seed) if isinstance(seed, (int, np.integer)) else seed
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from soijax.config import from_dict
 from soijax.dynamics.model import ModelConfig
 
 FORMAT = "soijax-checkpoint"
@@ -31,17 +32,6 @@ class Checkpoint(NamedTuple):
     params: Any
     model_config: ModelConfig
     extra: dict
-
-
-def model_config_from_dict(d: dict) -> ModelConfig:
-    fields = {f.name for f in dataclasses.fields(ModelConfig)}
-    unknown = set(d) - fields
-    if unknown:
-        raise ValueError(f"unknown model configuration keys {sorted(unknown)}")
-    d = dict(d)
-    if "action_scale" in d:
-        d["action_scale"] = tuple(d["action_scale"])
-    return ModelConfig(**d)
 
 
 def save_checkpoint(path, params, model_config: ModelConfig, extra: dict | None = None) -> Path:
@@ -75,7 +65,7 @@ def load_checkpoint(path) -> Checkpoint:
     if state.get("version") != VERSION:
         raise ValueError(f"{path}: checkpoint version {state.get('version')} is not supported (want {VERSION})")
     try:
-        config = model_config_from_dict(json.loads(state["model_config"]))
+        config = from_dict(ModelConfig, json.loads(state["model_config"]))
         extra = json.loads(state["extra"])
         params = jax.tree.map(jnp.asarray, state["params"])
     except (KeyError, json.JSONDecodeError, TypeError) as e:
