@@ -3,8 +3,9 @@
 At each control step the controller observes particles (ground truth from the
 simulator, or any ``observe`` function, e.g. perception), plans ``T`` actions with
 :func:`soijax.planning.plan`, executes the first one in the plant (C MuJoCo or MJX,
-see :func:`soijax.sim.make_plant`) and warm-starts the next solve with the rest. The solve is one jitted function whose shapes never change
-across the loop, so it compiles once; :attr:`Controller.traces` counts the times it
+see :func:`soijax.sim.make_plant`) and warm-starts the next solve with the rest. The
+solve is one jitted function whose shapes never change across the loop, so it compiles
+once; :attr:`Controller.traces` counts the times it
 was traced, which a test holds to one.
 """
 
@@ -75,7 +76,6 @@ class Controller:
         if warm is None:
             warm = jnp.zeros((self.planner.horizon, 8), jnp.float32)
         return self._solve(self.params, state, state.grippers, target, key, warm)
-
 
     def solve_batch(self, states: model_lib.DynState, targets: jax.Array, keys: jax.Array, warm=None):
         """Solve ``B`` independent scenes in one call: every argument has a leading axis ``B``."""
