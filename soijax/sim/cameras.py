@@ -68,6 +68,8 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from soijax.sim.scene import fmt_mjcf
+
 # ---------------------------------------------------------------------------------- GL
 
 
@@ -270,10 +272,6 @@ def camera_rig(config: CameraConfig = CameraConfig()) -> list[Camera]:
     return rig
 
 
-def _fmt(v) -> str:
-    return " ".join(f"{float(a):.9g}" for a in np.ravel(v))
-
-
 def _fovy_of(cam: Camera) -> float:
     """Vertical FOV (degrees) of ``cam``; raises unless ``K`` is what MuJoCo can render
     (square pixels, centred principal point)."""
@@ -301,8 +299,8 @@ def add_cameras(mj_model_xml: str, rig: Sequence[Camera]) -> str:
     for c in rig:
         R = np.asarray(c.T_world_cam, np.float64)[:3, :3]
         cams.append(
-            f'<camera name="{c.name}" mode="fixed" pos="{_fmt(c.T_world_cam[:3, 3])}" '
-            f'xyaxes="{_fmt(R[:, 0])} {_fmt(-R[:, 1])}" fovy="{_fovy_of(c):.12g}"/>'
+            f'<camera name="{c.name}" mode="fixed" pos="{fmt_mjcf(c.T_world_cam[:3, 3])}" '
+            f'xyaxes="{fmt_mjcf(R[:, 0])} {fmt_mjcf(-R[:, 1])}" fovy="{_fovy_of(c):.12g}"/>'
         )
     xml, n = re.subn(
         r"(<worldbody[^>]*>)", lambda m: m.group(1) + "\n    " + "".join(cams), mj_model_xml, count=1

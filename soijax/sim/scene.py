@@ -115,8 +115,9 @@ def _quat(rot: np.ndarray) -> np.ndarray:
     return q
 
 
-def _fmt(v) -> str:
-    return " ".join(f"{float(a):.9g}" for a in v)
+def fmt_mjcf(v) -> str:
+    """Numbers of ``v`` (any shape) as an MJCF attribute value."""
+    return " ".join(f"{float(a):.9g}" for a in np.ravel(v))
 
 
 def rest_vertices(loop: LoopParams) -> np.ndarray:
@@ -145,7 +146,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
 
     def geom(L0, L1):
         return (
-            f'<geom type="capsule" fromto="{_fmt([L0, 0, 0])} {_fmt([L1, 0, 0])}" size="{cr}" '
+            f'<geom type="capsule" fromto="{fmt_mjcf([L0, 0, 0])} {fmt_mjcf([L1, 0, 0])}" size="{cr}" '
             f'mass="{link_mass:.9g}" material="rim"/>'
         )
 
@@ -157,7 +158,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
     def body(name, pos_w, rot_w, parent_pos, parent_rot, inner, extra=""):
         rel_p = parent_rot.T @ (pos_w - parent_pos)
         rel_q = _quat(parent_rot.T @ rot_w)
-        return f'<body name="{name}" pos="{_fmt(rel_p)}" quat="{_fmt(rel_q)}">{extra}{inner}</body>'
+        return f'<body name="{name}" pos="{fmt_mjcf(rel_p)}" quat="{fmt_mjcf(rel_q)}">{extra}{inner}</body>'
 
     def chain(links, forward, parent_pos, parent_rot):
         """Nested bodies for ``links`` (in order away from the handle)."""
@@ -187,7 +188,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
         )
         bodies.append(body(f"link{h}", pos, rot, np.zeros(3), world_rot, inner))
         bodies.append(
-            f'<body name="grip{k}" mocap="true" pos="{_fmt(pos)}" quat="{_fmt(_quat(rot))}">'
+            f'<body name="grip{k}" mocap="true" pos="{fmt_mjcf(pos)}" quat="{fmt_mjcf(_quat(rot))}">'
             f'<geom type="box" size="0.01 0.01 0.01" contype="0" conaffinity="0" material="grip"/>'
             "</body>"
         )
