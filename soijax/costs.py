@@ -168,6 +168,37 @@ def chamfer_mean(x, y, squared=True):
 # ----------------------------------------------------------------------------
 
 
+def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation):
+    """ott's annealed, over-relaxed log-domain Sinkhorn as one ``fori_loop`` (see ``sinkhorn_plan``)."""
+    cost = _dists(x, y)  # (n, m)
+    n, m = cost.shape
+    log_a = -jnp.log(jnp.asarray(n, cost.dtype))
+    log_b = -jnp.log(jnp.asarray(m, cost.dtype))
+    w = relaxation
+    if anneal > 1.0:
+        decay = (1.0 / anneal) ** (1.0 / max(1.0, _ANNEAL_FRACTION * iterations))
+        eps_at = lambda it: epsilon * jnp.maximum(anneal * decay**it, 1.0)  # noqa: E731
+    else:
+        eps_at = lambda it: epsilon + 0.0 * it  # noqa: E731
+
+    def lse_update(potential, log_marginal, eps, axis):
+        # eps·log μ − eps·LSE((potential − C)/eps) along ``axis``: the other side's update
+        z = (jnp.expand_dims(potential, 1 - axis) - cost) / eps
+        return eps * log_marginal - eps * jax.nn.logsumexp(z, axis=axis)
+
+    def body(it, fg):
+        f, g = fg
+        eps = eps_at(it.astype(cost.dtype))
+        g = (1.0 - w) * g + w * lse_update(f, log_b, eps, 0)
+        f = (1.0 - w) * f + w * lse_update(g, log_a, eps, 1)
+        return f, g
+
+    zeros = lambda k: jnp.zeros((k,), cost.dtype)  # noqa: E731
+    f, g = jax.lax.fori_loop(0, iterations, body, (zeros(n), zeros(m)))
+    f = lse_update(g, log_a, epsilon, 1)
+    return jnp.exp((f[:, None] + g[None, :] - cost) / epsilon)
+
+
 def sinkhorn_plan(
     x,
     y,
@@ -175,6 +206,7 @@ def sinkhorn_plan(
     iterations=100,
     anneal=30.0,
     relaxation=1.7,
+    solver="ott",
 ):
     """Entropic optimal-transport plan between uniform point clouds (ott-jax).
 
@@ -211,6 +243,13 @@ def sinkhorn_plan(
       iterations: number of Sinkhorn iterations.
       anneal: initial epsilon multiplier (<= 1 disables annealing).
       relaxation: over-relaxation weight of the dual updates, in [1, 1.8].
+      solver: ``"ott"`` (ott-jax's ``Sinkhorn``) or ``"fused"``: the same
+        iterations (same order of updates, schedule, relaxation and final
+        half-step) written as one ``fori_loop`` of two log-sum-exps, without
+        ott's per-iteration bookkeeping (under ``vmap`` its error ``cond``
+        becomes a select that computes the marginal error every iteration).
+        Both give the same plan to float rounding (tested); the planner uses
+        ``"fused"`` because every kernel on its critical path counts.
 
     Returns:
       (n, m) transport plan; rows sum to 1/n exactly (a final plain
@@ -218,6 +257,10 @@ def sinkhorn_plan(
     """
     x = jax.lax.stop_gradient(x)
     y = jax.lax.stop_gradient(y)
+    if solver == "fused":
+        return _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation)
+    if solver != "ott":
+        raise ValueError(f"solver must be 'ott' or 'fused', got {solver!r}")
     if anneal > 1.0:
         decay = (1.0 / anneal) ** (1.0 / max(1.0, _ANNEAL_FRACTION * iterations))
         eps = epsilon_scheduler.Epsilon(target=epsilon, init=anneal, decay=decay)
@@ -249,6 +292,7 @@ def sinkhorn_emd(
     reduction="sum",
     anneal=30.0,
     relaxation=1.7,
+    solver="ott",
 ):
     """EMD approximated by ``sum_ij P_ij |x_i - y_j|`` with a constant plan P.
 
@@ -262,7 +306,7 @@ def sinkhorn_emd(
     Args:
       x: (n, d) points.
       y: (m, d) points (n == m for the paper's bijection meaning).
-      epsilon, iterations, anneal, relaxation: see ``sinkhorn_plan``.
+      epsilon, iterations, anneal, relaxation, solver: see ``sinkhorn_plan``.
       reduction: "mean" -> per-point mean transport distance (with weights
         1/n, <P, C> already is the mean); "sum" -> mean * n, the paper's
         ``sum_x |x - lambda(x)|``.
@@ -272,7 +316,7 @@ def sinkhorn_emd(
     """
     if reduction not in ("sum", "mean"):
         raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
-    plan = sinkhorn_plan(x, y, epsilon, iterations, anneal, relaxation)
+    plan = sinkhorn_plan(x, y, epsilon, iterations, anneal, relaxation, solver)
     cost = jnp.sum(plan * _dists(x, y))
     if reduction == "sum":
         cost = cost * x.shape[0]
@@ -287,6 +331,7 @@ def hybrid(
     epsilon=1e-3,
     iterations=100,
     reduction="mean",
+    solver="ott",
 ):
     """Hybrid distance ``alpha * CD + beta * EMD``.
 
@@ -299,7 +344,7 @@ def hybrid(
       x: (n, d) points.
       y: (m, d) points.
       alpha, beta: weights (defaults ALPHA=0.15, BETA=0.85).
-      epsilon, iterations: Sinkhorn settings, see ``sinkhorn_plan``.
+      epsilon, iterations, solver: Sinkhorn settings, see ``sinkhorn_plan``.
       reduction: "mean" or "sum".
 
     Returns:
@@ -311,7 +356,7 @@ def hybrid(
         cd = chamfer_mean(x, y, squared=True)
     else:
         raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
-    emd = sinkhorn_emd(x, y, epsilon=epsilon, iterations=iterations, reduction=reduction)
+    emd = sinkhorn_emd(x, y, epsilon=epsilon, iterations=iterations, reduction=reduction, solver=solver)
     return alpha * cd + beta * emd
 
 

@@ -277,6 +277,30 @@ def test_sinkhorn_plan_runs_exactly_the_requested_iterations():
     assert got.shape == (8, 8)
 
 
+@pytest.mark.parametrize("anneal, relaxation, n, m", [(30.0, 1.7, 64, 64), (1.0, 1.0, 24, 40), (10.0, 1.5, 40, 24)])
+def test_fused_sinkhorn_equals_ott_solver(anneal, relaxation, n, m):
+    rng = np.random.default_rng(12)
+    x = (0.15 * rng.normal(size=(n, 3))).astype(np.float32)
+    y = (0.15 * rng.normal(size=(m, 3)) + 0.03).astype(np.float32)
+    plans = {
+        s: np.asarray(jax.jit(lambda a, b, s=s: costs.sinkhorn_plan(a, b, 2e-3, 30, anneal, relaxation, s))(x, y))
+        for s in ("ott", "fused")
+    }
+    ref = _np_sinkhorn_plan(x, y, 2e-3, 30, anneal, relaxation) if anneal > 1 else None
+    scale = plans["ott"].max()
+    np.testing.assert_allclose(plans["fused"], plans["ott"], atol=2e-3 * scale)
+    if ref is not None:  # both follow the float64 re-implementation
+        np.testing.assert_allclose(plans["fused"], ref, atol=2e-3 * scale)
+    with pytest.raises(ValueError, match="solver"):
+        costs.sinkhorn_plan(x, y, solver="pot")
+
+
+def test_fused_sinkhorn_emd_within_2_percent_of_exact():
+    x, y = _loops(6, 4, 64, 0.15, 0.01, (0.01, 0.02, 0.0))
+    emd = jax.jit(jax.vmap(lambda a, b: costs.sinkhorn_emd(a, b, 1e-3, 100, "mean", solver="fused")))
+    _assert_within(x, y, emd(x, y), 0.02)
+
+
 def test_sinkhorn_plan_marginals():
     x, y = _loops(9, 1, 64, 0.15, 0.01, (0.0, 0.0, 0.0))
     plan = np.asarray(jax.jit(costs.sinkhorn_plan)(x[0], y[0]))

@@ -174,6 +174,40 @@ def test_jit_equals_eager(params, state, action):
     np.testing.assert_allclose(np.asarray(f_e.particles), np.asarray(f_j.particles), atol=1e-6)
 
 
+def _reference_gnn(config, params, node, edge, senders, mask):
+    """The GNN written as the paper's equations, with concatenations (numpy, float64)."""
+    p = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
+    relu = lambda x: np.maximum(x, 0.0)  # noqa: E731
+
+    def mlp(sub, x, last_relu):
+        for i in range(len(sub)):
+            x = x @ sub[f"Dense_{i}"]["kernel"] + sub[f"Dense_{i}"]["bias"]
+            x = relu(x) if (i < len(sub) - 1 or last_relu) else x
+        return x
+
+    def dense(sub, x):
+        return x @ sub["kernel"] + sub["bias"]
+
+    node, edge = np.asarray(node, np.float64), np.asarray(edge, np.float64)
+    senders, maskf = np.asarray(senders), np.asarray(mask, np.float64)[..., None]
+    z_node = mlp(p["particle_encoder"], node, True)
+    z_edge = mlp(p["edge_encoder"], edge, True)
+    h = z_node
+    for _ in range(config.propagation_steps):
+        msg = np.concatenate([z_edge, np.broadcast_to(h[:, None], z_edge.shape), h[senders]], -1)
+        agg = np.sum(relu(dense(p["relation_propagator"], msg)) * maskf, axis=1)
+        h = relu(dense(p["particle_propagator"], np.concatenate([z_node, agg, h], -1))) + h
+    return mlp(p["motion_predictor"], h, False)
+
+
+def test_factored_propagation_equals_concatenated_equations(params, state, action):
+    node, edge, g = M.features(CFG, state, action)
+    got = M.ParticleGNN(CFG).apply({"params": params}, node, edge, g.senders, g.mask)
+    want = _reference_gnn(CFG, params, node, edge, g.senders, g.mask)
+    assert float(np.max(np.abs(want))) > 1e-3  # a non-trivial output
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5 * np.max(np.abs(want)))
+
+
 # ---------------------------------------------------------------------------
 # widths
 # ---------------------------------------------------------------------------

@@ -87,8 +87,43 @@ class MLP(nn.Module):
         return x
 
 
+class BlockDense(nn.Module):
+    """A Dense layer on a concatenation ``[x_0, …, x_{m-1}]``, applied block by block.
+
+    ``W·[x_0; …; x_{m-1}] + b = Σ_i W_i x_i + b``: the parameters are those of one
+    ``nn.Dense`` of ``sum(block_sizes)`` inputs (same names, shapes and initialiser),
+    but each block can be multiplied where it is cheapest. The propagation module uses
+    this to multiply particle states once per particle instead of once per edge, and
+    the constant edge encoding once per prediction instead of once per message step.
+    """
+
+    features: int
+    block_sizes: Sequence[int]
+
+    def setup(self):
+        self.kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(self.block_sizes), self.features))
+        self.bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+
+    def block(self, i: int, x: jax.Array) -> jax.Array:
+        """``x (..., block_sizes[i]) @ W_i`` (no bias)."""
+        start = sum(self.block_sizes[:i])
+        return x @ self.kernel[start:start + self.block_sizes[i]]
+
+    def __call__(self, *xs: jax.Array) -> jax.Array:
+        return sum(self.block(i, x) for i, x in enumerate(xs)) + self.bias
+
+
 class ParticleGNN(nn.Module):
-    """Encoders, propagation with message passing, motion predictor. Outputs (n, 3) motion."""
+    """Encoders, propagation with message passing, motion predictor. Outputs (n, 3) motion.
+
+    A message along slot ``k`` of particle ``i`` is
+    ``relu(W_e z_ik + W_r h_i + W_s h_{s(i,k)} + b)`` (DPI-Net's relation propagator on
+    ``[z_edge, h_receiver, h_sender]``). It is evaluated as written but factored:
+    ``W_e z + b`` once per prediction (the edge encoding does not change between
+    message-passing steps), ``W_r h`` and ``W_s h`` once per particle and then
+    gathered, which takes the propagation from ``3·n·k·w²`` to ``2·n·w²``
+    multiply-adds per step (k = 12 slots) without changing the function.
+    """
 
     config: ModelConfig
 
@@ -97,18 +132,18 @@ class ParticleGNN(nn.Module):
         w = self.config.hidden
         z_node = MLP((w, w, w), activate_last=True, name="particle_encoder")(node_feat)
         z_edge = MLP((w, w, w), activate_last=True, name="edge_encoder")(edge_feat)
-        relation = nn.Dense(w, name="relation_propagator")
-        particle = nn.Dense(w, name="particle_propagator")
+        relation = BlockDense(w, (w, w, w), name="relation_propagator")  # [z_edge, h_recv, h_send]
+        particle = BlockDense(w, (w, w, w), name="particle_propagator")  # [z_node, agg, h]
         h = z_node
         maskf = mask[..., None].astype(h.dtype)
+        edge_term = relation.block(0, z_edge) + relation.bias  # (n, k, w)
+        node_term = particle.block(0, z_node) + particle.bias  # (n, w)
         for _ in range(self.config.propagation_steps):
             # receivers are the rows; senders[i, k] sends along slot k of particle i
-            msg_in = jnp.concatenate(
-                [z_edge, jnp.broadcast_to(h[:, None, :], z_edge.shape), h[senders]], axis=-1
-            )
-            effect = nn.relu(relation(msg_in)) * maskf
+            recv, send = relation.block(1, h), relation.block(2, h)
+            effect = nn.relu(edge_term + recv[:, None, :] + send[senders]) * maskf
             agg = jnp.sum(effect, axis=1)
-            h = nn.relu(particle(jnp.concatenate([z_node, agg, h], axis=-1))) + h
+            h = nn.relu(node_term + particle.block(1, agg) + particle.block(2, h)) + h
         return MLP((w, w, 3), name="motion_predictor")(h)
 
 

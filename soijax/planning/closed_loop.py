@@ -33,6 +33,7 @@ class CostConfig:
     beta: float = costs.BETA
     sinkhorn_epsilon: float = 2e-3
     sinkhorn_iterations: int = 30
+    sinkhorn_solver: str = "fused"  # same plan as ott's solver, fewer kernels (soijax.costs.sinkhorn_plan)
 
 
 def particle_cost(config: CostConfig):
@@ -42,6 +43,7 @@ def particle_cost(config: CostConfig):
         return costs.hybrid(
             state.current, target, config.alpha, config.beta,
             epsilon=config.sinkhorn_epsilon, iterations=config.sinkhorn_iterations,
+            solver=config.sinkhorn_solver,
         )
 
     return stage_cost

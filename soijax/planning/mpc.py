@@ -125,14 +125,21 @@ def feasible_actions(bounds: cons.Bounds, grippers: jax.Array, u: jax.Array):
 def trajectory_cost(
     dynamics: Dynamics, stage_cost: StageCost, state, target, actions: jax.Array, terminal_only: bool = False
 ) -> jax.Array:
-    """``Σ_t L(x_t, x*)`` over the states that ``actions`` (T, 8) lead to from ``state``."""
+    """``Σ_t L(x_t, x*)`` over the states that ``actions`` (T, 8) lead to from ``state``.
+
+    The rollout is sequential, but the stage costs are not: they are evaluated on
+    the stacked states at once (``vmap`` over ``t``), so an iterative cost such as
+    Sinkhorn adds its iterations to the solve's critical path once, not ``T`` times.
+    """
 
     def body(s, a):
         s = dynamics(s, a)
-        return s, stage_cost(s, target)
+        return s, s
 
-    _, stage = jax.lax.scan(body, state, actions)
-    return stage[-1] if terminal_only else jnp.sum(stage)
+    last, states = jax.lax.scan(body, state, actions)
+    if terminal_only:
+        return stage_cost(last, target)
+    return jnp.sum(jax.vmap(stage_cost, in_axes=(0, None))(states, target))
 
 
 def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
