@@ -1,0 +1,98 @@
+"""Where an MPC solve spends its time on a GPU: kernels launched, GPU busy time, top kernels.
+
+Traces a few solves of ``bench_planner``'s configuration with ``jax.profiler`` (a
+Perfetto trace), then counts the device kernels of one solve and sums their
+durations. Kernel count × launch cost and the GPU-busy fraction of the wall time
+are what bound a latency-critical solve made of many small kernels; this script
+gives the numbers behind the note in ``benchmarks/RESULTS.md``.
+
+    python benchmarks/trace_planner.py --linesearch none --json trace.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+
+from bench_planner import PRESETS, scene
+from soijax.dynamics import DynState, ModelConfig, init_params
+from soijax.planning import Controller, CostConfig, PlannerConfig
+
+
+def kernel_events(trace: dict):
+    """Complete events of device streams (pid names mentioning a GPU / stream)."""
+    names = {}
+    for ev in trace.get("traceEvents", []):
+        if ev.get("ph") == "M" and ev.get("name") == "process_name":
+            names[ev["pid"]] = ev.get("args", {}).get("name", "")
+    device = {pid for pid, n in names.items() if "gpu" in n.lower() or "stream" in n.lower() or "device" in n.lower()}
+    return [ev for ev in trace.get("traceEvents", []) if ev.get("ph") == "X" and ev.get("pid") in device], names
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    for k in PRESETS["paper"]:
+        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
+    ap.add_argument("--linesearch", default="none", choices=["backtracking", "zoom", "none"])
+    ap.add_argument("--solves", type=int, default=3)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    cfg = dict(PRESETS[args.preset])
+    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
+    mcfg = ModelConfig(hidden=cfg["hidden"])
+    params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
+    planner = PlannerConfig(horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"],
+                            lbfgs_steps=cfg["lbfgs_steps"], linesearch=args.linesearch)
+    controller = Controller(mcfg, params, planner, cost=CostConfig(sinkhorn_iterations=cfg["sinkhorn"]))
+    p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
+    state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
+    solve = lambda k: controller.solve(state, target, k)  # noqa: E731
+    jax.block_until_ready(solve(jax.random.PRNGKey(0)).actions)
+    d = tempfile.mkdtemp(prefix="soijax_trace_")
+    walls = []
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+        for i in range(args.solves):
+            t0 = time.perf_counter()
+            jax.block_until_ready(solve(jax.random.PRNGKey(1 + i)).actions)
+            walls.append((time.perf_counter() - t0) * 1e3)
+    files = glob.glob(os.path.join(d, "**", "*perfetto_trace.json.gz"), recursive=True)
+    out = {"config": cfg, "linesearch": args.linesearch, "wall_ms": walls, "device": jax.devices()[0].device_kind,
+           "jax": jax.__version__}
+    if files:
+        with gzip.open(files[0], "rt") as f:
+            trace = json.load(f)
+        evs, names = kernel_events(trace)
+        by_name = collections.defaultdict(lambda: [0, 0.0])
+        for ev in evs:
+            by_name[ev.get("name", "?")][0] += 1
+            by_name[ev.get("name", "?")][1] += ev.get("dur", 0.0)
+        busy_ms = sum(ev.get("dur", 0.0) for ev in evs) / 1e3
+        out.update({
+            "processes": sorted(set(names.values())),
+            "kernels_per_solve": len(evs) / args.solves,
+            "gpu_busy_ms_per_solve": busy_ms / args.solves,
+            "top_kernels": sorted(([k, v[0] / args.solves, v[1] / 1e3 / args.solves] for k, v in by_name.items()),
+                                  key=lambda r: -r[2])[:25],
+        })
+    else:
+        out["error"] = f"no perfetto trace under {d}"
+    print(json.dumps({k: v for k, v in out.items() if k != "top_kernels"}, indent=1))
+    for row in out.get("top_kernels", [])[:12]:
+        print(f"  {row[1]:8.0f} x  {row[2]:8.3f} ms  {row[0][:90]}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
