@@ -118,6 +118,7 @@ def run_closed_loop(
     seed: int = 0,
     observe: Optional[Callable] = None,
     progress: bool = False,
+    perception=None,
 ) -> EpisodeLog:
     """Servo ``plant`` from its current state towards ``target`` (n, 3) for ``steps`` steps.
 
@@ -128,8 +129,16 @@ def run_closed_loop(
       target: (n, 3) target particles.
       observe: ``plant -> (n, 3)`` particles (e.g. perception); the simulator's
         ground truth when None.
+      perception: a :class:`soijax.perception.PerceptionConfig` to plan on particles
+        perceived from the plant's rendered RGB-D cameras
+        (:func:`soijax.perception.observer`, GPS with depth noise) instead of the
+        ground truth; ignored when ``observe`` is given. Default None: ground truth.
     """
     h = controller.model_config.history
+    if observe is None and perception is not None:
+        from soijax.perception import observer
+
+        observe = observer(perception, n_particles=n_particles)
     observe = observe or (lambda p: p.particles(n_particles))
     target_j = jnp.asarray(target, jnp.float32)
     key = jax.random.PRNGKey(seed)

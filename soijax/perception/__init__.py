@@ -1,0 +1,44 @@
+"""Perception: SOI particles from four RGB-D views, host-side numpy + Open3D.
+
+* :func:`global_particle_sampling` — GPS, the paper's Algorithm 1
+  (:mod:`soijax.perception.gps`; its stages, one function each, in
+  :mod:`soijax.perception.stages`);
+* :func:`local_particle_sampling` — LPS, the convex-hull baseline
+  (:mod:`soijax.perception.lps`);
+* :func:`perceive` — either, by name; :func:`observer` — a ``plant -> particles``
+  function for :func:`soijax.planning.run_closed_loop` (:mod:`soijax.perception.observe`).
+
+Both samplers take the views and a :class:`PerceptionConfig` and return a
+:class:`Perception`; bad input raises :class:`PerceptionError` (a ``ValueError``).
+"""
+
+from soijax.perception.gps import (
+    PAPER_MS,
+    PAPER_ROWS,
+    Perception,
+    PerceptionConfig,
+    as_views,
+    global_particle_sampling,
+    paper_rows,
+)
+from soijax.perception.lps import local_particle_sampling
+from soijax.perception.stages import HSVRange, PerceptionError
+
+METHODS = {"gps": global_particle_sampling, "lps": local_particle_sampling}
+
+
+def perceive(views, config: PerceptionConfig = PerceptionConfig(), method: str = "gps", grippers=None) -> Perception:
+    """SOI particles from ``views`` by ``method`` (``"gps"`` or ``"lps"``)."""
+    try:
+        fn = METHODS[method]
+    except KeyError:
+        raise ValueError(f"unknown perception method {method!r} (want one of {sorted(METHODS)})") from None
+    return fn(views, config, grippers)
+
+
+from soijax.perception.observe import observer  # noqa: E402
+
+__all__ = [
+    "HSVRange", "METHODS", "PAPER_MS", "PAPER_ROWS", "Perception", "PerceptionConfig", "PerceptionError",
+    "as_views", "global_particle_sampling", "local_particle_sampling", "observer", "paper_rows", "perceive",
+]
