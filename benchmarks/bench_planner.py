@@ -57,14 +57,23 @@ def scene(n: int, key):
     return p, target, grippers
 
 
-def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str = "optax") -> dict:
+# the compiled-program variants that a GPU timing depends on (defaults are the library's)
+VARIANTS = dict(unroll_horizon=True, unroll_lbfgs=False, sinkhorn_unroll=True, sinkhorn_solver="fused")
+
+
+def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None):
+    """``(solve(key) -> PlanResult, controller, variant)`` for one benchmark configuration."""
+    variant = {**VARIANTS, **(variant or {})}
     mcfg = ModelConfig(hidden=cfg["hidden"])
     params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
     planner = PlannerConfig(
         horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"], lbfgs_steps=cfg["lbfgs_steps"],
         linesearch=linesearch, optimizer=optimizer,
+        unroll_horizon=variant["unroll_horizon"], unroll_lbfgs=variant["unroll_lbfgs"],
     )
-    controller = Controller(mcfg, params, planner, cost=CostConfig(sinkhorn_iterations=cfg["sinkhorn"]))
+    cost = CostConfig(sinkhorn_iterations=cfg["sinkhorn"], sinkhorn_unroll=variant["sinkhorn_unroll"],
+                      sinkhorn_solver=variant["sinkhorn_solver"])
+    controller = Controller(mcfg, params, planner, cost=cost)
     p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
     state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
     if batch:
@@ -73,6 +82,12 @@ def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str
         solve = lambda k: controller.solve_batch(states, targets, jax.random.split(k, batch))  # noqa: E731
     else:
         solve = lambda k: controller.solve(state, target, k)  # noqa: E731
+    return solve, controller, variant
+
+
+def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str = "optax",
+        variant: dict | None = None) -> dict:
+    solve, controller, variant = make_solve(cfg, linesearch, batch, optimizer, variant)
     t0 = time.perf_counter()
     jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
     compile_s = time.perf_counter() - t0
@@ -82,7 +97,7 @@ def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str
         jax.block_until_ready(solve(jax.random.PRNGKey(3 + i)).actions)
         times.append((time.perf_counter() - t0) * 1e3)
     return {
-        "batch": batch, "optimizer": optimizer,
+        "batch": batch, "optimizer": optimizer, "variant": variant,
         "scenes_per_s": (batch or 1) / (statistics.median(times) / 1e3),
         "config": cfg, "linesearch": linesearch, "median_ms": statistics.median(times),
         "p90_ms": float(np.percentile(times, 90)), "compile_s": compile_s, "repeats": repeats,
@@ -97,6 +112,9 @@ def describe(r: dict) -> str:
     opt = "jaxopt" if r.get("optimizer") == "jaxopt" else "optax"
     text = (f"hidden {c['hidden']}, {c['particles']} particles, {c['samples']} samples, best {c['refine']} refined, "
             f"T={c['horizon']}, {c['lbfgs_steps']} L-BFGS steps ({opt}, {r['linesearch']}), Sinkhorn {c['sinkhorn']} it.")
+    changed = {k: v for k, v in r.get("variant", VARIANTS).items() if VARIANTS[k] != v}
+    if changed:
+        text += "; " + ", ".join(f"{k}={v}" for k, v in changed.items())
     if r.get("batch"):
         text += f"; batch of {r['batch']} scenes ({r['scenes_per_s']:.0f} scenes/s)"
     return text
@@ -118,6 +136,10 @@ def main(argv=None) -> None:
     ap.add_argument("--optimizer", default="optax", choices=["optax", "jaxopt"])
     ap.add_argument("--batch", type=int, default=0, help="solve this many independent scenes in one call")
     ap.add_argument("--repeats", type=int, default=20)
+    for k, v in VARIANTS.items():
+        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None,
+                        type=(lambda x: x.lower() in ("1", "true", "yes")) if isinstance(v, bool) else str,
+                        help=f"compiled-program variant (default {v})")
     ap.add_argument("--json", default=None, help="also write the result here")
     ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")
     ap.add_argument("--from-json", nargs="+", default=None,
@@ -129,7 +151,8 @@ def main(argv=None) -> None:
         return
     cfg = dict(PRESETS[args.preset])
     cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
-    r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer)
+    variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k) is not None}
+    r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer, variant)
     finish(args, r, describe, write_results,
            f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
            f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")

@@ -21,11 +21,8 @@ import tempfile
 import time
 
 import jax
-import jax.numpy as jnp
 
-from bench_planner import PRESETS, scene
-from soijax.dynamics import DynState, ModelConfig, init_params
-from soijax.planning import Controller, CostConfig, PlannerConfig
+from bench_planner import PRESETS, VARIANTS, make_solve
 
 
 def kernel_events(trace: dict):
@@ -45,18 +42,15 @@ def main(argv=None) -> None:
         ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
     ap.add_argument("--linesearch", default="none", choices=["backtracking", "zoom", "none"])
     ap.add_argument("--solves", type=int, default=3)
+    for k, v in VARIANTS.items():
+        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None,
+                        type=(lambda x: x.lower() in ("1", "true", "yes")) if isinstance(v, bool) else str)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     cfg = dict(PRESETS[args.preset])
     cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
-    mcfg = ModelConfig(hidden=cfg["hidden"])
-    params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
-    planner = PlannerConfig(horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"],
-                            lbfgs_steps=cfg["lbfgs_steps"], linesearch=args.linesearch)
-    controller = Controller(mcfg, params, planner, cost=CostConfig(sinkhorn_iterations=cfg["sinkhorn"]))
-    p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
-    state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
-    solve = lambda k: controller.solve(state, target, k)  # noqa: E731
+    variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k) is not None}
+    solve, _, variant = make_solve(cfg, args.linesearch, 0, "optax", variant)
     jax.block_until_ready(solve(jax.random.PRNGKey(0)).actions)
     d = tempfile.mkdtemp(prefix="soijax_trace_")
     walls = []
@@ -66,7 +60,7 @@ def main(argv=None) -> None:
             jax.block_until_ready(solve(jax.random.PRNGKey(1 + i)).actions)
             walls.append((time.perf_counter() - t0) * 1e3)
     files = glob.glob(os.path.join(d, "**", "*perfetto_trace.json.gz"), recursive=True)
-    out = {"config": cfg, "linesearch": args.linesearch, "wall_ms": walls, "device": jax.devices()[0].device_kind,
+    out = {"config": cfg, "linesearch": args.linesearch, "variant": variant, "wall_ms": walls, "device": jax.devices()[0].device_kind,
            "jax": jax.__version__}
     if files:
         with gzip.open(files[0], "rt") as f:

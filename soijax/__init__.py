@@ -8,15 +8,16 @@ Flax GNN dynamics model (:mod:`soijax.graph`, :mod:`soijax.dynamics`), point-set
 
 __version__ = "0.1.0"
 
-from soijax import config, constraints, costs, graph  # noqa: E402
+from soijax import config, constraints, costs, distributed, graph  # noqa: E402
 from soijax.constraints import Bounds  # noqa: E402
 from soijax.costs import chamfer, chamfer_mean, exact_emd, geodesic_distance, hybrid, hybrid_metric, sinkhorn_emd  # noqa: E402
 from soijax.dynamics import DynState, ModelConfig, TrainConfig, load_checkpoint, save_checkpoint  # noqa: E402
-from soijax.planning import Controller, CostConfig, PlannerConfig, PlanResult, plan  # noqa: E402
+from soijax.distributed import initialize, make_mesh, replicate, shard_batch  # noqa: E402
+from soijax.planning import Controller, CostConfig, PlannerConfig, PlanResult, ShardedController, plan  # noqa: E402
 
 __all__ = [
     "Bounds", "Controller", "CostConfig", "DynState", "ModelConfig", "PlanResult", "PlannerConfig",
-    "TrainConfig", "chamfer", "chamfer_mean", "config", "constraints", "costs", "exact_emd",
-    "geodesic_distance", "graph", "hybrid", "hybrid_metric", "load_checkpoint", "plan", "save_checkpoint",
-    "sinkhorn_emd",
+    "ShardedController", "TrainConfig", "chamfer", "chamfer_mean", "config", "constraints", "costs",
+    "distributed", "exact_emd", "geodesic_distance", "graph", "hybrid", "hybrid_metric", "initialize",
+    "load_checkpoint", "make_mesh", "plan", "replicate", "save_checkpoint", "shard_batch", "sinkhorn_emd",
 ]

@@ -3,6 +3,10 @@
 Every subcommand's settings are dataclasses; each field is an option named by its
 dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
 :mod:`soijax.config`. ``soijax SUBCOMMAND --help`` lists them with their defaults.
+
+Every local device is used (``--train.devices``, ``generate --devices``; 0 means all),
+and several hosts when ``SOIJAX_COORDINATOR``, ``SOIJAX_NUM_PROCESSES`` and
+``SOIJAX_PROCESS_ID`` are set (:mod:`soijax.distributed`).
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ def _generate(args) -> int:
         obj = preset(args.object)
         cfg = dataclasses.replace(cfg, loop=obj.loop, sim=obj.sim, bounds=obj.bounds, object=obj.name)
     cfg = from_options(args, "data", cfg)
-    out = generate(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
+    out = generate(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite, devices=args.devices)
     print(f"wrote {cfg.n_episodes} episodes × {cfg.n_frames} frames to {out}")
     return 0
 
@@ -122,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--object", default="", metavar="NAME",
                    help=f"object preset ({', '.join(PRESETS)}; see soijax.sim.objects): sets data.loop, data.sim "
                         "and data.bounds before the --data.* options apply")
+    p.add_argument("--devices", type=int, default=0, metavar="N",
+                   help="MJX backend: local devices to shard the episodes over (0: all; the data do not depend on it)")
     add_options(p, "data", GenerateConfig())
     p.set_defaults(func=_generate)
 
@@ -142,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from soijax.distributed import initialize
+
+    initialize()  # a multi-host run when SOIJAX_COORDINATOR (or JAX_COORDINATOR_ADDRESS) is set
     _enable_cache()
     try:
         return args.func(args)

@@ -155,7 +155,8 @@ def project_sequence(bounds: Bounds, grippers: jax.Array, actions: jax.Array):
         g = g + a.reshape(2, 4)
         return g, (a, g)
 
-    _, (acts, grips) = jax.lax.scan(body, grippers, actions)
+    # straight-line for planning horizons (a GPU pays a loop check per rolled iteration)
+    _, (acts, grips) = jax.lax.scan(body, grippers, actions, unroll=max(1, min(actions.shape[0], 16)))
     return acts, grips
 
 

@@ -168,7 +168,7 @@ def chamfer_mean(x, y, squared=True):
 # ----------------------------------------------------------------------------
 
 
-def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation):
+def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll=False):
     """ott's annealed, over-relaxed log-domain Sinkhorn as one ``fori_loop`` (see ``sinkhorn_plan``)."""
     cost = _dists(x, y)  # (n, m)
     n, m = cost.shape
@@ -194,7 +194,7 @@ def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation):
         return f, g
 
     zeros = lambda k: jnp.zeros((k,), cost.dtype)  # noqa: E731
-    f, g = jax.lax.fori_loop(0, iterations, body, (zeros(n), zeros(m)))
+    f, g = jax.lax.fori_loop(0, iterations, body, (zeros(n), zeros(m)), unroll=unroll)
     f = lse_update(g, log_a, epsilon, 1)
     return jnp.exp((f[:, None] + g[None, :] - cost) / epsilon)
 
@@ -207,6 +207,7 @@ def sinkhorn_plan(
     anneal=30.0,
     relaxation=1.7,
     solver="ott",
+    unroll=False,
 ):
     """Entropic optimal-transport plan between uniform point clouds (ott-jax).
 
@@ -250,6 +251,9 @@ def sinkhorn_plan(
         becomes a select that computes the marginal error every iteration).
         Both give the same plan to float rounding (tested); the planner uses
         ``"fused"`` because every kernel on its critical path counts.
+      unroll: (``"fused"`` only) unroll the iterations in the compiled program.
+        On a GPU a rolled loop pays a device-to-host check of its counter per
+        iteration; unrolled, the iterations are straight-line kernels.
 
     Returns:
       (n, m) transport plan; rows sum to 1/n exactly (a final plain
@@ -258,7 +262,7 @@ def sinkhorn_plan(
     x = jax.lax.stop_gradient(x)
     y = jax.lax.stop_gradient(y)
     if solver == "fused":
-        return _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation)
+        return _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll)
     if solver != "ott":
         raise ValueError(f"solver must be 'ott' or 'fused', got {solver!r}")
     if anneal > 1.0:
@@ -293,6 +297,7 @@ def sinkhorn_emd(
     anneal=30.0,
     relaxation=1.7,
     solver="ott",
+    unroll=False,
 ):
     """EMD approximated by ``sum_ij P_ij |x_i - y_j|`` with a constant plan P.
 
@@ -306,7 +311,7 @@ def sinkhorn_emd(
     Args:
       x: (n, d) points.
       y: (m, d) points (n == m for the paper's bijection meaning).
-      epsilon, iterations, anneal, relaxation, solver: see ``sinkhorn_plan``.
+      epsilon, iterations, anneal, relaxation, solver, unroll: see ``sinkhorn_plan``.
       reduction: "mean" -> per-point mean transport distance (with weights
         1/n, <P, C> already is the mean); "sum" -> mean * n, the paper's
         ``sum_x |x - lambda(x)|``.
@@ -316,7 +321,7 @@ def sinkhorn_emd(
     """
     if reduction not in ("sum", "mean"):
         raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
-    plan = sinkhorn_plan(x, y, epsilon, iterations, anneal, relaxation, solver)
+    plan = sinkhorn_plan(x, y, epsilon, iterations, anneal, relaxation, solver, unroll)
     cost = jnp.sum(plan * _dists(x, y))
     if reduction == "sum":
         cost = cost * x.shape[0]
@@ -332,6 +337,7 @@ def hybrid(
     iterations=100,
     reduction="mean",
     solver="ott",
+    unroll=False,
 ):
     """Hybrid distance ``alpha * CD + beta * EMD``.
 
@@ -344,7 +350,7 @@ def hybrid(
       x: (n, d) points.
       y: (m, d) points.
       alpha, beta: weights (defaults ALPHA=0.15, BETA=0.85).
-      epsilon, iterations, solver: Sinkhorn settings, see ``sinkhorn_plan``.
+      epsilon, iterations, solver, unroll: Sinkhorn settings, see ``sinkhorn_plan``.
       reduction: "mean" or "sum".
 
     Returns:
@@ -356,7 +362,8 @@ def hybrid(
         cd = chamfer_mean(x, y, squared=True)
     else:
         raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
-    emd = sinkhorn_emd(x, y, epsilon=epsilon, iterations=iterations, reduction=reduction, solver=solver)
+    emd = sinkhorn_emd(x, y, epsilon=epsilon, iterations=iterations, reduction=reduction, solver=solver,
+                       unroll=unroll)
     return alpha * cd + beta * emd
 
 

@@ -18,3 +18,6 @@ __all__ = [
 from soijax.planning.closed_loop import Controller, CostConfig, EpisodeLog, particle_cost, run_closed_loop  # noqa: E402
 
 __all__ += ["Controller", "CostConfig", "EpisodeLog", "particle_cost", "run_closed_loop"]
+from soijax.planning.sharded import ShardedController, solve_batch_sharded  # noqa: E402
+
+__all__ += ["ShardedController", "solve_batch_sharded"]

@@ -34,6 +34,7 @@ class CostConfig:
     sinkhorn_epsilon: float = 2e-3
     sinkhorn_iterations: int = 30
     sinkhorn_solver: str = "fused"  # same plan as ott's solver, fewer kernels (soijax.costs.sinkhorn_plan)
+    sinkhorn_unroll: bool = True  # straight-line iterations: no per-iteration loop check on a GPU
 
 
 def particle_cost(config: CostConfig):
@@ -43,7 +44,7 @@ def particle_cost(config: CostConfig):
         return costs.hybrid(
             state.current, target, config.alpha, config.beta,
             epsilon=config.sinkhorn_epsilon, iterations=config.sinkhorn_iterations,
-            solver=config.sinkhorn_solver,
+            solver=config.sinkhorn_solver, unroll=config.sinkhorn_unroll,
         )
 
     return stage_cost

@@ -50,6 +50,10 @@ class PlannerConfig:
       tol: gradient-norm tolerance behind ``PlanResult.converged``.
       optimizer: ``"optax"`` (``optax.lbfgs``, maintained) or ``"jaxopt"``
         (``jaxopt.LBFGS``, unmaintained upstream but still selectable).
+      unroll_horizon: unroll the rollout over the horizon in the compiled
+        program (a GPU pays a device-to-host loop check per rolled iteration).
+      unroll_lbfgs: likewise for the L-BFGS iterations (optax only; longer
+        compiles, so off by default).
     """
 
     horizon: int = 6
@@ -63,6 +67,8 @@ class PlannerConfig:
     shoot_radius: float = 0.95
     tol: float = 1e-6
     optimizer: str = "optax"
+    unroll_horizon: bool = True
+    unroll_lbfgs: bool = False
 
     def __post_init__(self):
         if self.optimizer not in ("optax", "jaxopt"):
@@ -123,7 +129,13 @@ def feasible_actions(bounds: cons.Bounds, grippers: jax.Array, u: jax.Array):
 
 
 def trajectory_cost(
-    dynamics: Dynamics, stage_cost: StageCost, state, target, actions: jax.Array, terminal_only: bool = False
+    dynamics: Dynamics,
+    stage_cost: StageCost,
+    state,
+    target,
+    actions: jax.Array,
+    terminal_only: bool = False,
+    unroll: bool = False,
 ) -> jax.Array:
     """``Σ_t L(x_t, x*)`` over the states that ``actions`` (T, 8) lead to from ``state``.
 
@@ -136,7 +148,7 @@ def trajectory_cost(
         s = dynamics(s, a)
         return s, s
 
-    last, states = jax.lax.scan(body, state, actions)
+    last, states = jax.lax.scan(body, state, actions, unroll=unroll)
     if terminal_only:
         return stage_cost(last, target)
     return jnp.sum(jax.vmap(stage_cost, in_axes=(0, None))(states, target))
@@ -209,7 +221,8 @@ def _refine(objective, u0, config: PlannerConfig):
         return u, state, best_u, best_v, best_g
 
     init = (u0, opt.init(u0), u0, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(jnp.inf, u0.dtype))
-    u, state, best_u, best_v, best_g = jax.lax.fori_loop(0, config.lbfgs_steps, body, init)
+    u, state, best_u, best_v, best_g = jax.lax.fori_loop(0, config.lbfgs_steps, body, init,
+                                                         unroll=config.unroll_lbfgs)
     # the last iterate has not been evaluated yet
     v, g = jax.value_and_grad(objective)(u)
     better = v < best_v
@@ -253,7 +266,8 @@ def plan(
         return feasible_actions(bounds, grippers, u)[0]
 
     def objective(u):
-        return trajectory_cost(dynamics, stage_cost, state, target, actions_of(u), config.terminal_only)
+        return trajectory_cost(dynamics, stage_cost, state, target, actions_of(u), config.terminal_only,
+                               config.unroll_horizon)
 
     u_samples = _sample_u(key, bounds, config, dtype)
     if warm_start is not None:
@@ -270,7 +284,8 @@ def plan(
     use_refined = v_best[i] <= shooting_cost
     u = jnp.where(use_refined, u_best[i], u_samples[idx[0]])
     actions, grips = feasible_actions(bounds, grippers, u)
-    cost = trajectory_cost(dynamics, stage_cost, state, target, actions, config.terminal_only)
+    cost = trajectory_cost(dynamics, stage_cost, state, target, actions, config.terminal_only,
+                           config.unroll_horizon)
     grad_norm = jnp.where(use_refined, g_best[i], jnp.inf)
     return PlanResult(
         actions=actions,

@@ -1,0 +1,51 @@
+"""MJX data generation over several devices (see :mod:`soijax.distributed`).
+
+:func:`make_sharded_batch_fn` wraps the single-device batch function of
+:func:`soijax.data.dataset.make_batch_fn` in ``shard_map``: the ``P`` episode indices
+of a call are split over the mesh's ``"data"`` axis and every device runs the
+single-device function on its ``P / n_devices`` episodes (``vmap_width`` at a time,
+as on one device), the scene, start state and base key replicated. An episode's
+arrays depend only on its key and the vector width, so they are the same as on one
+device (bit-identical on the CPU; see the tests). :func:`soijax.data.generate` uses it
+when its ``devices`` resolve to more than one local device on the MJX backend.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+from jax.sharding import Mesh, PartitionSpec as P
+
+from soijax import distributed as dist
+
+
+@functools.lru_cache(maxsize=8)
+def make_sharded_batch_fn(
+    n_actions: int, n_particles: int, bounds, policy, vmap_width: int, frames_per_action: int, mesh: Mesh,
+    axis: str = dist.AXIS,
+):
+    """``f(loop, data0, base_key, indices (P,)) -> dict of (P, ...) arrays``, jitted over ``mesh``.
+
+    ``P`` must be a multiple of ``vmap_width · mesh.size``. The outputs are split over
+    ``mesh`` along the episode axis (``jax.device_get`` gathers them).
+    """
+    from soijax.data.dataset import make_batch_fn
+
+    one_device = make_batch_fn(n_actions, n_particles, bounds, policy, vmap_width, frames_per_action)
+    sharded = jax.shard_map(
+        one_device, mesh=mesh, in_specs=(P(), P(), P(), P(axis)), out_specs=P(axis), check_vma=False,
+    )
+    run = jax.jit(sharded)
+    rep = dist.replicated_sharding(mesh)
+
+    def batch(loop_model, data0, base_key, indices):
+        # arrays committed to one device (the scene, its start state) go whole to every device
+        loop_model, data0, base_key = jax.tree_util.tree_map(
+            lambda x: jax.device_put(x, rep) if isinstance(x, jax.Array) else x, (loop_model, data0, base_key))
+        return run(loop_model, data0, base_key, dist.shard_batch(indices, mesh, axis))
+
+    return batch
+
+
+__all__ = ["make_sharded_batch_fn"]
