@@ -84,15 +84,20 @@ class PerceptionConfig:
         different sides can only add error. ~0.01 for a real, hand-calibrated rig.
       icp_iterations, icp_max_correction: ICP iterations per view; an ICP correction
         moving any point by more than this (m) is rejected (extrinsics kept).
-      voxel_size: ``v_s``, m: 5 mm ≈ 2.3 pixels at the rig's range, about the depth
-        noise's 3σ at 0.94 m (1.3 mm σ) with margin, and it leaves ~500 points on the
-        rim, the paper's "typically around 500 points" for the reconstruction.
+      icp_voxel: ICP runs on the clouds down-sampled to this voxel (m): 4 mm, half of
+        ``v_s``, keeps ICP to a few ms per view.
+      voxel_size: ``v_s``, m: 8 mm, two thirds of the bag rim's 12 mm tube and ~3.6
+        pixels at the rig's range (well above the 1.3 mm depth noise). It leaves ~650
+        points on the rim, near the paper's "typically around 500 points" for the
+        reconstruction. Measured on 12 noisy bag frames (``experiments/sampling_table.py
+        --voxel-size``): CD and EMD are the same at 5 and 8 mm (EMD 1.44 / 1.46 cm),
+        10 % worse in EMD at 10 mm, and ball pivoting is 2.5× faster at 8 than at 5 mm.
       sor_k: ``k`` neighbours of SOR: 20 (Open3D's and PCL's customary value), which
-        spans ~5 cm of rim at 5 mm voxels: enough to judge an outlier, local enough for
+        spans ~6 cm of rim at 8 mm voxels: enough to judge an outlier, local enough for
         a curve.
       sor_std_ratio: SOR threshold, standard deviations: 2.0 (the customary value).
       normal_radius: normal-estimation search radius as a multiple of ``voxel_size``:
-        3 (15 mm), just above the tube's 12 mm width so the PCA sees its cross-section.
+        3 (24 mm), twice the tube's width, so the PCA sees a stretch of rim as a strip.
       normal_max_nn: at most this many neighbours per normal: 30.
       bpa_radii: ball radii as multiples of the mean nearest-neighbour spacing:
         (1.5, 3.0): the smaller closes the dense patches, the larger bridges gaps of a
@@ -123,7 +128,8 @@ class PerceptionConfig:
     icp_max_distance: float = 0.0
     icp_iterations: int = 20
     icp_max_correction: float = 0.02
-    voxel_size: float = 0.005
+    icp_voxel: float = 0.004
+    voxel_size: float = 0.008
     sor_k: int = 20
     sor_std_ratio: float = 2.0
     normal_radius: float = 3.0
@@ -246,7 +252,7 @@ def extract_soi(views, config: PerceptionConfig, clock: _Clock | None = None):
     clock = clock or _Clock()
     ranges = soi_ranges(config)
     icp = dict(icp_max_distance=config.icp_max_distance, icp_iterations=config.icp_iterations,
-               icp_max_correction=config.icp_max_correction)
+               icp_max_correction=config.icp_max_correction, icp_voxel=config.icp_voxel)
     if config.filter_in_image:
         masks = [S.hsv_masks(v[0], ranges, config.handle_hsv) for v in views]
         clock.lap("soi_extraction")

@@ -208,6 +208,7 @@ def register(
     icp_max_distance: float = 0.0,
     icp_iterations: int = 20,
     icp_max_correction: float = 0.02,
+    icp_voxel: float = 0.004,
 ) -> Registered:
     """Back-project every view into the world frame and merge them (multi-view registration).
 
@@ -223,6 +224,8 @@ def register(
       icp_max_correction: an ICP correction that moves any of the view's points by more
         than this (m) is rejected and the extrinsics kept (a documented fallback: ICP
         on a thin structure seen from one side can slide along it).
+      icp_voxel: ICP runs on copies of the clouds down-sampled to this voxel size (m;
+        0: full resolution), and the correction it finds is applied to every point.
     """
     pts, cols, vid, Ts = [], [], [], []
     for i, (rgb, depth, K, T) in enumerate(views):
@@ -235,12 +238,13 @@ def register(
     if icp_max_distance > 0:
         o3d = _o3d()
         reg = o3d.pipelines.registration
+        thin = (lambda q: _pcd(q).voxel_down_sample(icp_voxel)) if icp_voxel > 0 else _pcd
         for i in range(1, len(pts)):
             target = np.concatenate(pts[:i])
             if len(pts[i]) < 10 or len(target) < 10:
                 continue
             res = reg.registration_icp(
-                _pcd(pts[i]), _pcd(target), icp_max_distance, np.eye(4),
+                thin(pts[i]), thin(target), icp_max_distance, np.eye(4),
                 reg.TransformationEstimationPointToPoint(),
                 reg.ICPConvergenceCriteria(max_iteration=int(icp_iterations)),
             )
