@@ -60,7 +60,8 @@ integration by one step), so ``HostLoop.set_state(state)`` reproduces the frame.
   (``dataclasses.asdict``: ``loop``, ``sim``, ``bounds``, ``policy``, ``cameras`` are dicts);
 * ``arrays``: name → ``{"dtype", "shape"}`` (symbolic shape per chunk, see below);
 * ``backend``: the physics that ran (``"mjx"`` or ``"mujoco"``), and for MJX
-  ``vmap_width``;
+  ``vmap_width``; ``devices`` when MJX was sharded over several devices and
+  ``processes`` for a multi-process run (informational: the arrays do not depend on them);
 * ``created``: ISO-8601 UTC time the run started; ``soijax_version``: package version or
   ``null``; ``complete``: ``false`` while generating, ``true`` once every chunk is written;
 * when complete, ``chunks``: a list of ``{"file", "first_episode", "n_episodes"}``.
@@ -497,6 +498,7 @@ def generate(
     out_dir: str,
     progress: bool = True,
     overwrite: bool = False,
+    devices: Optional[int] = 0,
 ) -> str:
     """Generate ``config.n_episodes`` episodes into ``out_dir`` (see the module docstring).
 
@@ -505,6 +507,15 @@ def generate(
     chunk padded rather than recompiled; on the C MuJoCo backend only the policy is
     jitted (:func:`soijax.data.host.generate_batch_host`). Chunks already present and
     valid from an earlier run with the same config are kept. Returns ``out_dir``.
+
+    More than one device (:mod:`soijax.distributed`): on the MJX backend the episodes of
+    a chunk are split over ``devices`` local devices (``0``: all, the default; ``1``: the
+    single-device path) with :func:`soijax.data.sharded.make_sharded_batch_fn`, each
+    device running ``vmap_width`` episodes at a time; ``meta.json`` records
+    ``devices``. On an accelerator an unset ``vmap_width`` becomes the per-device share
+    of the batch. The C MuJoCo backend runs on the host and ignores ``devices``. In a
+    multi-process run (:func:`soijax.distributed.initialize`) chunk ``c`` is computed by
+    process ``c mod process_count``, and process 0 writes ``meta.json``.
 
     Raises:
       ValueError: ``out_dir`` holds a dataset with another config and not ``overwrite``;
@@ -515,6 +526,10 @@ def generate(
     backend = resolve_backend(config.backend, cameras=bool(config.camera_every))
     if backend == "mjx" and config.camera_every:
         raise ValueError("camera_every > 0 needs the C MuJoCo backend")
+    from soijax import distributed as dist
+
+    main_process, n_proc, proc = jax.process_index() == 0, jax.process_count(), jax.process_index()
+    n_dev = dist.device_count(devices, local=True) if backend == "mjx" else 1
     os.makedirs(out_dir, exist_ok=True)
     meta_path = os.path.join(out_dir, META_FILE)
     cfg_dict = json.loads(json.dumps(config_to_dict(config)))  # JSON-normalised
@@ -534,10 +549,10 @@ def generate(
                     f"{out_dir} already holds a dataset with a different config (or an unreadable "
                     f"{META_FILE}); choose another directory or pass overwrite=True"
                 )
-            for name in os.listdir(out_dir):
+            for name in os.listdir(out_dir) if main_process else ():
                 if _CHUNK_RE.match(name):
                     os.remove(os.path.join(out_dir, name))
-    for name in os.listdir(out_dir):  # half-written chunks of a killed run
+    for name in os.listdir(out_dir) if main_process else ():  # half-written chunks of a killed run
         if _TMP_RE.match(name):
             try:
                 os.remove(os.path.join(out_dir, name))
@@ -578,7 +593,7 @@ def generate(
     if backend == "mjx":
         safe = cholesky_safe_width(_model_nv(config.loop))
         # the cap matters on a CPU only; an accelerator vectorises the whole batch
-        width = config.vmap_width or (safe if jax.default_backend() == "cpu" else bsz)
+        width = config.vmap_width or (safe if jax.default_backend() == "cpu" else -(-bsz // n_dev))
         if width > safe and jax.default_backend() == "cpu":
             warnings.warn(
                 f"vmap_width={width} > {safe}: jaxlib 0.10's parallel batched Cholesky can deadlock "
@@ -586,9 +601,15 @@ def generate(
                 RuntimeWarning,
                 stacklevel=2,
             )
-        padded = -(-bsz // width) * width
+        padded = -(-bsz // (width * n_dev)) * width * n_dev
         meta["vmap_width"] = width
-    _write_json(meta_path, meta)
+        if n_dev > 1:
+            meta["devices"] = n_dev
+    if n_proc > 1:
+        meta["processes"] = n_proc
+    if main_process:
+        _write_json(meta_path, meta)
+    dist.barrier("soijax.generate.start")
     try:
         sleep = float(os.environ.get(SLEEP_ENV, "") or 0.0)
     except ValueError:
@@ -602,6 +623,9 @@ def generate(
             name = CHUNK_PATTERN.format(c)
             path = os.path.join(out_dir, name)
             chunks.append({"file": name, "first_episode": first, "n_episodes": count})
+            if c % n_proc != proc:  # another process's chunk
+                bar.update(count)
+                continue
             if os.path.exists(path):
                 try:
                     _read_chunk(path, layout, expected_index=np.arange(first, first + count))
@@ -622,10 +646,18 @@ def generate(
                     loop_model, mj_model = sim_env.make_loop(config.loop, config.sim)
                     data0 = rest_data(mj_model, config)
                     base_key = jax.random.PRNGKey(config.seed)
-                    batch_fn = make_batch_fn(
-                        config.actions_per_episode, config.n_particles, config.bounds, config.policy, width,
-                        config.frames_per_action,
-                    )
+                    if n_dev > 1:
+                        from soijax.data.sharded import make_sharded_batch_fn
+
+                        batch_fn = make_sharded_batch_fn(
+                            config.actions_per_episode, config.n_particles, config.bounds, config.policy, width,
+                            config.frames_per_action, dist.make_mesh(n_dev, local=True),
+                        )
+                    else:
+                        batch_fn = make_batch_fn(
+                            config.actions_per_episode, config.n_particles, config.bounds, config.policy, width,
+                            config.frames_per_action,
+                        )
                 out = jax.device_get(batch_fn(loop_model, data0, base_key, jnp.asarray(idx, jnp.uint32)))
             arrays = {k: np.asarray(v[:count], dtype=schema[k]["dtype"]) for k, v in out.items()}
             arrays["episode_index"] = np.arange(first, first + count, dtype=np.int64)
@@ -636,9 +668,12 @@ def generate(
             if sleep > 0:
                 time.sleep(sleep)
 
+    dist.barrier("soijax.generate.done")
     meta["complete"] = True
     meta["chunks"] = chunks
-    _write_json(meta_path, meta)
+    if main_process:
+        _write_json(meta_path, meta)
+    dist.barrier("soijax.generate.meta")
     return out_dir
 
 

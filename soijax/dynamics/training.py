@@ -41,6 +41,10 @@ class TrainConfig:
       split: train / validation / test fractions of the episodes.
       seed: initialisation, shuffling and split seed.
       eval_batch: windows per validation call.
+      devices: devices to train data-parallel on (:mod:`soijax.dynamics.parallel`): ``0``
+        all (every local device of every process), ``n`` the first ``n``. The global
+        batch stays ``batch_size`` windows, split over the devices; with one device the
+        single-device step runs, as before the option existed.
     """
 
     epochs: int = 120
@@ -54,6 +58,7 @@ class TrainConfig:
     split: tuple = (0.7, 0.15, 0.15)
     seed: int = 0
     eval_batch: int = 64
+    devices: int = 0
 
 
 class TrainResult(NamedTuple):
@@ -176,6 +181,14 @@ def train(
     optimizer = optax.adam(config.learning_rate)
     opt_state = optimizer.init(params)
     train_step, eval_loss = make_steps(model_config, config, optimizer)
+    from soijax import distributed as dist
+
+    if dist.device_count(config.devices) > 1:  # data parallel: batch split, the rest replicated
+        from soijax.dynamics.parallel import make_sharded_steps
+
+        mesh = dist.make_mesh(config.devices)
+        train_step, eval_loss = make_sharded_steps(model_config, config, optimizer, mesh)
+        data, params, opt_state = dist.replicate((data, params, opt_state), mesh)
     rng = np.random.default_rng(config.seed)
     steps_per_epoch = max(1, len(w_train) // config.batch_size)
 
@@ -208,7 +221,7 @@ def train(
         history.append({"epoch": epoch, "train": float(np.mean(running)), "val": val, "seconds": time.time() - t0})
         if val < best[0]:
             best = (val, epoch, params)
-            if checkpoint is not None:
+            if checkpoint is not None and jax.process_index() == 0:  # one writer in a multi-host run
                 save_checkpoint(
                     checkpoint,
                     params,
