@@ -6,12 +6,22 @@ and the ``K`` frames they lead to. The loss rolls the model out for ``K`` steps 
 averages the hybrid ``α·CD + β·EMD`` (per-point means, Sinkhorn EMD) over them.
 Episodes, not windows, are split 70/15/15, so no test frame shares an episode with
 a training frame. The weights of the best validation loss are kept.
+
+A run with a checkpoint path also keeps ``<checkpoint>.resume`` (parameters, Adam
+state, best weights, loss history and the shuffling generator's state, written
+atomically after every epoch): started again after a kill with the same
+configuration and dataset, :func:`train` goes on from the last finished epoch and
+ends with the same weights as an uninterrupted run of the same seed (tested). The
+file is removed when the run completes. ``SOIJAX_TRAIN_SLEEP`` (seconds, test-only)
+sleeps after each epoch, so that a test can kill a run between epochs.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
+import os
 import time
 from pathlib import Path
 from typing import Any, NamedTuple, Optional
@@ -25,6 +35,10 @@ from soijax import costs
 from soijax.data.dataset import split_episodes
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
+
+SLEEP_ENV = "SOIJAX_TRAIN_SLEEP"  # test-only: seconds to sleep after each epoch
+# TrainConfig fields a resumed run may change without changing its result
+_RESUME_FREE = ("epochs", "devices", "eval_batch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +159,55 @@ def evaluate(eval_loss, params, data, idx: np.ndarray, batch: int) -> float:
     return total / max(count, 1)
 
 
+def resume_path(checkpoint) -> Path:
+    """Where a run with ``checkpoint`` keeps its resumable state."""
+    checkpoint = Path(checkpoint)
+    return checkpoint.with_name(checkpoint.name + ".resume")
+
+
+def _resume_key(config: TrainConfig, model_config, fp: str) -> str:
+    cfg = {k: v for k, v in dataclasses.asdict(config).items() if k not in _RESUME_FREE}
+    return json.dumps({"train": cfg, "model": dataclasses.asdict(model_config), "fingerprint": fp}, sort_keys=True,
+                      default=list)
+
+
+def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, history, rng) -> None:
+    from flax import serialization
+
+    to_np = lambda t: jax.tree.map(np.asarray, serialization.to_state_dict(t))  # noqa: E731
+    state = {
+        "format": "soijax-train-state", "version": 1, "key": key, "epoch": epoch,
+        "params": to_np(params), "opt_state": to_np(opt_state), "best_params": to_np(best[2]),
+        "best_val": float(best[0]), "best_epoch": int(best[1]),
+        "history": json.dumps(history), "rng": json.dumps(rng.bit_generator.state),
+    }
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(serialization.msgpack_serialize(state))
+    os.replace(tmp, path)  # atomic: a kill leaves the old state or the new one
+
+
+def _load_resume(path: Path, key: str, params, opt_state, rng):
+    """``(next epoch, params, opt_state, best, history)`` from ``path``, or None if there is none."""
+    from flax import serialization
+
+    if not path.exists():
+        return None
+    try:
+        state = serialization.msgpack_restore(path.read_bytes())
+    except Exception as e:
+        raise ValueError(f"{path} is not a readable training state ({type(e).__name__}: {e}); delete it to "
+                         f"start over") from e
+    if state.get("format") != "soijax-train-state" or state.get("key") != key:
+        raise ValueError(f"{path} belongs to another run (a different training or model configuration, or "
+                         f"another dataset); delete it or choose another --out")
+    rng.bit_generator.state = json.loads(state["rng"])
+    restore = serialization.from_state_dict
+    params = jax.tree.map(jnp.asarray, restore(params, state["params"]))
+    opt_state = jax.tree.map(jnp.asarray, restore(opt_state, state["opt_state"]))
+    best = (state["best_val"], state["best_epoch"], jax.tree.map(jnp.asarray, restore(params, state["best_params"])))
+    return state["epoch"] + 1, params, opt_state, best, json.loads(state["history"])
+
+
 def train(
     particles: np.ndarray,
     grippers: np.ndarray,
@@ -158,7 +221,8 @@ def train(
     """Train on episodes ``particles`` (E, F, N, 3), ``grippers`` (E, F, 2, 4), ``actions`` (E, F-1, 8).
 
     Writes the best-validation weights to ``checkpoint`` (if given) whenever they
-    improve, with the configurations and the dataset's fingerprint inside.
+    improve, with the configurations and the dataset's fingerprint inside, and
+    resumes a killed run of the same configuration from ``resume_path(checkpoint)``.
     """
     particles = np.asarray(particles)
     n_ep, n_frames, n_particles = particles.shape[:3]
@@ -181,6 +245,15 @@ def train(
     optimizer = optax.adam(config.learning_rate)
     opt_state = optimizer.init(params)
     train_step, eval_loss = make_steps(model_config, config, optimizer)
+    rng = np.random.default_rng(config.seed)
+    best = (np.inf, -1, params)
+    history, start = [], 0
+    resume = resume_path(checkpoint) if checkpoint is not None else None
+    resume_key = _resume_key(config, model_config, fp)
+    if resume is not None:
+        restored = _load_resume(resume, resume_key, params, opt_state, rng)
+        if restored is not None:
+            start, params, opt_state, best, history = restored
     from soijax import distributed as dist
 
     if dist.device_count(config.devices) > 1:  # data parallel: batch split, the rest replicated
@@ -189,17 +262,15 @@ def train(
         mesh = dist.make_mesh(config.devices)
         train_step, eval_loss = make_sharded_steps(model_config, config, optimizer, mesh)
         data, params, opt_state = dist.replicate((data, params, opt_state), mesh)
-    rng = np.random.default_rng(config.seed)
     steps_per_epoch = max(1, len(w_train) // config.batch_size)
 
-    best = (np.inf, -1, params)
-    history = []
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=config.epochs * steps_per_epoch, desc="train", unit="step")
-    for epoch in range(config.epochs):
+        bar = tqdm(total=config.epochs * steps_per_epoch, initial=start * steps_per_epoch, desc="train", unit="step")
+    sleep = float(os.environ.get(SLEEP_ENV, "0") or 0)
+    for epoch in range(start, config.epochs):
         t0 = time.time()
         order = rng.permutation(len(w_train))
         if len(order) < steps_per_epoch * config.batch_size:  # fewer windows than a batch
@@ -235,8 +306,14 @@ def train(
                         **(extra or {}),
                     },
                 )
+        if resume is not None and jax.process_index() == 0:
+            _save_resume(resume, resume_key, epoch, params, opt_state, best, history, rng)
+        if sleep:
+            time.sleep(sleep)
     if bar is not None:
         bar.close()
+    if resume is not None and jax.process_index() == 0:
+        resume.unlink(missing_ok=True)  # complete: a new run starts from scratch
     return TrainResult(best[2], best[1], float(best[0]), history)
 
 
@@ -261,5 +338,5 @@ def loss_curve_png(history: list, path) -> None:
 
 __all__ = [
     "TrainConfig", "TrainResult", "device_data", "evaluate", "fingerprint", "loss_curve_png",
-    "make_steps", "split_episodes", "train", "windows",
+    "make_steps", "resume_path", "split_episodes", "train", "windows",
 ]
