@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import os
 import time
 from pathlib import Path
 
@@ -37,11 +38,17 @@ from soijax.perception import PAPER_MS, PAPER_ROWS, PerceptionConfig, global_par
 from soijax.perception import local_particle_sampling
 from soijax.sim import HostLoop
 
-SECTION = "## Perception, Global Particle Sampling (`benchmarks/bench_perception.py`)\n\n"
+SECTION = (
+    "## Perception, Global Particle Sampling (`benchmarks/bench_perception.py`)\n\n"
+    "Stage times in ms, median ± std over the calls, in the rows of the paper's computation-time\n"
+    "table (its \"Ball Pivoting\" holds normals + ball pivoting + non-manifold cleanup here); total:\n"
+    "median of the per-call sums; paper: 24-core i9-14900K. `load`: the machine's 1-minute load\n"
+    "average when the run started (on 2 cores, above ~1 means other work shared them: an upper bound).\n\n"
+)
 ROWS = list(PAPER_ROWS)
 HEADER = (
-    "| configuration | device | " + " | ".join(ROWS) + " | total ms | paper total | warm-up ms | open3d | date |\n"
-    "|---|---|" + "---|" * len(ROWS) + "---|---|---|---|---|\n"
+    "| configuration | device | " + " | ".join(ROWS) + " | total ms | paper total | warm-up ms | load | open3d | date |\n"
+    "|---|---|" + "---|" * len(ROWS) + "---|---|---|---|---|---|\n"
 )
 
 
@@ -96,7 +103,7 @@ def write_results(r: dict) -> None:
         key = f"| {describe(m)} | {m['device']} ({m['platform']}) |"
         cells = " " + " | ".join(f"{m['rows_median'][k]:.2f} ± {m['rows_std'][k]:.2f}" for k in ROWS)
         record_row(SECTION, HEADER, key, cells + f" | {m['total_ms']:.1f} | {sum(PAPER_MS.values()):.1f} | "
-                   f"{m['warmup_ms']:.0f} | {m['open3d']} | {m['date']} |\n")
+                   f"{m['warmup_ms']:.0f} | {m['load']:.1f} | {m['open3d']} | {m['date']} |\n")
 
 
 def main(argv=None) -> None:
@@ -114,12 +121,13 @@ def main(argv=None) -> None:
         for f in args.from_json:
             write_results(json.loads(Path(f).read_text()))
         return
+    load = os.getloadavg()[0]
     frames = make_frames(args.frames, args.seed)
     modes = []
     for in_image in (True, False):
         cfg = dataclasses.replace(PerceptionConfig(), filter_in_image=in_image)
         m = bench(frames, cfg, args.repeats)
-        m.update(filter_in_image=in_image, voxel_size=cfg.voxel_size, n_particles=cfg.n_particles,
+        m.update(filter_in_image=in_image, load=load, voxel_size=cfg.voxel_size, n_particles=cfg.n_particles,
                  device=device_name(), platform=jax.default_backend(), open3d=open3d.__version__,
                  date=datetime.date.today().isoformat())
         modes.append(m)

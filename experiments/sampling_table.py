@@ -150,6 +150,8 @@ def table(results, suffix: str, title: str) -> str:
 
 
 def figure(results, path: str) -> None:
+    """Top views (x-y) of a few frames: the GPS cloud and mesh, the GPS particles, the
+    LPS particles; the true centre line in black, handle particles green, handles ×."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -158,27 +160,29 @@ def figure(results, path: str) -> None:
     shown = [(res["object"], s) for res in results for s in res["shown"]]
     if not shown:
         return
-    fig = plt.figure(figsize=(10, 3.3 * len(shown)))
+    fig, axes = plt.subplots(len(shown), 3, figsize=(12, 4 * len(shown)), squeeze=False)
     for i, (name, (j, verts, gt, keep)) in enumerate(shown):
         loop = np.concatenate([verts, verts[:1]])
-        for k, m in enumerate(("gps", "lps")):
+        g = keep["gps"]
+        ax = axes[i, 0]
+        ax.triplot(g.vertices[:, 0], g.vertices[:, 1], g.triangles, lw=0.3, c="tab:orange")
+        ax.scatter(*g.cloud[:, :2].T, s=1, c="0.5")
+        ax.set_title(f"{name}, frame {j}: SOI cloud after SOR ({len(g.cloud)} pts) + BPA mesh", fontsize=8)
+        for ax, m, colour in ((axes[i, 1], "gps", "tab:red"), (axes[i, 2], "lps", "tab:blue")):
             r = keep[m]
-            ax = fig.add_subplot(len(shown), 2, 2 * i + k + 1, projection="3d")
-            c = r.cloud[:: max(1, len(r.cloud) // 1500)]
-            ax.scatter(*c.T, s=1, c="0.7", label="SOI cloud")
-            ax.plot(*loop.T, c="k", lw=0.8, label="true centre line")
-            if len(r.triangles):
-                ax.plot_trisurf(*r.vertices.T, triangles=r.triangles, color="tab:orange", alpha=0.25, lw=0)
-            ax.scatter(*r.particles[~r.handle_mask].T, s=8, c="tab:red" if m == "gps" else "tab:blue", label="particles")
-            ax.scatter(*r.particles[r.handle_mask].T, s=14, c="tab:green", label="handle particles")
-            ax.scatter(*r.handles.T, s=40, marker="x", c="k")
-            ax.set_title(f"{name}, frame {j}: {m.upper()}", fontsize=9)
-            ax.set_box_aspect((1, 1, 0.5))
+            if m == "lps":
+                ax.scatter(*r.cloud[::5, :2].T, s=0.5, c="0.8")
+            ax.scatter(*r.particles[~r.handle_mask, :2].T, s=10, c=colour, label=f"{m.upper()} particles")
+            ax.scatter(*r.particles[r.handle_mask, :2].T, s=14, c="tab:green", label="handle particles")
+            ax.scatter(*r.handles[:, :2].T, s=60, marker="x", c="k", label="perceived handles")
+            ax.set_title(f"{name}, frame {j}: {m.upper()}", fontsize=8)
+        for ax in axes[i]:
+            ax.plot(*loop[:, :2].T, c="k", lw=0.7, label="true centre line")
+            ax.set_aspect("equal")
             ax.tick_params(labelsize=6)
-            if i == 0 and k == 0:
-                ax.legend(fontsize=6, loc="upper left")
+    axes[0, 1].legend(fontsize=6, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
@@ -189,7 +193,7 @@ def main(argv=None) -> None:
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--voxel-size", type=float, default=None, help="override PerceptionConfig.voxel_size, m")
-    ap.add_argument("--show", default="0,45,89", help="frames drawn in the figure")
+    ap.add_argument("--show", default="0,89", help="frames drawn in the figure (of each object)")
     ap.add_argument("--out", default=RESULTS)
     args = ap.parse_args(argv)
     args.show = {int(s) for s in args.show.split(",") if s}
@@ -206,12 +210,14 @@ def main(argv=None) -> None:
     wall = time.perf_counter() - t0
     surface = table(results, "", f"### Against the ground-truth surface (N = {config.n_particles} points on the capsule tube)")
     centre = table(results, "_centre", "### Against the centre-line particles (the datasets' ground truth)")
-    extra = ["| object | method | mean ms | handle error (cm) | handle particles | failures |", "|---|---|---|---|---|---|"]
+    extra = ["| object | method | median ms (one call) | handle error (cm) | handle particles | failures |",
+             "|---|---|---|---|---|---|"]
     for res in results:
         for m in ("gps", "lps"):
             rows = res["rows"][m]
-            ms, he, hp = stats(rows, "ms"), stats(rows, "handle_err"), stats(rows, "handle_particles")
-            extra.append(f"| {res['object']} | {m.upper()} | {ms[0]:.1f} | {he[0]:.2f} ± {he[1]:.2f} | "
+            ms = float(np.median([r["ms"] for r in rows])) if rows else float("nan")
+            he, hp = stats(rows, "handle_err"), stats(rows, "handle_particles")
+            extra.append(f"| {res['object']} | {m.upper()} | {ms:.1f} | {he[0]:.2f} ± {he[1]:.2f} | "
                          f"{hp[0]:.1f} | {len(res['failures'][m])} |")
     header = (
         f"## SOI particle sampling, GPS vs LPS, averaged over {args.frames} frames\n\n"

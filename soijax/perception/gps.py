@@ -16,8 +16,8 @@ Input: a sequence of views, each with ``rgb (H, W, 3) uint8``, ``depth (H, W)``
 Bad input
 ---------
 * a view whose depth is all missing (or NaN) is skipped, and the result's ``notes``
-  say so (a documented fallback: the other views still see the loop); all views
-  empty, or fewer than two views with depth, raises :class:`PerceptionError`;
+  say so (a documented fallback: the other views still see the loop); no view with
+  any depth raises :class:`PerceptionError`;
 * no SOI-coloured pixel with depth: :class:`PerceptionError`;
 * too few points left for outlier removal / ball pivoting (``min_points``), or ball
   pivoting finding no triangle: :class:`PerceptionError`;

@@ -112,7 +112,7 @@ def hsv_masks(rgb, *range_sets: Sequence[HSVRange]) -> tuple[np.ndarray, ...]:
     ``rgb``: ``(..., 3)`` uint8 (an image or per-point colours); each mask is ``(...)``
     bool. HSV as :func:`colorsys.rgb_to_hsv` (hue in degrees, s and v in [0, 1]). A
     conservative integer test (chroma ``max - min >= 255 · s_min · v_min``) picks the
-    candidates and HSV is computed for those only, once for all sets: about 0.5 ms for
+    candidates and HSV is computed for those only, once for all sets: under 1 ms for
     a 640×480 image.
     """
     rgb = np.asarray(rgb)
@@ -182,12 +182,18 @@ def backproject_pixels(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray
     if mask is not None:
         valid &= mask
     idx = np.flatnonzero(valid)
-    w = depth.shape[1]
+    h, w = depth.shape
     z = depth.ravel()[idx].astype(np.float64)
-    u, v = idx % w, idx // w
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    cam = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
-    return cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3], idx
+    v, u = np.divmod(idx, w)
+    xs = (np.arange(w) - K[0, 2]) / K[0, 0]  # normalised image coordinates per column / row
+    ys = (np.arange(h) - K[1, 2]) / K[1, 1]
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    # p = R @ (z * [x, y, 1]) + t, one column of R at a time
+    a, b = xs[u], ys[v]
+    pts = np.empty((len(idx), 3))
+    for i in range(3):
+        pts[:, i] = z * (R[i, 0] * a + R[i, 1] * b + R[i, 2]) + t[i]
+    return pts, idx
 
 
 class Registered(NamedTuple):
