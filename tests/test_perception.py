@@ -106,7 +106,7 @@ def test_icp_corrects_a_perturbed_camera(scene):
     host = scene["host"]
     rig = C.camera_rig(C.CameraConfig(azimuths=(45.0, 60.0), width=320, height=240))
     views, _ = checked_views(C.render(host.model, host.data, rig))
-    masks = [S.hsv_mask(v[0], CFG.rim_hsv + CFG.handle_hsv) for v in views]
+    masks = [S.hsv_mask(v[0], CFG.rim_boxes + CFG.handle_boxes) for v in views]
     T_true = views[1][3]
     T_bad = T_true.copy()
     T_bad[:3, 3] += [0.004, -0.003, 0.0]
@@ -306,7 +306,7 @@ def test_no_soi_pixels(scene):
 def test_too_few_points(scene):
     frames = [f._replace(depth=np.zeros_like(f.depth)) for f in scene["frames"]]
     f = scene["frames"][0]  # depth only on a 4×4 pixel patch of the rim in view 0
-    m = S.hsv_mask(f.rgb, CFG.rim_hsv) & (f.depth > 0)
+    m = S.hsv_mask(f.rgb, CFG.rim_boxes) & (f.depth > 0)
     v, u = np.argwhere(m)[len(np.argwhere(m)) // 2]
     d = np.zeros_like(f.depth)
     d[v - 2 : v + 2, u - 2 : u + 2] = f.depth[v - 2 : v + 2, u - 2 : u + 2]
@@ -377,6 +377,23 @@ def test_hidden_handles_fall_back_to_the_grippers(scene):
     r = global_particle_sampling(scene["frames"], no_blue, grippers=scene["grippers"])
     np.testing.assert_allclose(r.handles, scene["grippers"][:, :3])
     assert any("gripper positions" in n for n in r.notes)
+
+
+def test_config_round_trips_through_the_command_line_and_dicts():
+    import argparse
+
+    from soijax import config as cfg_lib
+
+    ap = argparse.ArgumentParser()
+    cfg_lib.add_options(ap, "perception", CFG)
+    args = ap.parse_args(["--perception.rim_hsv", "330,15,0.4,0.2", "--perception.voxel_size", "0.006"])
+    c = cfg_lib.from_options(args, "perception", CFG)
+    assert c.rim_boxes == (S.HSVRange(330, 15, 0.4, 0.2, 1.0, 1.0),) and c.voxel_size == 0.006
+    assert cfg_lib.from_dict(PerceptionConfig, cfg_lib.to_dict(c)) == c
+    two = PerceptionConfig(rim_hsv=[S.HSVRange(340, 20), (0, 10, 0.2, 0.2, 1, 1)])
+    assert len(two.rim_boxes) == 2 and two.rim_boxes[0].sat_min == 0.5
+    with pytest.raises(ValueError, match="6 numbers per HSV box"):
+        PerceptionConfig(handle_hsv=(1.0, 2.0, 3.0))
 
 
 def dataclasses_replace(cfg, **kw):

@@ -67,12 +67,15 @@ class PerceptionConfig:
       n_particles: ``N``, particles out: 64, the ground-truth particle count of the
         datasets (``GenerateConfig.n_particles``), so that perceived and simulated
         states are interchangeable for the dynamics model.
-      rim_hsv: HSV boxes of the SOI colour. The rim material is RGB (0.9, 0.15, 0.1),
-        hue 3.75°; ±20° around it, saturation ≥ 0.5 (the grey floor has ~0, specular
-        highlights less than 0.5) and value ≥ 0.1 (the black background).
-      handle_hsv: HSV boxes of the handle colour: the handle material (0.1, 0.3, 0.95)
-        has hue 226°; 205–250°, same saturation/value bounds. The green grippers
-        (120°) and the rim fall outside.
+      rim_hsv: HSV box of the SOI colour, flat ``(hue_min, hue_max, sat_min, val_min,
+        sat_max, val_max)`` (hue in degrees, ``hue_min > hue_max`` wraps through 0; more
+        boxes: 6 numbers more each; flat so that ``soijax.config`` can set it from the
+        command line; :attr:`rim_boxes` gives :class:`HSVRange` s). The rim material
+        is RGB (0.9, 0.15, 0.1), hue 3.75°: 340–20°, saturation ≥ 0.5 (the grey floor
+        has ~0, washed-out highlights less) and value ≥ 0.1 (the black background).
+      handle_hsv: HSV box of the handle colour, same layout: the handle material
+        (0.1, 0.3, 0.95) has hue 226°; 205–250°, same saturation/value bounds. The
+        green grippers (120°) and the rim fall outside. Empty: no handle colour.
       soi_includes_handles: the handle links are part of the loop in this scene, so
         their pixels belong to the SOI too (without them the SOI has two 6 cm gaps).
       filter_in_image: apply the HSV filter to the image pixels and back-project only
@@ -121,8 +124,8 @@ class PerceptionConfig:
     """
 
     n_particles: int = 64
-    rim_hsv: tuple = (HSVRange(340.0, 20.0, 0.5, 0.1),)
-    handle_hsv: tuple = (HSVRange(205.0, 250.0, 0.5, 0.1),)
+    rim_hsv: tuple = (340.0, 20.0, 0.5, 0.1, 1.0, 1.0)
+    handle_hsv: tuple = (205.0, 250.0, 0.5, 0.1, 1.0, 1.0)
     soi_includes_handles: bool = True
     filter_in_image: bool = True
     icp_max_distance: float = 0.0
@@ -157,7 +160,38 @@ class PerceptionConfig:
         if self.mesh_fallback not in ("raise", "points"):
             raise ValueError(f"mesh_fallback must be 'raise' or 'points', got {self.mesh_fallback!r}")
         for name in ("rim_hsv", "handle_hsv"):
-            object.__setattr__(self, name, tuple(HSVRange(*r) for r in getattr(self, name)))
+            object.__setattr__(self, name, _flat_boxes(getattr(self, name), name))
+
+    @property
+    def rim_boxes(self) -> tuple:
+        """:attr:`rim_hsv` as :class:`HSVRange` boxes."""
+        return _boxes(self.rim_hsv)
+
+    @property
+    def handle_boxes(self) -> tuple:
+        """:attr:`handle_hsv` as :class:`HSVRange` boxes."""
+        return _boxes(self.handle_hsv)
+
+
+def _flat_boxes(value, name: str) -> tuple:
+    """HSV boxes as one flat tuple of 6 floats per box; accepts HSVRange s, nested
+    tuples, or flat tuples (4 numbers per box take the default maxima 1, 1)."""
+    items = list(value)
+    if items and all(isinstance(b, (tuple, list)) for b in items):  # nested / HSVRange
+        out = []
+        for b in items:
+            out += list(HSVRange(*b))
+        items = out
+    if len(items) == 4:
+        items += [1.0, 1.0]
+    if len(items) % 6:
+        raise ValueError(f"{name}: want 6 numbers per HSV box (hue_min, hue_max, sat_min, val_min, sat_max, "
+                         f"val_max), got {len(items)}")
+    return tuple(float(x) for x in items)
+
+
+def _boxes(flat: tuple) -> tuple:
+    return tuple(HSVRange(*flat[i : i + 6]) for i in range(0, len(flat), 6))
 
 
 class Perception(NamedTuple):
@@ -241,7 +275,7 @@ class _Clock:
 
 
 def soi_ranges(config: PerceptionConfig) -> tuple:
-    return config.rim_hsv + (config.handle_hsv if config.soi_includes_handles else ())
+    return config.rim_boxes + (config.handle_boxes if config.soi_includes_handles else ())
 
 
 def extract_soi(views, config: PerceptionConfig, clock: _Clock | None = None):
@@ -254,17 +288,17 @@ def extract_soi(views, config: PerceptionConfig, clock: _Clock | None = None):
     icp = dict(icp_max_distance=config.icp_max_distance, icp_iterations=config.icp_iterations,
                icp_max_correction=config.icp_max_correction, icp_voxel=config.icp_voxel)
     if config.filter_in_image:
-        masks = [S.hsv_masks(v[0], ranges, config.handle_hsv) for v in views]
+        masks = [S.hsv_masks(v[0], ranges, config.handle_boxes) for v in views]
         clock.lap("soi_extraction")
         reg = S.register(views, [m | h for m, h in masks], **icp)
         clock.lap("registration")
         # per-point labels from the points' colours (a few thousand points: ~0.1 ms)
-        is_soi, is_handle = S.hsv_masks(reg.colors, ranges, config.handle_hsv)
+        is_soi, is_handle = S.hsv_masks(reg.colors, ranges, config.handle_boxes)
         clock.lap("soi_extraction")
     else:
         reg = S.register(views, **icp)
         clock.lap("registration")
-        is_soi, is_handle = S.hsv_masks(reg.colors, ranges, config.handle_hsv)
+        is_soi, is_handle = S.hsv_masks(reg.colors, ranges, config.handle_boxes)
         clock.lap("soi_extraction")
     n_soi = int(is_soi.sum())
     if n_soi == 0:

@@ -74,7 +74,7 @@ def local_particle_sampling(views, config: PerceptionConfig = PerceptionConfig()
     clock = G._Clock()
     views, notes = G.checked_views(views)
     ranges = G.soi_ranges(config)
-    masks = [S.hsv_masks(v[0], ranges, config.handle_hsv) for v in views]
+    masks = [S.hsv_masks(v[0], ranges, config.handle_boxes) for v in views]
     clock.lap("soi_extraction")
     partial, handle_pts = [], []
     for v, (soi, hnd) in zip(views, masks):
