@@ -58,7 +58,10 @@ def scene(n: int, key):
 
 
 # the compiled-program variants that a GPU timing depends on (defaults are the library's)
-VARIANTS = dict(unroll_horizon=True, unroll_lbfgs=False, sinkhorn_unroll=True, sinkhorn_solver="fused")
+# (matmul_precision: jax.default_matmul_precision while tracing; "default" is XLA's choice,
+# TF32 on recent NVIDIA GPUs, "bfloat16" rounds matmul inputs to bf16 and accumulates in f32)
+VARIANTS = dict(unroll_horizon=True, unroll_lbfgs=False, sinkhorn_unroll=True, sinkhorn_solver="fused",
+                matmul_precision="default")
 
 
 def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None):
@@ -85,9 +88,22 @@ def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "opt
     return solve, controller, variant
 
 
+def precision(variant: dict):
+    """The matmul-precision context a variant is traced under."""
+    import contextlib
+
+    v = variant.get("matmul_precision", "default")
+    return contextlib.nullcontext() if v == "default" else jax.default_matmul_precision(v)
+
+
 def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str = "optax",
         variant: dict | None = None) -> dict:
     solve, controller, variant = make_solve(cfg, linesearch, batch, optimizer, variant)
+    with precision(variant):
+        return _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant)
+
+
+def _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
     compile_s = time.perf_counter() - t0

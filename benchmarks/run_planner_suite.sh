@@ -21,7 +21,8 @@ run() { local name=$1; shift; [ -s "$OUT/$name.json" ] && return; timeout 240 $B
 for g in $GROUPS_; do case $g in
 paper)
   run paper_none --linesearch none
-  run paper_backtracking --linesearch backtracking ;;
+  run paper_backtracking --linesearch backtracking
+  run paper_none_bf16 --linesearch none --matmul-precision bfloat16 ;;
 variants)
   run paper_none_rolled_sinkhorn --linesearch none --sinkhorn-unroll 0
   run paper_none_rolled_horizon --linesearch none --unroll-horizon 0

@@ -22,7 +22,7 @@ import time
 
 import jax
 
-from bench_planner import PRESETS, VARIANTS, make_solve
+from bench_planner import PRESETS, VARIANTS, make_solve, precision
 
 
 def kernel_events(trace: dict):
@@ -51,6 +51,8 @@ def main(argv=None) -> None:
     cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
     variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k) is not None}
     solve, _, variant = make_solve(cfg, args.linesearch, 0, "optax", variant)
+    ctx = precision(variant)
+    ctx.__enter__()  # traced (and timed) under the variant's matmul precision
     jax.block_until_ready(solve(jax.random.PRNGKey(0)).actions)
     d = tempfile.mkdtemp(prefix="soijax_trace_")
     walls = []
