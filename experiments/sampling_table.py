@@ -133,6 +133,17 @@ def run_object(name: str, args, config: PerceptionConfig) -> dict:
     return {"object": name, "rows": rows, "failures": failures, "shown": shown, "loop": dataclasses.asdict(obj.loop)}
 
 
+def _rounded(x, digits: int = 5):
+    """``x`` with every float rounded (a smaller JSON)."""
+    if isinstance(x, float):
+        return round(x, digits)
+    if isinstance(x, dict):
+        return {k: _rounded(v, digits) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_rounded(v, digits) for v in x]
+    return x
+
+
 def stats(rows, key):
     v = np.array([r[key] for r in rows])
     return (float(v.mean()), float(v.std())) if len(v) else (float("nan"), float("nan"))
@@ -238,9 +249,9 @@ def main(argv=None) -> None:
     with open(os.path.join(args.out, "sampling_table.md"), "w") as f:
         f.write(md + "\n")
     with open(os.path.join(args.out, "sampling_table.json"), "w") as f:
-        json.dump({"config": dataclasses.asdict(config), "seed": args.seed, "frames": args.frames,
-                   "episodes": args.episodes, "wall_s": wall,
-                   "results": [{k: v for k, v in r.items() if k != "shown"} for r in results]}, f, indent=1, default=list)
+        json.dump(_rounded({"config": dataclasses.asdict(config), "seed": args.seed, "frames": args.frames,
+                            "episodes": args.episodes, "wall_s": wall,
+                            "results": [{k: v for k, v in r.items() if k != "shown"} for r in results]}), f)
     figure(results, os.path.join(args.out, "sampling_frames.png"))
     print(md)
 
