@@ -83,8 +83,11 @@ class PerceptionConfig:
         full clouds, then filter their colours; ``False``), because a point's colour
         is its pixel's, at a fraction of the cost (no full-scene cloud).
       icp_max_distance: ICP correspondence distance for refining the extrinsics, m; 0
-        (off) because simulated extrinsics are exact, and ICP on a thin rim seen from
-        different sides can only add error. ~0.01 for a real, hand-calibrated rig.
+        (off) because simulated extrinsics are exact and ICP here adds error: with the
+        four corner views it moved an exact view by ~4.5 mm RMS (each camera sees
+        another side of the 12 mm tube, so the partial clouds do not coincide). Where
+        views overlap it works: two views 15° apart, one 5 mm off, come back to < 1.5
+        mm (``tests/test_perception.py``). ~0.01 for a real, hand-calibrated rig.
       icp_iterations, icp_max_correction: ICP iterations per view; an ICP correction
         moving any point by more than this (m) is rejected (extrinsics kept).
       icp_voxel: ICP runs on the clouds down-sampled to this voxel (m): 4 mm, half of
@@ -92,23 +95,27 @@ class PerceptionConfig:
       voxel_size: ``v_s``, m: 8 mm, two thirds of the bag rim's 12 mm tube and ~3.6
         pixels at the rig's range (well above the 1.3 mm depth noise). It leaves ~650
         points on the rim, near the paper's "typically around 500 points" for the
-        reconstruction. Measured on 12 noisy bag frames (``experiments/sampling_table.py
-        --voxel-size``): CD and EMD are the same at 5 and 8 mm (EMD 1.44 / 1.46 cm),
-        10 % worse in EMD at 10 mm, and ball pivoting is 2.5× faster at 8 than at 5 mm.
+        reconstruction. Measured on noisy bag frames (``experiments/sampling_table.py``
+        machinery, GPS against the true surface): 5, 6 and 8 mm give the same CD and
+        EMD within the frame-to-frame spread (EMD 1.42 / 1.36 / 1.46 ± 0.06 cm s.e. over
+        15 frames), 10 mm is worse (EMD +0.1 cm on 12 frames), and 8 mm is the fastest
+        of those (ball pivoting 2.5× faster than at 5 mm).
       sor_k: ``k`` neighbours of SOR: 20 (Open3D's and PCL's customary value), which
         spans ~6 cm of rim at 8 mm voxels: enough to judge an outlier, local enough for
-        a curve.
+        a curve (k = 10 and 40 gave the same CD / EMD within the spread).
       sor_std_ratio: SOR threshold, standard deviations: 2.0 (the customary value).
       normal_radius: normal-estimation search radius as a multiple of ``voxel_size``:
-        3 (24 mm), twice the tube's width, so the PCA sees a stretch of rim as a strip.
+        3 (24 mm), twice the tube's width, so the PCA sees a stretch of rim as a strip
+        (2 gave the same results).
       normal_max_nn: at most this many neighbours per normal: 30.
       bpa_radii: ball radii as multiples of the mean nearest-neighbour spacing:
-        (1.5, 3.0): the smaller closes the dense patches, the larger bridges gaps of a
-        missing voxel or two (measured: one radius leaves holes, larger ones bridge
-        across the loop's narrow waist).
+        (1.5, 3.0), the pair measured in ``NOTES.md`` (the smaller closes dense patches,
+        the larger bridges a missing voxel); (2,), (1, 2) and (1.5, 3, 6) gave the same
+        CD / EMD within the spread on the same 15 frames.
       cleanup_rounds: rounds of non-manifold removal before giving up.
       sampling: ``"poisson"`` (uniform samples thinned by farthest-point sampling to an
-        even spread) or ``"uniform"`` (i.i.d. area-weighted).
+        even spread) or ``"uniform"`` (i.i.d. area-weighted). Poisson: EMD 1.46 cm
+        against 1.78 cm for uniform on the same 15 frames (CD 0.86 / 0.96 cm).
       oversample: uniform samples per particle before the Poisson thinning: 5, as
         Open3D's ``sample_points_poisson_disk`` ``init_factor``.
       handle_radius: ``r`` of the handle ball, m: 0.03, half the 5.9 cm handle link (so
