@@ -117,3 +117,19 @@ def test_planning_sharded_equals_single_device(four_devices):
         assert p[ref]["actions"] < 1e-6 and p[ref]["grippers"] < 1e-6, p[ref]
         assert p[ref]["shooting_cost"] < 1e-7 and p[ref]["converged"] == 0.0, p[ref]  # costs are ~5e-3
     assert p["rel_cost_vs_full_batch"] < 1e-6
+
+
+@pytest.mark.skipif(os.environ.get("SOIJAX_TEST_MULTIHOST") != "1",
+                    reason="two processes × 2 CPU devices through jax.distributed: set SOIJAX_TEST_MULTIHOST=1")
+def test_two_processes_match_one_device(tmp_path):
+    script = SCRIPT.with_name("multihost_check.py")
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True, timeout=900,
+                          cwd=SCRIPT.parent.parent)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    got = json.loads((tmp_path / "multihost.json").read_text())
+    assert (got["processes"], got["devices"], got["local_devices"]) == (2, 4, 2)
+    ref = got["reference"]
+    np.testing.assert_allclose(got["val"], ref["val"], rtol=1e-6)
+    for a, b in zip(got["params"], ref["params"]):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    np.testing.assert_allclose(got["actions"], ref["actions"], atol=1e-6)
