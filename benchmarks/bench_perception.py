@@ -42,13 +42,15 @@ SECTION = (
     "## Perception, Global Particle Sampling (`benchmarks/bench_perception.py`)\n\n"
     "Stage times in ms, median ± std over the calls, in the rows of the paper's computation-time\n"
     "table (its \"Ball Pivoting\" holds normals + ball pivoting + non-manifold cleanup here); total:\n"
-    "median of the per-call sums; paper: 24-core i9-14900K. `load`: the machine's 1-minute load\n"
-    "average when the run started (on 2 cores, above ~1 means other work shared them: an upper bound).\n\n"
+    "median of the per-call sums; paper: 24-core i9-14900K; whole call: median wall time of one\n"
+    "`global_particle_sampling` call, which adds input checks and handle detection (no paper row).\n"
+    "`load`: the machine's 1-minute load average when the run started (on 2 cores, above ~1 means\n"
+    "other work shared them: read the row as an upper bound).\n\n"
 )
 ROWS = list(PAPER_ROWS)
 HEADER = (
-    "| configuration | device | " + " | ".join(ROWS) + " | total ms | paper total | warm-up ms | load | open3d | date |\n"
-    "|---|---|" + "---|" * len(ROWS) + "---|---|---|---|---|---|\n"
+    "| configuration | device | " + " | ".join(ROWS) + " | total ms | paper total | whole call ms | warm-up ms | load | open3d | date |\n"
+    "|---|---|" + "---|" * len(ROWS) + "---|---|---|---|---|---|---|\n"
 )
 
 
@@ -87,6 +89,7 @@ def bench(frames, config: PerceptionConfig, repeats: int, fn=global_particle_sam
         "total_ms": float(np.median([sum(r.values()) for r in rows])),
         "wall_ms": float(np.median([w for _, w in per_call])),
         "handles_ms": float(np.median([t.get("handles", 0.0) for t, _ in per_call])),
+        "checks_ms": float(np.median([t.get("input_checks", 0.0) for t, _ in per_call])),
         "warmup_ms": warm,
         "calls": len(per_call),
     }
@@ -102,7 +105,7 @@ def write_results(r: dict) -> None:
     for m in r["modes"]:
         key = f"| {describe(m)} | {m['device']} ({m['platform']}) |"
         cells = " " + " | ".join(f"{m['rows_median'][k]:.2f} ± {m['rows_std'][k]:.2f}" for k in ROWS)
-        record_row(SECTION, HEADER, key, cells + f" | {m['total_ms']:.1f} | {sum(PAPER_MS.values()):.1f} | "
+        record_row(SECTION, HEADER, key, cells + f" | {m['total_ms']:.1f} | {sum(PAPER_MS.values()):.1f} | {m['wall_ms']:.1f} | "
                    f"{m['warmup_ms']:.0f} | {m['load']:.1f} | {m['open3d']} | {m['date']} |\n")
 
 
@@ -138,7 +141,7 @@ def main(argv=None) -> None:
         lines.append(describe(m) + f" on {m['device']}:")
         lines += [f"  {k:26s} {m['rows_median'][k]:7.2f} ± {m['rows_std'][k]:5.2f} ms   (paper {PAPER_MS[k]:6.2f})" for k in ROWS]
         lines.append(f"  {'total (paper rows)':26s} {m['total_ms']:7.2f} ms   (paper {sum(PAPER_MS.values()):6.2f}); "
-                     f"handles {m['handles_ms']:.2f} ms; whole call {m['wall_ms']:.2f} ms; warm-up {m['warmup_ms']:.0f} ms")
+                     f"input checks {m['checks_ms']:.2f} ms, handles {m['handles_ms']:.2f} ms; whole call {m['wall_ms']:.2f} ms; warm-up {m['warmup_ms']:.0f} ms")
     lines.append(f"LPS: whole call {lps['wall_ms']:.2f} ms, stages " +
                  ", ".join(f"{k} {v:.2f}" for k, v in lps["stages_median"].items()))
     finish(args, result, describe, write_results, "\n".join(lines))

@@ -347,6 +347,7 @@ def global_particle_sampling(views: Sequence, config: PerceptionConfig = Percept
     """
     clock = _Clock()
     views, notes = checked_views(views)
+    clock.lap("input_checks")
     soi, _, handle_points = extract_soi(views, config, clock)
     pts = S.voxel_downsample(soi, config.voxel_size)
     clock.lap("downsampling")

@@ -73,6 +73,7 @@ def local_particle_sampling(views, config: PerceptionConfig = PerceptionConfig()
     """
     clock = G._Clock()
     views, notes = G.checked_views(views)
+    clock.lap("input_checks")
     ranges = G.soi_ranges(config)
     masks = [S.hsv_masks(v[0], ranges, config.handle_boxes) for v in views]
     clock.lap("soi_extraction")

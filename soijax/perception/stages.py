@@ -152,7 +152,8 @@ def check_frame(rgb, depth, K, T_world_cam, name: str = "view") -> tuple:
     """Validated ``(rgb uint8 (H, W, 3), depth float32 (H, W), K (3, 3), T (4, 4))``.
 
     Depth that is NaN, infinite or not positive means "no return" (as the simulated
-    D435 writes 0); it is set to 0 here, so it never becomes a point.
+    D435 writes 0): NaN and +inf are set to 0 here, and no stage makes a point of a
+    pixel whose depth is not > 0.
     """
     rgb, depth = np.asarray(rgb), np.asarray(depth)
     K, T = np.asarray(K, np.float64), np.asarray(T_world_cam, np.float64)
@@ -167,9 +168,12 @@ def check_frame(rgb, depth, K, T_world_cam, name: str = "view") -> tuple:
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0:
         raise PerceptionError(f"{name}: T_world_cam[:3, :3] is not a rotation")
-    depth = depth.astype(np.float32)
-    with np.errstate(invalid="ignore"):
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
+    depth = depth.astype(np.float32, copy=False)
+    # one pass finds NaN and +inf (both fail ``< inf``); negative depth is dropped by
+    # every later ``depth > 0`` test, and is zeroed here too only when a copy is made
+    finite = depth < np.inf
+    if not finite.all():
+        depth = np.where(finite & (depth > 0), depth, np.float32(0))
     return rgb, depth, K, T
 
 
