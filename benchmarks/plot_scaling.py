@@ -14,7 +14,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-BASE = dict(samples=256, particles=128, horizon=6, lbfgs_steps=11)
+from bench_planner import PRESETS, VARIANTS  # noqa: E402
+
+KEYS = ("samples", "particles", "horizon", "lbfgs_steps")
 
 
 def main(argv=None) -> None:
@@ -22,9 +24,14 @@ def main(argv=None) -> None:
     ap.add_argument("files", nargs="+")
     ap.add_argument("--out", default=str(Path(__file__).with_name("planner_scaling.png")))
     ap.add_argument("--linesearch", default="none")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="the configuration the sweeps vary")
     args = ap.parse_args(argv)
+    BASE = {k: PRESETS[args.preset][k] for k in KEYS}
+    fixed = {k: v for k, v in PRESETS[args.preset].items() if k not in KEYS}
     runs = [json.loads(Path(f).read_text()) for f in args.files]
-    runs = [r for r in runs if not r.get("batch") and r["linesearch"] == args.linesearch and r.get("optimizer", "optax") == "optax"]
+    runs = [r for r in runs if not r.get("batch") and r["linesearch"] == args.linesearch
+            and r.get("optimizer", "optax") == "optax" and {**VARIANTS, **r.get("variant", {})} == VARIANTS
+            and all(r["config"][k] == v for k, v in fixed.items())]
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     device = runs[0]["device"] if runs else "?"
     for ax, key in zip(axes, BASE):
@@ -43,7 +50,8 @@ def main(argv=None) -> None:
             ax.set_xscale("log", base=2)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"MPC solve time on {device} (others at the paper's values: {BASE}; line search {args.linesearch})",
+    fig.suptitle(f"MPC solve time on {device} (others at the {args.preset} preset's values: {BASE}; "
+                 f"line search {args.linesearch})",
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(args.out, dpi=120)

@@ -7,7 +7,7 @@
 # short resumes where it stopped; afterwards:
 #   python benchmarks/bench_planner.py --from-json OUT_DIR/*.json
 #   python benchmarks/plot_scaling.py OUT_DIR/*.json
-# Usage: bash benchmarks/run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]
+# Usage: [PRESET=demo] [PYTHON=.venv/bin/python] bash benchmarks/run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]
 #   GROUP: paper variants samples sweeps batch (default: all, in that order)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -16,7 +16,8 @@ R=${2:-20}
 shift $(( $# < 2 ? $# : 2 ))
 GROUPS_=${*:-paper variants samples sweeps batch}
 mkdir -p "$OUT"
-B="python3 benchmarks/bench_planner.py --no-write --repeats $R"
+PY=${PYTHON:-python3}
+B="$PY benchmarks/bench_planner.py --no-write --repeats $R --preset ${PRESET:-paper}"
 run() { local name=$1; shift; [ -s "$OUT/$name.json" ] && return; timeout 240 $B --json "$OUT/$name.json" "$@" || echo "failed: $name"; }
 for g in $GROUPS_; do case $g in
 paper)
