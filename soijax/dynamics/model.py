@@ -31,6 +31,12 @@ class ModelConfig:
       hidden: width of every MLP layer and of the propagation module (300).
       propagation_steps: message-passing steps per prediction.
       history: number of past states ``h`` the model sees (current one included).
+        Default 1, measured (``experiments/dynamics_ablation.py --study history``,
+        bag, 80 episodes, hidden 64, 8 epochs, 60 test windows): one-step exact EMD
+        0.49 / 0.55 / 0.63 cm and 10-step mean 1.32 / 1.40 / 1.62 cm for h = 1 / 2 / 3.
+        Frames are taken after each action's settle phase, so the loop is nearly at
+        rest in every frame and past frames add inputs but little information; data
+        recorded mid-motion may want h > 1 (``--model.history``).
       radius: graph connection distance ``d``, m (0.04).
       max_neighbors: edge slots per particle in the fixed-capacity graph.
       handle_radius: radius ``r`` of the open ball that makes a handle particle, m.
@@ -40,7 +46,7 @@ class ModelConfig:
 
     hidden: int = 300
     propagation_steps: int = 3
-    history: int = 2
+    history: int = 1
     radius: float = 0.04
     max_neighbors: int = 12
     handle_radius: float = 0.03
