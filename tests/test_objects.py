@@ -237,7 +237,7 @@ def test_cli_object_sets_scene_before_data_overrides(monkeypatch, tmp_path):
 
     seen = {}
 
-    def fake_generate(cfg, out, progress=True, overwrite=False):
+    def fake_generate(cfg, out, progress=True, overwrite=False, devices=0):
         seen["cfg"] = cfg
         return out
 
