@@ -448,8 +448,12 @@ def test_closed_loop_on_perceived_particles():
     truth0 = plant.particles(n)
     target = truth0 + [0.02, 0.0, 0.0]
     log = run_closed_loop(plant, controller, target, 2, n, perception=PerceptionConfig())
-    assert log.particles.shape == (3, n, 3) and np.all(np.isfinite(log.particles))
-    # perceived, not the ground truth: close to it, never equal
-    assert not np.allclose(log.particles[0], truth0)
-    assert costs.exact_emd(log.particles[0], truth0) < 0.02
-    assert costs.exact_emd(log.particles[-1], plant.particles(n)) < 0.02
+    assert log.observed.shape == (3, n, 3) and np.all(np.isfinite(log.observed))
+    # the planner saw perceived particles: close to the ground truth, never equal
+    assert not np.allclose(log.observed[0], truth0)
+    assert costs.exact_emd(log.observed[0], truth0) < 0.02
+    assert costs.exact_emd(log.observed[-1], plant.particles(n)) < 0.02
+    # what the log reports is the simulator's state, and the distance is measured on it
+    np.testing.assert_array_equal(log.particles[0], truth0)
+    np.testing.assert_array_equal(log.particles[-1], plant.particles(n))
+    np.testing.assert_allclose(log.distance[-1], costs.hybrid_metric(plant.particles(n), target), rtol=1e-6)

@@ -92,13 +92,16 @@ class EpisodeLog(NamedTuple):
     """A closed-loop episode, host-side numpy.
 
     Attributes:
-      particles: (S+1, n, 3) observed particles, before each step and at the end.
+      particles: (S+1, n, 3) the simulator's particles, before each step and at the end.
       grippers: (S+1, 2, 4) gripper poses.
       actions: (S, 8) executed actions.
-      distance: (S+1,) hybrid metric to the target, m (:func:`soijax.costs.hybrid_metric`).
+      distance: (S+1,) hybrid metric of ``particles`` to the target, m
+        (:func:`soijax.costs.hybrid_metric`): always against the simulator's state.
       plan_cost: (S,) planner cost of each solution.
       solve_ms: (S,) wall time of each solve, ms (the first includes compilation).
       closing_residual: (S+1,) worst closing-constraint gap of the simulated loop, m.
+      observed: (S+1, n, 3) what the planner was given (``particles`` again unless
+        ``observe`` or ``perception`` replaced the ground truth).
     """
 
     particles: np.ndarray
@@ -108,6 +111,7 @@ class EpisodeLog(NamedTuple):
     plan_cost: np.ndarray
     solve_ms: np.ndarray
     closing_residual: np.ndarray
+    observed: np.ndarray
 
 
 def run_closed_loop(
@@ -145,6 +149,7 @@ def run_closed_loop(
     key = jax.random.PRNGKey(seed)
     warm = None
     obs = [np.asarray(observe(plant))]
+    truth = [np.asarray(plant.particles(n_particles))]
     hist = [obs[-1]] * h
     grips = [plant.gripper_pose()]
     resid = [float(np.max(plant.closing_residual()))]
@@ -164,13 +169,14 @@ def run_closed_loop(
         warm = shift(res.actions)
         plant.step(a)
         obs.append(np.asarray(observe(plant)))
+        truth.append(np.asarray(plant.particles(n_particles)))
         hist.append(obs[-1])
         grips.append(plant.gripper_pose())
         resid.append(float(np.max(plant.closing_residual())))
         actions.append(a)
         plan_cost.append(float(res.cost))
-    distance = np.array([costs.hybrid_metric(p, target) for p in obs])
+    distance = np.array([costs.hybrid_metric(p, target) for p in truth])
     return EpisodeLog(
-        np.stack(obs), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
-        np.array(resid),
+        np.stack(truth), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
+        np.array(resid), np.stack(obs),
     )

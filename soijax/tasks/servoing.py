@@ -60,6 +60,9 @@ class DemoConfig:
       seed: random-shooting seed.
       backend: simulator, ``"auto"`` (MJX on an accelerator, C MuJoCo on a CPU),
         ``"mujoco"`` or ``"mjx"``.
+      perception: plan on particles perceived (GPS, :mod:`soijax.perception`) from the
+        four simulated RGB-D cameras, with depth noise, instead of the simulator's
+        ground-truth particles; the distances reported stay against the ground truth.
       planner, cost: the MPC's settings.
     """
 
@@ -70,6 +73,7 @@ class DemoConfig:
     out: str = "soijax_demo.png"
     seed: int = 0
     backend: str = "auto"
+    perception: bool = False
     # lighter than the paper's solve (256 samples, 11 L-BFGS steps) so that the demo
     # stays well under a minute on two CPU cores; the GPU benchmarks use the paper's
     planner: PlannerConfig = PlannerConfig(samples=64, refine=2, lbfgs_steps=6)
@@ -107,7 +111,13 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         raise ValueError("the scripted target sequence breaks the constraint set; lower target_steps")
     target, target_grip = rollout_target(plant, target_actions, n)
     controller = Controller(ckpt.model_config, ckpt.params, config.planner, bounds, config.cost)
-    log = run_closed_loop(plant, controller, target, config.steps, n, config.seed, progress=progress)
+    perception = None
+    if config.perception:
+        from soijax.perception import PerceptionConfig
+
+        perception = PerceptionConfig(n_particles=n)
+    log = run_closed_loop(plant, controller, target, config.steps, n, config.seed, progress=progress,
+                          perception=perception)
     initial_cm, final_cm = 100 * float(log.distance[0]), 100 * float(log.distance[-1])
     success = bool(log.distance[-1] < config.threshold)
     fig = loops_png(
