@@ -16,10 +16,10 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null
 case $PART in
 1)
-  (cd benchmarks && timeout 120 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -20)
-  timeout 230 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper
-  timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
-  timeout 180 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
+  (cd benchmarks && timeout 100 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -20)
+  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper
+  timeout 45 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
+  timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$OUT/gen_600x120.json" 2>&1 | tail -2 ;;
 2) timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples variants ;;
 3) timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 sweeps batch ;;
