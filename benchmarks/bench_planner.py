@@ -60,7 +60,7 @@ def scene(n: int, key):
 # the compiled-program variants that a GPU timing depends on (defaults are the library's)
 # (matmul_precision: jax.default_matmul_precision while tracing; "default" is XLA's choice,
 # TF32 on recent NVIDIA GPUs, "bfloat16" rounds matmul inputs to bf16 and accumulates in f32)
-VARIANTS = dict(unroll_horizon=True, unroll_lbfgs=False, sinkhorn_unroll=True, sinkhorn_solver="fused",
+VARIANTS = dict(unroll_horizon=None, unroll_lbfgs=False, sinkhorn_unroll=None, sinkhorn_solver="fused",
                 matmul_precision="default")
 
 
@@ -154,7 +154,8 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=20)
     for k, v in VARIANTS.items():
         ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None,
-                        type=(lambda x: x.lower() in ("1", "true", "yes")) if isinstance(v, bool) else str,
+                        type=(lambda x: x.lower() in ("1", "true", "yes")) if k != "sinkhorn_solver"
+                        and k != "matmul_precision" else str,
                         help=f"compiled-program variant (default {v})")
     ap.add_argument("--json", default=None, help="also write the result here")
     ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")

@@ -44,7 +44,8 @@ def main(argv=None) -> None:
     ap.add_argument("--solves", type=int, default=3)
     for k, v in VARIANTS.items():
         ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None,
-                        type=(lambda x: x.lower() in ("1", "true", "yes")) if isinstance(v, bool) else str)
+                        type=(lambda x: x.lower() in ("1", "true", "yes")) if k not in ("sinkhorn_solver",
+                        "matmul_precision") else str)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     cfg = dict(PRESETS[args.preset])

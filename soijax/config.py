@@ -32,7 +32,11 @@ def _converter(default: Any, annotation: Any):
     if isinstance(default, tuple):
         inner = type(default[0]) if default else float
         return lambda s: tuple(inner(x) for x in s.split(",") if x != "")
-    if default is None:
+    if default is None:  # Optional[X]: parse as X, "none" / "auto" for None
+        inner = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if len(inner) == 1 and inner[0] in (bool, int, float, str):
+            parse = _parse_bool if inner[0] is bool else inner[0]
+            return lambda s: None if s.strip().lower() in ("none", "auto") else parse(s)
         return str
     return type(default)
 

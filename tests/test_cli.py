@@ -68,6 +68,12 @@ def test_config_overrides_reach_nested_dataclasses():
         parser.parse_args(["--demo.planner.terminal_only", "maybe"])
     with pytest.raises(ValueError):  # validation re-runs on the overridden config
         from_options(parser.parse_args(["--demo.planner.refine", "999"]), "demo", DemoConfig())
+    # Optional[bool] fields: true / false, or auto (None) for the default behaviour
+    on = from_options(parser.parse_args(["--demo.planner.unroll_horizon", "true", "--demo.cost.sinkhorn_unroll",
+                                         "false", "--demo.perception", "yes"]), "demo", DemoConfig())
+    assert on.planner.unroll_horizon is True and on.cost.sinkhorn_unroll is False and on.perception is True
+    auto = from_options(parser.parse_args(["--demo.planner.unroll_horizon", "auto"]), "demo", DemoConfig())
+    assert auto.planner.unroll_horizon is None
 
 
 def test_demo_succeeds_and_writes_its_figures(tmp_path, capsys):

@@ -22,7 +22,7 @@ import numpy as np
 from soijax import constraints as cons
 from soijax import costs
 from soijax.dynamics import model as model_lib
-from soijax.planning.mpc import PlannerConfig, PlanResult, plan, shift
+from soijax.planning.mpc import PlannerConfig, PlanResult, on_accelerator, plan, shift
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +34,8 @@ class CostConfig:
     sinkhorn_epsilon: float = 2e-3
     sinkhorn_iterations: int = 30
     sinkhorn_solver: str = "fused"  # same plan as ott's solver, fewer kernels (soijax.costs.sinkhorn_plan)
-    sinkhorn_unroll: bool = True  # straight-line iterations: no per-iteration loop check on a GPU
+    # straight-line iterations (no per-iteration loop check on a GPU); None: on accelerators only
+    sinkhorn_unroll: Optional[bool] = None
 
 
 def particle_cost(config: CostConfig):
@@ -44,7 +45,8 @@ def particle_cost(config: CostConfig):
         return costs.hybrid(
             state.current, target, config.alpha, config.beta,
             epsilon=config.sinkhorn_epsilon, iterations=config.sinkhorn_iterations,
-            solver=config.sinkhorn_solver, unroll=config.sinkhorn_unroll,
+            solver=config.sinkhorn_solver,
+            unroll=on_accelerator() if config.sinkhorn_unroll is None else config.sinkhorn_unroll,
         )
 
     return stage_cost

@@ -52,6 +52,8 @@ class PlannerConfig:
         (``jaxopt.LBFGS``, unmaintained upstream but still selectable).
       unroll_horizon: unroll the rollout over the horizon in the compiled
         program (a GPU pays a device-to-host loop check per rolled iteration).
+        None (default): unrolled on an accelerator, rolled on a CPU, where it
+        runs as fast and compiles in half the time (measured).
       unroll_lbfgs: likewise for the L-BFGS iterations (optax only; longer
         compiles, so off by default).
     """
@@ -67,7 +69,7 @@ class PlannerConfig:
     shoot_radius: float = 0.95
     tol: float = 1e-6
     optimizer: str = "optax"
-    unroll_horizon: bool = True
+    unroll_horizon: Optional[bool] = None
     unroll_lbfgs: bool = False
 
     def __post_init__(self):
@@ -152,6 +154,11 @@ def trajectory_cost(
     if terminal_only:
         return stage_cost(last, target)
     return jnp.sum(jax.vmap(stage_cost, in_axes=(0, None))(states, target))
+
+
+def on_accelerator() -> bool:
+    """Whether JAX's default backend is an accelerator (what the ``None`` unroll settings follow)."""
+    return jax.default_backend() != "cpu"
 
 
 def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
@@ -261,13 +268,13 @@ def plan(
       :class:`PlanResult`.
     """
     dtype = grippers.dtype
+    unroll = on_accelerator() if config.unroll_horizon is None else config.unroll_horizon
 
     def actions_of(u):
         return feasible_actions(bounds, grippers, u)[0]
 
     def objective(u):
-        return trajectory_cost(dynamics, stage_cost, state, target, actions_of(u), config.terminal_only,
-                               config.unroll_horizon)
+        return trajectory_cost(dynamics, stage_cost, state, target, actions_of(u), config.terminal_only, unroll)
 
     u_samples = _sample_u(key, bounds, config, dtype)
     if warm_start is not None:
@@ -284,8 +291,7 @@ def plan(
     use_refined = v_best[i] <= shooting_cost
     u = jnp.where(use_refined, u_best[i], u_samples[idx[0]])
     actions, grips = feasible_actions(bounds, grippers, u)
-    cost = trajectory_cost(dynamics, stage_cost, state, target, actions, config.terminal_only,
-                           config.unroll_horizon)
+    cost = trajectory_cost(dynamics, stage_cost, state, target, actions, config.terminal_only, unroll)
     grad_norm = jnp.where(use_refined, g_best[i], jnp.inf)
     return PlanResult(
         actions=actions,
