@@ -26,13 +26,28 @@ from bench_planner import PRESETS, VARIANTS, make_solve, precision
 
 
 def kernel_events(trace: dict):
-    """Complete events of device streams (pid names mentioning a GPU / stream)."""
-    names = {}
+    """Kernel events of the device streams, and a {process/thread: events} summary.
+
+    A GPU process of a jax trace holds "XLA Modules" and "XLA Ops" lines as well as one
+    line per CUDA stream; only the stream lines are kernels (the others would count
+    every kernel again), so they are kept when present.
+    """
+    procs, threads = {}, {}
     for ev in trace.get("traceEvents", []):
         if ev.get("ph") == "M" and ev.get("name") == "process_name":
-            names[ev["pid"]] = ev.get("args", {}).get("name", "")
-    device = {pid for pid, n in names.items() if "gpu" in n.lower() or "stream" in n.lower() or "device" in n.lower()}
-    return [ev for ev in trace.get("traceEvents", []) if ev.get("ph") == "X" and ev.get("pid") in device], names
+            procs[ev["pid"]] = ev.get("args", {}).get("name", "")
+        elif ev.get("ph") == "M" and ev.get("name") == "thread_name":
+            threads[(ev["pid"], ev.get("tid"))] = ev.get("args", {}).get("name", "")
+    device = {pid for pid, n in procs.items() if "gpu" in n.lower() or "device" in n.lower()}
+    complete = [ev for ev in trace.get("traceEvents", []) if ev.get("ph") == "X" and ev.get("pid") in device]
+    lines = {}
+    for ev in complete:
+        key = f"{procs.get(ev['pid'], ev['pid'])} / {threads.get((ev['pid'], ev.get('tid')), ev.get('tid'))}"
+        lines[key] = lines.get(key, 0) + 1
+    streams = {k for k, name in threads.items() if k[0] in device and "stream" in name.lower()}
+    if streams:
+        complete = [ev for ev in complete if (ev["pid"], ev.get("tid")) in streams]
+    return complete, lines
 
 
 def main(argv=None) -> None:
@@ -68,14 +83,14 @@ def main(argv=None) -> None:
     if files:
         with gzip.open(files[0], "rt") as f:
             trace = json.load(f)
-        evs, names = kernel_events(trace)
+        evs, lines = kernel_events(trace)
         by_name = collections.defaultdict(lambda: [0, 0.0])
         for ev in evs:
             by_name[ev.get("name", "?")][0] += 1
             by_name[ev.get("name", "?")][1] += ev.get("dur", 0.0)
         busy_ms = sum(ev.get("dur", 0.0) for ev in evs) / 1e3
         out.update({
-            "processes": sorted(set(names.values())),
+            "trace_lines": lines,
             "kernels_per_solve": len(evs) / args.solves,
             "gpu_busy_ms_per_solve": busy_ms / args.solves,
             "top_kernels": sorted(([k, v[0] / args.solves, v[1] / 1e3 / args.solves] for k, v in by_name.items()),
