@@ -15,9 +15,22 @@ from soijax.dynamics import DynState, ModelConfig, TrainConfig, load_checkpoint,
 from soijax.distributed import initialize, make_mesh, replicate, shard_batch  # noqa: E402
 from soijax.planning import Controller, CostConfig, PlannerConfig, PlanResult, ShardedController, plan  # noqa: E402
 
+_LAZY = {"perception": None, "PerceptionConfig": "PerceptionConfig", "perceive": "perceive"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        module = importlib.import_module("soijax.perception")
+        return module if _LAZY[name] is None else getattr(module, _LAZY[name])
+    raise AttributeError(f"module 'soijax' has no attribute {name!r}")
+
+
 __all__ = [
     "Bounds", "Controller", "CostConfig", "DynState", "ModelConfig", "PlanResult", "PlannerConfig",
     "ShardedController", "TrainConfig", "chamfer", "chamfer_mean", "config", "constraints", "costs",
     "distributed", "exact_emd", "geodesic_distance", "graph", "hybrid", "hybrid_metric", "initialize",
-    "load_checkpoint", "make_mesh", "plan", "replicate", "save_checkpoint", "shard_batch", "sinkhorn_emd",
+    "load_checkpoint", "make_mesh", "perceive", "perception", "PerceptionConfig", "plan", "replicate",
+    "save_checkpoint", "shard_batch", "sinkhorn_emd",
 ]

@@ -457,3 +457,14 @@ def test_closed_loop_on_perceived_particles():
     np.testing.assert_array_equal(log.particles[0], truth0)
     np.testing.assert_array_equal(log.particles[-1], plant.particles(n))
     np.testing.assert_allclose(log.distance[-1], costs.hybrid_metric(plant.particles(n), target), rtol=1e-6)
+
+
+def test_package_exports_perception_lazily():
+    """``soijax.PerceptionConfig`` works; neither ``import soijax`` nor the config loads Open3D."""
+    import subprocess
+    import sys
+
+    code = ("import sys, soijax; assert 'open3d' not in sys.modules; "
+            "assert soijax.PerceptionConfig is soijax.perception.PerceptionConfig; "
+            "assert soijax.perceive is soijax.perception.perceive; assert 'open3d' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
