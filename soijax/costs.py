@@ -168,6 +168,11 @@ def chamfer_mean(x, y, squared=True):
 # ----------------------------------------------------------------------------
 
 
+def _anneal_decay(anneal, iterations):
+    """Per-iteration factor taking epsilon's multiplier from ``anneal`` to 1 over the annealed fraction."""
+    return (1.0 / anneal) ** (1.0 / max(1.0, _ANNEAL_FRACTION * iterations))
+
+
 def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll=False):
     """ott's annealed, over-relaxed log-domain Sinkhorn as one ``fori_loop`` (see ``sinkhorn_plan``)."""
     cost = _dists(x, y)  # (n, m)
@@ -176,7 +181,7 @@ def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll=F
     log_b = -jnp.log(jnp.asarray(m, cost.dtype))
     w = relaxation
     if anneal > 1.0:
-        decay = (1.0 / anneal) ** (1.0 / max(1.0, _ANNEAL_FRACTION * iterations))
+        decay = _anneal_decay(anneal, iterations)
         eps_at = lambda it: epsilon * jnp.maximum(anneal * decay**it, 1.0)  # noqa: E731
     else:
         eps_at = lambda it: epsilon + 0.0 * it  # noqa: E731
@@ -266,8 +271,7 @@ def sinkhorn_plan(
     if solver != "ott":
         raise ValueError(f"solver must be 'ott' or 'fused', got {solver!r}")
     if anneal > 1.0:
-        decay = (1.0 / anneal) ** (1.0 / max(1.0, _ANNEAL_FRACTION * iterations))
-        eps = epsilon_scheduler.Epsilon(target=epsilon, init=anneal, decay=decay)
+        eps = epsilon_scheduler.Epsilon(target=epsilon, init=anneal, decay=_anneal_decay(anneal, iterations))
     else:
         eps = epsilon
     geom = pointcloud.PointCloud(x, y, cost_fn=ott_costs.Euclidean(), epsilon=eps)
