@@ -22,7 +22,7 @@ import numpy as np
 from soijax import constraints as cons
 from soijax import costs
 from soijax.dynamics import model as model_lib
-from soijax.planning.mpc import PlannerConfig, PlanResult, on_accelerator, plan, shift
+from soijax.planning.mpc import PlannerConfig, PlanResult, plan, resolve_unroll, shift
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +46,7 @@ def particle_cost(config: CostConfig):
             state.current, target, config.alpha, config.beta,
             epsilon=config.sinkhorn_epsilon, iterations=config.sinkhorn_iterations,
             solver=config.sinkhorn_solver,
-            unroll=on_accelerator() if config.sinkhorn_unroll is None else config.sinkhorn_unroll,
+            unroll=resolve_unroll(config.sinkhorn_unroll),
         )
 
     return stage_cost
@@ -146,12 +146,17 @@ def run_closed_loop(
         from soijax.perception import observer
 
         observe = observer(perception, n_particles=n_particles)
-    observe = observe or (lambda p: p.particles(n_particles))
+
+    def look():
+        """(what the planner is given, the simulator's particles): read once when they are the same."""
+        truth = np.asarray(plant.particles(n_particles))
+        return (truth if observe is None else np.asarray(observe(plant))), truth
+
     target_j = jnp.asarray(target, jnp.float32)
     key = jax.random.PRNGKey(seed)
     warm = None
-    obs = [np.asarray(observe(plant))]
-    truth = [np.asarray(plant.particles(n_particles))]
+    o, t = look()
+    obs, truth = [o], [t]
     hist = [obs[-1]] * h
     grips = [plant.gripper_pose()]
     resid = [float(np.max(plant.closing_residual()))]
@@ -170,8 +175,9 @@ def run_closed_loop(
         solve_ms.append((time.perf_counter() - t0) * 1e3)
         warm = shift(res.actions)
         plant.step(a)
-        obs.append(np.asarray(observe(plant)))
-        truth.append(np.asarray(plant.particles(n_particles)))
+        o, t = look()
+        obs.append(o)
+        truth.append(t)
         hist.append(obs[-1])
         grips.append(plant.gripper_pose())
         resid.append(float(np.max(plant.closing_residual())))

@@ -148,7 +148,7 @@ def trajectory_cost(
 
     def body(s, a):
         s = dynamics(s, a)
-        return s, s
+        return s, None if terminal_only else s
 
     last, states = jax.lax.scan(body, state, actions, unroll=unroll)
     if terminal_only:
@@ -156,9 +156,9 @@ def trajectory_cost(
     return jnp.sum(jax.vmap(stage_cost, in_axes=(0, None))(states, target))
 
 
-def on_accelerator() -> bool:
-    """Whether JAX's default backend is an accelerator (what the ``None`` unroll settings follow)."""
-    return jax.default_backend() != "cpu"
+def resolve_unroll(setting: Optional[bool]) -> bool:
+    """An unroll setting, ``None`` meaning: unroll on an accelerator, not on a CPU."""
+    return jax.default_backend() != "cpu" if setting is None else setting
 
 
 def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
@@ -268,7 +268,7 @@ def plan(
       :class:`PlanResult`.
     """
     dtype = grippers.dtype
-    unroll = on_accelerator() if config.unroll_horizon is None else config.unroll_horizon
+    unroll = resolve_unroll(config.unroll_horizon)
 
     def actions_of(u):
         return feasible_actions(bounds, grippers, u)[0]
