@@ -387,3 +387,20 @@ def test_plan_is_deterministic_and_jit_matches_eager(grip_plan):
 def test_invalid_planner_config_raises(kwargs):
     with pytest.raises(ValueError):
         PlannerConfig(**kwargs)
+
+
+@pytest.mark.parametrize("unroll", [False, True])
+def test_trajectory_cost_sums_stages_or_takes_the_last(unroll):
+    """Σ_t L(x_t) over the rollout, or L(x_T) alone, against a Python loop."""
+    dynamics = lambda x, a: 0.9 * x + a[:2]  # noqa: E731
+    stage = lambda x, target: jnp.sum((x - target) ** 2)  # noqa: E731
+    x0, target = jnp.array([0.3, -0.2]), jnp.array([0.1, 0.4])
+    actions = jnp.asarray(np.random.default_rng(3).normal(size=(5, 8)), jnp.float32) * 0.1
+    xs, x = [], x0
+    for a in actions:
+        x = dynamics(x, a)
+        xs.append(float(stage(x, target)))
+    total = trajectory_cost(dynamics, stage, x0, target, actions, False, unroll)
+    last = trajectory_cost(dynamics, stage, x0, target, actions, True, unroll)
+    np.testing.assert_allclose(float(total), sum(xs), rtol=1e-5)
+    np.testing.assert_allclose(float(last), xs[-1], rtol=1e-5)
