@@ -490,7 +490,7 @@ def test_checkpoint_roundtrip_bit_exact(params, state, action, tmp_path):
     )
     extra = {"epoch": 3, "val_loss": 0.125, "nested": {"a": [1, 2]}}
     path = ckpt_lib.save_checkpoint(tmp_path / "sub" / "c.msgpack", noisy, _CKPT_CFG, extra)
-    assert path.is_file() and not path.with_name(path.name + ".tmp").exists()
+    assert path.is_file() and not list(path.parent.glob("*.tmp"))  # no temporary file left, dotted or not
     ck = ckpt_lib.load_checkpoint(path)
     _assert_trees_bit_equal(ck.params, noisy)
     assert ck.model_config == _CKPT_CFG and ck.model_config != CFG

@@ -131,7 +131,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import time
 import warnings
 import zipfile
@@ -145,6 +144,7 @@ from soijax.config import from_dict
 from soijax.constraints import Bounds
 from soijax.data.host import generate_batch_host, obs_frames, render_frame
 from soijax.data.policy import PolicyConfig, episode_keys, random_action
+from soijax.fileio import atomic_write, atomic_write_bytes
 from soijax.sim import env as sim_env
 from soijax.sim.cameras import CameraConfig, camera_rig
 from soijax.sim.scene import LoopParams, SimParams
@@ -155,7 +155,7 @@ READ_VERSIONS = (1, 2)  # versions load_dataset reads
 META_FILE = "meta.json"
 CHUNK_PATTERN = "episodes_{:05d}.npz"
 _CHUNK_RE = re.compile(r"^episodes_(\d{5,})\.npz$")
-_TMP_RE = re.compile(r"^\.episodes_(\d{5,})\.npz\..*\.tmp$")  # what _atomic_write_bytes leaves if killed
+_TMP_RE = re.compile(r"^\.episodes_(\d{5,})\.npz\..*\.tmp$")  # what soijax.fileio.atomic_write leaves if killed
 
 # arrays of every chunk (``state`` absent from version-1 datasets), loaded by load_dataset
 ARRAY_NAMES = ("particles", "grippers", "handles", "actions", "residual", "state", "episode_index")
@@ -415,30 +415,12 @@ def rest_data(mj_model, config: "GenerateConfig | None" = None):
     return rest_mjx_data(config.loop, config.sim, mj_model)
 
 
-def _atomic_write_bytes(path: str, write) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def _write_json(path: str, obj) -> None:
-    _atomic_write_bytes(path, lambda f: f.write((json.dumps(obj, indent=2) + "\n").encode()))
+    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def _write_chunk(path: str, arrays: Dict[str, np.ndarray]) -> None:
-    _atomic_write_bytes(path, lambda f: np.savez(f, **arrays))
+    atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
 def _soijax_version() -> Optional[str]:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -23,6 +22,7 @@ from flax import serialization
 
 from soijax.config import from_dict
 from soijax.dynamics.model import ModelConfig
+from soijax.fileio import atomic_write_bytes
 
 FORMAT = "soijax-checkpoint"
 VERSION = 1
@@ -45,9 +45,7 @@ def save_checkpoint(path, params, model_config: ModelConfig, extra: dict | None 
         "extra": json.dumps(extra or {}),
         "params": jax.tree.map(np.asarray, serialization.to_state_dict(params)),
     }
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(serialization.msgpack_serialize(state))
-    os.replace(tmp, path)
+    atomic_write_bytes(path, serialization.msgpack_serialize(state))
     return path
 
 

@@ -35,6 +35,7 @@ from soijax import costs
 from soijax.data.dataset import split_episodes
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
+from soijax.fileio import atomic_write_bytes
 
 SLEEP_ENV = "SOIJAX_TRAIN_SLEEP"  # test-only: seconds to sleep after each epoch
 # TrainConfig fields a resumed run may change without changing its result
@@ -181,9 +182,7 @@ def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, hist
         "best_val": float(best[0]), "best_epoch": int(best[1]),
         "history": json.dumps(history), "rng": json.dumps(rng.bit_generator.state),
     }
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(serialization.msgpack_serialize(state))
-    os.replace(tmp, path)  # atomic: a kill leaves the old state or the new one
+    atomic_write_bytes(path, serialization.msgpack_serialize(state))  # a kill leaves the old state or the new one
 
 
 def _load_resume(path: Path, key: str, params, opt_state, rng):
