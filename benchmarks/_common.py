@@ -1,6 +1,8 @@
 """Helpers shared by the benchmark scripts."""
 
+import json
 import os
+from pathlib import Path
 
 import jax
 
@@ -36,3 +38,20 @@ def finish(args, result: dict, describe, write_results, summary: str) -> None:
             json.dump(result, f, indent=2)
     if not args.no_write:
         write_results(result)
+
+
+def add_output_args(ap) -> None:
+    """``--json``, ``--no-write`` and ``--from-json``, the same in every benchmark."""
+    ap.add_argument("--json", default=None, help="also write the result(s) here")
+    ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")
+    ap.add_argument("--from-json", nargs="+", default=None,
+                    help="only record results measured elsewhere (e.g. on a GPU machine) into RESULTS.md")
+
+
+def record_json(files, write_results, key=None) -> None:
+    """Record results measured elsewhere: each file holds one result, a list of them, or a list under ``key``."""
+    for f in files:
+        data = json.loads(Path(f).read_text())
+        data = data[key] if key else data
+        for r in data if isinstance(data, list) else [data]:
+            write_results(r)

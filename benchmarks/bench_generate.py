@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import jax
-from _common import device_name, finish, record_row
+from _common import add_output_args, device_name, finish, record_json, record_row
 
 from soijax.data.dataset import GenerateConfig, generate
 
@@ -71,13 +71,10 @@ def main(argv=None) -> None:
     ap.add_argument("--actions", type=int, default=20)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--frames-per-action", type=int, default=None, help="frames recorded per action, if supported")
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--no-write", action="store_true")
-    ap.add_argument("--from-json", nargs="+", default=None, help="only record results measured elsewhere")
+    add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
-        for f in args.from_json:
-            write_results(json.loads(Path(f).read_text()))
+        record_json(args.from_json, write_results)
         return
     cfg = GenerateConfig(n_episodes=args.episodes, actions_per_episode=args.actions, batch_size=args.batch,
                          backend=args.backend)

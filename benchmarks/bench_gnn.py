@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import device_name, record_row
+from _common import add_output_args, device_name, record_json, record_row
 
 from bench_planner import scene
 from soijax.dynamics import DynState, ModelConfig, init_params, step
@@ -71,14 +71,10 @@ def main(argv=None) -> None:
     ap.add_argument("--particles", type=int, default=128)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 1024])
     ap.add_argument("--repeats", type=int, default=50)
-    ap.add_argument("--json", default=None, help="write the results (a list) here")
-    ap.add_argument("--no-write", action="store_true")
-    ap.add_argument("--from-json", nargs="+", default=None, help="only record results measured elsewhere")
+    add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
-        for f in args.from_json:
-            for r in json.loads(Path(f).read_text()):
-                write_results(r)
+        record_json(args.from_json, write_results)
         return
     results = [run(args.hidden, args.particles, b, args.repeats) for b in args.batch]
     for r in results:

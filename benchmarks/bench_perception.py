@@ -20,13 +20,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import json
 import os
 import time
-from pathlib import Path
 
 import numpy as np
-from _common import device_name, finish, record_row
+from _common import add_output_args, device_name, finish, record_json, record_row
 
 from soijax.sim import cameras as C  # noqa: I001  (GL backend before mujoco renders)
 
@@ -116,13 +114,10 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--no-write", action="store_true")
-    ap.add_argument("--from-json", nargs="+", default=None, help="only record results measured elsewhere")
+    add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
-        for f in args.from_json:
-            write_results(json.loads(Path(f).read_text()))
+        record_json(args.from_json, write_results)
         return
     load = os.getloadavg()[0]
     frames = make_frames(args.frames, args.seed)

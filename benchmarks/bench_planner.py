@@ -13,14 +13,12 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import jax
-from _common import device_name, finish, record_row
+from _common import add_output_args, device_name, finish, record_json, record_row
 import jax.numpy as jnp
 import numpy as np
 
@@ -143,32 +141,39 @@ def write_results(r: dict) -> None:
                f" {r['median_ms']:.1f} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {jax_version} | {r['date']} |\n")
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_config_args(ap, variants: bool = True) -> None:
+    """``--preset``, one option per preset field, and (``variants``) the compiled-program variants."""
     ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     for k in PRESETS["paper"]:
         ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
+    if variants:
+        for k, v in VARIANTS.items():
+            parse = str if isinstance(v, str) else (lambda x: x.lower() in ("1", "true", "yes"))
+            ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None, type=parse,
+                            help=f"compiled-program variant (default {v})")
+
+
+def config_from_args(args) -> tuple[dict, dict]:
+    """``(configuration, variant overrides)`` from :func:`add_config_args`'s options."""
+    cfg = dict(PRESETS[args.preset])
+    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
+    variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k, None) is not None}
+    return cfg, variant
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_config_args(ap)
     ap.add_argument("--linesearch", default="backtracking", choices=["backtracking", "zoom", "none"])
     ap.add_argument("--optimizer", default="optax", choices=["optax", "jaxopt"])
     ap.add_argument("--batch", type=int, default=0, help="solve this many independent scenes in one call")
     ap.add_argument("--repeats", type=int, default=20)
-    for k, v in VARIANTS.items():
-        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None,
-                        type=(lambda x: x.lower() in ("1", "true", "yes")) if k != "sinkhorn_solver"
-                        and k != "matmul_precision" else str,
-                        help=f"compiled-program variant (default {v})")
-    ap.add_argument("--json", default=None, help="also write the result here")
-    ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")
-    ap.add_argument("--from-json", nargs="+", default=None,
-                    help="only record results measured elsewhere (e.g. on a GPU machine) into RESULTS.md")
+    add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
-        for f in args.from_json:
-            write_results(json.loads(Path(f).read_text()))
+        record_json(args.from_json, write_results)
         return
-    cfg = dict(PRESETS[args.preset])
-    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
-    variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k) is not None}
+    cfg, variant = config_from_args(args)
     r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer, variant)
     finish(args, r, describe, write_results,
            f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "

@@ -46,6 +46,7 @@ def _parse(argv=None):
     ap.add_argument("--plan-batch", type=int, default=16, help="scenes per batched solve")
     ap.add_argument("--samples", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
+    # (not _common.add_output_args: _common imports jax, which must wait for XLA_FLAGS)
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--from-json", nargs="+", default=None, help="only record results measured elsewhere")
@@ -68,7 +69,7 @@ from pathlib import Path  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import device_name, finish, record_row  # noqa: E402
+from _common import device_name, finish, record_json, record_row  # noqa: E402
 
 from soijax import distributed as dist  # noqa: E402
 
@@ -199,9 +200,7 @@ def write_results(r: dict) -> None:
 
 def main(a) -> None:
     if a.from_json:
-        for f in a.from_json:
-            for r in json.loads(Path(f).read_text())["rows"]:
-                write_results(r)
+        record_json(a.from_json, write_results, key="rows")
         return
     avail = len(jax.devices())
     rows = []

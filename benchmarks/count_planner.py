@@ -18,7 +18,7 @@ import json
 import jax
 import jax.numpy as jnp
 
-from bench_planner import PRESETS, scene
+from bench_planner import add_config_args, config_from_args, scene
 from soijax import constraints as cons
 from soijax.dynamics import DynState, ModelConfig, init_params, step
 from soijax.planning import CostConfig, mpc
@@ -37,13 +37,10 @@ def flops(f, *args) -> float:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
-    for k in PRESETS["paper"]:
-        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
+    add_config_args(ap, variants=False)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    cfg = dict(PRESETS[args.preset])
-    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
+    cfg, _ = config_from_args(args)
     mcfg = ModelConfig(hidden=cfg["hidden"])
     n, T = cfg["particles"], cfg["horizon"]
     params = init_params(mcfg, jax.random.PRNGKey(0), n)

@@ -22,7 +22,7 @@ import time
 
 import jax
 
-from bench_planner import PRESETS, VARIANTS, make_solve, precision
+from bench_planner import add_config_args, config_from_args, make_solve, precision
 
 
 def kernel_events(trace: dict):
@@ -52,20 +52,12 @@ def kernel_events(trace: dict):
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
-    for k in PRESETS["paper"]:
-        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
+    add_config_args(ap)
     ap.add_argument("--linesearch", default="none", choices=["backtracking", "zoom", "none"])
     ap.add_argument("--solves", type=int, default=3)
-    for k, v in VARIANTS.items():
-        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None,
-                        type=(lambda x: x.lower() in ("1", "true", "yes")) if k not in ("sinkhorn_solver",
-                        "matmul_precision") else str)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    cfg = dict(PRESETS[args.preset])
-    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
-    variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k) is not None}
+    cfg, variant = config_from_args(args)
     solve, _, variant = make_solve(cfg, args.linesearch, 0, "optax", variant)
     ctx = precision(variant)
     ctx.__enter__()  # traced (and timed) under the variant's matmul precision
