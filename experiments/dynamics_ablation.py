@@ -12,7 +12,8 @@ the horizon), ``<out>/<study>.json`` (every number, the seed and configurations)
     python experiments/dynamics_ablation.py --study loss --episodes 600 --epochs 120 --hidden 300
 
 Metrics (host side, per frame, then mean ± std over test windows): CD is the mean
-nearest-neighbour distance, ½(mean_x min_y |x−y| + mean_y min_x |x−y|); EMD the
+nearest-neighbour distance, ½(mean_x min_y |x−y| + mean_y min_x |x−y|)
+(``soijax.costs.chamfer_mean(squared=False)``); EMD the
 exact assignment's mean distance (``soijax.costs.exact_emd``); GD the geodesic
 distance of ``soijax.costs.geodesic_distance``.
 """
@@ -29,7 +30,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.spatial
 
 from soijax import costs
 from soijax.data.dataset import GenerateConfig, generate, load_dataset, split_episodes
@@ -47,14 +47,10 @@ STUDIES = {
 }
 
 
-def chamfer_cm(x: np.ndarray, y: np.ndarray) -> float:
-    dx = scipy.spatial.cKDTree(y).query(x)[0]
-    dy = scipy.spatial.cKDTree(x).query(y)[0]
-    return 50.0 * (dx.mean() + dy.mean())
-
-
 def metrics_cm(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
-    return chamfer_cm(x, y), 100.0 * costs.exact_emd(x, y), 100.0 * costs.geodesic_distance(x, y)
+    """CD (per-point mean, as ``experiments/sampling_table.py``), exact EMD and GD, in cm."""
+    cd = float(costs.chamfer_mean(x, y, squared=False))
+    return 100.0 * cd, 100.0 * costs.exact_emd(x, y), 100.0 * costs.geodesic_distance(x, y)
 
 
 def test_windows(n_ep: int, n_frames: int, horizon: int, split, seed: int, count: int, rng) -> np.ndarray:
