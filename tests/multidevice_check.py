@@ -32,6 +32,18 @@ def _maxdiff(a, b) -> float:
                for x, y in zip(la, lb))
 
 
+def synthetic_episodes(E: int = 6, F: int = 5, N: int = 16, seed: int = 0):
+    """(particles (E, F, N, 3), grippers, actions, ring (N, 3)): a jittered ring, for the training checks."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 2 * np.pi, N, endpoint=False)
+    ring = np.stack([0.1 * np.cos(t), 0.1 * np.sin(t), np.zeros(N)], 1)
+    particles = (ring + 0.003 * rng.normal(size=(E, F, N, 3))).astype(np.float32)
+    grippers = np.zeros((E, F, 2, 4), np.float32)
+    grippers[..., 0, :3], grippers[..., 1, :3] = particles[:, :, 0], particles[:, :, N // 2]
+    actions = (0.005 * rng.normal(size=(E, F - 1, 8))).astype(np.float32)
+    return particles, grippers, actions, ring
+
+
 def check_generate() -> dict:
     from soijax.data.dataset import GenerateConfig, generate, load_dataset
     from soijax.sim.scene import LoopParams
@@ -56,14 +68,8 @@ def check_train() -> dict:
     from soijax.dynamics import model as M
     from soijax.dynamics import training as T
 
-    rng = np.random.default_rng(0)
-    E, F, N = 6, 5, 16
-    t = np.linspace(0, 2 * np.pi, N, endpoint=False)
-    ring = np.stack([0.1 * np.cos(t), 0.1 * np.sin(t), np.zeros(N)], 1)
-    particles = (ring + 0.003 * rng.normal(size=(E, F, N, 3))).astype(np.float32)
-    grippers = np.zeros((E, F, 2, 4), np.float32)
-    grippers[..., 0, :3], grippers[..., 1, :3] = particles[:, :, 0], particles[:, :, N // 2]
-    actions = (0.005 * rng.normal(size=(E, F - 1, 8))).astype(np.float32)
+    particles, grippers, actions, _ = synthetic_episodes()
+    E, F, N = particles.shape[:3]
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)
     # batch 6 over 4 devices: two zero-weight windows pad it; eval batch 5 likewise
     tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, sinkhorn_iterations=5, eval_batch=5, devices=1)

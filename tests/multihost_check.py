@@ -26,14 +26,10 @@ def _problem():
     from soijax.dynamics import training as T
     from soijax.planning import Controller, CostConfig, PlannerConfig
 
-    rng = np.random.default_rng(0)
-    E, F, N = 6, 5, 16
-    t = np.linspace(0, 2 * np.pi, N, endpoint=False)
-    ring = np.stack([0.1 * np.cos(t), 0.1 * np.sin(t), np.zeros(N)], 1)
-    particles = (ring + 0.003 * rng.normal(size=(E, F, N, 3))).astype(np.float32)
-    grippers = np.zeros((E, F, 2, 4), np.float32)
-    grippers[..., 0, :3], grippers[..., 1, :3] = particles[:, :, 0], particles[:, :, N // 2]
-    actions = (0.005 * rng.normal(size=(E, F - 1, 8))).astype(np.float32)
+    from multidevice_check import synthetic_episodes  # the same data as the single-host checks
+
+    particles, grippers, actions, ring = synthetic_episodes()
+    N = particles.shape[2]
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)
     tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, sinkhorn_iterations=5, eval_batch=5)
     ctrl = lambda params: Controller(mcfg, params, PlannerConfig(samples=8, refine=2, lbfgs_steps=2, horizon=2,  # noqa
