@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import statistics
 import time
@@ -118,6 +119,7 @@ def _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant
         "device": device_name(), "platform": jax.default_backend(),
         "versions": versions(), "python": platform.python_version(),
         "date": datetime.date.today().isoformat(), "traces": controller.traces,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 
@@ -129,6 +131,8 @@ def describe(r: dict) -> str:
     changed = {k: v for k, v in r.get("variant", VARIANTS).items() if VARIANTS[k] != v}
     if changed:
         text += "; " + ", ".join(f"{k}={v}" for k, v in changed.items())
+    if r.get("xla_flags"):
+        text += f"; XLA_FLAGS={r['xla_flags']}"
     if r.get("batch"):
         text += f"; batch of {r['batch']} scenes ({r['scenes_per_s']:.0f} scenes/s)"
     return text

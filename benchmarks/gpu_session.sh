@@ -2,27 +2,37 @@
 # Every GPU number of benchmarks/RESULTS.md, most important first, each written to
 # OUT_DIR as it finishes (a call cut short keeps what it made). One call of the
 # device tool runs at most 10 minutes, so the work comes in parts:
-#   bash benchmarks/gpu_session.sh OUT_DIR 1    # profile + paper solve + GNN + generation
-#   bash benchmarks/gpu_session.sh OUT_DIR 2    # samples sweep + variants
-#   bash benchmarks/gpu_session.sh OUT_DIR 3    # other sweeps + batch of 1024 scenes
+#   bash benchmarks/gpu_session.sh OUT_DIR 1      # profile, paper solve (+ CUDA-graph and bf16 variants), GNN
 #   bash benchmarks/gpu_session.sh OUT_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
+#   bash benchmarks/gpu_session.sh OUT_DIR 2      # samples sweep, batch of 1024 scenes, shooting only
+#   bash benchmarks/gpu_session.sh OUT_DIR 3      # particles / horizon / L-BFGS sweeps, other variants
+#   bash benchmarks/gpu_session.sh OUT_DIR gen    # generation, 600 episodes x 121 frames
+# Parts 2 and 3 run under $SWEEP_XLA_FLAGS (the flags part 1 found fastest; default none).
+# The persistent compilation cache lets a part reuse what an earlier part of the same
+# machine session compiled (the trace and the timing of one program compile once).
 # then, here: python benchmarks/bench_planner.py --from-json OUT_DIR/paper_*.json ... (see README)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: gpu_session.sh OUT_DIR PART}
 PART=${2:-1}
 mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1
+export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/soijax_jc}
+# XLA puts runs of kernels into CUDA graphs by default; WHILE and CONDITIONAL put whole loops in them
+CUDA_GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null
 case $PART in
 1)
-  (cd benchmarks && timeout 100 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -20)
-  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper
-  timeout 45 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
+  (cd benchmarks && timeout 150 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -16)
+  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none
+  XLA_FLAGS=$CUDA_GRAPHS timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none_graphs
+  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_bf16
+  timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
+  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_backtracking ;;
+2) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples batch lbfgs_0 ;;
+3) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 sweeps variants ;;
+gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$OUT/gen_600x120.json" 2>&1 | tail -2 ;;
-2) timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples variants ;;
-3) timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 sweeps batch ;;
 train)
   D=/tmp/soijax_bag_600
   t=$SECONDS; timeout 150 python3 -m soijax.cli --quiet generate $D --object bag \

@@ -8,7 +8,9 @@
 #   python benchmarks/bench_planner.py --from-json OUT_DIR/*.json
 #   python benchmarks/plot_scaling.py OUT_DIR/*.json
 # Usage: [PRESET=demo] [PYTHON=.venv/bin/python] bash benchmarks/run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]
-#   GROUP: paper variants samples sweeps batch (default: all, in that order)
+#   GROUP: paper variants samples sweeps batch (default: all, in that order), or one run:
+#   paper_none paper_none_graphs paper_bf16 paper_backtracking lbfgs_0
+# A run's JSON name says its program; XLA_FLAGS from the environment go into the JSON.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]}
@@ -24,6 +26,11 @@ paper)
   run paper_none --linesearch none
   run paper_backtracking --linesearch backtracking
   run paper_none_bf16 --linesearch none --matmul-precision bfloat16 ;;
+paper_none) run paper_none --linesearch none ;;
+paper_none_graphs) run paper_none_graphs --linesearch none ;;  # meant for XLA_FLAGS=<whole-loop CUDA graphs>
+paper_bf16) run paper_none_bf16 --linesearch none --matmul-precision bfloat16 ;;
+paper_backtracking) run paper_backtracking --linesearch backtracking ;;
+lbfgs_0) run lbfgs_0 --linesearch none --lbfgs-steps 0 ;;
 variants)
   run paper_none_rolled_sinkhorn --linesearch none --sinkhorn-unroll 0
   run paper_none_rolled_horizon --linesearch none --unroll-horizon 0

@@ -71,7 +71,7 @@ def main(argv=None) -> None:
             walls.append((time.perf_counter() - t0) * 1e3)
     files = glob.glob(os.path.join(d, "**", "*perfetto_trace.json.gz"), recursive=True)
     out = {"config": cfg, "linesearch": args.linesearch, "variant": variant, "wall_ms": walls, "device": jax.devices()[0].device_kind,
-           "jax": jax.__version__}
+           "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}
     if files:
         with gzip.open(files[0], "rt") as f:
             trace = json.load(f)

@@ -110,10 +110,28 @@ class BlockDense(nn.Module):
         self.kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(self.block_sizes), self.features))
         self.bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
 
+    def block_kernel(self, i: int) -> jax.Array:
+        """``W_i`` (block_sizes[i], features)."""
+        start = sum(self.block_sizes[:i])
+        return self.kernel[start:start + self.block_sizes[i]]
+
     def block(self, i: int, x: jax.Array) -> jax.Array:
         """``x (..., block_sizes[i]) @ W_i`` (no bias)."""
-        start = sum(self.block_sizes[:i])
-        return x @ self.kernel[start:start + self.block_sizes[i]]
+        return x @ self.block_kernel(i)
+
+    def blocks(self, x: jax.Array, *indices: int) -> jax.Array:
+        """``x @ [W_i | W_j | …]`` (no bias): one matrix product for several blocks of the same input.
+
+        Returns ``(..., features · len(indices))``; on a GPU one wide product is one kernel launch
+        where separate products would be several.
+        """
+        return x @ jnp.concatenate([self.block_kernel(i) for i in indices], axis=1)
+
+    def stacked(self, xs: Sequence[jax.Array], first: int) -> jax.Array:
+        """``Σ_j x_j @ W_{first+j}`` (no bias) as one product on the concatenated inputs."""
+        stop = first + len(xs)
+        start = sum(self.block_sizes[:first])
+        return jnp.concatenate(xs, axis=-1) @ self.kernel[start:sum(self.block_sizes[:stop])]
 
     def __call__(self, *xs: jax.Array) -> jax.Array:
         return sum(self.block(i, x) for i, x in enumerate(xs)) + self.bias
@@ -146,10 +164,11 @@ class ParticleGNN(nn.Module):
         node_term = particle.block(0, z_node) + particle.bias  # (n, w)
         for _ in range(self.config.propagation_steps):
             # receivers are the rows; senders[i, k] sends along slot k of particle i
-            recv, send = relation.block(1, h), relation.block(2, h)
+            # one product for W_r h and W_s h, one for W_1 agg + W_2 h: fewer, wider kernels
+            recv, send = jnp.split(relation.blocks(h, 1, 2), 2, axis=-1)
             effect = nn.relu(edge_term + recv[:, None, :] + send[senders]) * maskf
             agg = jnp.sum(effect, axis=1)
-            h = nn.relu(node_term + particle.block(1, agg) + particle.block(2, h)) + h
+            h = nn.relu(node_term + particle.stacked((agg, h), 1)) + h
         return MLP((w, w, 3), name="motion_predictor")(h)
 
 
