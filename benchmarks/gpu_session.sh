@@ -34,17 +34,17 @@ gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$OUT/gen_600x120.json" 2>&1 | tail -2 ;;
 train)
+  # the paper's bag dataset: 600 episodes of 20 actions, 6 frames an action (121 frames)
   D=/tmp/soijax_bag_600
-  t=$SECONDS; timeout 150 python3 -m soijax.cli --quiet generate $D --object bag \
-    --data.n_episodes 600 --data.actions_per_episode 20 --data.batch_size 600 --data.backend mjx
+  t=$SECONDS; timeout ${GEN_TIMEOUT:-150} python3 -m soijax.cli --quiet generate $D --object bag \
+    --data.n_episodes 600 --data.actions_per_episode 20 --data.frames_per_action 6 --data.batch_size 600 \
+    --data.backend mjx
   echo "generate wall $((SECONDS - t)) s"; t=$SECONDS
-  # the paper's training (Adam 5e-4, batch 32, 120 epochs, 70/15/15); the checkpoint's history holds
-  # the seconds of every epoch, so a run cut short still tells the time per epoch
-  timeout 400 python3 -m soijax.cli --quiet train $D --out "$OUT/bag_paper.msgpack"
+  # the paper's training (Adam 5e-4, batch 32, 120 epochs, 70/15/15); a run cut short leaves its
+  # resumable state, whose history holds the seconds of every epoch done
+  timeout ${TRAIN_TIMEOUT:-400} python3 -m soijax.cli --quiet train $D --out "$OUT/bag_paper.msgpack"
   echo "train wall $((SECONDS - t)) s"
-  python3 -c "import json,sys; from soijax.dynamics import load_checkpoint as L; e=L(sys.argv[1]).extra; \
-h=e['history']; print(json.dumps({'epochs_done': len(h), 'best_epoch': e['epoch'], 'val': e['val_loss'], \
-'seconds': sum(x['seconds'] for x in h)}))" "$OUT/bag_paper.msgpack" | tee "$OUT/train_summary.json"
+  python3 benchmarks/train_summary.py "$OUT/bag_paper.msgpack" | tee "$OUT/train_summary.json"
   rm -f "$OUT/bag_paper.msgpack.resume" ;;
 esac
 ls "$OUT"

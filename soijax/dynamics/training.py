@@ -83,6 +83,9 @@ class TrainResult(NamedTuple):
     history: list  # one dict per epoch: epoch, train, val, seconds
 
 
+_POSTFIX_EVERY = 50  # steps between progress-bar loss readings (each one waits for the device)
+
+
 def windows(episodes: np.ndarray, n_frames: int, rollout_steps: int) -> np.ndarray:
     """(W, 2) ``(episode, t)`` pairs: every start frame with ``K`` frames after it."""
     ts = np.arange(n_frames - rollout_steps)
@@ -149,15 +152,17 @@ def device_data(particles, grippers, actions, history: int) -> dict:
 
 def evaluate(eval_loss, params, data, idx: np.ndarray, batch: int) -> float:
     """Mean loss over windows ``idx`` in fixed-size, padded batches (one compile)."""
-    total, count = 0.0, 0
+    losses, sizes = [], []
     for s in range(0, len(idx), batch):
         chunk = idx[s : s + batch]
         w = np.zeros(batch, np.float32)
         w[: len(chunk)] = 1
         padded = np.concatenate([chunk, np.repeat(chunk[:1], batch - len(chunk), axis=0)])
-        total += float(eval_loss(params, data, jnp.asarray(padded), jnp.asarray(w))) * len(chunk)
-        count += len(chunk)
-    return total / max(count, 1)
+        losses.append(eval_loss(params, data, jnp.asarray(padded), jnp.asarray(w)))  # read once, at the end
+        sizes.append(len(chunk))
+    if not sizes:
+        return 0.0
+    return float(np.dot(np.asarray(jax.device_get(losses), np.float64), sizes) / sum(sizes))
 
 
 def resume_path(checkpoint) -> Path:
@@ -274,14 +279,17 @@ def train(
         order = rng.permutation(len(w_train))
         if len(order) < steps_per_epoch * config.batch_size:  # fewer windows than a batch
             order = rng.choice(len(w_train), steps_per_epoch * config.batch_size)
-        running = []
+        running = []  # device scalars: reading one every step would stall the dispatch queue
         for s in range(steps_per_epoch):
             idx = w_train[order[s * config.batch_size : (s + 1) * config.batch_size]]
             params, opt_state, loss = train_step(params, opt_state, data, jnp.asarray(idx))
-            running.append(float(loss))
+            running.append(loss)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(epoch=epoch, loss=f"{np.mean(running):.3e}", best_val=f"{best[0]:.3e}")
+                if s % _POSTFIX_EVERY == 0 or s == steps_per_epoch - 1:
+                    bar.set_postfix(epoch=epoch, loss=f"{float(jnp.mean(jnp.stack(running))):.3e}",
+                                    best_val=f"{best[0]:.3e}")
+        running = np.asarray(jax.device_get(running), np.float64)
         val = evaluate(eval_loss, params, data, w_val, config.eval_batch)
         if not np.isfinite(val):
             raise FloatingPointError(

@@ -1,0 +1,57 @@
+"""Summarise a training run for benchmarks/RESULTS.md: epochs done, seconds, best epoch.
+
+Reads the checkpoint and, if the run was cut short, its resumable state (which holds
+the history of every epoch done, where the checkpoint holds it up to the best one).
+
+    python benchmarks/train_summary.py CKPT.msgpack [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+
+
+def summary(ckpt: str) -> dict:
+    from flax import serialization
+
+    from soijax.dynamics import load_checkpoint
+    from soijax.dynamics.training import resume_path
+
+    extra = load_checkpoint(ckpt).extra
+    history, complete = extra["history"], True
+    resume = resume_path(ckpt)
+    if resume.exists():  # cut short: the resumable state has every epoch done
+        history = json.loads(serialization.msgpack_restore(resume.read_bytes())["history"])
+        complete = False
+    seconds = [h["seconds"] for h in history]
+    epochs = extra["train_config"]["epochs"]
+    return {
+        "epochs_done": len(history), "epochs": epochs, "complete": complete and len(history) == epochs,
+        "best_epoch": extra["epoch"], "best_val": extra["val_loss"], "seconds": sum(seconds),
+        # the first epoch holds the compile; the others give the steady rate
+        "first_epoch_s": seconds[0] if seconds else None,
+        "epoch_s_median": sorted(seconds[1:])[len(seconds[1:]) // 2] if len(seconds) > 1 else None,
+        "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+        "train_config": extra["train_config"], "dataset_fingerprint": extra["dataset_fingerprint"],
+    }
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    out = summary(args.checkpoint)
+    json.dump(out, sys.stdout, indent=1)
+    print()
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
