@@ -58,24 +58,29 @@ def scene(n: int, key):
 
 # the compiled-program variants that a GPU timing depends on (defaults are the library's)
 # (matmul_precision: jax.default_matmul_precision while tracing; "default" is XLA's choice,
-# TF32 on recent NVIDIA GPUs, "bfloat16" rounds matmul inputs to bf16 and accumulates in f32)
+# TF32 on recent NVIDIA GPUs; "BF16_BF16_F32" rounds matmul inputs to bf16 and accumulates in
+# f32. Note that the name "bfloat16" means Precision.DEFAULT in jax, i.e. the default program:
+# measured, it compiled to the same executable.)
+# (compute_dtype: ModelConfig.compute_dtype, the GNN's matrix products in bf16 with f32 sums)
+# (shooting_batch, scene_batch: lax.map over chunks of this many samples / scenes; 0: one vmap)
 VARIANTS = dict(unroll_horizon=None, unroll_lbfgs=False, sinkhorn_unroll=None, sinkhorn_solver="fused",
-                matmul_precision="default")
+                matmul_precision="default", compute_dtype="float32", shooting_batch=0, scene_batch=0)
 
 
 def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None):
     """``(solve(key) -> PlanResult, controller, variant)`` for one benchmark configuration."""
     variant = {**VARIANTS, **(variant or {})}
-    mcfg = ModelConfig(hidden=cfg["hidden"])
+    mcfg = ModelConfig(hidden=cfg["hidden"], compute_dtype=variant["compute_dtype"])
     params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
     planner = PlannerConfig(
         horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"], lbfgs_steps=cfg["lbfgs_steps"],
         linesearch=linesearch, optimizer=optimizer,
         unroll_horizon=variant["unroll_horizon"], unroll_lbfgs=variant["unroll_lbfgs"],
+        shooting_batch=variant["shooting_batch"] or None,
     )
     cost = CostConfig(sinkhorn_iterations=cfg["sinkhorn"], sinkhorn_unroll=variant["sinkhorn_unroll"],
                       sinkhorn_solver=variant["sinkhorn_solver"])
-    controller = Controller(mcfg, params, planner, cost=cost)
+    controller = Controller(mcfg, params, planner, cost=cost, scene_batch=variant["scene_batch"] or None)
     p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
     state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
     if batch:
@@ -152,7 +157,8 @@ def add_config_args(ap, variants: bool = True) -> None:
         ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
     if variants:
         for k, v in VARIANTS.items():
-            parse = str if isinstance(v, str) else (lambda x: x.lower() in ("1", "true", "yes"))
+            parse = (str if isinstance(v, str) else int if isinstance(v, int) and not isinstance(v, bool)
+                     else (lambda x: x.lower() in ("1", "true", "yes")))
             ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None, type=parse,
                             help=f"compiled-program variant (default {v})")
 

@@ -25,10 +25,10 @@ for g in $GROUPS_; do case $g in
 paper)
   run paper_none --linesearch none
   run paper_backtracking --linesearch backtracking
-  run paper_none_bf16 --linesearch none --matmul-precision bfloat16 ;;
+  run paper_none_bf16 --linesearch none --compute-dtype bfloat16 ;;
 paper_none) run paper_none --linesearch none ;;
 paper_none_graphs) run paper_none_graphs --linesearch none ;;  # meant for XLA_FLAGS=<whole-loop CUDA graphs>
-paper_bf16) run paper_none_bf16 --linesearch none --matmul-precision bfloat16 ;;
+paper_bf16) run paper_none_bf16 --linesearch none --compute-dtype bfloat16 ;;
 paper_backtracking) run paper_backtracking --linesearch backtracking ;;
 lbfgs_0) run lbfgs_0 --linesearch none --lbfgs-steps 0 ;;
 variants)

@@ -549,3 +549,15 @@ def test_checkpoint_foreign_msgpack(params, tmp_path):
     ckpt_lib.save_checkpoint(tmp_path / "nan.msgpack", nan_params, CFG)
     with pytest.raises(ValueError, match="not finite"):
         ckpt_lib.load_checkpoint(tmp_path / "nan.msgpack")
+
+
+def test_bfloat16_products_stay_close_to_float32(params, state, action):
+    """compute_dtype="bfloat16" runs the same parameters with bf16 products and f32 sums."""
+    full, _ = _predict(params, state, action)
+    half, _ = M.predict_motion(dataclasses.replace(CFG, compute_dtype="bfloat16"), params, state, action)
+    assert half.dtype == full.dtype == jnp.float32
+    scale = float(jnp.max(jnp.abs(full)))
+    err = float(jnp.max(jnp.abs(half - full)))
+    assert 0 < err < 0.05 * scale  # rounded (not the float32 program), but close
+    with pytest.raises(ValueError, match="compute_dtype"):
+        M.ModelConfig(compute_dtype="float16")

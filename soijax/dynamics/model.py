@@ -42,6 +42,10 @@ class ModelConfig:
       handle_radius: radius ``r`` of the open ball that makes a handle particle, m.
       action_scale: normalisation of ``(dx, dy, dz, drz)`` in the features.
       motion_scale: the predictor's output unit, m.
+      compute_dtype: ``"float32"`` or ``"bfloat16"``: the dtype of the layers' matrix
+        products (inputs rounded to it, sums accumulated in float32; parameters, the
+        graph and the output stay float32). A speed setting for accelerators, not part
+        of the architecture: a checkpoint trained in one runs in the other.
     """
 
     hidden: int = 300
@@ -52,6 +56,16 @@ class ModelConfig:
     handle_radius: float = 0.03
     action_scale: tuple = (0.02, 0.02, 0.02, 0.1)
     motion_scale: float = 0.01
+    compute_dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+
+
+def _matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
+    """``x @ w`` with inputs in ``dtype`` and the sum in float32."""
+    return jnp.dot(x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
 
 
 class DynState(NamedTuple):
@@ -80,14 +94,28 @@ def apply_action(grippers: jax.Array, action: jax.Array) -> jax.Array:
     return grippers + action.reshape(2, 4)
 
 
+class Dense(nn.Module):
+    """``nn.Dense`` (same parameter names, shapes and initialisers) with a product dtype."""
+
+    features: int
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return _matmul(x, kernel, self.dtype) + bias
+
+
 class MLP(nn.Module):
     features: Sequence[int]
     activate_last: bool = False
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         for i, f in enumerate(self.features):
-            x = nn.Dense(f)(x)
+            x = Dense(f, self.dtype, name=f"Dense_{i}")(x)
             if i < len(self.features) - 1 or self.activate_last:
                 x = nn.relu(x)
         return x
@@ -105,6 +133,7 @@ class BlockDense(nn.Module):
 
     features: int
     block_sizes: Sequence[int]
+    dtype: str = "float32"
 
     def setup(self):
         self.kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(self.block_sizes), self.features))
@@ -117,7 +146,7 @@ class BlockDense(nn.Module):
 
     def block(self, i: int, x: jax.Array) -> jax.Array:
         """``x (..., block_sizes[i]) @ W_i`` (no bias)."""
-        return x @ self.block_kernel(i)
+        return _matmul(x, self.block_kernel(i), self.dtype)
 
     def blocks(self, x: jax.Array, *indices: int) -> jax.Array:
         """``x @ [W_i | W_j | …]`` (no bias): one matrix product for several blocks of the same input.
@@ -125,13 +154,13 @@ class BlockDense(nn.Module):
         Returns ``(..., features · len(indices))``; on a GPU one wide product is one kernel launch
         where separate products would be several.
         """
-        return x @ jnp.concatenate([self.block_kernel(i) for i in indices], axis=1)
+        return _matmul(x, jnp.concatenate([self.block_kernel(i) for i in indices], axis=1), self.dtype)
 
     def stacked(self, xs: Sequence[jax.Array], first: int) -> jax.Array:
         """``Σ_j x_j @ W_{first+j}`` (no bias) as one product on the concatenated inputs."""
         stop = first + len(xs)
         start = sum(self.block_sizes[:first])
-        return jnp.concatenate(xs, axis=-1) @ self.kernel[start:sum(self.block_sizes[:stop])]
+        return _matmul(jnp.concatenate(xs, axis=-1), self.kernel[start:sum(self.block_sizes[:stop])], self.dtype)
 
     def __call__(self, *xs: jax.Array) -> jax.Array:
         return sum(self.block(i, x) for i, x in enumerate(xs)) + self.bias
@@ -153,11 +182,11 @@ class ParticleGNN(nn.Module):
 
     @nn.compact
     def __call__(self, node_feat, edge_feat, senders, mask):
-        w = self.config.hidden
-        z_node = MLP((w, w, w), activate_last=True, name="particle_encoder")(node_feat)
-        z_edge = MLP((w, w, w), activate_last=True, name="edge_encoder")(edge_feat)
-        relation = BlockDense(w, (w, w, w), name="relation_propagator")  # [z_edge, h_recv, h_send]
-        particle = BlockDense(w, (w, w, w), name="particle_propagator")  # [z_node, agg, h]
+        w, dt = self.config.hidden, self.config.compute_dtype
+        z_node = MLP((w, w, w), activate_last=True, dtype=dt, name="particle_encoder")(node_feat)
+        z_edge = MLP((w, w, w), activate_last=True, dtype=dt, name="edge_encoder")(edge_feat)
+        relation = BlockDense(w, (w, w, w), dt, name="relation_propagator")  # [z_edge, h_recv, h_send]
+        particle = BlockDense(w, (w, w, w), dt, name="particle_propagator")  # [z_node, agg, h]
         h = z_node
         maskf = mask[..., None].astype(h.dtype)
         edge_term = relation.block(0, z_edge) + relation.bias  # (n, k, w)
@@ -169,7 +198,7 @@ class ParticleGNN(nn.Module):
             effect = nn.relu(edge_term + recv[:, None, :] + send[senders]) * maskf
             agg = jnp.sum(effect, axis=1)
             h = nn.relu(node_term + particle.stacked((agg, h), 1)) + h
-        return MLP((w, w, 3), name="motion_predictor")(h)
+        return MLP((w, w, 3), dtype=dt, name="motion_predictor")(h)
 
 
 def features(config: ModelConfig, state: DynState, action: jax.Array):

@@ -62,7 +62,12 @@ class Controller:
         planner: PlannerConfig = PlannerConfig(),
         bounds: cons.Bounds = cons.Bounds(),
         cost: CostConfig = CostConfig(),
+        scene_batch: Optional[int] = None,
     ):
+        """``scene_batch``: :meth:`solve_batch` solves this many scenes at a time (``lax.map``
+        over chunks of a ``vmap``), bounding memory; None: all scenes in one ``vmap``."""
+        if scene_batch is not None and scene_batch < 1:
+            raise ValueError(f"scene_batch must be >= 1 or None, got {scene_batch}")
         self.model_config, self.params = model_config, params
         self.planner, self.bounds, self.cost = planner, bounds, cost
         self.traces = 0
@@ -75,7 +80,12 @@ class Controller:
 
         self._solve = jax.jit(_solve)
         # many independent scenes at once (experiments, benchmarks): vmap over scenes
-        self._batched = jax.jit(jax.vmap(_solve, in_axes=(None, 0, 0, 0, 0, 0)))
+        if scene_batch is None:
+            batched = jax.vmap(_solve, in_axes=(None, 0, 0, 0, 0, 0))
+        else:
+            def batched(params, *scenes):
+                return jax.lax.map(lambda scene: _solve(params, *scene), scenes, batch_size=scene_batch)
+        self._batched = jax.jit(batched)
 
     def solve(self, state: model_lib.DynState, target: jax.Array, key: jax.Array, warm: Optional[jax.Array] = None):
         if warm is None:

@@ -56,6 +56,11 @@ class PlannerConfig:
         runs as fast and compiles in half the time (measured).
       unroll_lbfgs: likewise for the L-BFGS iterations (optax only; longer
         compiles, so off by default).
+      shooting_batch: evaluate the samples this many at a time (``lax.map``)
+        instead of all at once (``vmap``): same costs, memory bounded by the
+        chunk. None: all at once. The paper's GNN needs about 0.5 GB of edge
+        activations per sample-step in float32 (128 particles × 12 slots × 300),
+        so thousands of samples want chunks.
     """
 
     horizon: int = 6
@@ -71,6 +76,7 @@ class PlannerConfig:
     optimizer: str = "optax"
     unroll_horizon: Optional[bool] = None
     unroll_lbfgs: bool = False
+    shooting_batch: Optional[int] = None
 
     def __post_init__(self):
         if self.optimizer not in ("optax", "jaxopt"):
@@ -83,6 +89,8 @@ class PlannerConfig:
             raise ValueError("horizon must be >= 1 and lbfgs_steps >= 0")
         if not (0 < self.shoot_radius < 1):
             raise ValueError("shoot_radius must lie in (0, 1)")
+        if self.shooting_batch is not None and self.shooting_batch < 1:
+            raise ValueError(f"shooting_batch must be >= 1 or None, got {self.shooting_batch}")
 
 
 class PlanResult(NamedTuple):
@@ -279,7 +287,10 @@ def plan(
     u_samples = _sample_u(key, bounds, config, dtype)
     if warm_start is not None:
         u_samples = u_samples.at[0].set(unsquash(bounds, warm_start.astype(dtype)))
-    costs = jax.vmap(objective)(u_samples)
+    if config.shooting_batch is None or config.shooting_batch >= config.samples:
+        costs = jax.vmap(objective)(u_samples)
+    else:
+        costs = jax.lax.map(objective, u_samples, batch_size=config.shooting_batch)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     neg_best, idx = jax.lax.top_k(-costs, config.refine)
     shooting_cost = -neg_best[0]
