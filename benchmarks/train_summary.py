@@ -1,7 +1,8 @@
 """Summarise a training run for benchmarks/RESULTS.md: epochs done, seconds, best epoch.
 
-Reads the checkpoint and, if the run was cut short, its resumable state (which holds
-the history of every epoch done, where the checkpoint holds it up to the best one).
+Reads the checkpoint and the history of every epoch: ``<ckpt>.history.json`` (written by
+``soijax train`` at the end) or, for a run cut short, its resumable state (the checkpoint
+itself holds the history up to its best epoch only).
 
     python benchmarks/train_summary.py CKPT.msgpack [--json OUT.json]
 """
@@ -21,12 +22,15 @@ def summary(ckpt: str) -> dict:
     from soijax.dynamics import load_checkpoint
     from soijax.dynamics.training import resume_path
 
+    from pathlib import Path
+
     extra = load_checkpoint(ckpt).extra
-    history, complete = extra["history"], True
-    resume = resume_path(ckpt)
-    if resume.exists():  # cut short: the resumable state has every epoch done
+    history, complete = extra["history"], False
+    resume, full = resume_path(ckpt), Path(ckpt).with_suffix(".history.json")
+    if full.exists():
+        history, complete = json.loads(full.read_text()), True
+    elif resume.exists():  # cut short: the resumable state has every epoch done
         history = json.loads(serialization.msgpack_restore(resume.read_bytes())["history"])
-        complete = False
     seconds = [h["seconds"] for h in history]
     epochs = extra["train_config"]["epochs"]
     return {

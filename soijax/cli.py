@@ -57,6 +57,7 @@ def _train(args) -> int:
     from soijax.config import from_options
     from soijax.data.dataset import load_dataset
     from soijax.dynamics import ModelConfig, TrainConfig, loss_curve_png, train
+    from soijax.fileio import atomic_write_bytes
 
     ds = load_dataset(args.dataset)
     mcfg = from_options(args, "model", ModelConfig())
@@ -69,7 +70,11 @@ def _train(args) -> int:
     )
     curve = out.with_suffix(".png")
     loss_curve_png(result.history, curve)
-    print(f"best validation loss {result.best_val:.4e} at epoch {result.best_epoch}; checkpoint {out}; curve {curve}")
+    # every epoch (the checkpoint holds the history up to its best epoch only)
+    atomic_write_bytes(out.with_suffix(".history.json"), json.dumps(result.history, indent=1).encode())
+    seconds = sum(h["seconds"] for h in result.history)
+    print(f"best validation loss {result.best_val:.4e} at epoch {result.best_epoch}; {len(result.history)} epochs "
+          f"in {seconds:.1f} s; checkpoint {out}; curve {curve}")
     return 0
 
 

@@ -1,6 +1,7 @@
 """The `soijax` command end to end: generate → inspect → train, bad input, and the demo."""
 
 import argparse
+import json
 
 import pytest
 
@@ -40,6 +41,8 @@ def test_train_writes_checkpoint_and_curve(dataset, tmp_path):
     assert restored.extra["train_config"]["epochs"] == 2
     assert restored.extra["generate_config"]["seed"] == 7  # the demo needs the scene it was trained on
     assert ckpt.with_suffix(".png").stat().st_size > 1000
+    history = json.loads(ckpt.with_suffix(".history.json").read_text())
+    assert [h["epoch"] for h in history] == [0, 1] and all(h["seconds"] > 0 for h in history)
 
 
 def test_corrupted_dataset_is_refused_with_a_clear_message(dataset, tmp_path, capsys):

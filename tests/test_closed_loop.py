@@ -100,3 +100,27 @@ def test_episode_time(episode):
           f"then median {np.median(episode['log'].solve_ms[1:]):.1f} ms; closing residual max "
           f"{episode['log'].closing_residual.max() * 1e3:.3f} mm; actions sum {np.abs(episode['log'].actions).sum():.6f}")
     assert episode["wall"] < 120
+
+
+def test_chunked_solves_match_one_vmap(episode):
+    """shooting_batch (lax.map over sample chunks) and scene_batch (over scene chunks, with a
+    remainder) compute what one vmap computes."""
+    import dataclasses
+
+    params = episode["controller"].params
+    p = jnp.asarray(episode["start_particles"], jnp.float32)
+    state = model_lib.initial_state(p, jnp.asarray(episode["start_grippers"], jnp.float32), MODEL.history)
+    b = 3
+    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state)
+    targets = p[None] + jnp.asarray([[0.02, 0, 0], [0, 0.02, 0], [-0.01, 0, 0.01]], jnp.float32)[:, None]
+    keys = jax.random.split(jax.random.PRNGKey(5), b)
+    whole = Controller(MODEL, params, PLANNER, BOUNDS, COST).solve_batch(states, targets, keys)
+    chunked = Controller(MODEL, params, dataclasses.replace(PLANNER, shooting_batch=6), BOUNDS, COST,
+                         scene_batch=2).solve_batch(states, targets, keys)
+    np.testing.assert_allclose(chunked.shooting_cost, whole.shooting_cost, rtol=1e-5)
+    np.testing.assert_allclose(chunked.actions, whole.actions, atol=1e-5)
+    np.testing.assert_allclose(chunked.cost, whole.cost, rtol=1e-4)
+    with pytest.raises(ValueError, match="scene_batch"):
+        Controller(MODEL, params, PLANNER, BOUNDS, COST, scene_batch=0)
+    with pytest.raises(ValueError, match="shooting_batch"):
+        PlannerConfig(shooting_batch=0)
