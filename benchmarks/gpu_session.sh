@@ -2,12 +2,13 @@
 # Every GPU number of benchmarks/RESULTS.md, most important first, each written to
 # OUT_DIR as it finishes (a call cut short keeps what it made). One call of the
 # device tool runs at most 10 minutes, so the work comes in parts:
-#   bash benchmarks/gpu_session.sh OUT_DIR 1      # profile, paper solve (+ CUDA-graph and bf16 variants), GNN
+#   bash benchmarks/gpu_session.sh OUT_DIR 1      # profile, paper solve, bf16, GNN, shooting alone
+#   bash benchmarks/gpu_session.sh OUT_DIR 2      # samples sweep, batch of 1024 scenes
+#   bash benchmarks/gpu_session.sh OUT_DIR 3      # particles / horizon / L-BFGS sweeps
+#   bash benchmarks/gpu_session.sh OUT_DIR 4      # program variants (CUDA graphs, line searches, jaxopt, ...)
 #   bash benchmarks/gpu_session.sh OUT_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
-#   bash benchmarks/gpu_session.sh OUT_DIR 2      # samples sweep, batch of 1024 scenes, shooting only
-#   bash benchmarks/gpu_session.sh OUT_DIR 3      # particles / horizon / L-BFGS sweeps, other variants
 #   bash benchmarks/gpu_session.sh OUT_DIR gen    # generation, 600 episodes x 121 frames
-# Parts 2 and 3 run under $SWEEP_XLA_FLAGS (the flags part 1 found fastest; default none).
+# Parts 2 and 3 run under $SWEEP_XLA_FLAGS (the flags part 4 found fastest; default none).
 # The persistent compilation cache lets a part reuse what an earlier part of the same
 # machine session compiled (the trace and the timing of one program compile once).
 # then, here: python benchmarks/bench_planner.py --from-json OUT_DIR/paper_*.json ... (see README)
@@ -23,13 +24,15 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null
 case $PART in
 1)
   (cd benchmarks && timeout 150 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -16)
-  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none
-  XLA_FLAGS=$CUDA_GRAPHS timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none_graphs
-  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_bf16
+  timeout 100 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none  # the traced program: cached
+  timeout 150 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_bf16
   timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
-  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_backtracking ;;
-2) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples batch lbfgs_0 ;;
-3) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 sweeps variants ;;
+  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 shooting ;;
+2) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples batch ;;
+3) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 sweeps ;;
+4)
+  XLA_FLAGS=$CUDA_GRAPHS timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none_graphs
+  timeout 370 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_backtracking variants ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$OUT/gen_600x120.json" 2>&1 | tail -2 ;;

@@ -29,8 +29,11 @@ def main(argv=None) -> None:
     BASE = {k: PRESETS[args.preset][k] for k in KEYS}
     fixed = {k: v for k, v in PRESETS[args.preset].items() if k not in KEYS}
     runs = [json.loads(Path(f).read_text()) for f in args.files]
+    chunking = ("shooting_batch", "scene_batch")  # memory chunks: the same computation
+    default = {k: v for k, v in VARIANTS.items() if k not in chunking}
     runs = [r for r in runs if not r.get("batch") and r["linesearch"] == args.linesearch
-            and r.get("optimizer", "optax") == "optax" and {**VARIANTS, **r.get("variant", {})} == VARIANTS
+            and r.get("optimizer", "optax") == "optax"
+            and {k: v for k, v in {**VARIANTS, **r.get("variant", {})}.items() if k not in chunking} == default
             and all(r["config"][k] == v for k, v in fixed.items())]
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     device = runs[0]["device"] if runs else "?"

@@ -8,15 +8,18 @@
 #   python benchmarks/bench_planner.py --from-json OUT_DIR/*.json
 #   python benchmarks/plot_scaling.py OUT_DIR/*.json
 # Usage: [PRESET=demo] [PYTHON=.venv/bin/python] bash benchmarks/run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]
-#   GROUP: paper variants samples sweeps batch (default: all, in that order), or one run:
+#   GROUP: paper variants shooting samples sweeps batch (default: all, in that order), or one run:
 #   paper_none paper_none_graphs paper_bf16 paper_backtracking lbfgs_0
+# More than 1024 samples (or scenes) are evaluated in chunks (--shooting-batch / --scene-batch):
+# the paper's GNN holds about 1.8 MB of edge activations per sample and step in float32, and
+# 4096 samples at once failed on an H200.
 # A run's JSON name says its program; XLA_FLAGS from the environment go into the JSON.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]}
 R=${2:-20}
 shift $(( $# < 2 ? $# : 2 ))
-GROUPS_=${*:-paper variants samples sweeps batch}
+GROUPS_=${*:-paper variants shooting samples sweeps batch}
 mkdir -p "$OUT"
 PY=${PYTHON:-python3}
 B="$PY benchmarks/bench_planner.py --no-write --repeats $R --preset ${PRESET:-paper}"
@@ -38,13 +41,15 @@ variants)
   run paper_none_ott --linesearch none --sinkhorn-solver ott --sinkhorn-unroll 0
   run paper_zoom --linesearch zoom
   run paper_jaxopt --optimizer jaxopt --linesearch backtracking ;;
+shooting)  # random shooting alone (0 L-BFGS steps): what the samples cost
+  for s in 64 1024 4096; do run shooting_$s --linesearch none --lbfgs-steps 0 --samples $s --shooting-batch 1024; done ;;
 samples)
-  for s in 1024 4096 8192 16384; do run samples_$s --linesearch none --samples $s; done ;;
+  for s in 1024 4096 8192 16384; do run samples_$s --linesearch none --samples $s --shooting-batch 1024; done ;;
 sweeps)
   run samples_64 --linesearch none --samples 64
   for p in 32 64 256; do run particles_$p --linesearch none --particles $p; done
   for t in 2 4 10; do run horizon_$t --linesearch none --horizon $t; done
   for k in 0 5 20; do run lbfgs_$k --linesearch none --lbfgs-steps $k; done ;;
 batch)
-  run batch_1024 --linesearch none --batch 1024 --repeats 5 ;;
+  run batch_1024 --linesearch none --batch 1024 --scene-batch 16 --repeats 3 ;;
 esac; done

@@ -50,6 +50,18 @@ def kernel_events(trace: dict):
     return complete, lines
 
 
+def kernel_kind(name: str) -> str:
+    """A coarse class of a GPU kernel from its name (XLA's fusion names, cuBLAS/CUTLASS names)."""
+    n = name.lower()
+    for kind, keys in (("matmul", ("gemm", "xmma", "cutlass", "cublas", "dot")), ("scatter", ("scatter",)),
+                       ("sort/top-k", ("sort", "topk", "top_k")), ("reduce", ("reduce", "reduction")),
+                       ("copy/memset", ("memcpy", "memset", "copy")), ("concatenate/pad", ("concatenate", "pad")),
+                       ("elementwise", ("loop_", "input_", "fusion"))):
+        if any(k in n for k in keys):
+            return kind
+    return "other"
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_config_args(ap)
@@ -81,10 +93,15 @@ def main(argv=None) -> None:
             by_name[ev.get("name", "?")][0] += 1
             by_name[ev.get("name", "?")][1] += ev.get("dur", 0.0)
         busy_ms = sum(ev.get("dur", 0.0) for ev in evs) / 1e3
+        kinds = collections.defaultdict(lambda: [0, 0.0])
+        for name, (count, dur) in by_name.items():
+            kinds[kernel_kind(name)][0] += count / args.solves
+            kinds[kernel_kind(name)][1] += dur / 1e3 / args.solves
         out.update({
             "trace_lines": lines,
             "kernels_per_solve": len(evs) / args.solves,
             "gpu_busy_ms_per_solve": busy_ms / args.solves,
+            "by_kind": {k: {"kernels": v[0], "ms": v[1]} for k, v in sorted(kinds.items(), key=lambda kv: -kv[1][1])},
             "top_kernels": sorted(([k, v[0] / args.solves, v[1] / 1e3 / args.solves] for k, v in by_name.items()),
                                   key=lambda r: -r[2])[:25],
         })
