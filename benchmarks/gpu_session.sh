@@ -47,7 +47,8 @@ train)
   # resumable state, whose history holds the seconds of every epoch done
   timeout ${TRAIN_TIMEOUT:-400} python3 -m soijax.cli --quiet train $D --out "$OUT/bag_paper.msgpack"
   echo "train wall $((SECONDS - t)) s"
-  python3 benchmarks/train_summary.py "$OUT/bag_paper.msgpack" | tee "$OUT/train_summary.json"
+  python3 benchmarks/train_summary.py "$OUT/bag_paper.msgpack" --no-write --json "$OUT/train_summary.json" \
+    --dataset-note "bag, 600 MJX episodes x 20 actions (6 frames an action, trained on the 21 action frames), hidden 300, 3 message-passing steps, h=1"
   rm -f "$OUT/bag_paper.msgpack.resume" ;;
 esac
 ls "$OUT"

@@ -4,7 +4,8 @@ Reads the checkpoint and the history of every epoch: ``<ckpt>.history.json`` (wr
 ``soijax train`` at the end) or, for a run cut short, its resumable state (the checkpoint
 itself holds the history up to its best epoch only).
 
-    python benchmarks/train_summary.py CKPT.msgpack [--json OUT.json]
+    python benchmarks/train_summary.py CKPT.msgpack [--json OUT.json] [--no-write]
+    python benchmarks/train_summary.py --from-json OUT.json   # record a GPU machine's summary
 """
 
 from __future__ import annotations
@@ -14,6 +15,14 @@ import json
 import sys
 
 import jax
+from _common import record_json, record_row
+
+SECTION = "## Training at the paper's scale (`soijax train`; `benchmarks/train_summary.py`)\n\n"
+HEADER = (
+    "| configuration | device | epochs timed | seconds timed | first epoch s | later epochs, median s "
+    "| all epochs s | best val. loss (epoch) | jax | date |\n"
+    "|---|---|---|---|---|---|---|---|---|---|\n"
+)
 
 
 def summary(ckpt: str) -> dict:
@@ -40,21 +49,48 @@ def summary(ckpt: str) -> dict:
         "first_epoch_s": seconds[0] if seconds else None,
         "epoch_s_median": sorted(seconds[1:])[len(seconds[1:]) // 2] if len(seconds) > 1 else None,
         "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+        "date": __import__("datetime").date.today().isoformat(),
         "train_config": extra["train_config"], "dataset_fingerprint": extra["dataset_fingerprint"],
     }
 
 
+def write_results(r: dict) -> None:
+    t = r["train_config"]
+    text = (f"{r.get('dataset_note', 'dataset')}; Adam {t['learning_rate']:g}, batch {t['batch_size']}, "
+            f"{t['epochs']} epochs, Sinkhorn {t['sinkhorn_iterations']} it., K={t['rollout_steps']}")
+    if r["complete"]:
+        total = f"{r['seconds']:.1f}"
+    else:  # the epochs not timed at the rate of the timed ones after the first
+        total = f"≈ {r['first_epoch_s'] + (r['epochs'] - 1) * r['epoch_s_median']:.0f} (est.)"
+    record_row(SECTION, HEADER, f"| {text} | {r['device']} |",
+               f" {r['epochs_done']} of {r['epochs']} | {r['seconds']:.1f} | {r['first_epoch_s']:.1f} | "
+               f"{r['epoch_s_median']:.2f} | {total} | {r['best_val']:.3e} ({r['best_epoch']}) | {r['jax']} | "
+               f"{r.get('date', '')} |\n")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoint")
+    ap.add_argument("checkpoint", nargs="?")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")
+    ap.add_argument("--from-json", nargs="+", default=None, help="record summaries written elsewhere")
+    ap.add_argument("--dataset-note", default=None, help="how the dataset was made, for the table")
     args = ap.parse_args(argv)
+    if args.from_json:
+        record_json(args.from_json, write_results)
+        return
+    if not args.checkpoint:
+        ap.error("give a checkpoint or --from-json")
     out = summary(args.checkpoint)
+    if args.dataset_note:
+        out["dataset_note"] = args.dataset_note
     json.dump(out, sys.stdout, indent=1)
     print()
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
+    if not args.no_write:
+        write_results(out)
 
 
 if __name__ == "__main__":

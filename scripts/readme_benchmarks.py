@@ -1,0 +1,54 @@
+"""Copy the latest benchmark tables from benchmarks/RESULTS.md into the README's last section.
+
+    python scripts/readme_benchmarks.py
+
+The README's ``## Benchmarks`` section (its last) is rebuilt from an introduction and the
+tables of the RESULTS.md sections named in ``SECTIONS``, so the two never disagree.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SECTIONS = ("MPC solve", "Training at the paper's scale", "GNN inference", "Data generation", "Perception")
+INTRO = """## Benchmarks
+
+The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readme_benchmarks.py`
+(device, versions and date with every row; compile time apart). RESULTS.md also holds the
+note on what bounds the MPC solve on a GPU, the scaling over devices and how each number was
+made. GPU machines were scarce on 2026-12-13; what is still missing runs with
+`bash benchmarks/gpu_session.sh OUT 1` (then `2`, `3`, `4`).
+"""
+
+
+def tables(results: str) -> list[tuple[str, str]]:
+    """``(heading, table)`` for every ``## `` section of RESULTS.md with a table."""
+    out = []
+    for block in re.split(r"\n(?=## )", results):
+        if not block.startswith("## "):
+            continue
+        heading = block.splitlines()[0][3:]
+        rows = [ln for ln in block.splitlines() if ln.startswith("|")]
+        if rows:
+            out.append((heading, "\n".join(rows)))
+    return out
+
+
+def main() -> None:
+    results = (ROOT / "benchmarks" / "RESULTS.md").read_text()
+    found = dict(tables(results))
+    parts = [INTRO]
+    for name in SECTIONS:
+        for heading, table in found.items():
+            if heading.startswith(name):
+                parts.append(f"### {heading}\n\n{table}\n")
+    readme = (ROOT / "README.md").read_text()
+    i = readme.index("\n## Benchmarks\n")
+    (ROOT / "README.md").write_text(readme[: i + 1] + "\n".join(parts))
+    print(f"README.md: {len(parts) - 1} tables")
+
+
+if __name__ == "__main__":
+    main()
