@@ -561,3 +561,18 @@ def test_bfloat16_products_stay_close_to_float32(params, state, action):
     assert 0 < err < 0.05 * scale  # rounded (not the float32 program), but close
     with pytest.raises(ValueError, match="compute_dtype"):
         M.ModelConfig(compute_dtype="float16")
+
+
+def test_bfloat16_keeps_activations_in_bfloat16(params, state, action):
+    """The edge-sized activations (most of a GPU's memory traffic) are bf16 in bf16 mode.
+
+    Products come out of ``dot_general`` in float32 and are rounded at once (XLA fuses the
+    rounding into the product), and the 12-slot sum is taken in float32; those two are the
+    only float32 edge-sized values allowed."""
+    node, edge, g = M.features(CFG, state, action)
+    bf = dataclasses.replace(CFG, compute_dtype="bfloat16")
+    jaxpr = jax.make_jaxpr(lambda p: M.ParticleGNN(bf).apply({"params": p}, node, edge, g.senders, g.mask))(params)
+    edge_shaped = [v.aval for eqn in jaxpr.jaxpr.eqns for v in eqn.outvars
+                   if v.aval.shape[:2] == (N, CFG.max_neighbors) and v.aval.shape[-1] == CFG.hidden
+                   and eqn.primitive.name not in ("dot_general", "convert_element_type")]
+    assert edge_shaped and all(a.dtype == jnp.bfloat16 for a in edge_shaped)

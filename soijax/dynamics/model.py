@@ -43,9 +43,10 @@ class ModelConfig:
       action_scale: normalisation of ``(dx, dy, dz, drz)`` in the features.
       motion_scale: the predictor's output unit, m.
       compute_dtype: ``"float32"`` or ``"bfloat16"``: the dtype of the layers' matrix
-        products (inputs rounded to it, sums accumulated in float32; parameters, the
-        graph and the output stay float32). A speed setting for accelerators, not part
-        of the architecture: a checkpoint trained in one runs in the other.
+        products and activations (products summed in float32, then rounded; parameters,
+        features, the graph and the predicted motion stay float32). A speed setting for
+        accelerators, where the GNN's edge activations are most of the memory traffic,
+        not part of the architecture: a checkpoint trained in one runs in the other.
     """
 
     hidden: int = 300
@@ -64,8 +65,8 @@ class ModelConfig:
 
 
 def _matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
-    """``x @ w`` with inputs in ``dtype`` and the sum in float32."""
-    return jnp.dot(x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
+    """``x @ w`` in ``dtype``, summed in float32."""
+    return jnp.dot(x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32).astype(dtype)
 
 
 class DynState(NamedTuple):
@@ -104,7 +105,7 @@ class Dense(nn.Module):
     def __call__(self, x):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        return _matmul(x, kernel, self.dtype) + bias
+        return _matmul(x, kernel, self.dtype) + bias.astype(self.dtype)
 
 
 class MLP(nn.Module):
@@ -189,16 +190,16 @@ class ParticleGNN(nn.Module):
         particle = BlockDense(w, (w, w, w), dt, name="particle_propagator")  # [z_node, agg, h]
         h = z_node
         maskf = mask[..., None].astype(h.dtype)
-        edge_term = relation.block(0, z_edge) + relation.bias  # (n, k, w)
-        node_term = particle.block(0, z_node) + particle.bias  # (n, w)
+        edge_term = relation.block(0, z_edge) + relation.bias.astype(dt)  # (n, k, w)
+        node_term = particle.block(0, z_node) + particle.bias.astype(dt)  # (n, w)
         for _ in range(self.config.propagation_steps):
             # receivers are the rows; senders[i, k] sends along slot k of particle i
             # one product for W_r h and W_s h, one for W_1 agg + W_2 h: fewer, wider kernels
             recv, send = jnp.split(relation.blocks(h, 1, 2), 2, axis=-1)
             effect = nn.relu(edge_term + recv[:, None, :] + send[senders]) * maskf
-            agg = jnp.sum(effect, axis=1)
+            agg = jnp.sum(effect, axis=1, dtype=jnp.float32).astype(dt)  # 12 slots: sum in f32
             h = nn.relu(node_term + particle.stacked((agg, h), 1)) + h
-        return MLP((w, w, 3), dtype=dt, name="motion_predictor")(h)
+        return MLP((w, w, 3), dtype=dt, name="motion_predictor")(h).astype(jnp.float32)
 
 
 def features(config: ModelConfig, state: DynState, action: jax.Array):
