@@ -8,6 +8,7 @@
 #   bash benchmarks/gpu_session.sh OUT_DIR 4      # program variants (CUDA graphs, line searches, jaxopt, ...)
 #   bash benchmarks/gpu_session.sh OUT_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
 #   bash benchmarks/gpu_session.sh OUT_DIR gen    # generation, 600 episodes x 121 frames
+#   bash benchmarks/gpu_session.sh OUT_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
 # Parts 2 and 3 run under $SWEEP_XLA_FLAGS (the flags part 4 found fastest; default none).
 # The persistent compilation cache lets a part reuse what an earlier part of the same
 # machine session compiled (the trace and the timing of one program compile once).
@@ -33,6 +34,11 @@ case $PART in
 4)
   XLA_FLAGS=$CUDA_GRAPHS timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none_graphs
   timeout 370 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_backtracking variants ;;
+scaling)  # the paper-sized workloads over 1, 2, ... devices (a one-GPU machine gives the baseline row)
+  n=$(python3 -c "import jax; print(jax.device_count())"); d=""; for ((k = 1; k <= n; k *= 2)); do d="$d $k"; done
+  timeout 570 python3 benchmarks/bench_scaling.py --devices $d \
+    --gen-episodes 512 --gen-batch 512 --gen-actions 20 --hidden 300 --particles 128 --plan-batch 8 --samples 256 \
+    --train-steps 50 --no-write --json "$OUT/scaling.json" 2>&1 | tail -8 ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$OUT/gen_600x120.json" 2>&1 | tail -2 ;;
