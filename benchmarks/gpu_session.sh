@@ -9,6 +9,7 @@
 #   bash benchmarks/gpu_session.sh OUT_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
 #   bash benchmarks/gpu_session.sh OUT_DIR gen    # generation, 600 episodes x 121 frames
 #   bash benchmarks/gpu_session.sh OUT_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
+#   bash benchmarks/gpu_session.sh OUT_DIR ablation # the loss ablation at the paper's scale (resumable)
 # Parts 2 and 3 run under $SWEEP_XLA_FLAGS (the flags part 4 found fastest; default none).
 # The persistent compilation cache lets a part reuse what an earlier part of the same
 # machine session compiled (the trace and the timing of one program compile once).
@@ -39,6 +40,9 @@ scaling)  # the paper-sized workloads over 1, 2, ... devices (a one-GPU machine 
   timeout 570 python3 benchmarks/bench_scaling.py --devices $d \
     --gen-episodes 512 --gen-batch 512 --gen-actions 20 --hidden 300 --particles 128 --plan-batch 8 --samples 256 \
     --train-steps 50 --no-write --json "$OUT/scaling.json" 2>&1 | tail -8 ;;
+ablation)  # five trainings of 120 epochs (about 90 s each on an H200); a killed run resumes when OUT comes back
+  timeout 570 python3 experiments/dynamics_ablation.py --study loss --episodes 600 --epochs 120 --hidden 300 \
+    --out "$OUT/ablation" --quiet 2>&1 | tail -12 ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$OUT/gen_600x120.json" 2>&1 | tail -2 ;;
