@@ -1,0 +1,66 @@
+"""The benchmark scripts' bookkeeping: RESULTS.md rows, the README's copy of the tables.
+
+No timing here: these check that a rerun replaces its row, that an estimate is marked as
+one, and that the README's benchmark section is what ``scripts/readme_benchmarks.py``
+makes from RESULTS.md (so the two cannot drift apart).
+"""
+
+import importlib
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+
+@pytest.fixture
+def results(tmp_path, monkeypatch):
+    common = importlib.import_module("_common")
+    path = tmp_path / "RESULTS.md"
+    path.write_text("# Benchmark results\n")
+    monkeypatch.setattr(common, "RESULTS", str(path))
+    return path
+
+
+def _plan_result(median, rate):
+    return {"config": {"hidden": 64, "particles": 64, "samples": 128, "refine": 4, "horizon": 6, "lbfgs_steps": 11,
+                       "sinkhorn": 30},
+            "linesearch": "none", "optimizer": "optax", "variant": {"scene_batch": 16}, "batch": 64,
+            "scenes_per_s": rate, "median_ms": median, "p90_ms": median, "compile_s": 1.0,
+            "versions": "jax 0.10.2, flax x", "date": "2026-12-13", "device": "2-core CPU", "platform": "cpu"}
+
+
+def test_a_rerun_replaces_its_planner_row(results):
+    bp = importlib.import_module("bench_planner")
+    bp.write_results(_plan_result(54000.0, 1.19))
+    bp.write_results(_plan_result(50000.0, 1.28))
+    rows = [ln for ln in results.read_text().splitlines() if "batch of 64 scenes" in ln]
+    assert len(rows) == 1 and "50000.0 (1.28 scenes/s)" in rows[0]
+
+
+def test_train_summary_marks_an_estimate(results):
+    ts = importlib.import_module("train_summary")
+    base = {"train_config": {"learning_rate": 5e-4, "batch_size": 32, "epochs": 120, "sinkhorn_iterations": 50,
+                             "rollout_steps": 1},
+            "device": "NVIDIA H200", "jax": "0.11.2", "date": "2026-12-13", "best_val": 2e-3, "best_epoch": 30,
+            "first_epoch_s": 18.7, "epoch_s_median": 0.57}
+    ts.write_results({**base, "complete": False, "epochs_done": 31, "epochs": 120, "seconds": 35.2})
+    row = [ln for ln in results.read_text().splitlines() if "NVIDIA H200" in ln][0]
+    assert "31 of 120" in row and "≈ 87 (est.)" in row
+    ts.write_results({**base, "complete": True, "epochs_done": 120, "epochs": 120, "seconds": 86.4})
+    rows = [ln for ln in results.read_text().splitlines() if "NVIDIA H200" in ln]
+    assert len(rows) == 1 and "| 86.4 |" in rows[0] and "est." not in rows[0]
+
+
+def test_readme_tables_are_results_tables():
+    rb = importlib.import_module("readme_benchmarks")
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("\n## Benchmarks\n") + 1:]
+    found = dict(rb.tables((ROOT / "benchmarks" / "RESULTS.md").read_text()))
+    for name in rb.SECTIONS:
+        heading = next(h for h in found if h.startswith(name))
+        assert f"### {heading}\n\n{found[heading]}\n" in section, (
+            f"README's {name!r} table differs from RESULTS.md: run python scripts/readme_benchmarks.py")
