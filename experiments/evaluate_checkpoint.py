@@ -1,0 +1,70 @@
+"""Evaluate a trained model on a dataset's test split: CD, exact EMD and GD over the horizon.
+
+The metrics, windows and table are those of ``dynamics_ablation.py`` (same split, same
+definitions), for a checkpoint trained elsewhere, e.g. on a GPU machine at the paper's scale:
+
+    python experiments/evaluate_checkpoint.py CKPT.msgpack DATASET_DIR --out experiments/results/dynamics/paper_bag
+
+writes ``<out>.md`` (mean ± std, cm, with the no-motion reference), ``<out>.json`` and
+``<out>_horizon.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from dynamics_ablation import evaluate, horizon_png, table, test_windows  # noqa: E402
+
+from soijax.data.dataset import load_dataset  # noqa: E402
+from soijax.dynamics import ModelConfig, load_checkpoint  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("dataset")
+    ap.add_argument("--out", required=True, help="path prefix of the .md, .json and _horizon.png written")
+    ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--windows", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--label", default="model")
+    args = ap.parse_args(argv)
+    ck = load_checkpoint(args.checkpoint)
+    ds = load_dataset(args.dataset)
+    particles, grippers, actions = (np.asarray(a) for a in ds.action_frames())
+    split = tuple(ck.extra.get("train_config", {}).get("split", (0.7, 0.15, 0.15)))
+    seed = ck.extra.get("train_config", {}).get("seed", args.seed)
+    pairs = test_windows(particles.shape[0], particles.shape[1], args.horizon, split, seed, args.windows,
+                         np.random.default_rng(args.seed))
+    results = {}
+    m = evaluate(ck.model_config, ck.params, particles, grippers, actions, pairs, args.horizon)
+    results[args.label] = {"metrics": m.tolist(), "best_epoch": ck.extra.get("epoch", "-"),
+                           "val_loss": ck.extra.get("val_loss")}
+    ref = evaluate(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
+    results["no motion (reference)"] = {"metrics": ref.tolist(), "best_epoch": "-", "val_loss": None}
+    c = ck.model_config
+    md = (f"# {args.label}\n\nCheckpoint `{args.checkpoint}` (hidden {c.hidden}, {c.propagation_steps} "
+          f"message-passing steps, h={c.history}; trained on `{ck.extra.get('dataset', '?')}`), evaluated on the "
+          f"test split of `{args.dataset}` ({particles.shape[0]} episodes, {particles.shape[2]} particles); "
+          f"horizon {args.horizon}; device {jax.devices()[0].device_kind}, jax {jax.__version__}, "
+          f"{datetime.date.today().isoformat()}.\n\n" + table("model", results, len(pairs)))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(md)
+    out.with_suffix(".json").write_text(json.dumps({"args": vars(args), "windows": pairs.tolist(),
+                                                    "results": results}))
+    horizon_png(results, out.with_name(out.name + "_horizon.png"))
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
