@@ -29,7 +29,10 @@ case $PART in
   timeout 100 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none  # the traced program: cached
   timeout 150 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_bf16
   timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
-  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 shooting ;;
+  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 shooting
+  # the shooting alone, traced: 28.6 ms on an H200 for 1.91 TFLOP, the larger of the two phases
+  (cd benchmarks && timeout 100 python3 trace_planner.py --linesearch none --lbfgs-steps 0 \
+    --json "$OUT/trace_shooting.json" 2>&1 | tail -14) ;;
 2) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples batch ;;
 3) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 sweeps ;;
 4)
