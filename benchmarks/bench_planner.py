@@ -143,13 +143,16 @@ def describe(r: dict) -> str:
     return text
 
 
+def rate(r: dict) -> str:
+    """`` (x scenes/s)`` for a batch, else empty: it goes with the time, not into the row's key."""
+    return f" ({r['scenes_per_s']:.3g} scenes/s)" if r.get("batch") else ""
+
+
 def write_results(r: dict) -> None:
-    key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"
+    key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"  # a rerun replaces the row
     jax_version = r["versions"].split(",")[0].removeprefix("jax ")
-    # the throughput goes with the time, not into the row's key, so a rerun replaces the row
-    rate = f" ({r['scenes_per_s']:.3g} scenes/s)" if r.get("batch") else ""
     record_row(SECTION, HEADER, key,
-               f" {r['median_ms']:.1f}{rate} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {jax_version} | {r['date']} |\n")
+               f" {r['median_ms']:.1f}{rate(r)} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {jax_version} | {r['date']} |\n")
 
 
 def add_config_args(ap, variants: bool = True) -> None:
@@ -188,8 +191,7 @@ def main(argv=None) -> None:
     cfg, variant = config_from_args(args)
     r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer, variant)
     finish(args, r, describe, write_results,
-           f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms"
-           + (f" ({r['scenes_per_s']:.3g} scenes/s)" if r.get("batch") else "") + f", p90 {r['p90_ms']:.1f} ms, "
+           f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms{rate(r)}, p90 {r['p90_ms']:.1f} ms, "
            f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")
 
 

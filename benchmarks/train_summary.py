@@ -11,6 +11,7 @@ itself holds the history up to its best epoch only).
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
 
@@ -49,7 +50,7 @@ def summary(ckpt: str) -> dict:
         "first_epoch_s": seconds[0] if seconds else None,
         "epoch_s_median": sorted(seconds[1:])[len(seconds[1:]) // 2] if len(seconds) > 1 else None,
         "device": jax.devices()[0].device_kind, "jax": jax.__version__,
-        "date": __import__("datetime").date.today().isoformat(),
+        "date": datetime.date.today().isoformat(),
         "train_config": extra["train_config"], "dataset_fingerprint": extra["dataset_fingerprint"],
     }
 

@@ -164,7 +164,7 @@ class BlockDense(nn.Module):
         return _matmul(jnp.concatenate(xs, axis=-1), self.kernel[start:sum(self.block_sizes[:stop])], self.dtype)
 
     def __call__(self, *xs: jax.Array) -> jax.Array:
-        return sum(self.block(i, x) for i, x in enumerate(xs)) + self.bias
+        return sum(self.block(i, x) for i, x in enumerate(xs)) + self.bias.astype(self.dtype)
 
 
 class ParticleGNN(nn.Module):

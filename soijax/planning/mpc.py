@@ -58,9 +58,9 @@ class PlannerConfig:
         compiles, so off by default).
       shooting_batch: evaluate the samples this many at a time (``lax.map``)
         instead of all at once (``vmap``): same costs, memory bounded by the
-        chunk. None: all at once. The paper's GNN needs about 0.5 GB of edge
-        activations per sample-step in float32 (128 particles × 12 slots × 300),
-        so thousands of samples want chunks.
+        chunk. None: all at once. The paper's GNN holds about 1.8 MB of edge
+        activations per sample and step in float32 (128 particles × 12 slots × 300),
+        several of them live at once, so thousands of samples want chunks.
     """
 
     horizon: int = 6
