@@ -7,12 +7,20 @@ configuration and device, replaced when rerun) and as JSON to ``--json``.
     python benchmarks/bench_planner.py                       # the paper's configuration
     python benchmarks/bench_planner.py --preset demo         # the demo's configuration
     python benchmarks/bench_planner.py --samples 1024 --repeats 50
+
+At the paper's size one solve takes about 1.5 minutes to compile on a GPU machine (jax
+0.11, an H200), which makes a sweep of ten configurations mostly compile time. ``--compile-only`` compiles (and runs once) into JAX's persistent
+compilation cache and writes only the compile time, so that several configurations can
+compile in parallel processes on a many-core host; the timed run then loads the
+executable from the cache and ``--compile-from`` carries the real compile time over
+(``run_planner_suite.sh`` does this with ``PRECOMPILE=N``).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import platform
 import statistics
@@ -107,6 +115,33 @@ def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str
         return _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant)
 
 
+def compile_only(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax",
+                 variant: dict | None = None) -> dict:
+    """Compile (into the persistent cache, if one is set) and run once: ``{"compile_s", ...}``."""
+    solve, _, variant = make_solve(cfg, linesearch, batch, optimizer, variant)
+    with precision(variant):
+        t0 = time.perf_counter()
+        jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
+    return {"config": cfg, "linesearch": linesearch, "batch": batch, "optimizer": optimizer, "variant": variant,
+            "compile_s": time.perf_counter() - t0, "device": device_name(),
+            "cache_dir": jax.config.jax_compilation_cache_dir, "date": datetime.date.today().isoformat()}
+
+
+def take_compile_time(r: dict, path: str) -> dict:
+    """``r`` with the compile time measured by :func:`compile_only` in ``path`` (if it is there).
+
+    The timed run's own first call, a cache hit, is kept as ``compile_cached_s``.
+    """
+    if not path or not os.path.exists(path):
+        return r
+    with open(path) as f:
+        c = json.load(f)
+    same = {k: c[k] for k in ("config", "linesearch", "batch", "optimizer", "variant")}
+    if same != {k: r[k] for k in same}:
+        raise ValueError(f"{path} was compiled for another configuration: {same}")
+    return {**r, "compile_s": c["compile_s"], "compile_cached_s": r["compile_s"], "compiled_apart": True}
+
+
 def _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
@@ -152,7 +187,7 @@ def write_results(r: dict) -> None:
     key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"  # a rerun replaces the row
     jax_version = r["versions"].split(",")[0].removeprefix("jax ")
     record_row(SECTION, HEADER, key,
-               f" {r['median_ms']:.1f}{rate(r)} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {jax_version} | {r['date']} |\n")
+               f" {r['median_ms']:.1f}{rate(r)} | {r['p90_ms']:.1f} | {r['compile_s']:.1f}{'*' if r.get('compiled_apart') else ''} | {jax_version} | {r['date']} |\n")
 
 
 def add_config_args(ap, variants: bool = True) -> None:
@@ -183,13 +218,25 @@ def main(argv=None) -> None:
     ap.add_argument("--optimizer", default="optax", choices=["optax", "jaxopt"])
     ap.add_argument("--batch", type=int, default=0, help="solve this many independent scenes in one call")
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--compile-only", action="store_true",
+                    help="compile into the persistent cache and write only the compile time to --json")
+    ap.add_argument("--compile-from", default=None,
+                    help="a --compile-only JSON of this configuration: report its compile time")
     add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
         record_json(args.from_json, write_results)
         return
     cfg, variant = config_from_args(args)
+    if args.compile_only:
+        r = compile_only(cfg, args.linesearch, args.batch, args.optimizer, variant)
+        print(f"compiled {describe(r)} in {r['compile_s']:.1f} s (cache {r['cache_dir']})")
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(r, f, indent=2)
+        return
     r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer, variant)
+    r = take_compile_time(r, args.compile_from)
     finish(args, r, describe, write_results,
            f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms{rate(r)}, p90 {r['p90_ms']:.1f} ms, "
            f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")

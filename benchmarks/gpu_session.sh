@@ -2,17 +2,18 @@
 # Every GPU number of benchmarks/RESULTS.md, most important first, each written to
 # OUT_DIR as it finishes (a call cut short keeps what it made). One call of the
 # device tool runs at most 10 minutes, so the work comes in parts:
-#   bash benchmarks/gpu_session.sh OUT_DIR 1      # profile, paper solve, bf16, GNN, shooting alone
-#   bash benchmarks/gpu_session.sh OUT_DIR 2      # samples sweep, batch of 1024 scenes
-#   bash benchmarks/gpu_session.sh OUT_DIR 3      # particles / horizon / L-BFGS sweeps
-#   bash benchmarks/gpu_session.sh OUT_DIR 4      # program variants (CUDA graphs, line searches, jaxopt, ...)
+#   bash benchmarks/gpu_session.sh OUT_DIR 1      # GNN inference; paper solve, bf16, shooting alone, sweeps
+#   bash benchmarks/gpu_session.sh OUT_DIR 2      # samples sweep, batch of 1024 scenes, program variants
+#   bash benchmarks/gpu_session.sh OUT_DIR 3      # profiler traces (paper solve, shooting alone)
+#   bash benchmarks/gpu_session.sh OUT_DIR 4      # whole-loop CUDA graphs
 #   bash benchmarks/gpu_session.sh OUT_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
 #   bash benchmarks/gpu_session.sh OUT_DIR gen    # generation, 600 episodes x 121 frames
 #   bash benchmarks/gpu_session.sh OUT_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
 #   bash benchmarks/gpu_session.sh OUT_DIR ablation # the loss ablation at the paper's scale (resumable)
-# Parts 2 and 3 run under $SWEEP_XLA_FLAGS (the flags part 4 found fastest; default none).
-# The persistent compilation cache lets a part reuse what an earlier part of the same
-# machine session compiled (the trace and the timing of one program compile once).
+# A paper-sized solve compiles for about 1.5 minutes, so parts 1 and 2 first compile all their
+# programs in PRECOMPILE (default 8) parallel processes into the persistent compilation cache,
+# then time them one by one from it (run_planner_suite.sh). The device tool brings back at
+# most 8 files: benchmarks/device_call.sh wraps a part and brings OUT_DIR back as one tarball.
 # then, here: python benchmarks/bench_planner.py --from-json OUT_DIR/paper_*.json ... (see README)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -20,24 +21,21 @@ OUT=${1:?usage: gpu_session.sh OUT_DIR PART}
 PART=${2:-1}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/soijax_jc}
+export PRECOMPILE=${PRECOMPILE:-8}
 # XLA puts runs of kernels into CUDA graphs by default; WHILE and CONDITIONAL put whole loops in them
 CUDA_GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null
 case $PART in
 1)
-  (cd benchmarks && timeout 150 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -16)
-  timeout 100 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none  # the traced program: cached
-  timeout 150 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_bf16
   timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
-  timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 shooting
-  # the shooting alone, traced: 28.6 ms on an H200 for 1.91 TFLOP, the larger of the two phases
-  (cd benchmarks && timeout 100 python3 trace_planner.py --linesearch none --lbfgs-steps 0 \
+  timeout 480 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none paper_bf16 shooting sweeps paper_none_notriton ;;
+2) timeout 540 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples batch paper_backtracking variants ;;
+3)
+  (cd benchmarks && timeout 200 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -16)
+  # the shooting alone: 28.6 ms on an H200 for 1.91 TFLOP, the larger of the two phases
+  (cd benchmarks && timeout 120 python3 trace_planner.py --linesearch none --lbfgs-steps 0 \
     --json "$OUT/trace_shooting.json" 2>&1 | tail -14) ;;
-2) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples batch ;;
-3) XLA_FLAGS=${SWEEP_XLA_FLAGS:-} timeout 570 bash benchmarks/run_planner_suite.sh "$OUT" 20 sweeps ;;
-4)
-  XLA_FLAGS=$CUDA_GRAPHS timeout 200 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none_graphs
-  timeout 370 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_backtracking variants ;;
+4) XLA_FLAGS=$CUDA_GRAPHS PRECOMPILE=0 timeout 300 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none_graphs ;;
 scaling)  # the paper-sized workloads over 1, 2, ... devices (a one-GPU machine gives the baseline row)
   n=$(python3 -c "import jax; print(jax.device_count())"); d=""; for ((k = 1; k <= n; k *= 2)); do d="$d $k"; done
   timeout 570 python3 benchmarks/bench_scaling.py --devices $d \

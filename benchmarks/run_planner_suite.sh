@@ -9,11 +9,16 @@
 #   python benchmarks/plot_scaling.py OUT_DIR/*.json
 # Usage: [PRESET=demo] [PYTHON=.venv/bin/python] bash benchmarks/run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]
 #   GROUP: paper variants shooting samples sweeps batch (default: all, in that order), or one run:
-#   paper_none paper_none_graphs paper_bf16 paper_backtracking lbfgs_0
+#   paper_none paper_none_graphs paper_bf16 paper_none_notriton paper_backtracking lbfgs_0
 # More than 1024 samples (or scenes) are evaluated in chunks (--shooting-batch / --scene-batch):
 # the paper's GNN holds about 1.8 MB of edge activations per sample and step in float32, and
 # 4096 samples at once failed on an H200.
 # A run's JSON name says its program; XLA_FLAGS from the environment go into the JSON.
+# PRECOMPILE=N (with JAX_COMPILATION_CACHE_DIR set) first compiles every run of the groups in
+# N parallel processes (bench_planner.py --compile-only, into OUT_DIR/compile/), then times
+# them one after another from the persistent cache: on a 16-core GPU host a sweep costs
+# about one compile instead of one per point. The compile times reported are those of the
+# parallel processes, so they are upper bounds (marked * in RESULTS.md).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:?usage: run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]}
@@ -23,8 +28,21 @@ GROUPS_=${*:-paper variants shooting samples sweeps batch}
 mkdir -p "$OUT"
 PY=${PYTHON:-python3}
 B="$PY benchmarks/bench_planner.py --no-write --repeats $R --preset ${PRESET:-paper}"
-run() { local name=$1; shift; [ -s "$OUT/$name.json" ] && return; timeout 240 $B --json "$OUT/$name.json" "$@" || echo "failed: $name"; }
-for g in $GROUPS_; do case $g in
+PAR=${PRECOMPILE:-0}
+PHASE=time
+run() {
+  local name=$1; shift; [ -s "$OUT/$name.json" ] && return
+  if [ $PHASE = compile ]; then
+    [ -s "$OUT/compile/$name.json" ] && return
+    while [ "$(jobs -rp | wc -l)" -ge "$PAR" ]; do wait -n; done
+    echo "compiling $name"
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${COMPILE_TIMEOUT:-400} $B --compile-only \
+      --json "$OUT/compile/$name.json" "$@" > "$OUT/compile/$name.log" 2>&1 &
+    return
+  fi
+  timeout 240 $B --json "$OUT/$name.json" --compile-from "$OUT/compile/$name.json" "$@" || echo "failed: $name"
+}
+suite() { for g in $GROUPS_; do case $g in
 paper)
   run paper_none --linesearch none
   run paper_backtracking --linesearch backtracking
@@ -32,6 +50,8 @@ paper)
 paper_none) run paper_none --linesearch none ;;
 paper_none_graphs) run paper_none_graphs --linesearch none ;;  # meant for XLA_FLAGS=<whole-loop CUDA graphs>
 paper_bf16) run paper_none_bf16 --linesearch none --compute-dtype bfloat16 ;;
+paper_none_notriton)  # XLA's Triton GEMM autotuning off: cuBLAS for every product (compile time and speed)
+  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_triton_gemm=false" run paper_none_notriton --linesearch none ;;
 paper_backtracking) run paper_backtracking --linesearch backtracking ;;
 lbfgs_0) run lbfgs_0 --linesearch none --lbfgs-steps 0 ;;
 variants)
@@ -52,4 +72,11 @@ sweeps)
   for k in 0 5 20; do run lbfgs_$k --linesearch none --lbfgs-steps $k; done ;;
 batch)
   run batch_1024 --linesearch none --batch 1024 --scene-batch 16 --repeats 3 ;;
-esac; done
+esac; done; }
+if [ "$PAR" -gt 0 ]; then
+  [ -n "${JAX_COMPILATION_CACHE_DIR:-}" ] || { echo "PRECOMPILE needs JAX_COMPILATION_CACHE_DIR"; exit 2; }
+  mkdir -p "$OUT/compile"; t=$SECONDS; PHASE=compile suite; wait
+  echo "precompiled in $((SECONDS - t)) s: $(grep -h '^compiled' "$OUT"/compile/*.log 2>/dev/null | wc -l) programs"
+  grep -L '^compiled' "$OUT"/compile/*.log 2>/dev/null | sed 's/^/  no program: /'
+fi
+PHASE=time suite
