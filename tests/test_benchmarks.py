@@ -64,3 +64,21 @@ def test_readme_tables_are_results_tables():
         heading = next(h for h in found if h.startswith(name))
         assert f"### {heading}\n\n{found[heading]}\n" in section, (
             f"README's {name!r} table differs from RESULTS.md: run python scripts/readme_benchmarks.py")
+
+
+def test_a_compile_time_measured_apart_is_taken_and_marked(results, tmp_path):
+    import json
+
+    bp = importlib.import_module("bench_planner")
+    r = _plan_result(54000.0, 1.19)
+    apart = {k: r[k] for k in ("config", "linesearch", "batch", "optimizer", "variant")}
+    path = tmp_path / "compile.json"
+    path.write_text(json.dumps({**apart, "compile_s": 97.0}))
+    taken = bp.take_compile_time(r, str(path))
+    assert (taken["compile_s"], taken["compile_cached_s"]) == (97.0, 1.0)
+    bp.write_results(taken)
+    assert "| 97.0* |" in results.read_text()
+    assert bp.take_compile_time(r, str(tmp_path / "missing.json")) is r
+    path.write_text(json.dumps({**apart, "linesearch": "zoom", "compile_s": 97.0}))
+    with pytest.raises(ValueError, match="another configuration"):
+        bp.take_compile_time(r, str(path))
