@@ -71,7 +71,7 @@ sweeps)
   for t in 2 4 10; do run horizon_$t --linesearch none --horizon $t; done
   for k in 0 5 20; do run lbfgs_$k --linesearch none --lbfgs-steps $k; done ;;
 batch)
-  run batch_1024 --linesearch none --batch 1024 --scene-batch 16 --repeats 3 ;;
+  run batch_1024 --linesearch none --batch 1024 --scene-batch 16 --repeats 2 ;;  # ~30 s a call on a GPU
 esac; done; }
 if [ "$PAR" -gt 0 ]; then
   [ -n "${JAX_COMPILATION_CACHE_DIR:-}" ] || { echo "PRECOMPILE needs JAX_COMPILATION_CACHE_DIR"; exit 2; }
