@@ -29,6 +29,7 @@ def main(argv=None) -> None:
     BASE = {k: PRESETS[args.preset][k] for k in KEYS}
     fixed = {k: v for k, v in PRESETS[args.preset].items() if k not in KEYS}
     runs = [json.loads(Path(f).read_text()) for f in args.files]
+    runs = [r for r in runs if isinstance(r, dict) and "median_ms" in r and "linesearch" in r]  # planner timings only
     chunking = ("shooting_batch", "scene_batch")  # memory chunks: the same computation
     default = {k: v for k, v in VARIANTS.items() if k not in chunking}
     runs = [r for r in runs if not r.get("batch") and r["linesearch"] == args.linesearch
@@ -46,11 +47,18 @@ def main(argv=None) -> None:
             x, med, p90 = zip(*pts)
             ax.plot(x, med, "o-", label="median")
             ax.plot(x, p90, "s--", alpha=0.6, label="p90")
+        if key == "samples":  # what the samples cost: the random shooting alone, no refinement
+            alone = sorted((r["config"]["samples"], r["median_ms"]) for r in runs if r["config"]["lbfgs_steps"] == 0
+                           and all(r["config"][k] == v for k, v in BASE.items() if k not in ("samples", "lbfgs_steps")))
+            if alone:
+                ax.plot(*zip(*alone), "^-", color="tab:green", label="median, shooting alone (0 L-BFGS steps)")
         ax.axhline(20, color="tab:red", ls=":", label="20 ms budget")
         ax.set_xlabel(key.replace("_", " "))
         ax.set_ylabel("solve time [ms]")
         if key in ("samples", "particles"):
             ax.set_xscale("log", base=2)
+        if key == "samples":
+            ax.set_yscale("log")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"MPC solve time on {device} (others at the {args.preset} preset's values: {BASE}; "
