@@ -18,21 +18,24 @@ INTRO = """## Benchmarks
 The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readme_benchmarks.py`
 (device, versions and date with every row; compile time apart). RESULTS.md also holds the
 note on what bounds the MPC solve on a GPU, the scaling over devices and how each number was
-made. GPU machines were scarce on 2026-12-13; what is still missing runs with
-`bash benchmarks/gpu_session.sh OUT 1` (then `2`, `3`, `4`).
+made. A compile time marked * was measured while other programs compiled beside it (an
+upper bound; RESULTS.md says how). GPU machines were scarce on 2026-12-13; what is still
+missing runs with `bash benchmarks/device_call.sh 2` (then `3`, `4`) through the device tool.
+
+![MPC solve time against samples, particles, horizon and L-BFGS steps, one H100](benchmarks/planner_scaling.png)
 """
 
 
 def tables(results: str) -> list[tuple[str, str]]:
-    """``(heading, table)`` for every ``## `` section of RESULTS.md with a table."""
+    """``(heading, first table)`` for every ``## `` section of RESULTS.md with a table."""
     out = []
     for block in re.split(r"\n(?=## )", results):
         if not block.startswith("## "):
             continue
         heading = block.splitlines()[0][3:]
-        rows = [ln for ln in block.splitlines() if ln.startswith("|")]
-        if rows:
-            out.append((heading, "\n".join(rows)))
+        table = re.search(r"(?m)(^\|.*\n?)+", block)  # the first run of table lines, not a later note's table
+        if table:
+            out.append((heading, table.group(0).rstrip("\n")))
     return out
 
 

@@ -66,6 +66,12 @@ def test_readme_tables_are_results_tables():
             f"README's {name!r} table differs from RESULTS.md: run python scripts/readme_benchmarks.py")
 
 
+def test_a_sections_later_note_table_is_not_copied():
+    rb = importlib.import_module("readme_benchmarks")
+    text = "## A\n\n| a |\n|---|\n| 1 |\n\n### note\n\n| bound |\n|---|\n| 2 |\n## B\n\n| b |\n"
+    assert rb.tables(text) == [("A", "| a |\n|---|\n| 1 |"), ("B", "| b |")]
+
+
 def test_a_compile_time_measured_apart_is_taken_and_marked(results, tmp_path):
     import json
 
