@@ -180,11 +180,17 @@ def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
     return v / jnp.sqrt(bounds.eps**2 - jnp.sum(v * v, axis=-1, keepdims=True))
 
 
+# the most function evaluations one line search may spend, the same for both backends
+# (under vmap a line search runs until its slowest lane stops, so the cap is paid often)
+MAX_LINESEARCH_STEPS = {"backtracking": 6, "zoom": 10}
+
+
 def _linesearch(config: PlannerConfig):
     if config.linesearch == "zoom":
-        return optax.scale_by_zoom_linesearch(max_linesearch_steps=10)
+        return optax.scale_by_zoom_linesearch(max_linesearch_steps=MAX_LINESEARCH_STEPS["zoom"])
     if config.linesearch == "backtracking":
-        return optax.scale_by_backtracking_linesearch(max_backtracking_steps=6, store_grad=True)
+        return optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=MAX_LINESEARCH_STEPS["backtracking"], store_grad=True)
     return None
 
 
@@ -201,7 +207,7 @@ def _refine_jaxopt(objective, u0, config: PlannerConfig):
     if config.linesearch == "none":
         kwargs["stepsize"] = config.learning_rate
     else:
-        kwargs["linesearch"] = config.linesearch
+        kwargs.update(linesearch=config.linesearch, maxls=MAX_LINESEARCH_STEPS[config.linesearch])
     u, _ = jaxopt.LBFGS(**kwargs).run(u0)
     v, g = jax.value_and_grad(objective)(u)
     v0, g0 = jax.value_and_grad(objective)(u0)
