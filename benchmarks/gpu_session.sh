@@ -3,7 +3,8 @@
 # OUT_DIR as it finishes (a call cut short keeps what it made). One call of the
 # device tool runs at most 10 minutes, so the work comes in parts:
 #   bash benchmarks/gpu_session.sh OUT_DIR 1      # GNN inference; paper solve, bf16, shooting alone, sweeps
-#   bash benchmarks/gpu_session.sh OUT_DIR 2      # samples sweep, batch of 1024 scenes, program variants
+#   bash benchmarks/gpu_session.sh OUT_DIR 2      # samples sweep with refinement, line searches, jaxopt, variants
+#   bash benchmarks/gpu_session.sh OUT_DIR batch  # a batch of 1024 scenes
 #   bash benchmarks/gpu_session.sh OUT_DIR 3      # profiler traces (paper solve, shooting alone)
 #   bash benchmarks/gpu_session.sh OUT_DIR 4      # whole-loop CUDA graphs
 #   bash benchmarks/gpu_session.sh OUT_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
@@ -29,7 +30,8 @@ case $PART in
 1)
   timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
   timeout 480 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none paper_bf16 shooting sweeps paper_none_notriton ;;
-2) timeout 540 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples batch paper_backtracking variants ;;
+2) timeout 540 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples paper_backtracking variants ;;
+batch) PRECOMPILE=0 timeout 400 bash benchmarks/run_planner_suite.sh "$OUT" 20 batch ;;  # measured 2026-12-13
 3)
   (cd benchmarks && timeout 200 python3 trace_planner.py --linesearch none --json "$OUT/trace_none.json" 2>&1 | tail -16)
   # the shooting alone: 28.6 ms on an H200 for 1.91 TFLOP, the larger of the two phases

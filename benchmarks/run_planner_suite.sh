@@ -64,7 +64,8 @@ variants)
 shooting)  # random shooting alone (0 L-BFGS steps): what the samples cost
   for s in 64 1024 4096; do run shooting_$s --linesearch none --lbfgs-steps 0 --samples $s --shooting-batch 1024; done ;;
 samples)
-  for s in 1024 4096 8192 16384; do run samples_$s --linesearch none --samples $s --shooting-batch 1024; done ;;
+  for s in 1024 4096; do run samples_$s --linesearch none --samples $s --shooting-batch 1024; done
+  for s in 8192 16384; do run samples_$s --linesearch none --samples $s --shooting-batch 1024 --repeats 5; done ;;
 sweeps)
   run samples_64 --linesearch none --samples 64
   for p in 32 64 256; do run particles_$p --linesearch none --particles $p; done
