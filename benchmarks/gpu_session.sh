@@ -28,7 +28,7 @@ CUDA_GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null
 case $PART in
 1)
-  timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
+  [ -s "$OUT/gnn.json" ] || timeout 60 python3 benchmarks/bench_gnn.py --no-write --json "$OUT/gnn.json" 2>&1 | tail -2
   timeout 480 bash benchmarks/run_planner_suite.sh "$OUT" 20 paper_none paper_bf16 shooting sweeps paper_none_notriton ;;
 2) timeout 540 bash benchmarks/run_planner_suite.sh "$OUT" 20 samples paper_backtracking variants ;;
 batch) PRECOMPILE=0 timeout 400 bash benchmarks/run_planner_suite.sh "$OUT" 20 batch ;;  # measured 2026-12-13
