@@ -19,6 +19,12 @@ from bench_planner import PRESETS, VARIANTS  # noqa: E402
 KEYS = ("samples", "particles", "horizon", "lbfgs_steps")
 
 
+def sweep(runs: list, key: str, base: dict) -> list:
+    """``(value of key, median, p90)`` of the runs whose configuration is ``base`` but for ``key``, sorted."""
+    return sorted((r["config"][key], r["median_ms"], r["p90_ms"]) for r in runs
+                  if all(r["config"][k] == v for k, v in base.items() if k != key))
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("files", nargs="+")
@@ -39,19 +45,15 @@ def main(argv=None) -> None:
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     device = runs[0]["device"] if runs else "?"
     for ax, key in zip(axes, BASE):
-        pts = sorted(
-            (r["config"][key], r["median_ms"], r["p90_ms"]) for r in runs
-            if all(r["config"][k] == v for k, v in BASE.items() if k != key)
-        )
+        pts = sweep(runs, key, BASE)
         if pts:
             x, med, p90 = zip(*pts)
             ax.plot(x, med, "o-", label="median")
             ax.plot(x, p90, "s--", alpha=0.6, label="p90")
         if key == "samples":  # what the samples cost: the random shooting alone, no refinement
-            alone = sorted((r["config"]["samples"], r["median_ms"]) for r in runs if r["config"]["lbfgs_steps"] == 0
-                           and all(r["config"][k] == v for k, v in BASE.items() if k not in ("samples", "lbfgs_steps")))
+            alone = sweep(runs, key, {**BASE, "lbfgs_steps": 0})
             if alone:
-                ax.plot(*zip(*alone), "^-", color="tab:green", label="median, shooting alone (0 L-BFGS steps)")
+                ax.plot(*list(zip(*alone))[:2], "^-", color="tab:green", label="median, shooting alone (0 L-BFGS steps)")
         ax.axhline(20, color="tab:red", ls=":", label="20 ms budget")
         ax.set_xlabel(key.replace("_", " "))
         ax.set_ylabel("solve time [ms]")
