@@ -115,15 +115,21 @@ def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str
         return _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant)
 
 
+def first_call(solve) -> float:
+    """Seconds of the first solve: tracing, compiling (or loading from the cache) and one run."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
+    return time.perf_counter() - t0
+
+
 def compile_only(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax",
                  variant: dict | None = None) -> dict:
     """Compile (into the persistent cache, if one is set) and run once: ``{"compile_s", ...}``."""
     solve, _, variant = make_solve(cfg, linesearch, batch, optimizer, variant)
     with precision(variant):
-        t0 = time.perf_counter()
-        jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
+        compile_s = first_call(solve)
     return {"config": cfg, "linesearch": linesearch, "batch": batch, "optimizer": optimizer, "variant": variant,
-            "compile_s": time.perf_counter() - t0, "device": device_name(),
+            "compile_s": compile_s, "device": device_name(),
             "cache_dir": jax.config.jax_compilation_cache_dir, "date": datetime.date.today().isoformat()}
 
 
@@ -143,9 +149,7 @@ def take_compile_time(r: dict, path: str) -> dict:
 
 
 def _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant) -> dict:
-    t0 = time.perf_counter()
-    jax.block_until_ready(solve(jax.random.PRNGKey(2)).actions)
-    compile_s = time.perf_counter() - t0
+    compile_s = first_call(solve)
     times = []
     for i in range(repeats):
         t0 = time.perf_counter()
