@@ -118,6 +118,14 @@ def horizon_png(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def add_evaluation_args(ap) -> None:
+    """``--horizon``, ``--windows``, ``--seed``: which test windows are evaluated, and how far
+    (``evaluate_checkpoint.py`` takes the same, so that its numbers compare with these)."""
+    ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--windows", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=0)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", choices=sorted(STUDIES), required=True)
@@ -129,9 +137,7 @@ def main(argv=None) -> int:
     ap.add_argument("--object", default="bag")
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--hidden", type=int, default=64)
-    ap.add_argument("--horizon", type=int, default=10)
-    ap.add_argument("--windows", type=int, default=60)
-    ap.add_argument("--seed", type=int, default=0)
+    add_evaluation_args(ap)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     out = Path(args.out)

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from dynamics_ablation import evaluate, horizon_png, table, test_windows  # noqa: E402
+from dynamics_ablation import add_evaluation_args, evaluate, horizon_png, table, test_windows  # noqa: E402
 
 from soijax.data.dataset import load_dataset  # noqa: E402
 from soijax.dynamics import ModelConfig, load_checkpoint  # noqa: E402
@@ -32,9 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("dataset")
     ap.add_argument("--out", required=True, help="path prefix of the .md, .json and _horizon.png written")
-    ap.add_argument("--horizon", type=int, default=10)
-    ap.add_argument("--windows", type=int, default=60)
-    ap.add_argument("--seed", type=int, default=0)
+    add_evaluation_args(ap)
     ap.add_argument("--label", default="model")
     args = ap.parse_args(argv)
     ck = load_checkpoint(args.checkpoint)
