@@ -14,9 +14,11 @@ which is what the bending stiffness means here.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Dict, NamedTuple, Tuple
 
 import numpy as np
+
+from soijax.constraints import Bounds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +78,86 @@ class SimParams:
     @property
     def action_period(self) -> float:
         return self.timestep * (self.move_steps + self.settle_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSpec:
+    """Everything that fixes what a model sees: the scene a dataset was made in and a
+    checkpoint was trained on.
+
+    A dataset's ``meta.json`` and a checkpoint both carry one (``scene``), so a model
+    can be run on the scene it learned and refused on another.
+
+    Attributes:
+      loop, sim: the physical loop and its integration settings.
+      bounds: the step and gripper-distance constraints the actions obey.
+      n_particles: particles per frame (the model's input size).
+      object: the preset the scene came from (:mod:`soijax.sim.objects`), ``""`` if custom.
+    """
+
+    loop: LoopParams = LoopParams()
+    sim: SimParams = SimParams()
+    bounds: Bounds = Bounds()
+    n_particles: int = 64
+    object: str = ""
+
+    def __post_init__(self):
+        if int(self.n_particles) < 1:
+            raise ValueError(f"n_particles must be at least 1, got {self.n_particles}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneSpec":
+        from soijax.config import from_dict
+
+        return from_dict(cls, d)
+
+    def describe(self) -> str:
+        """One line for messages: the object (or "custom"), links, particles."""
+        return f"{self.object or 'custom'} loop ({self.loop.n_links} links, {self.n_particles} particles)"
+
+
+# ----------------------------------------------------------------------------- state vector
+# A physics state is one flat vector: qpos, qvel, then the two grippers' mocap poses.
+# This is the only place that knows its layout; HostLoop, MjxLoop and the dataset
+# format all go through it.
+STATE_PARTS = ("qpos", "qvel", "mocap_pos", "mocap_quat")
+
+
+def dof(loop: LoopParams) -> Tuple[int, int]:
+    """``(nq, nv)`` of the scene :func:`build_mjcf` makes: a free joint on each of the two
+    handle links, a ball joint on every other link (tested against the compiled model)."""
+    n_ball = loop.n_links - 2
+    return 2 * 7 + 4 * n_ball, 2 * 6 + 3 * n_ball
+
+
+def state_layout(loop: LoopParams) -> Dict[str, Tuple[int, int]]:
+    """``[start, stop)`` of each of :data:`STATE_PARTS` in a state vector."""
+    nq, nv = dof(loop)
+    sizes = (nq, nv, 2 * 3, 2 * 4)
+    out, start = {}, 0
+    for name, size in zip(STATE_PARTS, sizes):
+        out[name] = (start, start + size)
+        start += size
+    return out
+
+
+def state_size(loop: LoopParams) -> int:
+    """Length ``S`` of a state vector."""
+    return state_layout(loop)["mocap_quat"][1]
+
+
+def pack_state(data, xp=np):
+    """(S,) state vector of an ``MjData`` (``xp=numpy``) or an ``mjx.Data`` (``xp=jax.numpy``)."""
+    return xp.concatenate([xp.ravel(getattr(data, k)) for k in STATE_PARTS])
+
+
+def unpack_state(loop: LoopParams, state) -> Dict[str, object]:
+    """The parts of a state vector by name, shaped as in ``MjData`` (mocap ``(2, 3)`` / ``(2, 4)``)."""
+    shapes = {"mocap_pos": (2, 3), "mocap_quat": (2, 4)}
+    return {k: state[a:b].reshape(shapes.get(k, (-1,))) for k, (a, b) in state_layout(loop).items()}
 
 
 class LoopLayout(NamedTuple):
