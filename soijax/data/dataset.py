@@ -147,7 +147,7 @@ from soijax.data.policy import PolicyConfig, episode_keys, random_action
 from soijax.fileio import atomic_write, atomic_write_bytes
 from soijax.sim import env as sim_env
 from soijax.sim.cameras import CameraConfig, camera_rig
-from soijax.sim.scene import LoopParams, SimParams
+from soijax.sim.scene import LoopParams, SceneSpec, SimParams
 
 FORMAT_NAME = "soijax-dataset"
 FORMAT_VERSION = 2
@@ -236,6 +236,11 @@ class GenerateConfig:
     @property
     def n_frames(self) -> int:
         return self.actions_per_episode * self.frames_per_action + 1
+
+    @property
+    def scene(self) -> SceneSpec:
+        """The scene these episodes are made in (what a model trained on them learns)."""
+        return SceneSpec(self.loop, self.sim, self.bounds, self.n_particles, self.object)
 
     @property
     def action_frame(self) -> np.ndarray:
@@ -565,6 +570,7 @@ def generate(
             "width": config.cameras.width, "depth_dtype": "float16",
         },
         "config": cfg_dict,
+        "scene": json.loads(json.dumps(config.scene.to_dict())),
         "arrays": schema,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "soijax_version": _soijax_version(),
@@ -719,6 +725,13 @@ class Dataset:
     @property
     def config(self) -> GenerateConfig:
         return config_from_dict(self.meta["config"])
+
+    @property
+    def scene(self) -> SceneSpec:
+        """The :class:`~soijax.sim.scene.SceneSpec` the episodes were made in."""
+        if "scene" in self.meta:
+            return SceneSpec.from_dict(self.meta["scene"])
+        return self.config.scene
 
     def arrays(self) -> Dict[str, np.ndarray]:
         """The loaded arrays by name (``state`` left out when the dataset has none)."""
