@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 from _common import add_output_args, device_name, finish, record_json, record_row
 
-from soijax.data.dataset import GenerateConfig, generate
+from soijax.data import GenerateConfig, generate
 
 SECTION = "## Data generation (`benchmarks/bench_generate.py`)\n\n"
 HEADER = (

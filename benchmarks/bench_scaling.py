@@ -94,7 +94,7 @@ def _timed(fn, repeats: int):
 
 
 def bench_generate(n: int, a) -> dict:
-    from soijax.data.dataset import GenerateConfig, generate
+    from soijax.data import GenerateConfig, generate
     from soijax.sim.scene import LoopParams
 
     cfg = GenerateConfig(n_episodes=a.gen_episodes, actions_per_episode=a.gen_actions, batch_size=a.gen_batch,

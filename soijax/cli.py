@@ -37,7 +37,7 @@ def _demo(args) -> int:
 
 def _generate(args) -> int:
     from soijax.config import from_options
-    from soijax.data.dataset import GenerateConfig, generate
+    from soijax.data import GenerateConfig, generate
 
     cfg = GenerateConfig()
     if args.object:  # the preset's scene and bounds first, then the --data.* overrides on top
@@ -55,7 +55,7 @@ def _generate(args) -> int:
 
 def _train(args) -> int:
     from soijax.config import from_options
-    from soijax.data.dataset import load_dataset
+    from soijax.data import load_dataset
     from soijax.dynamics import ModelConfig, TrainConfig, loss_curve_png, train
     from soijax.fileio import atomic_write_bytes
 
@@ -81,7 +81,7 @@ def _train(args) -> int:
 def _inspect(args) -> int:
     import numpy as np
 
-    from soijax.data.dataset import load_dataset
+    from soijax.data import load_dataset
     from soijax.viz import loops_png
 
     ds = load_dataset(args.dataset)
@@ -110,7 +110,7 @@ def _inspect(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from soijax.config import add_options
-    from soijax.data.dataset import GenerateConfig
+    from soijax.data import GenerateConfig
     from soijax.dynamics import ModelConfig, TrainConfig
     from soijax.tasks.servoing import DemoConfig
 

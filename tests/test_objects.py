@@ -233,7 +233,7 @@ def test_find_grippers_with_a_plant_factory_and_errors():
 
 def test_cli_object_sets_scene_before_data_overrides(monkeypatch, tmp_path):
     from soijax import cli
-    from soijax.data import dataset
+    from soijax import data as dataset
 
     seen = {}
 

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from soijax.constraints import Bounds, action_norm, is_feasible
-from soijax.data.dataset import rest_data
+from soijax.data import rest_data
 from soijax.data.policy import PolicyConfig, random_action
 from soijax.sim import (
     HostLoop,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from soijax.data.dataset import GenerateConfig, generate, load_dataset
+from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train
 from soijax.dynamics.training import resume_path
 

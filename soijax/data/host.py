@@ -19,7 +19,7 @@ through bit-identical states at the action boundaries.
 
 Camera observations (``config.camera_every > 0``) are rendered from the saved state on
 one shared render scene (:func:`render_frame`), the same function that
-:func:`soijax.data.dataset.render_observations` regenerates them with.
+:func:`soijax.data.reader.render_observations` regenerates them with.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax.data.config import obs_frames
 from soijax.data.policy import episode_keys, random_action
 from soijax.sim.host import HostLoop
 
@@ -43,15 +44,8 @@ def _batched_policy(bounds, policy):
 
 
 def _episode_step_keys(seed: int, indices: np.ndarray, n_actions: int) -> np.ndarray:
-    """(B, n_actions) keys, as :func:`soijax.data.dataset.generate_episode` splits them."""
+    """(B, n_actions) keys, as :func:`soijax.data.mjx_gen.generate_episode` splits them."""
     return jax.vmap(lambda k: jax.random.split(k, n_actions))(episode_keys(seed, indices))
-
-
-def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
-    """Frames that get camera observations: ``0, k, 2k, ... < n_frames`` (none for ``k = 0``)."""
-    if camera_every <= 0:
-        return np.zeros((0,), np.int64)
-    return np.arange(0, n_frames, camera_every, dtype=np.int64)
 
 
 @functools.lru_cache(maxsize=2)
@@ -68,7 +62,7 @@ def noise_stream(data_seed: int, episode: int, frame: int, view: int) -> tuple:
 def render_frame(config, state: np.ndarray, episode: int, frame: int, depth_dtype=np.float16):
     """Noisy RGB-D views of one saved state: ``rgb (V, H, W, 3) uint8``, ``depth (V, H, W)``.
 
-    ``config`` is the :class:`~soijax.data.dataset.GenerateConfig`; its ``cameras``
+    ``config`` is the :class:`~soijax.data.config.GenerateConfig`; its ``cameras``
     give the rig and the noise, whose seed is ``cameras.seed`` on the sub-stream
     :func:`noise_stream` ``(config.seed, episode, frame, view)``. Deterministic: the
     same state, episode and frame give the same images.

@@ -1,7 +1,7 @@
 """MJX data generation over several devices (see :mod:`soijax.distributed`).
 
 :func:`make_sharded_batch_fn` wraps the single-device batch function of
-:func:`soijax.data.dataset.make_batch_fn` in ``shard_map``: the ``P`` episode indices
+:func:`soijax.data.mjx_gen.make_batch_fn` in ``shard_map``: the ``P`` episode indices
 of a call are split over the mesh's ``"data"`` axis and every device runs the
 single-device function on its ``P / n_devices`` episodes (``vmap_width`` at a time,
 as on one device), the scene, start state and base key replicated. An episode's
@@ -18,6 +18,7 @@ import jax
 from jax.sharding import Mesh, PartitionSpec as P
 
 from soijax import distributed as dist
+from soijax.data.mjx_gen import make_batch_fn
 
 
 @functools.lru_cache(maxsize=8)
@@ -30,8 +31,6 @@ def make_sharded_batch_fn(
     ``P`` must be a multiple of ``vmap_width · mesh.size``. The outputs are split over
     ``mesh`` along the episode axis (``jax.device_get`` gathers them).
     """
-    from soijax.data.dataset import make_batch_fn
-
     one_device = make_batch_fn(n_actions, n_particles, bounds, policy, vmap_width, frames_per_action)
     sharded = jax.shard_map(
         one_device, mesh=mesh, in_specs=(P(), P(), P(), P(axis)), out_specs=P(axis), check_vma=False,

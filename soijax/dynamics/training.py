@@ -32,7 +32,7 @@ import numpy as np
 import optax
 
 from soijax import costs
-from soijax.data.dataset import split_episodes
+from soijax.data import split_episodes
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
 from soijax.fileio import atomic_write_bytes

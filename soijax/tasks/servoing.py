@@ -91,7 +91,7 @@ class DemoResult(NamedTuple):
 
 def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=print) -> DemoResult:
     """Servo the loop from its rest shape to a scripted target; print numbers, write a PNG."""
-    from soijax.data.dataset import config_from_dict
+    from soijax.data import config_from_dict
     from soijax.viz import loops_gif, loops_png
 
     t0 = time.time()

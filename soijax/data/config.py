@@ -1,0 +1,131 @@
+"""What a dataset run produces: :class:`GenerateConfig`, its dict form, and the backend it runs on."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, Optional
+
+import jax
+import numpy as np
+
+from soijax.config import from_dict
+from soijax.constraints import Bounds
+from soijax.data.policy import PolicyConfig
+from soijax.sim.cameras import CameraConfig
+from soijax.sim.scene import LoopParams, SceneSpec, SimParams, frame_boundaries
+
+
+def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
+    """(F_obs,) int64 frames that get camera observations: ``0, k, 2k, ... < n_frames`` (none for ``k = 0``)."""
+    if camera_every <= 0:
+        return np.zeros((0,), np.int64)
+    return np.arange(0, n_frames, camera_every, dtype=np.int64)
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+    """What :func:`soijax.data.generate` produces.
+
+    Attributes:
+      n_episodes: number of episodes.
+      actions_per_episode: actions per episode (the paper uses 20).
+      n_particles: ground-truth particles per frame.
+      seed: base PRNG seed; episode ``i`` uses ``fold_in(PRNGKey(seed), i)``.
+      batch_size: episodes simulated at once (vmap); also the episodes per chunk file.
+      loop, sim: the scene (see :mod:`soijax.sim.scene`).
+      bounds: step / gripper-distance constraints of the policy.
+      policy: rejection settings of the random policy.
+      backend: physics: ``"mjx"`` (vmapped over the batch, for accelerators),
+        ``"mujoco"`` (C MuJoCo on the host, several times faster on a CPU and free
+        of the XLA CPU wedge, see :mod:`soijax.sim.host`) or ``"auto"`` (MJX when
+        JAX has an accelerator, else C MuJoCo; C MuJoCo whenever ``camera_every > 0``).
+      vmap_width: MJX backend: episodes vectorised together inside one call (``None``:
+        the widest safe from a jaxlib 0.10 CPU deadlock,
+        :func:`soijax.data.mjx_gen.cholesky_safe_width`, 4 for the default loop).
+        Batches are padded to a multiple of it. At one width the arrays are
+        bit-identical for any ``batch_size``; another width changes the simulated
+        arrays at float32 rounding level (~1e-7 m).
+      frames_per_action: frames recorded per action (the paper: 6), evenly spaced over
+        its motion and settling, the last at its end; frames per episode
+        ``actions_per_episode · frames_per_action + 1``. At most
+        ``sim.move_steps + sim.settle_steps``.
+      camera_every: ``0``: no images (the default: see :mod:`soijax.data.format`, they
+        are ~6 MB a frame and can be rendered later from the saved states with
+        :func:`soijax.data.render_observations`); ``k``: store the RGB-D views of
+        ``cameras`` at every ``k``-th frame (C MuJoCo backend only).
+      cameras: the camera rig and depth noise (:class:`soijax.sim.cameras.CameraConfig`).
+      object: name of the preset (:mod:`soijax.sim.objects`) the scene came from, if any;
+        informational, the scene itself is ``loop``/``sim``/``bounds``.
+    """
+
+    n_episodes: int = 8
+    actions_per_episode: int = 10
+    n_particles: int = 64
+    seed: int = 0
+    batch_size: int = 4
+    loop: LoopParams = LoopParams()
+    sim: SimParams = SimParams()
+    bounds: Bounds = Bounds()
+    policy: PolicyConfig = PolicyConfig()
+    backend: str = "auto"
+    object: str = ""
+    vmap_width: Optional[int] = None
+    frames_per_action: int = 1
+    camera_every: int = 0
+    cameras: CameraConfig = CameraConfig()
+
+    def __post_init__(self):
+        if self.backend not in ("auto", "mjx", "mujoco"):
+            raise ValueError(f"backend must be 'auto', 'mjx' or 'mujoco', got {self.backend!r}")
+        if self.vmap_width is not None and self.vmap_width < 1:
+            raise ValueError(f"vmap_width must be at least 1, got {self.vmap_width}")
+        for name in ("n_episodes", "actions_per_episode", "n_particles", "batch_size", "frames_per_action"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        frame_boundaries(self.sim.move_steps + self.sim.settle_steps, self.frames_per_action)
+        if int(self.camera_every) < 0:
+            raise ValueError(f"camera_every must be 0 (no images) or positive, got {self.camera_every}")
+        if self.camera_every and self.backend == "mjx":
+            raise ValueError(
+                "camera_every > 0 needs the C MuJoCo backend (backend='mujoco' or 'auto'); with MJX, "
+                "render afterwards from the saved states (soijax.data.render_observations)"
+            )
+
+    @property
+    def n_frames(self) -> int:
+        return self.actions_per_episode * self.frames_per_action + 1
+
+    @property
+    def scene(self) -> SceneSpec:
+        """The scene these episodes are made in (what a model trained on them learns)."""
+        return SceneSpec(self.loop, self.sim, self.bounds, self.n_particles, self.object)
+
+    @property
+    def action_frame(self) -> np.ndarray:
+        """(A,) the frame each action starts at: ``k · frames_per_action``."""
+        return np.arange(self.actions_per_episode, dtype=np.int64) * self.frames_per_action
+
+    @property
+    def obs_frame(self) -> np.ndarray:
+        """(F_obs,) the frames with camera observations (empty without)."""
+        return obs_frames(self.n_frames, self.camera_every)
+
+
+def config_to_dict(config: GenerateConfig) -> Dict[str, Any]:
+    """The config as nested plain dicts (JSON-ready)."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(d: Dict[str, Any]) -> GenerateConfig:
+    """Inverse of :func:`config_to_dict` (fields missing from older datasets take their defaults)."""
+    return from_dict(GenerateConfig, d)
+
+
+def resolve_backend(backend: str, cameras: bool = False) -> str:
+    """``"auto"`` becomes ``"mjx"`` with an accelerator, ``"mujoco"`` on a CPU or with ``cameras``."""
+    if backend == "auto":
+        return "mujoco" if cameras or jax.default_backend() == "cpu" else "mjx"
+    return backend
+
+
+__all__ = ["GenerateConfig", "config_from_dict", "config_to_dict", "obs_frames", "resolve_backend"]

@@ -1,0 +1,151 @@
+"""Episodes of the random policy on the MJX loop, in pure JAX.
+
+:func:`generate_episode` rolls out ONE episode (a ``lax.scan`` over actions: read the
+gripper poses, draw a feasible random action with
+:func:`soijax.data.policy.random_action`, step the simulator with
+:func:`soijax.sim.env.step_frames`, recording ``frames_per_action`` frames).
+:func:`make_batch_fn` vmaps it under one ``jax.jit``, ``vmap_width`` episodes at a time
+(see :func:`cholesky_safe_width` for why that width is capped on CPU);
+:mod:`soijax.data.sharded` splits a batch over devices and :mod:`soijax.data.writer`
+calls either per chunk. Episode ``i`` uses the key
+``jax.random.fold_in(jax.random.PRNGKey(seed), i)``, so a seed fixes the dataset
+whatever the batch size.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Dict
+
+import jax
+import jax.numpy as jnp
+
+from soijax.constraints import Bounds
+from soijax.data.config import GenerateConfig
+from soijax.data.policy import PolicyConfig, episode_keys, random_action
+from soijax.sim import env as sim_env
+from soijax.sim.cphysics import rest_mjx_data
+from soijax.sim.scene import pack_state
+
+
+def _frame(loop, data, n_particles):
+    """The records of one frame; positions from the kinematics of ``data``'s own qpos."""
+    from mujoco import mjx
+
+    kin = mjx.kinematics(loop.model, data)  # mjx.step leaves the poses of the previous qpos
+    return dict(
+        particles=sim_env.particles(loop, kin, n_particles),
+        grippers=sim_env.gripper_pose(loop, data),
+        handles=sim_env.handle_positions(loop, kin),
+        residual=sim_env.closing_residual(loop, kin),
+        state=pack_state(data, jnp),
+    )
+
+
+def generate_episode(
+    loop_model: sim_env.Loop,
+    key: jax.Array,
+    n_actions: int,
+    n_particles: int,
+    bounds: Bounds,
+    policy: PolicyConfig = PolicyConfig(),
+    data0=None,
+    frames_per_action: int = 1,
+) -> Dict[str, jax.Array]:
+    """Roll out one random-policy episode. Pure JAX; the sizes are static.
+
+    Args:
+      loop_model: the compiled scene (:func:`soijax.sim.make_loop`).
+      key: PRNG key of the episode.
+      n_actions: actions in the episode (frames = ``n_actions · frames_per_action + 1``).
+      n_particles: particles per frame.
+      bounds, policy: constraints and settings of :func:`random_action`.
+      data0: start state. :func:`soijax.data.generate` passes the settled rest pose
+        (:func:`rest_data`); ``None`` starts from :func:`soijax.sim.reset`, the flat
+        circle the scene is built as (traceable, but not where episodes start).
+      frames_per_action: frames per action (:func:`soijax.sim.env.step_frames`).
+
+    Returns:
+      dict of ``particles (F, N, 3)``, ``grippers (F, 2, 4)``, ``handles (F, 2, 3)``,
+      ``residual (F, 2)``, ``state (F, S)`` with frame 0 the start state, and
+      ``actions (A, 8)``, action ``k`` taking frame ``k·fpa`` to ``(k+1)·fpa``.
+    """
+    if data0 is None:
+        data0 = sim_env.reset(loop_model)
+    fpa = int(frames_per_action)
+
+    def body(data, k):
+        grippers = sim_env.gripper_pose(loop_model, data)
+        action = random_action(k, bounds, grippers, policy=policy)
+        data, frames = sim_env.step_frames(
+            loop_model, data, action, fpa, observe=lambda d: _frame(loop_model, d, n_particles)
+        )
+        return data, (action, frames)
+
+    keys = jax.random.split(key, n_actions)
+    _, (actions, frames) = jax.lax.scan(body, data0, keys)  # frames: (A, fpa, ...)
+    first = _frame(loop_model, data0, n_particles)
+    out = {
+        k: jnp.concatenate([first[k][None], frames[k].reshape((-1,) + frames[k].shape[2:])], axis=0)
+        for k in first
+    }
+    out["actions"] = actions
+    return out
+
+
+# jaxlib 0.10.x on CPU runs a batched Cholesky (``lapack_?potrf_ffi``; MJX factors the
+# mass matrix, the implicit-integrator matrix and the Newton Hessian with it) in
+# parallel chunks on XLA's intra-op thread pool once ``batch * n**3 // 3 >= 200_000`` and
+# the batch is bigger than ``ceil(200_000 / (n**3 // 3))`` -- and the kernel BLOCKS its
+# pool thread until its chunks are done. MJX issues two independent factorisations per
+# step, so with a 2-thread pool both threads can end up waiting for chunks that nobody
+# is left to run: a silent deadlock, every thread asleep (seen here with 16 episodes
+# per vmap of the 16-link loop, nv = 54, also with ``--xla_cpu_multi_thread_eigen=false``).
+# Keeping every vmap at most this wide keeps the kernel on its inline path.
+_POTRF_PARALLEL_WORK = 200_000
+
+
+def cholesky_safe_width(nv: int) -> int:
+    """Widest vmap whose batched ``nv x nv`` Cholesky stays on jaxlib 0.10's inline CPU path."""
+    cost = max(int(nv) ** 3 // 3, 1)
+    return max(1, -(-_POTRF_PARALLEL_WORK // cost))
+
+
+@functools.lru_cache(maxsize=8)
+def make_batch_fn(
+    n_actions: int, n_particles: int, bounds: Bounds, policy: PolicyConfig, vmap_width: int,
+    frames_per_action: int = 1,
+):
+    """A jitted ``f(loop, data0, base_key, indices (P,)) -> dict of (P, ...) arrays``.
+
+    ``P`` must be a multiple of ``vmap_width``: the episodes run ``vmap_width`` at a time
+    (``vmap``) in a ``lax.map`` over the groups, so every episode is computed at the
+    same vector width whatever ``P`` is (the same episode gives bit-identical arrays in
+    any batch) and the batched Cholesky stays ``vmap_width`` wide (see
+    :func:`cholesky_safe_width`). Memoised, so :func:`soijax.data.generate` calls that
+    differ only in seed, episode count or batch size share one compiled function; the
+    loop model, start state and base key are arguments, not constants.
+    """
+
+    def one(loop_model, data0, key):
+        return generate_episode(
+            loop_model, key, n_actions, n_particles, bounds, policy, data0=data0, frames_per_action=frames_per_action
+        )
+
+    def batch(loop_model, data0, base_key, indices):
+        keys = episode_keys(base_key, indices)
+        groups = keys.reshape((-1, vmap_width) + keys.shape[1:])
+        vone = jax.vmap(one, in_axes=(None, None, 0))
+        out = jax.lax.map(lambda k: vone(loop_model, data0, k), groups)
+        return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
+
+    return jax.jit(batch)
+
+
+def rest_data(mj_model, config: "GenerateConfig | None" = None):
+    """``mjx.Data`` of the settled rest pose, computed in C MuJoCo (no XLA compile)."""
+    config = config or GenerateConfig()
+    return rest_mjx_data(config.loop, config.sim, mj_model)
+
+
+__all__ = ["cholesky_safe_width", "generate_episode", "make_batch_fn", "rest_data"]
