@@ -20,3 +20,6 @@ __all__ = [
     "apply_action", "features", "init_params", "initial_state", "load_checkpoint", "loss_curve_png",
     "predict_motion", "rollout", "save_checkpoint", "step", "train",
 ]
+from soijax.dynamics.evaluation import (  # noqa: E402
+    Summary, WindowOptions, evaluate_model, metrics_cm, metrics_table, sample_test_windows)
+__all__ += ["Summary", "WindowOptions", "evaluate_model", "metrics_cm", "metrics_table", "sample_test_windows"]
