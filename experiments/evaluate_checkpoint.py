@@ -1,7 +1,8 @@
 """Evaluate a trained model on a dataset's test split: CD, exact EMD and GD over the horizon.
 
-The metrics, windows and table are those of ``dynamics_ablation.py`` (same split, same
-definitions), for a checkpoint trained elsewhere, e.g. on a GPU machine at the paper's scale:
+The metrics, windows and table are :mod:`soijax.dynamics.evaluation`'s, as in
+``dynamics_ablation.py`` (same split, same definitions), for a checkpoint trained
+elsewhere, e.g. on a GPU machine at the paper's scale:
 
     python experiments/evaluate_checkpoint.py CKPT.msgpack DATASET_DIR --out experiments/results/dynamics/paper_bag
 
@@ -20,11 +21,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from dynamics_ablation import add_evaluation_args, evaluate, horizon_png, table, test_windows  # noqa: E402
-
-from soijax.data.dataset import load_dataset  # noqa: E402
-from soijax.dynamics import ModelConfig, load_checkpoint  # noqa: E402
+from soijax.data import load_dataset
+from soijax.dynamics import ModelConfig, load_checkpoint
+from soijax.dynamics import evaluation as ev
 
 
 def main(argv=None) -> int:
@@ -32,7 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("dataset")
     ap.add_argument("--out", required=True, help="path prefix of the .md, .json and _horizon.png written")
-    add_evaluation_args(ap)
+    ev.add_evaluation_args(ap)
     ap.add_argument("--label", default="model")
     args = ap.parse_args(argv)
     ck = load_checkpoint(args.checkpoint)
@@ -40,26 +39,26 @@ def main(argv=None) -> int:
     particles, grippers, actions = (np.asarray(a) for a in ds.action_frames())
     split = tuple(ck.extra.get("train_config", {}).get("split", (0.7, 0.15, 0.15)))
     seed = ck.extra.get("train_config", {}).get("seed", args.seed)
-    pairs = test_windows(particles.shape[0], particles.shape[1], args.horizon, split, seed, args.windows,
-                         np.random.default_rng(args.seed))
+    pairs = ev.sample_test_windows(particles.shape[0], particles.shape[1], args.horizon, split, seed, args.windows,
+                                   np.random.default_rng(args.seed))
     results = {}
-    m = evaluate(ck.model_config, ck.params, particles, grippers, actions, pairs, args.horizon)
+    m = ev.evaluate_model(ck.model_config, ck.params, particles, grippers, actions, pairs, args.horizon)
     results[args.label] = {"metrics": m.tolist(), "best_epoch": ck.extra.get("epoch", "-"),
                            "val_loss": ck.extra.get("val_loss")}
-    ref = evaluate(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
+    ref = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
     results["no motion (reference)"] = {"metrics": ref.tolist(), "best_epoch": "-", "val_loss": None}
     c = ck.model_config
     md = (f"# {args.label}\n\nCheckpoint `{args.checkpoint}` (hidden {c.hidden}, {c.propagation_steps} "
           f"message-passing steps, h={c.history}; trained on `{ck.extra.get('dataset', '?')}`), evaluated on the "
           f"test split of `{args.dataset}` ({particles.shape[0]} episodes, {particles.shape[2]} particles); "
           f"horizon {args.horizon}; device {jax.devices()[0].device_kind}, jax {jax.__version__}, "
-          f"{datetime.date.today().isoformat()}.\n\n" + table("model", results, len(pairs)))
+          f"{datetime.date.today().isoformat()}.\n\n" + ev.metrics_table("model", results, len(pairs)))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".md").write_text(md)
     out.with_suffix(".json").write_text(json.dumps({"args": vars(args), "windows": pairs.tolist(),
                                                     "results": results}))
-    horizon_png(results, out.with_name(out.name + "_horizon.png"))
+    ev.horizon_png(results, out.with_name(out.name + "_horizon.png"))
     print(md)
     return 0
 

@@ -45,7 +45,7 @@ from soijax.sim import cameras as C  # noqa: I001  (picks the GL backend before 
 import jax
 
 from soijax import costs
-from soijax.data.policy import PolicyConfig, random_action
+from soijax.data import PolicyConfig, random_action
 from soijax.perception import PerceptionConfig, PerceptionError, perceive
 from soijax.sim import HostLoop
 from soijax.sim.objects import preset
