@@ -475,8 +475,10 @@ def test_generate_keeps_valid_chunks_and_redoes_broken_ones(generated):
     with pytest.raises(ValueError, match="episodes_00001.npz"):
         load_dataset(d)
     before = os.stat(p0).st_mtime_ns
-    generate(CFG, d, progress=False)
+    written = []
+    generate(CFG, d, progress=False, on_chunk=lambda chunk, done: written.append((chunk, done)))
     assert os.stat(p0).st_mtime_ns == before  # kept
+    assert written == [(1, CFG.n_episodes)]  # only the redone chunk is reported
     ds, ref = load_dataset(d), load_dataset(a)
     for k, v in ref.arrays().items():
         np.testing.assert_array_equal(ds.arrays()[k], v)
@@ -568,27 +570,39 @@ def test_wrong_format_or_version(copy):
 
 # ----------------------------------------------------------------------------- kill and resume
 
-KILL_OPTS = ["--data.n_episodes", "6", "--data.actions_per_episode", "3", "--data.batch_size", "2",
-             "--data.backend", "mujoco", "--data.n_particles", "16", "--data.seed", "3",
-             "--data.frames_per_action", "2", "--data.camera_every", "2",
-             "--data.cameras.width", "32", "--data.cameras.height", "24"]
 KILL_CFG = GenerateConfig(n_episodes=6, actions_per_episode=3, batch_size=2, backend="mujoco", n_particles=16,
                           seed=3, frames_per_action=2, camera_every=2, cameras=CameraConfig(width=32, height=24))
 
+# run in a subprocess, so that the test can SIGKILL it between chunks: generate() with a
+# callback that pauses after every chunk it writes
+DRIVER = """
+import json, os, sys, time
 
-def _cli(out, cwd, sleep=None):
-    env = {k: v for k, v in os.environ.items() if k != "SOIJAX_GENERATE_SLEEP"}
+import jax
+
+jax.config.update("jax_compilation_cache_dir", os.environ["SOIJAX_JAX_CACHE"])
+from soijax.data import config_from_dict, generate
+
+out, config, pause = sys.argv[1], config_from_dict(json.loads(sys.argv[2])), float(sys.argv[3])
+generate(config, out, progress=False, on_chunk=(lambda chunk, done: time.sleep(pause)) if pause > 0 else None)
+"""
+
+
+def _generate_in_subprocess(out, cwd, pause=0.0):
+    driver = os.path.join(cwd, "driver.py")
+    with open(driver, "w") as f:
+        f.write(DRIVER)
+    env = dict(os.environ)
     env.setdefault("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache")
-    if sleep is not None:
-        env["SOIJAX_GENERATE_SLEEP"] = str(sleep)  # test-only: pause after each chunk
     log = open(os.path.join(cwd, "stderr.log"), "ab")
-    return subprocess.Popen([sys.executable, "-m", "soijax.cli", "--quiet", "generate", str(out), *KILL_OPTS],
+    config = json.dumps(config_to_dict(KILL_CFG))
+    return subprocess.Popen([sys.executable, driver, str(out), config, str(pause)],
                             cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=log)
 
 
 def test_killed_run_resumes_to_the_same_dataset(tmp_path):
     out = tmp_path / "killed"
-    proc = _cli(out, tmp_path, sleep=60)
+    proc = _generate_in_subprocess(out, tmp_path, pause=60)
     first = out / "episodes_00000.npz"
     deadline = time.monotonic() + 120
     while not first.exists():
@@ -606,7 +620,7 @@ def test_killed_run_resumes_to_the_same_dataset(tmp_path):
     (out / ".episodes_00001.npz.x1y2.tmp").write_bytes(b"half a chunk")  # as if killed mid-write
     kept = first.stat().st_mtime_ns
 
-    assert _cli(out, tmp_path).wait(timeout=300) == 0, (tmp_path / "stderr.log").read_text()
+    assert _generate_in_subprocess(out, tmp_path).wait(timeout=300) == 0, (tmp_path / "stderr.log").read_text()
     assert first.stat().st_mtime_ns == kept  # the finished chunk was kept, not recomputed
     assert sorted(p.name for p in out.iterdir()) == [f"episodes_0000{i}.npz" for i in range(3)] + ["meta.json"]
     resumed = load_dataset(str(out))  # validates: no episode missing or duplicated
