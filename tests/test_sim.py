@@ -45,6 +45,7 @@ from soijax.sim import (
     loop_vertices,
     make_loop,
     particles,
+    rest_mjx_data,
     step,
     step_reference,
 )
@@ -115,7 +116,7 @@ def _policy_actions(grippers0, key):
 @pytest.fixture(scope="module")
 def sim():
     loop, mj_model = make_loop(LoopParams(), SimParams())
-    data0 = rest_data(mj_model)  # the settled rest pose episodes start from
+    data0 = rest_mjx_data(LoopParams(), SimParams(), mj_model)  # the settled rest pose episodes start from
     g0 = gripper_pose(loop, data0)
     actions = np.concatenate([_policy_actions(g0, jax.random.PRNGKey(1234)), _scripted_actions()[None]])
     run = jax.jit(jax.vmap(_rollout, in_axes=(None, None, 0)))

@@ -11,11 +11,11 @@ try:
 except ImportError:  # mujoco missing: the planner and costs still work
     pass
 
+from soijax.sim.cphysics import rest_mjx_data, step_reference
 from soijax.sim.env import (
     ACTION_DIM,
     Loop,
     MjxLoop,
-    make_plant,
     closing_residual,
     gripper_pose,
     handle_positions,
@@ -27,13 +27,24 @@ from soijax.sim.env import (
     rollout,
     set_grippers,
     step,
-    step_reference,
+    step_frames,
 )
 from soijax.sim.host import HostLoop
-from soijax.sim.scene import LoopParams, SimParams, build_mjcf, compile_model, rest_vertices
+from soijax.sim.plant import Plant, make_plant
+from soijax.sim.scene import (
+    LoopParams,
+    SceneSpec,
+    SimParams,
+    build_mjcf,
+    compile_model,
+    rest_vertices,
+    state_layout,
+    state_size,
+)
 
 __all__ = [
-    "ACTION_DIM", "HostLoop", "Loop", "MjxLoop", "make_plant", "LoopParams", "SimParams", "build_mjcf", "closing_residual", "compile_model",
-    "gripper_pose", "handle_positions", "loop_vertices", "make_loop", "particles", "reset",
-    "resample_closed", "rest_vertices", "rollout", "set_grippers", "step", "step_reference",
+    "ACTION_DIM", "HostLoop", "Loop", "LoopParams", "MjxLoop", "Plant", "SceneSpec", "SimParams", "build_mjcf",
+    "closing_residual", "compile_model", "gripper_pose", "handle_positions", "loop_vertices", "make_loop",
+    "make_plant", "particles", "resample_closed", "reset", "rest_mjx_data", "rest_vertices", "rollout",
+    "set_grippers", "state_layout", "state_size", "step", "step_frames", "step_reference",
 ]

@@ -17,8 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.sim.host import drive
-from soijax.sim.scene import LoopParams, SimParams, compile_model, frame_boundaries
+from soijax.sim import cphysics
+from soijax.sim.pose import interpolate, pose_of, yaw_quat
+from soijax.sim.scene import LoopParams, SimParams, compile_model, frame_boundaries, pack_state
 
 ACTION_DIM = 8  # (dx, dy, dz, drz) for each of the two arms
 
@@ -79,7 +80,7 @@ def reset(loop: Loop):
     """``mjx.Data`` at the built pose (the flat circle), kinematics computed.
 
     The settled rest pose that episodes start from is
-    :func:`soijax.sim.host.rest_mjx_data`.
+    :func:`soijax.sim.cphysics.rest_mjx_data`.
     """
     from mujoco import mjx
 
@@ -87,54 +88,37 @@ def reset(loop: Loop):
     return mjx.forward(loop.model, data)
 
 
-def _yaw_quat(angle):
-    return jnp.stack([jnp.cos(angle / 2), 0.0 * angle, 0.0 * angle, jnp.sin(angle / 2)], axis=-1)
-
-
-def _quat_mul(a, b):
-    w1, x1, y1, z1 = jnp.moveaxis(a, -1, 0)
-    w2, x2, y2, z2 = jnp.moveaxis(b, -1, 0)
-    return jnp.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        axis=-1,
-    )
-
-
 def gripper_pose(loop: Loop, data) -> jax.Array:
     """(2, 4) gripper poses ``(x, y, z, yaw)``, yaw in radians about the world z axis."""
     del loop
-    q = data.mocap_quat
-    yaw = 2.0 * jnp.arctan2(q[:, 3], q[:, 0])
-    return jnp.concatenate([data.mocap_pos, yaw[:, None]], axis=1)
+    return pose_of(data.mocap_pos, data.mocap_quat, jnp)
 
 
 def set_grippers(data, pose: jax.Array):
     """Place the mocap grippers at ``pose`` (2, 4)."""
-    return data.replace(mocap_pos=pose[:, :3], mocap_quat=_yaw_quat(pose[:, 3]))
+    return data.replace(mocap_pos=pose[:, :3], mocap_quat=yaw_quat(pose[:, 3], jnp))
 
 
-def _action_physics(loop: Loop, data, action: jax.Array):
-    """``physics(i, d)``: physics step ``i`` of ``action`` (8,) from the grippers of ``data``.
+def _physics(loop: Loop, start: jax.Array, action: jax.Array):
+    """``physics(i, d)``: physics step ``i`` of ``action`` (8,) from gripper poses ``start`` (2, 4).
 
-    The grippers move linearly over ``move_steps`` steps, then hold for ``settle_steps``.
+    The grippers move linearly over ``move_steps`` steps, then hold for ``settle_steps``
+    (:func:`soijax.sim.pose.interpolate`).
     """
     from mujoco import mjx
 
     action = jnp.asarray(action).reshape(2, 4)
-    start = gripper_pose(loop, data)
-    n_move = loop.move_steps
 
     def physics(i, d):
-        frac = jnp.minimum((i + 1) / n_move, 1.0)
-        d = set_grippers(d, start + frac * action)
+        d = set_grippers(d, interpolate(start, action, i, loop.move_steps, jnp))
         return mjx.step(loop.model, d)
 
     return physics
+
+
+def _action_physics(loop: Loop, data, action: jax.Array):
+    """``physics(i, d)``: physics step ``i`` of ``action`` (8,) from the grippers of ``data``."""
+    return _physics(loop, gripper_pose(loop, data), action)
 
 
 def step(loop: Loop, data, action: jax.Array):
@@ -220,51 +204,95 @@ def closing_residual(loop: Loop, data) -> jax.Array:
     return jnp.linalg.norm(anchors[:, 0] - anchors[:, 1], axis=-1)
 
 
-def step_reference(mj_model, mj_data, action, move_steps: int, settle_steps: int) -> None:
-    """:func:`step` in C MuJoCo, in place on ``mj_data``: the reference for MJX.
-
-    Like :func:`step`, it leaves the kinematics of the state before the last physics step.
-    """
-    q = mj_data.mocap_quat
-    start = np.concatenate([mj_data.mocap_pos, 2.0 * np.arctan2(q[:, 3], q[:, 0])[:, None]], axis=1)
-    drive(mj_model, mj_data, start, action, move_steps, 0, move_steps + settle_steps)
-
-
 class MjxLoop:
-    """A stateful MJX scene with the interface of :class:`soijax.sim.host.HostLoop`.
+    """One scene in MJX, a :class:`soijax.sim.Plant` (the interface of
+    :class:`soijax.sim.host.HostLoop`).
 
-    The closed loop drives either one; this one keeps an ``mjx.Data`` and a jitted
-    :func:`step` (compiled once per process for a given scene).
+    It keeps an ``mjx.Data`` (``self.data``, float32, kinematics current after each
+    method), the compiled :class:`Loop` (``self.loop``) and the C ``MjModel``
+    (``self.model``). Its rest pose and the states it is set to are computed in C
+    MuJoCo (:mod:`soijax.sim.cphysics`) and put on the device, so they cost no XLA
+    compile; :meth:`step` and :meth:`step_frames` are jitted, compiled once per
+    process for a given scene.
     """
 
     def __init__(self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
         self.params, self.sim = loop, sim
         self.loop, self.model = make_loop(loop, sim)
-        self._step = _jit_step()
+        self._step, self._chunk = _jit_step(), _jit_chunk()
+        self._rest = None
         self.reset()
 
-    def reset(self) -> None:
-        """Back to the settled rest pose (computed once in C MuJoCo, as :class:`HostLoop` does)."""
-        from soijax.sim.host import rest_mjx_data
+    @property
+    def mj_model(self):
+        """The ``mujoco.MjModel`` (what the cameras render)."""
+        return self.model
 
-        if getattr(self, "_rest", None) is None:
-            self._rest = rest_mjx_data(self.params, self.sim, self.model)
+    def mj_data(self):
+        """A new C ``mujoco.MjData`` of the current state, recomputed in float64.
+
+        ``mj_forward``, not just ``mj_kinematics``: the renderer also reads the light
+        poses, which MuJoCo places after the kinematics (``mj_camlight``).
+        """
+        import mujoco
+        from mujoco import mjx
+
+        d = mjx.get_data(self.model, self.data)
+        mujoco.mj_forward(self.model, d)
+        return d
+
+    def reset(self) -> None:
+        """Back to the settled rest pose (:func:`soijax.sim.cphysics.rest_state`, as
+        :class:`HostLoop` has it, once)."""
+        if self._rest is None:
+            self.set_state(cphysics.rest_state(self.model, self.sim))
+            self._rest = self.data
         self.data = self._rest
 
     def gripper_pose(self) -> np.ndarray:
+        """(2, 4) ``(x, y, z, yaw)`` of the grippers."""
         return np.asarray(gripper_pose(self.loop, self.data), np.float64)
 
     def step(self, action) -> None:
+        """Apply one bimanual action (8,) and let the loop settle (:func:`step`)."""
         self.data = self._step(self.loop, self.data, jnp.asarray(action, jnp.float32))
 
+    def step_frames(self, action, frames: int = 1):
+        """Apply one action (8,) in ``frames`` chunks (:func:`frame_boundaries`); a generator.
+
+        It yields after each chunk, ``self.data`` then holding the state just integrated
+        with its kinematics; after the last chunk the scene is where :meth:`step` takes it.
+        """
+        action = jnp.asarray(action, jnp.float32)
+        start = gripper_pose(self.loop, self.data)
+        first = 0
+        for end in frame_boundaries(self.sim.move_steps + self.sim.settle_steps, frames):
+            self.data = self._chunk(self.loop, self.data, start, action, first, end)
+            first = end
+            yield
+
     def particles(self, n: int = 64) -> np.ndarray:
+        """(n, 3) particles evenly spaced along the centre line (:func:`particles`)."""
         return np.asarray(_particles_jit(self.loop, self.data, n), np.float64)
 
     def handle_positions(self) -> np.ndarray:
+        """(2, 3) centres of the two handle links."""
         return np.asarray(handle_positions(self.loop, self.data), np.float64)
 
     def closing_residual(self) -> np.ndarray:
+        """(2,) gap, in metres, at each of the two closing connects."""
         return np.asarray(closing_residual(self.loop, self.data), np.float64)
+
+    def state(self) -> np.ndarray:
+        """(S,) physics state (:func:`soijax.sim.scene.pack_state`): float32 values, as float64."""
+        return np.asarray(pack_state(self.data), np.float64)
+
+    def set_state(self, state) -> None:
+        """Go to a state vector (S,): restored in C MuJoCo (:func:`soijax.sim.cphysics.state_data`,
+        which clears warm starts as :meth:`HostLoop.set_state` does), then put on the device."""
+        from mujoco import mjx
+
+        self.data = mjx.put_data(self.model, cphysics.state_data(self.model, self.params, state))
 
 
 @functools.lru_cache(maxsize=1)
@@ -275,14 +303,14 @@ def _jit_step():
     return jax.jit(lambda loop, data, action: mjx.kinematics(loop.model, step(loop, data, action)))
 
 
-def make_plant(backend: str, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
-    """A stateful scene: ``"mujoco"`` (C, host), ``"mjx"``, or ``"auto"`` (MJX on an accelerator, else C)."""
-    from soijax.sim.host import HostLoop
+@functools.lru_cache(maxsize=1)
+def _jit_chunk():
+    """Physics steps ``first .. last-1`` of an action from gripper poses ``start``; the
+    bounds are traced, so one compile serves every chunk of every ``frames``."""
+    from mujoco import mjx
 
-    if backend == "auto":
-        backend = "mujoco" if jax.default_backend() == "cpu" else "mjx"
-    if backend == "mujoco":
-        return HostLoop(loop, sim)
-    if backend == "mjx":
-        return MjxLoop(loop, sim)
-    raise ValueError(f"unknown simulator backend {backend!r} (want 'auto', 'mujoco' or 'mjx')")
+    def chunk(loop, data, start, action, first, last):
+        data = jax.lax.fori_loop(first, last, _physics(loop, start, action), data)
+        return mjx.kinematics(loop.model, data)
+
+    return jax.jit(chunk)

@@ -15,28 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from soijax.sim.scene import LoopParams, SimParams, compile_model, frame_boundaries
-
-
-def _yaw(q: np.ndarray) -> np.ndarray:
-    return 2.0 * np.arctan2(q[:, 3], q[:, 0])
-
-
-def drive(model, data, start: np.ndarray, action, move_steps: int, first: int, last: int) -> None:
-    """Physics steps ``first .. last-1`` of one action, in place on ``data``.
-
-    The grippers move linearly from ``start`` (2, 4) by ``action`` (8,) over ``move_steps``
-    steps, then hold: the C MuJoCo twin of :func:`soijax.sim.env.step`'s loop.
-    """
-    import mujoco
-
-    action = np.asarray(action, np.float64).reshape(2, 4)
-    for i in range(first, last):
-        pose = start + min((i + 1) / move_steps, 1.0) * action
-        data.mocap_pos[:] = pose[:, :3]
-        half = pose[:, 3] / 2
-        data.mocap_quat[:] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], axis=1)
-        mujoco.mj_step(model, data)
+from soijax.sim import cphysics
+from soijax.sim.scene import LoopParams, SimParams, compile_model, pack_state
 
 
 def resample_closed_np(vertices: np.ndarray, n: int) -> np.ndarray:
@@ -51,12 +31,13 @@ def resample_closed_np(vertices: np.ndarray, n: int) -> np.ndarray:
 
 
 class HostLoop:
-    """One scene in C MuJoCo. Mutable: :meth:`step` advances ``self.data`` in place."""
+    """One scene in C MuJoCo, a :class:`soijax.sim.Plant`. Mutable: :meth:`step`
+    advances ``self.data`` (the ``MjData``, kinematics current after each method) in place;
+    ``self.model`` is its ``MjModel``."""
 
     def __init__(self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
         import mujoco
 
-        self._mj = mujoco
         self.params, self.sim = loop, sim
         self.model, self.layout = compile_model(loop, sim)
         eq = self.layout.closing_eq
@@ -66,20 +47,24 @@ class HostLoop:
         self._rest = None
         self.reset()
 
+    @property
+    def mj_model(self):
+        """The ``mujoco.MjModel`` (what the cameras render)."""
+        return self.model
+
+    def mj_data(self):
+        """The ``mujoco.MjData`` itself (not a copy), kinematics current."""
+        return self.data
+
     def reset(self) -> None:
-        """Back to the loop hanging at rest (``sim.rest_actions`` zero actions from the flat circle)."""
-        if getattr(self, "_rest", None) is None:
-            self._mj.mj_resetData(self.model, self.data)
-            self._mj.mj_forward(self.model, self.data)
-            for _ in range(self.sim.rest_actions):
-                self.step(np.zeros(8))
-            self.data.time = 0.0
-            self._rest = self.state()
+        """Back to the loop hanging at rest (:func:`soijax.sim.cphysics.rest_state`, once)."""
+        if self._rest is None:
+            self._rest = cphysics.rest_state(self.model, self.sim)
         self.set_state(self._rest)
 
     def gripper_pose(self) -> np.ndarray:
         """(2, 4) ``(x, y, z, yaw)`` of the grippers."""
-        return np.concatenate([self.data.mocap_pos, _yaw(self.data.mocap_quat)[:, None]], axis=1)
+        return cphysics.gripper_pose(self.data)
 
     def step_frames(self, action, frames: int = 1):
         """Apply one action (8,) in ``frames`` chunks (:func:`frame_boundaries`); a generator.
@@ -87,13 +72,7 @@ class HostLoop:
         It yields after each chunk with the kinematics of the state just integrated
         (``mj_step`` leaves those of the state before it), so read-outs see the new state.
         """
-        start = self.gripper_pose()
-        first = 0
-        for end in frame_boundaries(self.sim.move_steps + self.sim.settle_steps, frames):
-            drive(self.model, self.data, start, action, self.sim.move_steps, first, end)
-            self._mj.mj_kinematics(self.model, self.data)
-            first = end
-            yield
+        return cphysics.step_frames(self.model, self.data, action, self.sim, frames)
 
     def step(self, action) -> None:
         """Apply one bimanual action (8,) and let the loop settle (as :func:`soijax.sim.step`)."""
@@ -110,32 +89,21 @@ class HostLoop:
         return resample_closed_np(self.loop_vertices(), n)
 
     def handle_positions(self) -> np.ndarray:
+        """(2, 3) centres of the two handle links."""
         return self.data.xpos[self.layout.handle_body].copy()
 
     def closing_residual(self) -> np.ndarray:
+        """(2,) gap, in metres, at each of the two closing connects."""
         pos = self.data.xpos[self._closing]
         mat = self.data.xmat[self._closing].reshape(2, 2, 3, 3)
         anchors = pos + np.einsum("abij,abj->abi", mat, self._anchors)
         return np.linalg.norm(anchors[:, 0] - anchors[:, 1], axis=-1)
 
     def state(self) -> np.ndarray:
-        """Full physics state (qpos, qvel, mocap), enough to restore the scene exactly."""
-        d = self.data
-        return np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()])
+        """(S,) float64 physics state (:func:`soijax.sim.scene.pack_state`), enough to
+        restore the scene exactly."""
+        return pack_state(self.data)
 
-    def set_state(self, state: np.ndarray) -> None:
-        d, m = self.data, self.model
-        self._mj.mj_resetData(m, d)  # clears warm starts and forces, so a state replays exactly
-        i = 0
-        for arr, size in ((d.qpos, m.nq), (d.qvel, m.nv), (d.mocap_pos, 6), (d.mocap_quat, 8)):
-            arr.reshape(-1)[:] = state[i : i + size]
-            i += size
-        self._mj.mj_forward(m, d)
-
-
-def rest_mjx_data(loop: LoopParams = LoopParams(), sim: SimParams = SimParams(), mj_model=None):
-    """``mjx.Data`` of the settled rest pose, computed in C MuJoCo (no XLA compile)."""
-    from mujoco import mjx
-
-    host = HostLoop(loop, sim)
-    return mjx.put_data(mj_model if mj_model is not None else host.model, host.data)
+    def set_state(self, state) -> None:
+        """Restore a :meth:`state` vector (S,) exactly (:func:`soijax.sim.cphysics.load_state`)."""
+        cphysics.load_state(self.model, self.data, self.params, state)

@@ -173,8 +173,8 @@ class ObjectPreset:
         return loop_length(self.loop)
 
     def plant(self, backend: str = "mujoco"):
-        """A stateful scene of this object (:func:`soijax.sim.env.make_plant`), at rest."""
-        from soijax.sim.env import make_plant
+        """A stateful scene of this object (:func:`soijax.sim.plant.make_plant`), at rest."""
+        from soijax.sim.plant import make_plant
 
         return make_plant(backend, self.loop, self.sim)
 

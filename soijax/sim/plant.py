@@ -1,0 +1,91 @@
+"""The plant: the stateful scene that closed loops, tasks and data generation drive.
+
+Two simulators implement :class:`Plant`: :class:`soijax.sim.host.HostLoop` (C MuJoCo,
+float64, the CPU backend and the reference) and :class:`soijax.sim.env.MjxLoop` (MJX,
+float32, jitted). Code that takes a plant uses only what the protocol names, so
+either runs it; :func:`make_plant` picks one by name. ``tests/test_plant.py`` holds
+both to the protocol and to each other.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, Protocol, runtime_checkable
+
+import jax
+import numpy as np
+
+from soijax.sim.env import MjxLoop
+from soijax.sim.host import HostLoop
+from soijax.sim.scene import LoopParams, SimParams
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """One scene of the loop held by two grippers, advanced in place.
+
+    Actions are ``(8,)``: per arm ``(dx, dy, dz, dyaw)`` in the world frame (see
+    :mod:`soijax.sim.env`). Every read-out is of the current state and comes back as a
+    new float64 numpy array.
+
+    Attributes:
+      params: the loop's :class:`~soijax.sim.LoopParams`.
+      sim: the integration settings, :class:`~soijax.sim.SimParams`.
+      mj_model: the C ``mujoco.MjModel`` of the scene, what the cameras render
+        (:func:`soijax.sim.cameras.render_plant`) along with :meth:`mj_data`.
+    """
+
+    params: LoopParams
+    sim: SimParams
+    mj_model: object  # mujoco.MjModel
+
+    def reset(self) -> None:
+        """Go back to the loop hanging at rest (:func:`soijax.sim.cphysics.rest_state`)."""
+
+    def step(self, action) -> None:
+        """Apply one action (8,): the grippers move by it over ``sim.move_steps`` physics
+        steps, then hold for ``sim.settle_steps`` while the loop settles."""
+
+    def step_frames(self, action, frames: int = 1) -> Iterator[None]:
+        """:meth:`step` in ``frames`` chunks (:func:`soijax.sim.scene.frame_boundaries`), a
+        generator yielding after each chunk with the state just integrated readable; after
+        the last one the plant is where :meth:`step` takes it."""
+
+    def particles(self, n: int = 64) -> np.ndarray:
+        """(n, 3) ground-truth particles, evenly spaced along the loop's centre line."""
+
+    def gripper_pose(self) -> np.ndarray:
+        """(2, 4) ``(x, y, z, yaw)`` of the grippers, yaw in radians about world z."""
+
+    def handle_positions(self) -> np.ndarray:
+        """(2, 3) centres of the two handle links."""
+
+    def closing_residual(self) -> np.ndarray:
+        """(2,) gap, in metres, at each of the loop's two closing connects (≈ 0)."""
+
+    def state(self) -> np.ndarray:
+        """(S,) the physics state (:func:`soijax.sim.scene.pack_state`;
+        ``S = state_size(params)``), which :meth:`set_state` restores."""
+
+    def set_state(self, state) -> None:
+        """Go to a :meth:`state` vector (S,) of this scene (of either backend). Warm starts
+        are cleared, so a state from C MuJoCo replays exactly there."""
+
+    def mj_data(self):
+        """A C ``mujoco.MjData`` of the current state with its kinematics current, for
+        :attr:`mj_model`. It may be the plant's own data (C MuJoCo) or a copy (MJX):
+        read it, never write to it."""
+
+
+def make_plant(backend: str, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) -> Plant:
+    """A :class:`Plant` at rest: ``"mujoco"`` (C, host), ``"mjx"``, or ``"auto"`` (MJX on an
+    accelerator, else C)."""
+    if backend == "auto":
+        backend = "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    if backend == "mujoco":
+        return HostLoop(loop, sim)
+    if backend == "mjx":
+        return MjxLoop(loop, sim)
+    raise ValueError(f"unknown simulator backend {backend!r} (want 'auto', 'mujoco' or 'mjx')")
+
+
+__all__ = ["Plant", "make_plant"]
