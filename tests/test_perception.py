@@ -406,22 +406,16 @@ def dataclasses_replace(cfg, **kw):
 
 
 def test_observer_renders_host_and_mjx_plants_alike(scene):
-    """The observer perceives a HostLoop and an MJX-data plant of the same state alike."""
-    from mujoco import mjx
+    """The observer perceives a HostLoop and an MjxLoop in the same state alike."""
+    from soijax import costs
+    from soijax.sim import MjxLoop
 
     host = scene["host"]
-
-    class MjxLike:  # an MjxLoop's interface: C model, mjx data
-        model = host.model
-        data = mjx.put_data(host.model, host.data)
-
-        def gripper_pose(self):
-            return host.gripper_pose()
-
-    from soijax import costs
+    plant = MjxLoop(host.params, host.sim)  # no XLA compile: set_state runs in C MuJoCo
+    plant.set_state(host.state())
 
     a, b = observer(seed=3), observer(seed=3)
-    pa, pb = a(host), b(MjxLike())
+    pa, pb = a(host), b(plant)
     # mjx data is float32: the same views to rounding, so the same cloud to < 1 mm (the
     # particles, a discrete selection from it, may shift by a few mm)
     assert float(costs.chamfer_mean(a.last.cloud, b.last.cloud, squared=False)) < 0.001

@@ -5,7 +5,7 @@
   :mod:`soijax.perception.stages`);
 * :func:`local_particle_sampling` — LPS, the convex-hull baseline
   (:mod:`soijax.perception.lps`);
-* :func:`perceive` — either, by name; :func:`observer` — a ``plant -> particles``
+* :func:`perceive` — either, by name (:mod:`soijax.perception.methods`); :func:`observer` — a ``plant -> particles``
   function for :func:`soijax.planning.run_closed_loop` (:mod:`soijax.perception.observe`).
 
 Both samplers take the views and a :class:`PerceptionConfig` and return a
@@ -22,21 +22,9 @@ from soijax.perception.gps import (
     paper_rows,
 )
 from soijax.perception.lps import local_particle_sampling
+from soijax.perception.methods import METHODS, perceive
+from soijax.perception.observe import observer
 from soijax.perception.stages import HSVRange, PerceptionError
-
-METHODS = {"gps": global_particle_sampling, "lps": local_particle_sampling}
-
-
-def perceive(views, config: PerceptionConfig = PerceptionConfig(), method: str = "gps", grippers=None) -> Perception:
-    """SOI particles from ``views`` by ``method`` (``"gps"`` or ``"lps"``)."""
-    try:
-        fn = METHODS[method]
-    except KeyError:
-        raise ValueError(f"unknown perception method {method!r} (want one of {sorted(METHODS)})") from None
-    return fn(views, config, grippers)
-
-
-from soijax.perception.observe import observer  # noqa: E402
 
 __all__ = [
     "HSVRange", "METHODS", "PAPER_MS", "PAPER_ROWS", "Perception", "PerceptionConfig", "PerceptionError",

@@ -3,9 +3,10 @@
 :func:`observer` makes the ``observe(plant) -> (N, 3)`` function that
 :func:`soijax.planning.run_closed_loop` calls before every control step (or pass
 ``perception=PerceptionConfig()`` to ``run_closed_loop``, which builds one). Each call
-renders the four-camera rig (:mod:`soijax.sim.cameras`) on the plant's current state,
-adds D435-like depth noise on a fresh sub-stream, and runs GPS (or LPS), with the
-plant's gripper positions as the handles' ordering hint.
+renders the four-camera rig (:func:`soijax.sim.cameras.render_plant`) on the current
+state of the plant (any :class:`soijax.sim.Plant`), adds D435-like depth noise on a
+fresh sub-stream, and runs GPS (or LPS), with the plant's gripper positions as the
+handles' ordering hint.
 """
 
 from __future__ import annotations
@@ -15,21 +16,7 @@ import dataclasses
 import numpy as np
 
 from soijax.perception.gps import Perception, PerceptionConfig
-
-
-def _mj_data(plant):
-    """The C ``MjData`` (kinematics current) of a :class:`~soijax.sim.HostLoop` or
-    :class:`~soijax.sim.MjxLoop`."""
-    import mujoco
-
-    data = plant.data
-    if isinstance(data, mujoco.MjData):
-        return data
-    from mujoco import mjx  # an MjxLoop: copy its mjx.Data to the host
-
-    d = mjx.get_data(plant.model, data)
-    mujoco.mj_kinematics(plant.model, d)
-    return d
+from soijax.perception.methods import perceive
 
 
 class Observer:
@@ -49,7 +36,7 @@ class Observer:
     def frames(self, plant):
         from soijax.sim import cameras as C
 
-        frames = C.render(plant.model, _mj_data(plant), self.rig)
+        frames = C.render_plant(plant, self.rig)
         if self.noise:
             frames = [
                 f._replace(depth=C.apply_depth_noise(f.depth, self.seed, self.cameras, stream=(self.calls, i)))
@@ -58,8 +45,6 @@ class Observer:
         return frames
 
     def __call__(self, plant) -> np.ndarray:
-        from soijax.perception import perceive
-
         frames = self.frames(plant)
         self.calls += 1
         self.last = perceive(frames, self.config, self.method, grippers=plant.gripper_pose())

@@ -494,8 +494,14 @@ def add_noise(
     ]
 
 
+def render_plant(plant, rig: Sequence[Camera], renderer=None) -> list[Frame]:
+    """Render every camera of ``rig`` on the current state of ``plant`` (a
+    :class:`soijax.sim.Plant` of either backend; noise-free, as :func:`render`)."""
+    return render(plant.mj_model, plant.mj_data(), rig, renderer)
+
+
 def render_state(
-    host_loop,
+    plant,
     state_vector,
     rig: Sequence[Camera],
     renderer=None,
@@ -503,15 +509,15 @@ def render_state(
     noise: CameraConfig | None = None,
     key_or_seed=None,
 ) -> list[Frame]:
-    """Observations of a saved :meth:`HostLoop.state` vector.
+    """Observations of a saved state vector (S,) (:meth:`soijax.sim.Plant.state`).
 
-    Restores it with ``host_loop.set_state`` (the host is left in that state) and
-    renders; with ``noise`` a config, the depth is noised by :func:`add_noise` with
-    ``key_or_seed`` (default ``noise.seed``). The same state (and seed) gives the same
-    images.
+    Restores it with ``plant.set_state`` (the plant, a :class:`soijax.sim.Plant`, is
+    left in that state) and renders (:func:`render_plant`); with ``noise`` a config,
+    the depth is noised by :func:`add_noise` with ``key_or_seed`` (default
+    ``noise.seed``). The same state (and seed) gives the same images.
     """
-    host_loop.set_state(np.asarray(state_vector, np.float64))
-    frames = render(host_loop.model, host_loop.data, rig, renderer)
+    plant.set_state(np.asarray(state_vector, np.float64))
+    frames = render_plant(plant, rig, renderer)
     if noise is not None:
         frames = add_noise(frames, key_or_seed, noise)
     return frames
@@ -557,5 +563,5 @@ def point_cloud(frame: Frame, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
 __all__ = [
     "Camera", "CameraConfig", "Frame", "add_cameras", "add_noise", "apply_depth_noise", "backproject",
     "camera_rig", "close_renderers", "ensure_gl", "get_renderer", "intrinsics", "look_at", "point_cloud",
-    "project", "render", "render_state",
+    "project", "render", "render_plant", "render_state",
 ]
