@@ -20,9 +20,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import add_output_args, device_name, record_json, record_row
+from _common import add_output_args, device_name, record_json, record_row, scene
 
-from bench_planner import scene
 from soijax.dynamics import DynState, ModelConfig, init_params, step
 
 SECTION = "## GNN inference (`benchmarks/bench_gnn.py`)\n\n"

@@ -31,7 +31,7 @@ from soijax.sim import cameras as C  # noqa: I001  (GL backend before mujoco ren
 import jax
 
 from soijax.constraints import Bounds
-from soijax.data.policy import random_action
+from soijax.data import random_action
 from soijax.perception import PAPER_MS, PAPER_ROWS, PerceptionConfig, global_particle_sampling, paper_rows
 from soijax.perception import local_particle_sampling
 from soijax.sim import HostLoop

@@ -27,18 +27,11 @@ import statistics
 import time
 
 import jax
-from _common import add_output_args, device_name, finish, record_json, record_row
-import jax.numpy as jnp
 import numpy as np
-
-from soijax.dynamics import DynState, ModelConfig, init_params
-from soijax.planning import Controller, CostConfig, PlannerConfig
-
-PRESETS = {
-    # the paper: horizon 6, 11 L-BFGS steps, 300-unit GNN; 128 particles, 256 samples
-    "paper": dict(hidden=300, particles=128, samples=256, refine=8, horizon=6, lbfgs_steps=11, sinkhorn=30),
-    "demo": dict(hidden=64, particles=64, samples=128, refine=4, horizon=6, lbfgs_steps=11, sinkhorn=30),
-}
+from _common import (
+    VARIANTS, add_config_args, add_output_args, config_from_args, device_name, finish, make_solve, precision,
+    record_json, record_row,
+)
 
 SECTION = "## MPC solve (`benchmarks/bench_planner.py`)\n\n"
 HEADER = (
@@ -53,59 +46,6 @@ def versions() -> str:
     import ott
 
     return f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}"
-
-
-def scene(n: int, key):
-    """A loop of ``n`` particles at rest and a squeezed target (shapes are what matter)."""
-    t = jnp.linspace(0, 2 * jnp.pi, n, endpoint=False)
-    p = jnp.stack([0.15 * jnp.cos(t), 0.15 * jnp.sin(t), 0.5 + 0.0 * t], -1)
-    target = p * jnp.array([0.7, 1.1, 1.0]) + 0.01 * jax.random.normal(key, p.shape)
-    grippers = jnp.array([[0.147, 0.0, 0.5, 1.5708], [-0.147, 0.0, 0.5, -1.5708]])
-    return p, target, grippers
-
-
-# the compiled-program variants that a GPU timing depends on (defaults are the library's)
-# (matmul_precision: jax.default_matmul_precision while tracing; "default" is XLA's choice,
-# TF32 on recent NVIDIA GPUs; "BF16_BF16_F32" rounds matmul inputs to bf16 and accumulates in
-# f32. Note that the name "bfloat16" means Precision.DEFAULT in jax, i.e. the default program:
-# measured, it compiled to the same executable.)
-# (compute_dtype: ModelConfig.compute_dtype, the GNN's matrix products in bf16 with f32 sums)
-# (shooting_batch, scene_batch: lax.map over chunks of this many samples / scenes; 0: one vmap)
-VARIANTS = dict(unroll_horizon=None, unroll_lbfgs=False, sinkhorn_unroll=None, sinkhorn_solver="fused",
-                matmul_precision="default", compute_dtype="float32", shooting_batch=0, scene_batch=0)
-
-
-def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None):
-    """``(solve(key) -> PlanResult, controller, variant)`` for one benchmark configuration."""
-    variant = {**VARIANTS, **(variant or {})}
-    mcfg = ModelConfig(hidden=cfg["hidden"], compute_dtype=variant["compute_dtype"])
-    params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
-    planner = PlannerConfig(
-        horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"], lbfgs_steps=cfg["lbfgs_steps"],
-        linesearch=linesearch, optimizer=optimizer,
-        unroll_horizon=variant["unroll_horizon"], unroll_lbfgs=variant["unroll_lbfgs"],
-        shooting_batch=variant["shooting_batch"] or None,
-    )
-    cost = CostConfig(sinkhorn_iterations=cfg["sinkhorn"], sinkhorn_unroll=variant["sinkhorn_unroll"],
-                      sinkhorn_solver=variant["sinkhorn_solver"])
-    controller = Controller(mcfg, params, planner, cost=cost, scene_batch=variant["scene_batch"] or None)
-    p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
-    state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
-    if batch:
-        states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
-        targets = target[None] + 0.01 * jax.random.normal(jax.random.PRNGKey(4), (batch,) + target.shape)
-        solve = lambda k: controller.solve_batch(states, targets, jax.random.split(k, batch))  # noqa: E731
-    else:
-        solve = lambda k: controller.solve(state, target, k)  # noqa: E731
-    return solve, controller, variant
-
-
-def precision(variant: dict):
-    """The matmul-precision context a variant is traced under."""
-    import contextlib
-
-    v = variant.get("matmul_precision", "default")
-    return contextlib.nullcontext() if v == "default" else jax.default_matmul_precision(v)
 
 
 def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str = "optax",
@@ -192,27 +132,6 @@ def write_results(r: dict) -> None:
     jax_version = r["versions"].split(",")[0].removeprefix("jax ")
     record_row(SECTION, HEADER, key,
                f" {r['median_ms']:.1f}{rate(r)} | {r['p90_ms']:.1f} | {r['compile_s']:.1f}{'*' if r.get('compiled_apart') else ''} | {jax_version} | {r['date']} |\n")
-
-
-def add_config_args(ap, variants: bool = True) -> None:
-    """``--preset``, one option per preset field, and (``variants``) the compiled-program variants."""
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
-    for k in PRESETS["paper"]:
-        ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
-    if variants:
-        for k, v in VARIANTS.items():
-            parse = (str if isinstance(v, str) else int if isinstance(v, int) and not isinstance(v, bool)
-                     else (lambda x: x.lower() in ("1", "true", "yes")))
-            ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None, type=parse,
-                            help=f"compiled-program variant (default {v})")
-
-
-def config_from_args(args) -> tuple[dict, dict]:
-    """``(configuration, variant overrides)`` from :func:`add_config_args`'s options."""
-    cfg = dict(PRESETS[args.preset])
-    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
-    variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k, None) is not None}
-    return cfg, variant
 
 
 def main(argv=None) -> None:

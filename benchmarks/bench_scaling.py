@@ -69,7 +69,7 @@ from pathlib import Path  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import device_name, finish, record_json, record_row  # noqa: E402
+from _common import device_name, finish, record_json, record_row, scene  # noqa: E402
 
 from soijax import distributed as dist  # noqa: E402
 
@@ -119,6 +119,7 @@ def bench_generate(n: int, a) -> dict:
 def bench_train(n: int, a) -> dict:
     import optax
 
+    from soijax.data import windows
     from soijax.dynamics import model as M
     from soijax.dynamics import training as T
     from soijax.dynamics.parallel import make_sharded_steps
@@ -143,7 +144,7 @@ def bench_train(n: int, a) -> dict:
         data, state[0], state[1] = dist.replicate((data, state[0], state[1]), mesh)
     else:
         step, _ = T.make_steps(mcfg, tcfg, opt)
-    w = T.windows(np.arange(E), F, 1)
+    w = windows(np.arange(E), F, 1)
     batches = [w[np.random.default_rng(i).choice(len(w), a.train_batch)] for i in range(a.train_steps + 1)]
 
     def steps(i):
@@ -171,9 +172,7 @@ def bench_plan(n: int, a) -> dict:
     mcfg = M.ModelConfig(hidden=a.hidden)
     planner = PlannerConfig(samples=a.samples, refine=4, lbfgs_steps=6)
     ctrl = Controller(mcfg, M.init_params(mcfg, jax.random.PRNGKey(0), N), planner, cost=CostConfig())
-    t = jnp.linspace(0, 2 * jnp.pi, N, endpoint=False)
-    p = jnp.stack([0.15 * jnp.cos(t), 0.15 * jnp.sin(t), 0.5 + 0 * t], -1)
-    grip = jnp.array([[0.147, 0.0, 0.5, 1.5708], [-0.147, 0.0, 0.5, -1.5708]])
+    p, _, grip = scene(N, jax.random.PRNGKey(1))  # the planner benchmarks' loop and grippers
     states = M.DynState(jnp.broadcast_to(p, (B, mcfg.history, N, 3)), jnp.broadcast_to(grip, (B, 2, 4)))
     targets = p[None] * jnp.array([0.7, 1.1, 1.0]) + 0.01 * jax.random.normal(jax.random.PRNGKey(1), (B, N, 3))
     solver = ShardedController(ctrl, mesh=dist.make_mesh(n)) if n > 1 else ctrl

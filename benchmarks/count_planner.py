@@ -17,8 +17,8 @@ import json
 
 import jax
 import jax.numpy as jnp
+from _common import add_config_args, config_from_args, scene
 
-from bench_planner import add_config_args, config_from_args, scene
 from soijax import constraints as cons
 from soijax.dynamics import DynState, ModelConfig, init_params, step
 from soijax.planning import CostConfig, mpc

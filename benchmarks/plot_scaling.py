@@ -14,7 +14,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from bench_planner import PRESETS, VARIANTS  # noqa: E402
+from _common import PRESETS, VARIANTS  # noqa: E402
 
 KEYS = ("samples", "particles", "horizon", "lbfgs_steps")
 

@@ -21,8 +21,7 @@ import tempfile
 import time
 
 import jax
-
-from bench_planner import add_config_args, config_from_args, make_solve, precision
+from _common import add_config_args, config_from_args, make_solve, precision
 
 
 def kernel_events(trace: dict):

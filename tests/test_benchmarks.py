@@ -1,10 +1,14 @@
 """The benchmark scripts' bookkeeping: RESULTS.md rows, the README's copy of the tables.
 
 No timing here: these check that a rerun replaces its row, that an estimate is marked as
-one, and that the README's benchmark section is what ``scripts/readme_benchmarks.py``
-makes from RESULTS.md (so the two cannot drift apart).
+one, that the README's benchmark section is what ``scripts/readme_benchmarks.py``
+makes from RESULTS.md (so the two cannot drift apart), that the planner's command-line
+configuration (``benchmarks/_common.py``) parses as the scripts expect, and that the
+benchmarks and experiments import only ``soijax`` and ``benchmarks/_common.py``.
 """
 
+import argparse
+import ast
 import importlib
 import sys
 from pathlib import Path
@@ -88,3 +92,36 @@ def test_a_compile_time_measured_apart_is_taken_and_marked(results, tmp_path):
     path.write_text(json.dumps({**apart, "linesearch": "zoom", "compile_s": 97.0}))
     with pytest.raises(ValueError, match="another configuration"):
         bp.take_compile_time(r, str(path))
+
+
+def test_the_planner_configuration_parses_from_the_command_line():
+    common = importlib.import_module("_common")
+    ap = argparse.ArgumentParser()
+    common.add_config_args(ap)
+    cfg, variant = common.config_from_args(
+        ap.parse_args(["--preset", "demo", "--samples", "64", "--sinkhorn-solver", "ott", "--unroll-lbfgs", "1"]))
+    assert cfg == {**common.PRESETS["demo"], "samples": 64}
+    assert variant == {"sinkhorn_solver": "ott", "unroll_lbfgs": True}
+    ap = argparse.ArgumentParser()
+    common.add_config_args(ap, variants=False)
+    assert common.config_from_args(ap.parse_args([])) == (common.PRESETS["paper"], {})
+
+
+def _imported_modules(path: Path) -> set:
+    """Top-level names of every module ``path`` imports, at any depth of the file."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_benchmarks_and_experiments_import_only_soijax_and_the_common_module():
+    scripts = sorted((ROOT / "benchmarks").glob("*.py")) + sorted((ROOT / "experiments").glob("*.py"))
+    local = {p.stem for p in scripts} | {p.stem for p in (ROOT / "scripts").glob("*.py")}
+    for path in scripts:
+        allowed = {"_common"} if path.parent.name == "benchmarks" and path.stem != "_common" else set()
+        assert _imported_modules(path) & local <= allowed, f"{path.name} imports another script"
+        assert "sys.path" not in path.read_text(), f"{path.name} changes sys.path"
