@@ -3,11 +3,11 @@
 # the paper's solve with each line search and with jaxopt, the compiled-program
 # variants (rolled loops, ott's Sinkhorn), samples / particles / horizon /
 # L-BFGS-steps sweeps, and a batch of 1024 scenes. Every run writes one JSON into
-# OUT_DIR as soon as it finishes and is skipped when its JSON exists, so a run cut
-# short resumes where it stopped; afterwards:
-#   python benchmarks/bench_planner.py --from-json OUT_DIR/*.json
-#   python benchmarks/plot_scaling.py OUT_DIR/*.json
-# Usage: [PRESET=demo] [PYTHON=.venv/bin/python] bash benchmarks/run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]
+# RESULTS_DIR (the first argument) as soon as it finishes and is skipped when its JSON
+# exists, so a run cut short resumes where it stopped; afterwards:
+#   python benchmarks/bench_planner.py --from-json RESULTS_DIR/*.json
+#   python benchmarks/plot_scaling.py RESULTS_DIR/*.json
+# Usage: [PRESET=demo] [PYTHON=.venv/bin/python] bash benchmarks/run_planner_suite.sh RESULTS_DIR [REPEATS] [GROUP...]
 #   GROUP: paper variants shooting samples sweeps batch (default: all, in that order), or one run:
 #   paper_none paper_none_graphs paper_bf16 paper_none_notriton paper_backtracking lbfgs_0
 # More than 1024 samples (or scenes) are evaluated in chunks (--shooting-batch / --scene-batch):
@@ -15,32 +15,32 @@
 # 4096 samples at once failed on an H200.
 # A run's JSON name says its program; XLA_FLAGS from the environment go into the JSON.
 # PRECOMPILE=N (with JAX_COMPILATION_CACHE_DIR set) first compiles every run of the groups in
-# N parallel processes (bench_planner.py --compile-only, into OUT_DIR/compile/), then times
+# N parallel processes (bench_planner.py --compile-only, into RESULTS_DIR/compile/), then times
 # them one after another from the persistent cache: on a 16-core GPU host a sweep costs
 # about one compile instead of one per point. The compile times reported are those of the
 # parallel processes, so they are upper bounds (marked * in RESULTS.md).
 set -uo pipefail
 cd "$(dirname "$0")/.."
-OUT=${1:?usage: run_planner_suite.sh OUT_DIR [REPEATS] [GROUP...]}
+RESULTS_DIR=${1:?usage: run_planner_suite.sh RESULTS_DIR [REPEATS] [GROUP...]}
 R=${2:-20}
 shift $(( $# < 2 ? $# : 2 ))
 GROUPS_=${*:-paper variants shooting samples sweeps batch}
-mkdir -p "$OUT"
+mkdir -p "$RESULTS_DIR"
 PY=${PYTHON:-python3}
 B="$PY benchmarks/bench_planner.py --no-write --repeats $R --preset ${PRESET:-paper}"
 PAR=${PRECOMPILE:-0}
 PHASE=time
 run() {
-  local name=$1; shift; [ -s "$OUT/$name.json" ] && return
+  local name=$1; shift; [ -s "$RESULTS_DIR/$name.json" ] && return
   if [ $PHASE = compile ]; then
-    [ -s "$OUT/compile/$name.json" ] && return
+    [ -s "$RESULTS_DIR/compile/$name.json" ] && return
     while [ "$(jobs -rp | wc -l)" -ge "$PAR" ]; do wait -n; done
     echo "compiling $name"
     XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${COMPILE_TIMEOUT:-400} $B --compile-only \
-      --json "$OUT/compile/$name.json" "$@" > "$OUT/compile/$name.log" 2>&1 &
+      --json "$RESULTS_DIR/compile/$name.json" "$@" > "$RESULTS_DIR/compile/$name.log" 2>&1 &
     return
   fi
-  timeout 240 $B --json "$OUT/$name.json" --compile-from "$OUT/compile/$name.json" "$@" || echo "failed: $name"
+  timeout 240 $B --json "$RESULTS_DIR/$name.json" --compile-from "$RESULTS_DIR/compile/$name.json" "$@" || echo "failed: $name"
 }
 suite() { for g in $GROUPS_; do case $g in
 paper)
@@ -76,8 +76,8 @@ batch)
 esac; done; }
 if [ "$PAR" -gt 0 ]; then
   [ -n "${JAX_COMPILATION_CACHE_DIR:-}" ] || { echo "PRECOMPILE needs JAX_COMPILATION_CACHE_DIR"; exit 2; }
-  mkdir -p "$OUT/compile"; t=$SECONDS; PHASE=compile suite; wait
-  echo "precompiled in $((SECONDS - t)) s: $(grep -h '^compiled' "$OUT"/compile/*.log 2>/dev/null | wc -l) programs"
-  grep -L '^compiled' "$OUT"/compile/*.log 2>/dev/null | sed 's/^/  no program: /'
+  mkdir -p "$RESULTS_DIR/compile"; t=$SECONDS; PHASE=compile suite; wait
+  echo "precompiled in $((SECONDS - t)) s: $(grep -h '^compiled' "$RESULTS_DIR"/compile/*.log 2>/dev/null | wc -l) programs"
+  grep -L '^compiled' "$RESULTS_DIR"/compile/*.log 2>/dev/null | sed 's/^/  no program: /'
 fi
 PHASE=time suite
