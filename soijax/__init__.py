@@ -10,10 +10,12 @@ __version__ = "0.1.0"
 
 from soijax import config, constraints, costs, distributed, graph  # noqa: E402
 from soijax.constraints import Bounds  # noqa: E402
-from soijax.costs import chamfer, chamfer_mean, exact_emd, geodesic_distance, hybrid, hybrid_metric, sinkhorn_emd  # noqa: E402
+from soijax.costs import (  # noqa: E402
+    CostConfig, chamfer, chamfer_mean, exact_emd, geodesic_distance, hybrid, hybrid_metric, sinkhorn_emd,
+)
 from soijax.dynamics import DynState, ModelConfig, TrainConfig, load_checkpoint, save_checkpoint  # noqa: E402
 from soijax.distributed import initialize, make_mesh, replicate, shard_batch  # noqa: E402
-from soijax.planning import Controller, CostConfig, PlannerConfig, PlanResult, ShardedController, plan  # noqa: E402
+from soijax.planning import Controller, PlannerConfig, PlanResult, ShardedController, plan  # noqa: E402
 
 _LAZY = {"perception": None, "PerceptionConfig": "PerceptionConfig", "perceive": "perceive"}
 

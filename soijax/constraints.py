@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax.costs import safe_sqrt
+
 
 @dataclasses.dataclass(frozen=True)
 class Bounds:
@@ -44,7 +46,7 @@ class Bounds:
         return np.array([1.0, 1.0, 1.0, self.rot_radius] * 2)
 
 
-_MARGIN = 1e-4  # relative tightening so that rounding never lands outside
+MARGIN = 1e-4  # relative tightening of every bound, so that float32 rounding never lands outside
 
 
 def action_norm(bounds: Bounds, action: jax.Array) -> jax.Array:
@@ -58,16 +60,45 @@ def gripper_distance(grippers: jax.Array) -> jax.Array:
     return jnp.linalg.norm(grippers[0, :3] - grippers[1, :3])
 
 
+def relative_motion(grippers: jax.Array, actions: jax.Array):
+    """``r = p0 − p1`` (3,) of ``grippers`` (2, 4) and how ``actions`` (..., 8) move it, ``v = Δp0 − Δp1`` (..., 3)."""
+    a = actions.reshape(actions.shape[:-1] + (2, 4))
+    return grippers[0, :3] - grippers[1, :3], a[..., 0, :3] - a[..., 1, :3]
+
+
+def distance_quadratic(r: jax.Array, v: jax.Array):
+    """``(c0, c1, c2)`` with ``‖r + s·v‖² = c0 + c1·s + c2·s²``: the squared gripper distance along the motion.
+
+    r: (3,), v: (..., 3) from :func:`relative_motion` -> c0 (), c1 (...), c2 (...).
+    """
+    return r @ r, 2 * (v @ r), jnp.sum(v * v, axis=-1)
+
+
+def sample_step_ball(key: jax.Array, bounds: Bounds, shape: tuple, fraction: float, dtype=jnp.float32) -> jax.Array:
+    """Uniform samples ``v = a·w`` (*shape, 8) of the weighted step ball ``‖a·w‖ ≤ fraction·ε``.
+
+    Returned in weighted coordinates (``v / bounds.weights`` are the actions): the
+    planner maps ``v`` to its unconstrained variable without a round trip through
+    ``a``. A direction uniform on the sphere (normalised Gaussian) times a radius
+    ``fraction·ε·U^(1/8)``, so that the density is uniform in 8 dimensions.
+    """
+    shape = tuple(shape)
+    k_dir, k_rad = jax.random.split(key)
+    u = jax.random.normal(k_dir, shape + (8,), dtype)
+    # no guard against an all-zero draw (probability ~0; its NaN sample is rejected by
+    # feasible_mask's comparisons and ranked last by the planner's isfinite): a guard
+    # would stop XLA from turning the division into a multiply by rsqrt, and so change
+    # the planner's samples in their last bits
+    u = u / jnp.linalg.norm(u, axis=-1, keepdims=True)
+    radius = fraction * bounds.eps * jax.random.uniform(k_rad, shape + (1,), dtype) ** (1 / 8)
+    return u * radius
+
+
 def clip_norm(bounds: Bounds, action: jax.Array) -> jax.Array:
     """Scale ``action`` (8,) down onto the ball ``‖a‖ ≤ ε`` if it lies outside."""
     n = action_norm(bounds, action)
-    eps = bounds.eps * (1 - _MARGIN)
+    eps = bounds.eps * (1 - MARGIN)
     return action * jnp.minimum(1.0, eps / jnp.maximum(n, 1e-12))
-
-
-def _safe_sqrt(x):
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
 def _safe_div(num, den, ok):
@@ -90,7 +121,7 @@ def _exit_upper(c0, c1, c2, r2):
     Every division and square root is guarded on both sides of its ``where`` so that
     the gradient stays finite on the branch that is not taken.
     """
-    sq = _safe_sqrt(c1 * c1 + 4 * c2 * (r2 - c0))  # disc >= c1^2 since r2 > c0
+    sq = safe_sqrt(c1 * c1 + 4 * c2 * (r2 - c0))  # disc >= c1^2 since r2 > c0
     den = c1 + sq
     root_pos = _safe_div(2 * (r2 - c0), den, den > _TINY_DEN)  # c1 >= 0
     root_neg = _safe_div(sq - c1, 2 * c2, c2 > _TINY_C2)  # c1 < 0
@@ -100,7 +131,7 @@ def _exit_upper(c0, c1, c2, r2):
 def _exit_lower(c0, c1, c2, r2):
     """Smallest s in (0, 1] where q(s) falls through r2 < c0, else 1 (the smaller root, stably)."""
     disc = c1 * c1 - 4 * c2 * (c0 - r2)
-    den = _safe_sqrt(disc) - c1
+    den = safe_sqrt(disc) - c1
     ok = (c1 < 0) & (disc >= 0) & (den > _TINY_DEN)
     return jnp.minimum(1.0, _safe_div(2 * (c0 - r2), den, ok))
 
@@ -113,17 +144,14 @@ def feasible_fraction(bounds: Bounds, grippers: jax.Array, action: jax.Array) ->
     ``d_ub`` or ``d_lb``. If the grippers start outside the bounds, translation is
     only allowed in the direction that reduces the violation.
     """
-    r = grippers[0, :3] - grippers[1, :3]
-    a = action.reshape(2, 4)
-    v = a[0, :3] - a[1, :3]
-    c0, c1, c2 = r @ r, 2 * (r @ v), v @ v
-    lb = (bounds.d_lb * (1 + _MARGIN)) ** 2
-    ub = (bounds.d_ub * (1 - _MARGIN)) ** 2
+    c0, c1, c2 = distance_quadratic(*relative_motion(grippers, action))
+    lb = (bounds.d_lb * (1 + MARGIN)) ** 2
+    ub = (bounds.d_ub * (1 - MARGIN)) ** 2
     # At or above the (tightened) upper bound, an inward first-order motion (c1 < 0) may
     # still end further apart than it started when it also moves sideways (convex q):
     # allow it only up to where q(s) comes back to c0, i.e. s < -c1/c2 (shrunk by the
     # margin so that q stays strictly below c0).
-    back = jnp.where(c2 > _TINY_C2, -c1 / jnp.where(c2 > _TINY_C2, c2, 1.0), 1.0) * (1 - _MARGIN)
+    back = jnp.where(c2 > _TINY_C2, -c1 / jnp.where(c2 > _TINY_C2, c2, 1.0), 1.0) * (1 - MARGIN)
     s_ub = jnp.where(c0 < ub, _exit_upper(c0, c1, c2, ub), jnp.where(c1 < 0, jnp.minimum(1.0, back), 0.0))
     # leaving the lower bound: the squared distance decreases through lb (below lb with
     # c1 > 0, q only grows for s > 0, so any s is fine)

@@ -14,7 +14,10 @@ Distances
 * ``chamfer_mean``  -- scale-free per-point mean variant (squared or not).
 * ``sinkhorn_emd``  -- EMD approximated with an entropic (Sinkhorn, ott-jax)
   transport plan held constant, so its gradient is the envelope gradient.
-* ``hybrid``        -- ``alpha * CD + beta * EMD`` (training loss / planning cost).
+* ``CostConfig``    -- the hybrid cost's weights, Sinkhorn settings and reduction:
+  the one definition that training, planning and evaluation share.
+* ``hybrid``        -- ``alpha * CD + beta * EMD`` (training loss / planning cost),
+  driven by a ``CostConfig``.
 * ``hybrid_metric`` -- host-side reporting metric in metres.
 * ``exact_emd`` / ``exact_assignment`` -- Hungarian-algorithm EMD and bijection.
 * ``geodesic_distance`` -- GD along the kNN graph of both sets.
@@ -53,6 +56,9 @@ small for the scene gives a poor but finite value (see ``sinkhorn_plan``).
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Optional
+
 import numpy as np
 import jax
 import jax.numpy as jnp
@@ -71,6 +77,11 @@ from ott.solvers.linear import sinkhorn as ott_sinkhorn
 __all__ = [
     "ALPHA",
     "BETA",
+    "CostConfig",
+    "REDUCTIONS",
+    "SOLVERS",
+    "resolve_unroll",
+    "safe_sqrt",
     "chamfer",
     "chamfer_mean",
     "sinkhorn_plan",
@@ -84,6 +95,8 @@ __all__ = [
 
 ALPHA = 0.15
 BETA = 0.85
+SOLVERS = ("ott", "fused")
+REDUCTIONS = ("mean", "sum")
 
 # Fraction of the iteration budget over which epsilon is annealed down to its
 # target; the remaining iterations run at the target to settle the marginals.
@@ -106,7 +119,7 @@ def _sq_dists(x, y):
     return jnp.sum(diff * diff, axis=-1)
 
 
-def _safe_sqrt(d2):
+def safe_sqrt(d2):
     """sqrt with a finite (zero) gradient at 0.
 
     The double ``where`` keeps the value exact and stops the 1/(2 sqrt(0)) in
@@ -118,7 +131,7 @@ def _safe_sqrt(d2):
 
 def _dists(x, y):
     """Pairwise Euclidean distances, (n, d), (m, d) -> (n, m), NaN-free grads."""
-    return _safe_sqrt(_sq_dists(x, y))
+    return safe_sqrt(_sq_dists(x, y))
 
 
 # ----------------------------------------------------------------------------
@@ -159,7 +172,7 @@ def chamfer_mean(x, y, squared=True):
     """
     d = _sq_dists(x, y)
     if not squared:  # Python bool, fixed at trace time
-        d = _safe_sqrt(d)
+        d = safe_sqrt(d)
     return 0.5 * (jnp.mean(jnp.min(d, axis=1)) + jnp.mean(jnp.min(d, axis=0)))
 
 
@@ -332,18 +345,72 @@ def sinkhorn_emd(
     return cost
 
 
-def hybrid(
-    x,
-    y,
-    alpha=ALPHA,
-    beta=BETA,
-    epsilon=1e-3,
-    iterations=100,
-    reduction="mean",
-    solver="ott",
-    unroll=False,
-):
-    """Hybrid distance ``alpha * CD + beta * EMD``.
+def resolve_unroll(setting: Optional[bool]) -> bool:
+    """An unroll setting, ``None`` meaning: unroll on an accelerator, not on a CPU.
+
+    On a GPU a rolled loop pays a device-to-host check of its counter per
+    iteration; on a CPU a rolled loop runs as fast and compiles faster.
+    """
+    return jax.default_backend() != "cpu" if setting is None else setting
+
+
+@dataclasses.dataclass(frozen=True)
+class CostConfig:
+    """The hybrid cost ``alpha * CD + beta * EMD`` and how its EMD is computed.
+
+    The defaults are the planner's (``fused`` solver, 30 iterations): every kernel
+    on the solve's critical path counts there.  Training uses ott's solver and 50
+    iterations (``soijax.dynamics.TrainConfig``'s default ``cost``), the settings
+    the shipped models were trained with; a later change will unify the two.
+
+    Attributes:
+      alpha, beta: weights of the Chamfer and EMD terms (>= 0, not both 0).
+      sinkhorn_epsilon: entropic regularisation, absolute, metres (> 0); see
+        ``sinkhorn_plan`` and the module docstring for the choice.
+      sinkhorn_iterations: Sinkhorn iterations (>= 1), run exactly.
+      sinkhorn_solver: ``"ott"`` or ``"fused"`` (same plan to float rounding).
+      sinkhorn_unroll: (``"fused"`` only) unroll the iterations; ``None``: on
+        accelerators only (``resolve_unroll``).
+      reduction: ``"mean"`` (per-point, scale-free: the training loss and planning
+        cost) or ``"sum"`` (the paper's form).
+    """
+
+    alpha: float = ALPHA
+    beta: float = BETA
+    sinkhorn_epsilon: float = 2e-3
+    sinkhorn_iterations: int = 30
+    sinkhorn_solver: str = "fused"
+    sinkhorn_unroll: Optional[bool] = None
+    reduction: str = "mean"
+
+    def __post_init__(self):
+        if not (self.sinkhorn_epsilon > 0):
+            raise ValueError(f"CostConfig.sinkhorn_epsilon must be positive, got {self.sinkhorn_epsilon}")
+        iterations = self.sinkhorn_iterations
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+            raise ValueError(f"CostConfig.sinkhorn_iterations must be an integer >= 1, got {self.sinkhorn_iterations}")
+        if self.sinkhorn_solver not in SOLVERS:
+            raise ValueError(f"CostConfig.sinkhorn_solver must be one of {SOLVERS}, got {self.sinkhorn_solver!r}")
+        if self.reduction not in REDUCTIONS:
+            raise ValueError(f"CostConfig.reduction must be one of {REDUCTIONS}, got {self.reduction!r}")
+        for name in ("alpha", "beta"):
+            if not (getattr(self, name) >= 0):
+                raise ValueError(f"CostConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.alpha == 0 and self.beta == 0:
+            raise ValueError("CostConfig.alpha and CostConfig.beta are both 0: the cost would be constant")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CostConfig":
+        from soijax.config import from_dict
+
+        return from_dict(cls, d)
+
+
+def hybrid(x, y, config: CostConfig = CostConfig()):
+    """Hybrid distance ``alpha * CD + beta * EMD`` with the weights and settings of ``config``.
 
     reduction="sum": the paper's form, ``alpha * chamfer + beta * EMD_sum``
     (mixed units: squared metres + metres).  reduction="mean":
@@ -353,22 +420,16 @@ def hybrid(
     Args:
       x: (n, d) points.
       y: (m, d) points.
-      alpha, beta: weights (defaults ALPHA=0.15, BETA=0.85).
-      epsilon, iterations, solver, unroll: Sinkhorn settings, see ``sinkhorn_plan``.
-      reduction: "mean" or "sum".
+      config: weights, Sinkhorn settings (see ``sinkhorn_plan``) and reduction.
 
     Returns:
       Scalar.
     """
-    if reduction == "sum":
-        cd = chamfer(x, y)
-    elif reduction == "mean":
-        cd = chamfer_mean(x, y, squared=True)
-    else:
-        raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
-    emd = sinkhorn_emd(x, y, epsilon=epsilon, iterations=iterations, reduction=reduction, solver=solver,
-                       unroll=unroll)
-    return alpha * cd + beta * emd
+    c = config
+    cd = chamfer(x, y) if c.reduction == "sum" else chamfer_mean(x, y, squared=True)
+    emd = sinkhorn_emd(x, y, epsilon=c.sinkhorn_epsilon, iterations=c.sinkhorn_iterations, reduction=c.reduction,
+                       solver=c.sinkhorn_solver, unroll=resolve_unroll(c.sinkhorn_unroll))
+    return c.alpha * cd + c.beta * emd
 
 
 # ----------------------------------------------------------------------------

@@ -124,3 +124,17 @@ def test_chunked_solves_match_one_vmap(episode):
         Controller(MODEL, params, PLANNER, BOUNDS, COST, scene_batch=0)
     with pytest.raises(ValueError, match="shooting_batch"):
         PlannerConfig(shooting_batch=0)
+
+
+def test_the_planning_cost_is_the_one_cost_definition():
+    import soijax
+    from soijax.planning import particle_cost
+
+    assert CostConfig is costs.CostConfig and soijax.CostConfig is costs.CostConfig
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(scale=0.1, size=(N_PARTICLES, 3)), jnp.float32)
+    y = x + 0.01
+    state = model_lib.DynState(jnp.stack([x, x]), jnp.zeros((2, 4), jnp.float32))
+    got = jax.jit(particle_cost(COST))(state, y)
+    want = jax.jit(lambda a, b: costs.hybrid(a, b, COST))(x, y)
+    assert np.asarray(got).tobytes() == np.asarray(want).tobytes()

@@ -281,8 +281,8 @@ def _brute_fraction(bounds, g, a, grid):
     r = g[0, :3] - g[1, :3]
     v = a[0, :3] - a[1, :3]
     q = np.sum((r[None] + grid[:, None] * v[None]) ** 2, axis=1)
-    lb = (bounds.d_lb * (1 + cons._MARGIN)) ** 2
-    ub = (bounds.d_ub * (1 - cons._MARGIN)) ** 2
+    lb = (bounds.d_lb * (1 + cons.MARGIN)) ** 2
+    ub = (bounds.d_ub * (1 - cons.MARGIN)) ** 2
     ok = (q <= max(ub, q[0])) & (q >= min(lb, q[0]))
     bad = np.nonzero(~ok)[0]
     return 1.0 if bad.size == 0 else grid[max(bad[0] - 1, 0)]
@@ -399,3 +399,83 @@ def test_invalid_bounds_raise(kwargs):
 def test_valid_bounds_construct():
     b = Bounds(eps=0.01, d_lb=0.0, d_ub=0.1, rot_radius=0.05)
     np.testing.assert_array_equal(b.weights, [1, 1, 1, 0.05, 1, 1, 1, 0.05])
+
+
+# ---------------------------------------------------------------------------- shared helpers
+# The policy and the planner once had their own copies of these: the references below are
+# those copies, verbatim, so that the one definition is held to the same random streams
+# (key splits, shapes) and the same arithmetic.
+
+
+def _old_policy_sample_ball(key, bounds, n, dtype=jnp.float32):
+    k_dir, k_rad = jax.random.split(key)
+    u = jax.random.normal(k_dir, (n, 8), dtype)
+    u = u / jnp.maximum(jnp.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    r = bounds.eps * (1 - 1e-4) * jax.random.uniform(k_rad, (n, 1), dtype) ** (1.0 / 8.0)
+    return r * u / jnp.asarray(bounds.weights, dtype)
+
+
+def _old_planner_sample_u(key, bounds, samples, horizon, shoot_radius, dtype=jnp.float32):
+    shape = (samples, horizon, 8)
+    k1, k2 = jax.random.split(key)
+    direction = jax.random.normal(k1, shape, dtype)
+    direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+    radius = shoot_radius * bounds.eps * jax.random.uniform(k2, shape[:-1] + (1,), dtype) ** (1 / 8)
+    v = direction * radius
+    return v / jnp.sqrt(bounds.eps**2 - jnp.sum(v * v, axis=-1, keepdims=True))
+
+
+def test_step_ball_sampling_keeps_the_policy_and_planner_streams():
+    from soijax.data.policy import sample_ball
+    from soijax.planning import PlannerConfig
+    from soijax.planning.mpc import _sample_u
+
+    keys = jax.random.split(jax.random.PRNGKey(11), 8)
+    cfg = PlannerConfig(samples=32, horizon=3, refine=2, shoot_radius=0.9)
+    for wrap in (lambda f: f, jax.jit):  # eager and compiled (as random_action and plan run)
+        for key in keys:
+            # the planner's samples: bit for bit (the demo's episode depends on them)
+            new = wrap(lambda k: _sample_u(k, BOUNDS, cfg, jnp.float32))(key)
+            old = wrap(lambda k: _old_planner_sample_u(k, BOUNDS, 32, 3, 0.9))(key)
+            assert np.asarray(new).tobytes() == np.asarray(old).tobytes()
+            # the policy's: the same draws; its copy guarded the normalisation against a
+            # zero norm, which compiled keeps a true division where the planner's became a
+            # multiply by rsqrt, so compiled they agree to float32 rounding, eagerly exactly
+            new = np.asarray(wrap(lambda k: sample_ball(k, BOUNDS, 16))(key))
+            old = np.asarray(wrap(lambda k: _old_policy_sample_ball(k, BOUNDS, 16))(key))
+            np.testing.assert_allclose(new, old, rtol=4e-7, atol=0)
+            if wrap is not jax.jit:
+                assert new.tobytes() == old.tobytes()
+    # and the samples are what they claim: inside the ball, filling it
+    v = np.asarray(cons.sample_step_ball(keys[0], BOUNDS, (4000,), 0.5), np.float64)
+    norms = np.linalg.norm(v, axis=-1) / (0.5 * BOUNDS.eps)
+    assert norms.max() <= 1 + 1e-6 and np.quantile(norms, 0.5) == pytest.approx(0.5 ** (1 / 8), abs=0.02)
+
+
+def test_distance_quadratic_is_the_squared_distance_along_the_motion():
+    rng = np.random.default_rng(12)
+    g = jnp.asarray(_random_grippers(rng, 1)[0], jnp.float32)
+    a = jnp.asarray(_random_actions(rng, 64, max_scale=2.0), jnp.float32)
+    r, v = cons.relative_motion(g, a)
+    c0, c1, c2 = (np.asarray(c, np.float64) for c in cons.distance_quadratic(r, v))
+    assert c0.shape == () and c1.shape == c2.shape == (64,)
+    g64, a64 = np.asarray(g, np.float64), np.asarray(a, np.float64).reshape(-1, 2, 4)
+    for s in (0.0, 0.3, 1.0):
+        end = (g64[0, :3] + s * a64[:, 0, :3]) - (g64[1, :3] + s * a64[:, 1, :3])
+        np.testing.assert_allclose(c0 + c1 * s + c2 * s * s, np.sum(end * end, axis=-1), rtol=1e-5, atol=1e-9)
+    # the same bits as the copies it replaces: feasible_fraction's (one action, vmapped by
+    # the planner) and the policy's feasible_mask (a batch of candidates)
+    def old_one(g, a):
+        r, v = g[0, :3] - g[1, :3], a.reshape(2, 4)[0, :3] - a.reshape(2, 4)[1, :3]
+        return r @ r, 2 * (r @ v), v @ v
+
+    def old_batch(g, a):
+        r, aa = g[0, :3] - g[1, :3], a.reshape(-1, 2, 4)
+        v = aa[:, 0, :3] - aa[:, 1, :3]
+        return r @ r, 2.0 * (v @ r), jnp.sum(v * v, axis=1)
+
+    new = lambda g, a: cons.distance_quadratic(*cons.relative_motion(g, a))  # noqa: E731
+    for got, want in ((jax.jit(jax.vmap(new, (None, 0)))(g, a), jax.jit(jax.vmap(old_one, (None, 0)))(g, a)),
+                      (jax.jit(new)(g, a), jax.jit(old_batch)(g, a))):
+        for x, y in zip(got, want):
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes()

@@ -4,6 +4,7 @@ Shapes are kept to a few (mostly (64, 3) and batches of 4) so each jitted
 function compiles once per module.
 """
 
+import dataclasses
 import itertools
 
 import jax
@@ -23,14 +24,19 @@ _chamfer_mean = jax.jit(costs.chamfer_mean, static_argnames="squared")
 _emd_mean = jax.jit(lambda x, y, eps: costs.sinkhorn_emd(x, y, epsilon=eps, reduction="mean"))
 _emd_mean_b = jax.jit(jax.vmap(_emd_mean, in_axes=(0, 0, None)))
 _emd_sum = jax.jit(lambda x, y: costs.sinkhorn_emd(x, y, reduction="sum"))
-_hybrid = jax.jit(costs.hybrid)
-_hybrid_sum = jax.jit(lambda x, y: costs.hybrid(x, y, reduction="sum"))
-_hybrid_mean_b = jax.jit(jax.vmap(costs.hybrid))
+# the hybrid tests run at sinkhorn_emd's own defaults (ε 1e-3, 100 ott iterations),
+# whose accuracy the module docstring documents, so that they compare against the
+# same references as the EMD tests
+REF = costs.CostConfig(sinkhorn_epsilon=1e-3, sinkhorn_iterations=100, sinkhorn_solver="ott")
+REF_SUM = dataclasses.replace(REF, reduction="sum")
+_hybrid = jax.jit(lambda x, y: costs.hybrid(x, y, REF))
+_hybrid_sum = jax.jit(lambda x, y: costs.hybrid(x, y, REF_SUM))
+_hybrid_mean_b = jax.jit(jax.vmap(lambda x, y: costs.hybrid(x, y, REF)))
 
 _grad_chamfer = jax.jit(jax.grad(costs.chamfer))
 _grad_chamfer_mean = jax.jit(jax.grad(costs.chamfer_mean), static_argnames="squared")
 _grad_emd_sum = jax.jit(jax.grad(lambda x, y: costs.sinkhorn_emd(x, y, reduction="sum")))
-_grad_hybrid = jax.jit(jax.grad(costs.hybrid))
+_grad_hybrid = jax.jit(jax.grad(lambda x, y: costs.hybrid(x, y, REF)))
 
 
 # ---------------------------------------------------------------------------
@@ -332,6 +338,42 @@ def test_reductions_and_hybrid_composition():
     )
     with pytest.raises(ValueError):
         costs.sinkhorn_emd(x, y, reduction="max")
+
+
+def test_hybrid_follows_its_cost_config():
+    x, y = _loops(10, 1, 64, 0.15, 0.01, (0.02, 0.0, 0.0))
+    x, y = x[0], y[0]
+    cfg = costs.CostConfig(alpha=0.4, beta=0.25, sinkhorn_epsilon=3e-3, sinkhorn_iterations=20, sinkhorn_solver="fused")
+    emd = costs.sinkhorn_emd(x, y, 3e-3, 20, "mean", solver="fused")
+    np.testing.assert_allclose(float(jax.jit(lambda a, b: costs.hybrid(a, b, cfg))(x, y)),
+                               0.4 * _np_chamfer_mean(x, y, True) + 0.25 * float(emd), rtol=1e-5)
+    only_cd = dataclasses.replace(cfg, beta=0.0)
+    np.testing.assert_allclose(float(costs.hybrid(x, y, only_cd)), 0.4 * _np_chamfer_mean(x, y, True), rtol=1e-5)
+
+
+def test_cost_config_defaults_are_the_planners():
+    # the planner's fused 30 iterations; training's default (ott, 50) is TrainConfig's
+    assert costs.CostConfig() == costs.CostConfig(0.15, 0.85, 2e-3, 30, "fused", None, "mean")
+    assert costs.CostConfig().alpha == costs.ALPHA and costs.CostConfig().beta == costs.BETA
+    cfg = costs.CostConfig(sinkhorn_unroll=True, reduction="sum")
+    assert costs.CostConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("field, value", [
+    ("sinkhorn_epsilon", 0.0), ("sinkhorn_epsilon", -1e-3), ("sinkhorn_epsilon", float("nan")),
+    ("sinkhorn_iterations", 0), ("sinkhorn_iterations", 2.5), ("sinkhorn_solver", "pot"), ("reduction", "max"),
+    ("alpha", -0.1), ("beta", float("nan")),
+])
+def test_cost_config_refuses_a_bad_value_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"CostConfig.{field}"):
+        costs.CostConfig(**{field: value})
+
+
+def test_cost_config_refuses_a_zero_cost():
+    with pytest.raises(ValueError, match="alpha and CostConfig.beta are both 0"):
+        costs.CostConfig(alpha=0.0, beta=0.0)
+    with pytest.raises(ValueError, match="unknown keys"):
+        costs.CostConfig.from_dict({"alpha": 0.1, "gamma": 1.0})
 
 
 # ---------------------------------------------------------------------------

@@ -20,7 +20,7 @@ Checks (all on the state *after* the action; see :func:`feasible_mask`):
 * an optional user ``check(grippers (2, 4), candidates (K, 8)) -> (K,) bool``, ANDed in
   (for extra collision checks).
 
-Bounds are tightened by the same small relative margin as :mod:`soijax.constraints`,
+Bounds are tightened by the same small relative margin (:data:`soijax.constraints.MARGIN`),
 so that float32 rounding never lands outside them. A state that already sits on (or,
 by rounding, just outside) a tightened bound only accepts actions that do not make that
 violation worse; so the zero action is always accepted, and from a gripper distance of
@@ -38,9 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.constraints import Bounds
-
-_MARGIN = 1e-4  # relative tightening of every bound (as in soijax.constraints)
+from soijax.constraints import MARGIN, Bounds, distance_quadratic, relative_motion, sample_step_ball
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,11 +64,7 @@ class PolicyConfig:
 
 def sample_ball(key: jax.Array, bounds: Bounds, n: int, dtype=jnp.float32) -> jax.Array:
     """(n, 8) actions uniform in the weighted ball ``‖a·w‖ ≤ ε·(1 − margin)``."""
-    k_dir, k_rad = jax.random.split(key)
-    u = jax.random.normal(k_dir, (n, 8), dtype)
-    u = u / jnp.maximum(jnp.linalg.norm(u, axis=1, keepdims=True), 1e-12)
-    r = bounds.eps * (1 - _MARGIN) * jax.random.uniform(k_rad, (n, 1), dtype) ** (1.0 / 8.0)
-    return r * u / jnp.asarray(bounds.weights, dtype)
+    return sample_step_ball(key, bounds, (n,), 1 - MARGIN, dtype) / jnp.asarray(bounds.weights, dtype)
 
 
 def _excess(x, lo, hi):
@@ -95,13 +89,12 @@ def feasible_mask(
     w = jnp.asarray(bounds.weights, candidates.dtype)
 
     # Step bound.
-    ok = jnp.linalg.norm(candidates * w, axis=1) <= bounds.eps * (1 - _MARGIN / 2)
+    ok = jnp.linalg.norm(candidates * w, axis=1) <= bounds.eps * (1 - MARGIN / 2)
 
     # Gripper distance at the end of the motion, and its minimum along the motion.
-    lb, ub = bounds.d_lb * (1 + _MARGIN), bounds.d_ub * (1 - _MARGIN)
-    r = g[0, :3] - g[1, :3]  # (3,)
-    v = a[:, 0, :3] - a[:, 1, :3]  # (K, 3)
-    c0, c1, c2 = r @ r, 2.0 * (v @ r), jnp.sum(v * v, axis=1)
+    lb, ub = bounds.d_lb * (1 + MARGIN), bounds.d_ub * (1 - MARGIN)
+    r, v = relative_motion(g, candidates)  # (3,), (K, 3)
+    c0, c1, c2 = distance_quadratic(r, v)
     d0 = jnp.sqrt(c0)
     d1 = jnp.linalg.norm(r + v, axis=1)
     s_min = jnp.clip(-c1 / (2.0 * jnp.maximum(c2, 1e-20)), 0.0, 1.0)

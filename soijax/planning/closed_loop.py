@@ -11,7 +11,6 @@ was traced, which a test holds to one.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -21,33 +20,16 @@ import numpy as np
 
 from soijax import constraints as cons
 from soijax import costs
+from soijax.costs import CostConfig
 from soijax.dynamics import model as model_lib
-from soijax.planning.mpc import PlannerConfig, PlanResult, plan, resolve_unroll, shift
-
-
-@dataclasses.dataclass(frozen=True)
-class CostConfig:
-    """The planning cost ``α·CD + β·EMD`` (per-point means) and its Sinkhorn settings."""
-
-    alpha: float = costs.ALPHA
-    beta: float = costs.BETA
-    sinkhorn_epsilon: float = 2e-3
-    sinkhorn_iterations: int = 30
-    sinkhorn_solver: str = "fused"  # same plan as ott's solver, fewer kernels (soijax.costs.sinkhorn_plan)
-    # straight-line iterations (no per-iteration loop check on a GPU); None: on accelerators only
-    sinkhorn_unroll: Optional[bool] = None
+from soijax.planning.mpc import PlannerConfig, PlanResult, plan, shift
 
 
 def particle_cost(config: CostConfig):
-    """Stage cost ``(DynState, target (n, 3)) -> ()`` for the planner."""
+    """Stage cost ``(DynState, target (n, 3)) -> ()`` for the planner: ``config``'s hybrid cost."""
 
     def stage_cost(state: model_lib.DynState, target: jax.Array) -> jax.Array:
-        return costs.hybrid(
-            state.current, target, config.alpha, config.beta,
-            epsilon=config.sinkhorn_epsilon, iterations=config.sinkhorn_iterations,
-            solver=config.sinkhorn_solver,
-            unroll=resolve_unroll(config.sinkhorn_unroll),
-        )
+        return costs.hybrid(state.current, target, config)
 
     return stage_cost
 

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import optax
 
 from soijax import constraints as cons
+from soijax.costs import resolve_unroll
 
 Dynamics = Callable[[Any, jax.Array], Any]
 StageCost = Callable[[Any, Any], jax.Array]
@@ -164,19 +165,9 @@ def trajectory_cost(
     return jnp.sum(jax.vmap(stage_cost, in_axes=(0, None))(states, target))
 
 
-def resolve_unroll(setting: Optional[bool]) -> bool:
-    """An unroll setting, ``None`` meaning: unroll on an accelerator, not on a CPU."""
-    return jax.default_backend() != "cpu" if setting is None else setting
-
-
 def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
-    """Uniform samples in the weighted step ball (radius ``shoot_radius``·ε), as ``u``."""
-    shape = (config.samples, config.horizon, 8)
-    k1, k2 = jax.random.split(key)
-    direction = jax.random.normal(k1, shape, dtype)
-    direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
-    radius = config.shoot_radius * bounds.eps * jax.random.uniform(k2, shape[:-1] + (1,), dtype) ** (1 / 8)
-    v = direction * radius
+    """Uniform samples (S, T, 8) in the weighted step ball (radius ``shoot_radius``·ε), as ``u``."""
+    v = cons.sample_step_ball(key, bounds, (config.samples, config.horizon), config.shoot_radius, dtype)
     return v / jnp.sqrt(bounds.eps**2 - jnp.sum(v * v, axis=-1, keepdims=True))
 
 
