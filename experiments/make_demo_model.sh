@@ -10,4 +10,4 @@ OUT=${1:-soijax/assets/demo_model.msgpack}
 DATA=${2:-runs/demo_data}
 $SOIJAX generate "$DATA" --data.n_episodes 320 --data.actions_per_episode 20 --data.batch_size 32 --data.seed 0
 $SOIJAX train "$DATA" --out "$OUT" --model.hidden 64 --model.propagation_steps 3 \
-  --train.epochs 12 --train.rollout_steps 1 --train.sinkhorn_iterations 30
+  --train.epochs 12 --train.rollout_steps 1 --train.cost.sinkhorn_iterations 30

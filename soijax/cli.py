@@ -66,7 +66,7 @@ def _train(args) -> int:
     particles, grippers, actions = ds.action_frames()  # the action boundaries, whatever frames_per_action
     result = train(
         particles, grippers, actions, mcfg, tcfg, checkpoint=out, progress=not args.quiet,
-        extra={"generate_config": ds.meta["config"], "dataset": str(args.dataset)},
+        scene=ds.scene, extra={"dataset": str(args.dataset)},
     )
     curve = out.with_suffix(".png")
     loss_curve_png(result.history, curve)

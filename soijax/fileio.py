@@ -1,16 +1,22 @@
-"""Atomic file writes, for everything soijax writes that a kill must not leave half-written.
+"""Atomic file writes, and the one versioned msgpack container soijax's binary files use.
 
 A file is written to a temporary sibling ``.<name>.<random>.tmp`` in the same
 directory, flushed to disk, then renamed over ``path``: a reader sees the old file or
 the new one, never a part of it. A kill mid-write leaves only the temporary file,
-which :mod:`soijax.data.dataset` recognises and removes when it resumes.
+which :mod:`soijax.data` recognises and removes when it resumes.
+
+Checkpoints and the training-resume state are msgpack maps ``{"format": kind,
+"version": n, "payload": ...}`` (:func:`write_msgpack` / :func:`read_msgpack`): arrays
+in the payload (any pytree of dicts, lists, strings, numbers and NumPy arrays) are
+restored bit-exactly, and a reader names what is wrong with a file it refuses.
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
-from typing import BinaryIO, Callable
+from pathlib import Path
+from typing import Any, BinaryIO, Callable, Sequence
 
 
 def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
@@ -36,3 +42,66 @@ def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     atomic_write(path, lambda f: f.write(data))
+
+
+class UnsupportedVersion(ValueError):
+    """A file of the right kind in a version this soijax does not read.
+
+    Attributes:
+      path, kind: the file and its format name.
+      found: the version in the file.
+      supported: the versions this soijax reads.
+    """
+
+    def __init__(self, path, kind: str, found, supported: Sequence[int], what: str):
+        self.path, self.kind, self.found, self.supported = Path(path), kind, found, tuple(supported)
+        newer = isinstance(found, int) and found > max(self.supported)
+        fix = ("it was written by a newer soijax: upgrade soijax to read it" if newer else
+               "it was written by an older soijax: make it again with this one")
+        super().__init__(f"{path}: {what} version {found} is not supported (this soijax reads version "
+                         f"{', '.join(map(str, self.supported))}); {fix}")
+
+
+def write_msgpack(path, kind: str, version: int, payload: Any) -> Path:
+    """Write ``payload`` atomically as a ``kind`` file of ``version``; returns the path.
+
+    ``payload``: a pytree of dicts (string keys), lists, strings, numbers, None and
+    NumPy / JAX arrays (stored with their dtype and shape).
+    """
+    from flax import serialization
+
+    path = Path(path)
+    state = {"format": kind, "version": int(version), "payload": payload}
+    atomic_write_bytes(path, serialization.msgpack_serialize(state))
+    return path
+
+
+def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "") -> Any:
+    """The payload of the ``kind`` file at ``path`` written by :func:`write_msgpack`.
+
+    ``what`` names the file in messages (default ``kind``). Arrays come back as NumPy.
+
+    Raises:
+      FileNotFoundError: no file at ``path``.
+      ValueError: a truncated or corrupted file, or one of another kind.
+      UnsupportedVersion: (a ValueError) the file's version is not in ``versions``.
+    """
+    from flax import serialization
+
+    path = Path(path)
+    what = what or kind
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {path}")
+    try:
+        state = serialization.msgpack_restore(path.read_bytes())
+    except Exception as e:  # msgpack raises several types on truncated input
+        raise ValueError(f"{path} is not a readable {what} (truncated or corrupted?): {type(e).__name__}: {e}") from e
+    found = state.get("format") if isinstance(state, dict) else None
+    if found != kind:
+        tag = f"its format is {found!r}" if isinstance(found, str) else "it carries no soijax format tag"
+        raise ValueError(f"{path} is not a {what}: {tag}, a {what} is {kind!r}")
+    if state.get("version") not in tuple(versions):
+        raise UnsupportedVersion(path, kind, state.get("version"), versions, what)
+    if "payload" not in state:
+        raise ValueError(f"{path}: damaged {what} (no payload)")
+    return state["payload"]

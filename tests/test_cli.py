@@ -1,15 +1,17 @@
 """The `soijax` command end to end: generate → inspect → train, bad input, and the demo."""
 
 import argparse
+import dataclasses
 import json
 
 import pytest
 
 from soijax import cli
 from soijax.config import add_options, from_dict, from_options, to_dict
-from soijax.dynamics import load_checkpoint
+from soijax.data import load_dataset
+from soijax.dynamics import TrainConfig, load_checkpoint, save_checkpoint
 from soijax.planning import PlannerConfig
-from soijax.tasks.servoing import DemoConfig
+from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig
 
 
 @pytest.fixture(scope="module")
@@ -34,12 +36,14 @@ def test_train_writes_checkpoint_and_curve(dataset, tmp_path):
     ckpt = tmp_path / "m.msgpack"
     rc = cli.main(["--quiet", "train", str(dataset), "--out", str(ckpt), "--model.hidden", "16",
                    "--model.propagation_steps", "1", "--train.epochs", "2", "--train.batch_size", "4",
-                   "--train.sinkhorn_iterations", "5", "--train.eval_batch", "4"])
+                   "--train.cost.sinkhorn_iterations", "5", "--train.eval_batch", "4"])
     assert rc == 0
     restored = load_checkpoint(ckpt)
     assert restored.model_config.hidden == 16 and restored.model_config.propagation_steps == 1
     assert restored.extra["train_config"]["epochs"] == 2
-    assert restored.extra["generate_config"]["seed"] == 7  # the demo needs the scene it was trained on
+    assert restored.scene == load_dataset(dataset).scene  # the demo needs the scene it was trained on
+    assert restored.cost == dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=5)
+    assert restored.extra["dataset"] == str(dataset) and "generate_config" not in restored.extra
     assert ckpt.with_suffix(".png").stat().st_size > 1000
     history = json.loads(ckpt.with_suffix(".history.json").read_text())
     assert [h["epoch"] for h in history] == [0, 1] and all(h["seconds"] > 0 for h in history)
@@ -96,3 +100,20 @@ def test_demo_reports_a_missing_checkpoint(tmp_path, capsys):
     assert cli.main(["--quiet", "demo", "--demo.checkpoint", str(tmp_path / "nope.msgpack")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
 
+
+
+def test_demo_refuses_a_checkpoint_without_a_scene(tmp_path, capsys):
+    shipped = load_checkpoint(DEMO_CHECKPOINT)
+    path = save_checkpoint(tmp_path / "sceneless.msgpack", shipped.params, shipped.model_config, scene=None,
+                           cost=shipped.cost)
+    assert cli.main(["--quiet", "demo", "--demo.checkpoint", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "sceneless.msgpack does not record the scene it was trained on" in err and "soijax train" in err
+
+
+def test_shipped_model_records_its_scene_and_training_cost():
+    ck = load_checkpoint(DEMO_CHECKPOINT)
+    assert ck.scene.describe() == "custom loop (16 links, 64 particles)" and ck.scene.bounds.eps == 0.03
+    # what it was trained with (experiments/make_demo_model.sh): ott's solver, 30 iterations
+    assert ck.cost == dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=30)
+    assert ck.extra["train_config"]["sinkhorn_iterations"] == 30 and "generate_config" not in ck.extra

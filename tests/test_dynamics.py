@@ -18,15 +18,20 @@ import numpy as np
 import pytest
 
 from soijax import costs
+from soijax.data import split_episodes, windows
 from soijax.dynamics import checkpoint as ckpt_lib
 from soijax.dynamics import model as M
+from soijax.fileio import write_msgpack
+from soijax.sim.scene import LoopParams, SceneSpec
 
 # the training module (its `train` function is re-exported by soijax.dynamics)
 T = importlib.import_module("soijax.dynamics.training")
 
 N = 32
 CFG = M.ModelConfig(hidden=32, propagation_steps=2, history=2)
-TCFG = T.TrainConfig(epochs=8, batch_size=8, learning_rate=1e-3, sinkhorn_iterations=20, eval_batch=8)
+TCFG = T.TrainConfig(epochs=8, batch_size=8, learning_rate=1e-3, eval_batch=8,
+                     cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=20))
+SCENE = SceneSpec(loop=LoopParams(n_links=12, radius=0.1), n_particles=N, object="test")
 E, F = 6, 6  # synthetic episodes x frames
 
 _predict = jax.jit(functools.partial(M.predict_motion, CFG))
@@ -287,7 +292,8 @@ def dataset():
 @pytest.fixture(scope="module")
 def trained(dataset, tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "dyn.msgpack"
-    result = T.train(*dataset, model_config=CFG, config=TCFG, checkpoint=path, progress=False, extra={"note": "t"})
+    result = T.train(*dataset, model_config=CFG, config=TCFG, checkpoint=path, progress=False, extra={"note": "t"},
+                     scene=SCENE)
     return result, path
 
 
@@ -295,14 +301,12 @@ def trained(dataset, tmp_path_factory):
 def _window_loss(params, hist, grippers, action, target):
     """Independent re-implementation of one validation window's loss (K = 1)."""
     nxt = M.step(CFG, params, M.DynState(hist, grippers), action)
-    return costs.hybrid(
-        nxt.current, target, TCFG.alpha, TCFG.beta, epsilon=TCFG.sinkhorn_epsilon, iterations=TCFG.sinkhorn_iterations
-    )
+    return costs.hybrid(nxt.current, target, TCFG.cost)
 
 
 def _val_loss(params, dataset):
     particles, grippers, actions = dataset
-    _, val_eps, _ = T.split_episodes(E, TCFG.split, TCFG.seed)
+    _, val_eps, _ = split_episodes(E, TCFG.split, TCFG.seed)
     losses = []
     for e in val_eps:
         for t in range(F - 1):
@@ -335,7 +339,7 @@ def test_training_reduces_validation_loss(trained, dataset, params):
     # against the known dynamics: the mean predicted displacement of the loop moves
     # towards the true rigid translation on the validation episodes
     particles, grippers, actions = dataset
-    _, val_eps, _ = T.split_episodes(E, TCFG.split, TCFG.seed)
+    _, val_eps, _ = split_episodes(E, TCFG.split, TCFG.seed)
 
     def translation_error(p):
         errs = []
@@ -378,6 +382,7 @@ def test_train_checkpoint_holds_best_weights_and_fingerprint(trained, dataset):
     assert ck.extra["val_loss"] == pytest.approx(result.best_val, rel=1e-12)
     assert ck.extra["train_config"] == json_roundtrip(dataclasses.asdict(TCFG))
     assert ck.extra["note"] == "t"
+    assert ck.scene == SCENE and ck.cost == TCFG.cost  # typed: what it learned and the loss it learned it with
     # the fingerprint is sensitive to the data
     changed = particles.copy()
     changed[0, 0, 0, 0] += 1e-3
@@ -407,18 +412,18 @@ def test_train_rejects_bad_datasets(dataset):
 
 @pytest.mark.parametrize("n", [3, 4, 6, 7, 20, 101])
 def test_split_episodes_disjoint_covering_deterministic(n):
-    tr, va, te = T.split_episodes(n, (0.7, 0.15, 0.15), seed=5)
+    tr, va, te = split_episodes(n, (0.7, 0.15, 0.15), seed=5)
     assert len(tr) and len(va) and len(te)
     allidx = np.concatenate([tr, va, te])
     assert len(allidx) == n and set(allidx.tolist()) == set(range(n))  # disjoint and covering
     for a in (tr, va, te):
         assert np.all(np.diff(a) > 0)  # sorted, no repeats
-    again = T.split_episodes(n, (0.7, 0.15, 0.15), seed=5)
+    again = split_episodes(n, (0.7, 0.15, 0.15), seed=5)
     for a, b in zip((tr, va, te), again):
         np.testing.assert_array_equal(a, b)
     if n >= 20:
         assert abs(len(va) - 0.15 * n) <= 1 and abs(len(te) - 0.15 * n) <= 1
-        other = T.split_episodes(n, (0.7, 0.15, 0.15), seed=6)
+        other = split_episodes(n, (0.7, 0.15, 0.15), seed=6)
         assert any(not np.array_equal(a, b) for a, b in zip((tr, va, te), other))
 
 
@@ -426,7 +431,7 @@ def test_split_episodes_extreme_fractions_stay_disjoint_and_non_empty():
     # a large test fraction once left validation empty and test overlapping train
     for fractions in [(0.01, 0.01, 0.98), (0.1, 0.1, 0.8), (0.1, 0.45, 0.45), (0.98, 0.01, 0.01), (0.2, 0.7, 0.1)]:
         for n in range(3, 25):
-            parts = T.split_episodes(n, fractions, seed=n)
+            parts = split_episodes(n, fractions, seed=n)
             assert all(len(p) >= 1 for p in parts), (fractions, n, parts)
             allidx = np.concatenate(parts)
             assert len(allidx) == n and set(allidx.tolist()) == set(range(n)), (fractions, n, parts)
@@ -435,20 +440,20 @@ def test_split_episodes_extreme_fractions_stay_disjoint_and_non_empty():
 @pytest.mark.parametrize("n", [0, 1, 2])
 def test_split_episodes_needs_three(n):
     with pytest.raises(ValueError, match="at least 3"):
-        T.split_episodes(n)
+        split_episodes(n)
 
 
 def test_split_episodes_rejects_bad_fractions():
     with pytest.raises(ValueError):
-        T.split_episodes(10, (0.7, 0.3, 0.0))
+        split_episodes(10, (0.7, 0.3, 0.0))
     with pytest.raises(ValueError):
-        T.split_episodes(10, (0.5, 0.5))
+        split_episodes(10, (0.5, 0.5))
 
 
 @pytest.mark.parametrize("k", [1, 2])
 def test_windows(k):
     eps = np.array([4, 1, 7])
-    w = T.windows(eps, n_frames=6, rollout_steps=k)
+    w = windows(eps, n_frames=6, rollout_steps=k)
     assert w.shape == (3 * (6 - k), 2)
     assert sorted(map(tuple, w.tolist())) == sorted((e, t) for e in eps.tolist() for t in range(6 - k))
     assert w[:, 1].max() + k == 5  # the last start frame still has K frames after it
@@ -472,6 +477,8 @@ def test_device_data_pads_history_with_first_frame(dataset):
 _CKPT_CFG = M.ModelConfig(
     hidden=32, propagation_steps=2, history=2, radius=0.05, max_neighbors=10, action_scale=(0.01, 0.02, 0.03, 0.2)
 )
+_CKPT_COST = costs.CostConfig(alpha=0.3, beta=0.7, sinkhorn_epsilon=1e-3, sinkhorn_iterations=7, sinkhorn_solver="ott",
+                              sinkhorn_unroll=False, reduction="sum")
 
 
 def _assert_trees_bit_equal(a, b):
@@ -489,13 +496,16 @@ def test_checkpoint_roundtrip_bit_exact(params, state, action, tmp_path):
         treedef, [x + 1e-3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, jax.random.split(key, len(leaves)))]
     )
     extra = {"epoch": 3, "val_loss": 0.125, "nested": {"a": [1, 2]}}
-    path = ckpt_lib.save_checkpoint(tmp_path / "sub" / "c.msgpack", noisy, _CKPT_CFG, extra)
+    path = ckpt_lib.save_checkpoint(tmp_path / "sub" / "c.msgpack", noisy, _CKPT_CFG, scene=SCENE, cost=_CKPT_COST,
+                                    extra=extra)
     assert path.is_file() and not list(path.parent.glob("*.tmp"))  # no temporary file left, dotted or not
     ck = ckpt_lib.load_checkpoint(path)
     _assert_trees_bit_equal(ck.params, noisy)
     assert ck.model_config == _CKPT_CFG and ck.model_config != CFG
     assert isinstance(ck.model_config.action_scale, tuple)
     assert ck.extra == extra
+    assert ck.scene == SCENE and ck.cost == _CKPT_COST
+    assert isinstance(ck.scene.bounds, type(SCENE.bounds)) and ck.scene.loop.n_links == 12
     # predictions of the restored parameters equal the original's exactly
     a = _step(noisy, state, action)
     b = _step(ck.params, state, action)
@@ -509,7 +519,8 @@ def test_checkpoint_missing(tmp_path):
 
 
 def test_checkpoint_truncated(params, tmp_path):
-    path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, {"epoch": 1})
+    path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, scene=SCENE, cost=TCFG.cost,
+                                    extra={"epoch": 1})
     data = path.read_bytes()
     for cut in (len(data) - 1, len(data) // 2, 40, 1):
         bad = tmp_path / f"cut{cut}.msgpack"
@@ -535,20 +546,55 @@ def test_checkpoint_foreign_msgpack(params, tmp_path):
         with pytest.raises(ValueError):
             ckpt_lib.load_checkpoint(p)
     # right format tag, wrong version / missing fields / non-finite weights
-    path = ckpt_lib.save_checkpoint(tmp_path / "ok.msgpack", params, CFG)
+    path = ckpt_lib.save_checkpoint(tmp_path / "ok.msgpack", params, CFG, scene=None, cost=TCFG.cost)
     state = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
-    v2 = dict(state, version=2)
-    (tmp_path / "v2.msgpack").write_bytes(msgpack.packb(v2))
-    with pytest.raises(ValueError, match="version"):
-        ckpt_lib.load_checkpoint(tmp_path / "v2.msgpack")
-    nocfg = {k: v for k, v in state.items() if k != "model_config"}
-    (tmp_path / "nocfg.msgpack").write_bytes(msgpack.packb(nocfg))
-    with pytest.raises(ValueError, match="damaged"):
-        ckpt_lib.load_checkpoint(tmp_path / "nocfg.msgpack")
+    v3 = dict(state, version=3)
+    (tmp_path / "v3.msgpack").write_bytes(msgpack.packb(v3))
+    with pytest.raises(ValueError, match="version 3 is not supported"):
+        ckpt_lib.load_checkpoint(tmp_path / "v3.msgpack")
+    for field in ("model_config", "scene", "cost"):
+        damaged = dict(state, payload={k: v for k, v in state["payload"].items() if k != field})
+        (tmp_path / "damaged.msgpack").write_bytes(msgpack.packb(damaged))
+        with pytest.raises(ValueError, match="damaged"):
+            ckpt_lib.load_checkpoint(tmp_path / "damaged.msgpack")
+    bad_cost = dict(state, payload=dict(state["payload"], cost=json.dumps(dict(TCFG.cost.to_dict(), reduction="max"))))
+    (tmp_path / "badcost.msgpack").write_bytes(msgpack.packb(bad_cost))
+    with pytest.raises(ValueError, match="damaged.*reduction"):
+        ckpt_lib.load_checkpoint(tmp_path / "badcost.msgpack")
     nan_params = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), params)
-    ckpt_lib.save_checkpoint(tmp_path / "nan.msgpack", nan_params, CFG)
+    ckpt_lib.save_checkpoint(tmp_path / "nan.msgpack", nan_params, CFG, scene=None, cost=TCFG.cost)
     with pytest.raises(ValueError, match="not finite"):
         ckpt_lib.load_checkpoint(tmp_path / "nan.msgpack")
+
+
+def test_checkpoint_without_a_scene_round_trips_as_none(params, tmp_path):
+    path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, scene=None, cost=TCFG.cost)
+    ck = ckpt_lib.load_checkpoint(path)
+    assert ck.scene is None and ck.cost == TCFG.cost
+
+
+def test_version_1_checkpoint_is_refused_with_what_to_do(params, tmp_path):
+    """A version-1 file (the format before scene and cost were recorded) says what it is and what to do."""
+    v1 = {
+        "format": "soijax-checkpoint", "version": 1, "model_config": json.dumps(dataclasses.asdict(CFG)),
+        "extra": json.dumps({"epoch": 0}), "params": jax.tree.map(np.asarray, params),
+    }
+    path = tmp_path / "old.msgpack"
+    from flax import serialization
+
+    path.write_bytes(serialization.msgpack_serialize(v1))
+    with pytest.raises(ValueError) as err:
+        ckpt_lib.load_checkpoint(path)
+    msg = str(err.value)
+    assert str(path) in msg and "version-1 soijax checkpoint" in msg  # what it is
+    assert "scene" in msg and "cost" in msg and "not read" in msg  # why it is not read
+    assert "soijax train" in msg  # what to do
+
+
+def test_checkpoint_of_another_kind_names_both(params, tmp_path):
+    path = write_msgpack(tmp_path / "state.msgpack", "soijax-train-state", 2, {"epoch": 0})
+    with pytest.raises(ValueError, match="not a checkpoint.*'soijax-train-state'"):
+        ckpt_lib.load_checkpoint(path)
 
 
 def test_bfloat16_products_stay_close_to_float32(params, state, action):

@@ -1,5 +1,11 @@
-"""A killed ``soijax train`` resumes to the weights of an uninterrupted run (same seed)."""
+"""A killed training run resumes to the weights of an uninterrupted run (same seed).
 
+The run under test is a separate process (a small driver script written here) that
+calls :func:`soijax.dynamics.train` with an ``on_epoch`` callback sleeping after each
+epoch, so that the test can SIGKILL it between epochs, as a user's kill would land.
+"""
+
+import dataclasses
 import json
 import os
 import signal
@@ -10,17 +16,34 @@ import time
 import jax
 import numpy as np
 import pytest
-from flax import serialization
 
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train
-from soijax.dynamics.training import resume_path
+from soijax.dynamics.training import read_resume, resume_path
 
 DATA = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=16, seed=5)
 MODEL = ModelConfig(hidden=16, propagation_steps=1)
-TRAIN = TrainConfig(epochs=4, batch_size=4, sinkhorn_iterations=10, eval_batch=8, seed=2)
-OPTS = ["--model.hidden", "16", "--model.propagation_steps", "1", "--train.epochs", "4", "--train.batch_size", "4",
-        "--train.sinkhorn_iterations", "10", "--train.eval_batch", "8", "--train.seed", "2"]
+TRAIN = TrainConfig(epochs=4, batch_size=4, eval_batch=8, seed=2,
+                    cost=dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=10))
+
+DRIVER = '''
+"""Train MODEL with TRAIN on a dataset, sleeping SLEEP seconds after each epoch."""
+import json, os, sys, time
+
+import jax
+
+jax.config.update("jax_compilation_cache_dir", os.environ.get("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+from soijax.config import from_dict
+from soijax.data import load_dataset
+from soijax.dynamics import ModelConfig, TrainConfig, train
+
+data, out, sleep, model, config = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4], sys.argv[5]
+ds = load_dataset(data)
+train(*ds.action_frames(), from_dict(ModelConfig, json.loads(model)), from_dict(TrainConfig, json.loads(config)),
+      checkpoint=out, progress=False, scene=ds.scene, on_epoch=lambda epoch, entry: time.sleep(sleep))
+'''
 
 
 @pytest.fixture(scope="module")
@@ -30,20 +53,22 @@ def dataset_dir(tmp_path_factory):
     return d
 
 
-def _cli(data, out, cwd, sleep=None, extra=()):
-    env = {k: v for k, v in os.environ.items() if k != "SOIJAX_TRAIN_SLEEP"}
+def _run(data, out, cwd, sleep=0.0):
+    """The driver in a subprocess, training MODEL with TRAIN on ``data`` into ``out``."""
+    driver = cwd / "driver.py"
+    driver.write_text(DRIVER)
+    env = dict(os.environ)
     env.setdefault("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache")
-    if sleep is not None:
-        env["SOIJAX_TRAIN_SLEEP"] = str(sleep)
     log = open(os.path.join(cwd, "stderr.log"), "ab")
-    return subprocess.Popen([sys.executable, "-m", "soijax.cli", "--quiet", "train", str(data), "--out", str(out),
-                             *OPTS, *extra], cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=log)
+    args = [str(data), str(out), str(sleep), json.dumps(dataclasses.asdict(MODEL)), json.dumps(dataclasses.asdict(TRAIN))]
+    return subprocess.Popen([sys.executable, str(driver), *args], cwd=cwd, env=env, stdout=subprocess.DEVNULL,
+                            stderr=log)
 
 
 def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_path):
     out = tmp_path / "model.msgpack"
     state = resume_path(out)
-    proc = _cli(dataset_dir, out, tmp_path, sleep=60)
+    proc = _run(dataset_dir, out, tmp_path, sleep=60)
     deadline = time.monotonic() + 180
     while not state.exists():  # the first epoch is done and saved
         assert proc.poll() is None, (tmp_path / "stderr.log").read_text()
@@ -54,14 +79,15 @@ def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_pa
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     assert state.exists()
-    assert serialization.msgpack_restore(state.read_bytes())["epoch"] == 0  # killed after epoch 0 of 4
+    assert read_resume(state)["epoch"] == 0  # killed after epoch 0 of 4
 
-    assert _cli(dataset_dir, out, tmp_path).wait(timeout=300) == 0, (tmp_path / "stderr.log").read_text()
+    assert _run(dataset_dir, out, tmp_path).wait(timeout=300) == 0, (tmp_path / "stderr.log").read_text()
     assert not state.exists()  # a completed run leaves no resumable state
     resumed = load_checkpoint(out)
     assert [h["epoch"] for h in resumed.extra["history"]][0] == 0  # one history across the two processes
 
     ds = load_dataset(str(dataset_dir))
+    assert resumed.scene == ds.scene and resumed.cost == TRAIN.cost
     ref = train(*ds.action_frames(), MODEL, TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False)
     assert resumed.extra["epoch"] == ref.best_epoch
     for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(ref.params)):
@@ -73,7 +99,7 @@ def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_pa
 
 def test_resume_refuses_another_configuration(dataset_dir, tmp_path):
     out = tmp_path / "model.msgpack"
-    proc = _cli(dataset_dir, out, tmp_path, sleep=60)
+    proc = _run(dataset_dir, out, tmp_path, sleep=60)
     deadline = time.monotonic() + 180
     while not resume_path(out).exists():
         assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "stderr.log").read_text()
@@ -81,6 +107,29 @@ def test_resume_refuses_another_configuration(dataset_dir, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     ds = load_dataset(str(dataset_dir))
-    other = TrainConfig(**{**json.loads(json.dumps(TRAIN.__dict__)), "split": TRAIN.split, "learning_rate": 1e-3})
+    other = dataclasses.replace(TRAIN, learning_rate=1e-3)
     with pytest.raises(ValueError, match="another run"):
         train(*ds.action_frames(), MODEL, other, checkpoint=out, progress=False)
+
+
+def test_on_epoch_sees_every_epoch_after_its_state_is_saved(dataset_dir, tmp_path):
+    ds = load_dataset(str(dataset_dir))
+    out = tmp_path / "m.msgpack"
+    seen = []
+
+    def on_epoch(epoch, entry):
+        seen.append((epoch, entry["epoch"], read_resume(resume_path(out))["epoch"]))
+        entry["val"] = None  # the callback's copy: the run's history is not touched
+
+    result = train(*ds.action_frames(), MODEL, dataclasses.replace(TRAIN, epochs=2), checkpoint=out, progress=False,
+                   on_epoch=on_epoch)
+    assert seen == [(0, 0, 0), (1, 1, 1)]
+    assert all(h["val"] is not None for h in result.history)
+
+
+def test_damaged_training_state_is_refused_with_what_to_do(dataset_dir, tmp_path):
+    ds = load_dataset(str(dataset_dir))
+    out = tmp_path / "m.msgpack"
+    resume_path(out).write_bytes(b"\x85\xa6format")  # truncated
+    with pytest.raises(ValueError, match="not a readable training state.*delete it to start over"):
+        train(*ds.action_frames(), MODEL, TRAIN, checkpoint=out, progress=False)

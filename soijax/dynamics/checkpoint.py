@@ -1,11 +1,17 @@
-"""Checkpoints: parameters, the model configuration and metadata in one msgpack file.
+"""Checkpoints: a trained model with the scene it learned and the cost it was trained on.
 
-Format (``soijax-checkpoint`` version 1): a msgpack map with keys ``format``,
-``version``, ``model_config`` (JSON text of :class:`ModelConfig`), ``extra`` (JSON
-text: training configuration, dataset fingerprint, epoch, losses, …) and ``params``
-(the Flax parameter tree as nested maps of arrays, float32, bit-exact on restore).
-Files are written to a temporary name and renamed, so a kill never leaves half a
-checkpoint behind.
+Format: a :func:`soijax.fileio.write_msgpack` file of kind ``soijax-checkpoint``,
+version 2, whose payload is a map with ``model_config`` (JSON text of
+:class:`ModelConfig`), ``scene`` (JSON text of :class:`~soijax.sim.scene.SceneSpec`,
+or ``null`` for a model trained without one), ``cost`` (JSON text of the
+:class:`~soijax.costs.CostConfig` of its loss), ``extra`` (JSON text: training
+configuration, dataset fingerprint, epoch, losses, …) and ``params`` (the Flax
+parameter tree as nested maps of arrays, float32, bit-exact on restore). Files are
+written to a temporary name and renamed, so a kill never leaves half a checkpoint.
+
+Version 1 (before the scene and the cost were part of the format) is refused with a
+message saying so: a model run on a scene other than the one it learned fails
+quietly, so the scene is not guessed.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -21,54 +27,83 @@ import numpy as np
 from flax import serialization
 
 from soijax.config import from_dict
+from soijax.costs import CostConfig
 from soijax.dynamics.model import ModelConfig
-from soijax.fileio import atomic_write_bytes
+from soijax.fileio import UnsupportedVersion, read_msgpack, write_msgpack
+from soijax.sim.scene import SceneSpec
 
 FORMAT = "soijax-checkpoint"
-VERSION = 1
+VERSION = 2
 
 
 class Checkpoint(NamedTuple):
+    """A trained model.
+
+    Attributes:
+      params: the Flax parameter tree.
+      model_config: the network's architecture.
+      scene: the scene it was trained on; None if its training was given none (such
+        a model cannot be run by the demo).
+      cost: the loss it was trained with.
+      extra: free-form metadata (training configuration, dataset fingerprint, epoch,
+        losses, …).
+    """
+
     params: Any
     model_config: ModelConfig
+    scene: Optional[SceneSpec]
+    cost: CostConfig
     extra: dict
 
 
-def save_checkpoint(path, params, model_config: ModelConfig, extra: dict | None = None) -> Path:
+def _v1_message(path: Path) -> str:
+    return (f"{path} is a version-1 soijax checkpoint, from before checkpoints recorded the scene a model was "
+            f"trained on and the cost it was trained with. It is not read: a model run on another scene than "
+            f"the one it learned fails quietly, so the scene is not guessed. Train the model again with this "
+            f"soijax (`soijax train DATASET --out {path.name}`), which records both.")
+
+
+def save_checkpoint(
+    path,
+    params,
+    model_config: ModelConfig,
+    *,
+    scene: Optional[SceneSpec],
+    cost: CostConfig,
+    extra: Optional[dict] = None,
+) -> Path:
     """Write a checkpoint atomically; returns its path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
-        "format": FORMAT,
-        "version": VERSION,
+    payload = {
         "model_config": json.dumps(dataclasses.asdict(model_config)),
+        "scene": json.dumps(None if scene is None else scene.to_dict()),
+        "cost": json.dumps(cost.to_dict()),
         "extra": json.dumps(extra or {}),
         "params": jax.tree.map(np.asarray, serialization.to_state_dict(params)),
     }
-    atomic_write_bytes(path, serialization.msgpack_serialize(state))
-    return path
+    return write_msgpack(path, FORMAT, VERSION, payload)
 
 
 def load_checkpoint(path) -> Checkpoint:
-    """Read a checkpoint; a missing, truncated or foreign file raises a clear error."""
+    """Read a checkpoint; a missing, truncated, foreign or old-format file raises a clear error."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
     try:
-        state = serialization.msgpack_restore(path.read_bytes())
-    except Exception as e:  # msgpack raises several types on truncated input
-        raise ValueError(f"{path} is not a readable soijax checkpoint (truncated or corrupted?): {e}") from e
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a soijax checkpoint")
-    if state.get("version") != VERSION:
-        raise ValueError(f"{path}: checkpoint version {state.get('version')} is not supported (want {VERSION})")
+        payload = read_msgpack(path, FORMAT, (VERSION,), what="checkpoint")
+    except UnsupportedVersion as e:
+        if e.found == 1:
+            raise ValueError(_v1_message(path)) from None
+        raise
     try:
-        config = from_dict(ModelConfig, json.loads(state["model_config"]))
-        extra = json.loads(state["extra"])
-        params = jax.tree.map(jnp.asarray, state["params"])
-    except (KeyError, json.JSONDecodeError, TypeError) as e:
-        raise ValueError(f"{path}: damaged checkpoint ({e})") from e
+        config = from_dict(ModelConfig, json.loads(payload["model_config"]))
+        scene = json.loads(payload["scene"])
+        scene = None if scene is None else SceneSpec.from_dict(scene)
+        cost = CostConfig.from_dict(json.loads(payload["cost"]))
+        extra = json.loads(payload["extra"])
+        params = jax.tree.map(jnp.asarray, payload["params"])
+    except (KeyError, json.JSONDecodeError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: damaged checkpoint ({type(e).__name__}: {e})") from e
     leaves = jax.tree.leaves(params)
     if not leaves or not all(bool(jnp.all(jnp.isfinite(x))) for x in leaves):
         raise ValueError(f"{path}: checkpoint parameters are empty or not finite")
-    return Checkpoint(params, config, extra)
+    return Checkpoint(params, config, scene, cost, extra)

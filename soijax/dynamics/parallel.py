@@ -22,6 +22,7 @@ from jax.sharding import Mesh, PartitionSpec as P
 
 from soijax import distributed as dist
 from soijax.dynamics import model as model_lib
+from soijax.dynamics.loss import batch_loss_sum
 
 
 def make_sharded_steps(mcfg: model_lib.ModelConfig, tcfg, optimizer, mesh: Mesh, axis: str = dist.AXIS):
@@ -32,15 +33,12 @@ def make_sharded_steps(mcfg: model_lib.ModelConfig, tcfg, optimizer, mesh: Mesh,
     ``opt_state`` and ``data`` should be :func:`soijax.distributed.replicate`-d once
     (they are moved otherwise). The functions carry ``mesh`` as an attribute.
     """
-    from soijax.dynamics.training import _window_loss
-
     n = mesh.size
     rep = dist.replicated_sharding(mesh)
     bat = dist.batch_sharding(mesh, axis)
 
     def local_sum(params, data, idx, weight):  # this device's windows: sum of weighted losses
-        losses = jax.vmap(lambda e, t: _window_loss(mcfg, tcfg, params, data, e, t))(idx[:, 0], idx[:, 1])
-        return jnp.sum(losses * weight)
+        return batch_loss_sum(mcfg, tcfg.cost, tcfg.rollout_steps, params, data, idx, weight)
 
     def local_grad(params, data, idx, weight):  # local sums and their gradient, then summed over devices
         total, grads = jax.value_and_grad(local_sum)(params, data, idx, weight)

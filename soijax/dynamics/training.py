@@ -9,11 +9,11 @@ a training frame. The weights of the best validation loss are kept.
 
 A run with a checkpoint path also keeps ``<checkpoint>.resume`` (parameters, Adam
 state, best weights, loss history and the shuffling generator's state, written
-atomically after every epoch): started again after a kill with the same
-configuration and dataset, :func:`train` goes on from the last finished epoch and
-ends with the same weights as an uninterrupted run of the same seed (tested). The
-file is removed when the run completes. ``SOIJAX_TRAIN_SLEEP`` (seconds, test-only)
-sleeps after each epoch, so that a test can kill a run between epochs.
+atomically after every epoch in the container of :func:`soijax.fileio.write_msgpack`):
+started again after a kill with the same configuration and dataset, :func:`train`
+goes on from the last finished epoch and ends with the same weights as an
+uninterrupted run of the same seed (tested). The file is removed when the run
+completes. ``on_epoch`` is called after each epoch, once its state is on disk.
 """
 
 from __future__ import annotations
@@ -21,10 +21,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
-from typing import Any, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -32,12 +31,16 @@ import numpy as np
 import optax
 
 from soijax import costs
-from soijax.data import split_episodes
+from soijax.data import split_episodes, windows
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
-from soijax.fileio import atomic_write_bytes
+from soijax.dynamics.loss import batch_loss_sum
+from soijax.dynamics.parallel import make_sharded_steps
+from soijax.fileio import read_msgpack, write_msgpack
+from soijax.sim.scene import SceneSpec
 
-SLEEP_ENV = "SOIJAX_TRAIN_SLEEP"  # test-only: seconds to sleep after each epoch
+TRAIN_STATE_FORMAT = "soijax-train-state"
+TRAIN_STATE_VERSION = 2  # 2: in the soijax.fileio container, with the cost nested in the training configuration
 # TrainConfig fields a resumed run may change without changing its result
 _RESUME_FREE = ("epochs", "devices", "eval_batch")
 
@@ -50,8 +53,7 @@ class TrainConfig:
       epochs: passes over the training windows.
       batch_size: windows per optimiser step.
       learning_rate: Adam learning rate.
-      alpha, beta: weights of Chamfer and EMD in the loss.
-      sinkhorn_epsilon, sinkhorn_iterations: Sinkhorn settings of the EMD term.
+      cost: the loss, ``α·CD + β·EMD`` with its Sinkhorn settings.
       rollout_steps: ``K``, steps the loss rolls the model out for.
       split: train / validation / test fractions of the episodes.
       seed: initialisation, shuffling and split seed.
@@ -65,10 +67,9 @@ class TrainConfig:
     epochs: int = 120
     batch_size: int = 32
     learning_rate: float = 5e-4
-    alpha: float = costs.ALPHA
-    beta: float = costs.BETA
-    sinkhorn_epsilon: float = 2e-3
-    sinkhorn_iterations: int = 50
+    # ott's solver and 50 iterations, not the planner's 30 fused ones: what training has
+    # always used (the shipped models' loss); a later change unifies the two
+    cost: costs.CostConfig = costs.CostConfig(sinkhorn_iterations=50, sinkhorn_solver="ott")
     rollout_steps: int = 1
     split: tuple = (0.7, 0.15, 0.15)
     seed: int = 0
@@ -86,12 +87,6 @@ class TrainResult(NamedTuple):
 _POSTFIX_EVERY = 50  # steps between progress-bar loss readings (each one waits for the device)
 
 
-def windows(episodes: np.ndarray, n_frames: int, rollout_steps: int) -> np.ndarray:
-    """(W, 2) ``(episode, t)`` pairs: every start frame with ``K`` frames after it."""
-    ts = np.arange(n_frames - rollout_steps)
-    return np.stack(np.meshgrid(episodes, ts, indexing="ij"), -1).reshape(-1, 2)
-
-
 def fingerprint(arrays: dict) -> str:
     """SHA-256 over the dataset's arrays: ties a checkpoint to the data it saw."""
     h = hashlib.sha256()
@@ -103,27 +98,12 @@ def fingerprint(arrays: dict) -> str:
     return h.hexdigest()
 
 
-def _window_loss(mcfg, tcfg, params, data, e, t):
-    h, k = mcfg.history, tcfg.rollout_steps
-    hist = jax.lax.dynamic_slice_in_dim(data["padded"][e], t, h, axis=0)
-    state = model_lib.DynState(hist, data["grippers"][e, t])
-    acts = jax.lax.dynamic_slice_in_dim(data["actions"][e], t, k, axis=0)
-    target = jax.lax.dynamic_slice_in_dim(data["particles"][e], t + 1, k, axis=0)
-    _, pred = model_lib.rollout(mcfg, params, state, acts)
-    loss = jax.vmap(
-        lambda p, q: costs.hybrid(
-            p, q, tcfg.alpha, tcfg.beta, epsilon=tcfg.sinkhorn_epsilon, iterations=tcfg.sinkhorn_iterations
-        )
-    )(pred, target)
-    return jnp.mean(loss)
-
-
 def make_steps(mcfg: model_lib.ModelConfig, tcfg: TrainConfig, optimizer):
     """Jitted ``train_step`` and ``eval_loss`` over batches of window indices."""
 
     def batch_loss(params, data, idx, weight):
-        losses = jax.vmap(lambda e, t: _window_loss(mcfg, tcfg, params, data, e, t))(idx[:, 0], idx[:, 1])
-        return jnp.sum(losses * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+        total = batch_loss_sum(mcfg, tcfg.cost, tcfg.rollout_steps, params, data, idx, weight)
+        return total / jnp.maximum(jnp.sum(weight), 1.0)
 
     @jax.jit
     def train_step(params, opt_state, data, idx):
@@ -182,12 +162,22 @@ def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, hist
 
     to_np = lambda t: jax.tree.map(np.asarray, serialization.to_state_dict(t))  # noqa: E731
     state = {
-        "format": "soijax-train-state", "version": 1, "key": key, "epoch": epoch,
+        "key": key, "epoch": epoch,
         "params": to_np(params), "opt_state": to_np(opt_state), "best_params": to_np(best[2]),
         "best_val": float(best[0]), "best_epoch": int(best[1]),
         "history": json.dumps(history), "rng": json.dumps(rng.bit_generator.state),
     }
-    atomic_write_bytes(path, serialization.msgpack_serialize(state))  # a kill leaves the old state or the new one
+    write_msgpack(path, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, state)  # a kill leaves the old state or the new one
+
+
+def read_resume(path) -> dict:
+    """The resumable state at ``path`` (epoch, key, arrays, …); a clear error for a file it cannot read."""
+    try:
+        return read_msgpack(path, TRAIN_STATE_FORMAT, (TRAIN_STATE_VERSION,), what="training state")
+    except FileNotFoundError:
+        raise
+    except ValueError as e:
+        raise ValueError(f"{e}; delete it to start over") from e
 
 
 def _load_resume(path: Path, key: str, params, opt_state, rng):
@@ -196,12 +186,8 @@ def _load_resume(path: Path, key: str, params, opt_state, rng):
 
     if not path.exists():
         return None
-    try:
-        state = serialization.msgpack_restore(path.read_bytes())
-    except Exception as e:
-        raise ValueError(f"{path} is not a readable training state ({type(e).__name__}: {e}); delete it to "
-                         f"start over") from e
-    if state.get("format") != "soijax-train-state" or state.get("key") != key:
+    state = read_resume(path)
+    if state.get("key") != key:
         raise ValueError(f"{path} belongs to another run (a different training or model configuration, or "
                          f"another dataset); delete it or choose another --out")
     rng.bit_generator.state = json.loads(state["rng"])
@@ -221,12 +207,20 @@ def train(
     checkpoint: Optional[str | Path] = None,
     progress: bool = True,
     extra: Optional[dict] = None,
+    scene: Optional[SceneSpec] = None,
+    on_epoch: Optional[Callable[[int, dict], None]] = None,
 ) -> TrainResult:
     """Train on episodes ``particles`` (E, F, N, 3), ``grippers`` (E, F, 2, 4), ``actions`` (E, F-1, 8).
 
     Writes the best-validation weights to ``checkpoint`` (if given) whenever they
-    improve, with the configurations and the dataset's fingerprint inside, and
-    resumes a killed run of the same configuration from ``resume_path(checkpoint)``.
+    improve, with the configurations, ``scene`` (the scene the episodes were made in,
+    e.g. ``Dataset.scene``; a checkpoint without one cannot run the demo), the cost and
+    the dataset's fingerprint inside, and resumes a killed run of the same
+    configuration from ``resume_path(checkpoint)``.
+
+    ``on_epoch(epoch, entry)`` is called after every epoch, once the checkpoint and the
+    resumable state are written, with the epoch's history entry (epoch, train, val,
+    seconds): for progress reports, or for a test to stop a run between epochs.
     """
     particles = np.asarray(particles)
     n_ep, n_frames, n_particles = particles.shape[:3]
@@ -261,8 +255,6 @@ def train(
     from soijax import distributed as dist
 
     if dist.device_count(config.devices) > 1:  # data parallel: batch split, the rest replicated
-        from soijax.dynamics.parallel import make_sharded_steps
-
         mesh = dist.make_mesh(config.devices)
         train_step, eval_loss = make_sharded_steps(model_config, config, optimizer, mesh)
         data, params, opt_state = dist.replicate((data, params, opt_state), mesh)
@@ -273,7 +265,6 @@ def train(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=config.epochs * steps_per_epoch, initial=start * steps_per_epoch, desc="train", unit="step")
-    sleep = float(os.environ.get(SLEEP_ENV, "0") or 0)
     for epoch in range(start, config.epochs):
         t0 = time.time()
         order = rng.permutation(len(w_train))
@@ -304,7 +295,9 @@ def train(
                     checkpoint,
                     params,
                     model_config,
-                    {
+                    scene=scene,
+                    cost=config.cost,
+                    extra={
                         "train_config": dataclasses.asdict(config),
                         "dataset_fingerprint": fp,
                         "epoch": epoch,
@@ -315,8 +308,8 @@ def train(
                 )
         if resume is not None and jax.process_index() == 0:
             _save_resume(resume, resume_key, epoch, params, opt_state, best, history, rng)
-        if sleep:
-            time.sleep(sleep)
+        if on_epoch is not None:
+            on_epoch(epoch, dict(history[-1]))
     if bar is not None:
         bar.close()
     if resume is not None and jax.process_index() == 0:
@@ -345,5 +338,5 @@ def loss_curve_png(history: list, path) -> None:
 
 __all__ = [
     "TrainConfig", "TrainResult", "device_data", "evaluate", "fingerprint", "loss_curve_png",
-    "make_steps", "resume_path", "split_episodes", "train", "windows",
+    "make_steps", "read_resume", "resume_path", "train",
 ]

@@ -17,8 +17,9 @@ import numpy as np
 
 from soijax import constraints as cons
 from soijax import sim as sim_lib
+from soijax.costs import CostConfig
 from soijax.dynamics.checkpoint import load_checkpoint
-from soijax.planning.closed_loop import Controller, CostConfig, EpisodeLog, run_closed_loop
+from soijax.planning.closed_loop import Controller, EpisodeLog, run_closed_loop
 from soijax.planning.mpc import PlannerConfig
 
 DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "demo_model.msgpack"
@@ -91,21 +92,21 @@ class DemoResult(NamedTuple):
 
 def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=print) -> DemoResult:
     """Servo the loop from its rest shape to a scripted target; print numbers, write a PNG."""
-    from soijax.data import config_from_dict
     from soijax.viz import loops_gif, loops_png
 
     t0 = time.time()
     path = Path(config.checkpoint) if config.checkpoint else DEMO_CHECKPOINT
     ckpt = load_checkpoint(path)
-    gen = ckpt.extra.get("generate_config")
-    if gen is None:
-        raise ValueError(f"{path} does not say which scene it was trained on (no generate_config)")
-    gcfg = config_from_dict(gen)
-    n = gcfg.n_particles
-    bounds = gcfg.bounds
+    if ckpt.scene is None:  # a model only knows the scene it learned: no guessing
+        raise ValueError(f"{path} does not record the scene it was trained on, so the demo cannot know which "
+                         f"loop to servo; train it with `soijax train` (which records the dataset's scene) or "
+                         f"pass scene=Dataset.scene to soijax.dynamics.train")
+    scene = ckpt.scene
+    n = scene.n_particles
+    bounds = scene.bounds
     echo(f"model: {path.name} (hidden {ckpt.model_config.hidden}, history {ckpt.model_config.history}), "
-         f"scene: {gcfg.loop.n_links}-link loop, {n} particles, simulator: {config.backend}")
-    plant = sim_lib.make_plant(config.backend, gcfg.loop, gcfg.sim)
+         f"scene: {scene.loop.n_links}-link loop, {n} particles, simulator: {config.backend}")
+    plant = sim_lib.make_plant(config.backend, scene.loop, scene.sim)
     target_actions = squeeze_and_turn(config.target_steps)
     if not cons.is_feasible(bounds, plant.gripper_pose(), target_actions):
         raise ValueError("the scripted target sequence breaks the constraint set; lower target_steps")
