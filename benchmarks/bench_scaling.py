@@ -161,7 +161,7 @@ def bench_train(n: int, a) -> dict:
     run = (time.perf_counter() - t0) / a.train_steps
     return {"throughput": 1.0 / run, "unit": "steps/s", "run_s": run, "compile_s": max(first - run, 0.0),
             "config": f"global batch {a.train_batch} windows, hidden {a.hidden}, {N} particles, "
-                      f"Sinkhorn {tcfg.sinkhorn_iterations} it."}
+                      f"Sinkhorn {tcfg.cost.sinkhorn_iterations} it."}
 
 
 def bench_plan(n: int, a) -> dict:

@@ -14,6 +14,7 @@ import argparse
 import datetime
 import json
 import sys
+from pathlib import Path
 
 import jax
 from _common import record_json, record_row
@@ -27,12 +28,8 @@ HEADER = (
 
 
 def summary(ckpt: str) -> dict:
-    from flax import serialization
-
     from soijax.dynamics import load_checkpoint
-    from soijax.dynamics.training import resume_path
-
-    from pathlib import Path
+    from soijax.dynamics.training import read_resume, resume_path
 
     extra = load_checkpoint(ckpt).extra
     history, complete = extra["history"], False
@@ -40,7 +37,7 @@ def summary(ckpt: str) -> dict:
     if full.exists():
         history, complete = json.loads(full.read_text()), True
     elif resume.exists():  # cut short: the resumable state has every epoch done
-        history = json.loads(serialization.msgpack_restore(resume.read_bytes())["history"])
+        history = json.loads(read_resume(resume)["history"])
     seconds = [h["seconds"] for h in history]
     epochs = extra["train_config"]["epochs"]
     return {
@@ -55,10 +52,17 @@ def summary(ckpt: str) -> dict:
     }
 
 
+def sinkhorn_iterations(train_config: dict) -> int:
+    """The loss's Sinkhorn iterations: under ``cost`` now, a top-level field in summaries written
+    before the cost was its own configuration (``gpu_runs/train_summary.json``)."""
+    return train_config["cost"]["sinkhorn_iterations"] if "cost" in train_config \
+        else train_config["sinkhorn_iterations"]
+
+
 def write_results(r: dict) -> None:
     t = r["train_config"]
     text = (f"{r.get('dataset_note', 'dataset')}; Adam {t['learning_rate']:g}, batch {t['batch_size']}, "
-            f"{t['epochs']} epochs, Sinkhorn {t['sinkhorn_iterations']} it., K={t['rollout_steps']}")
+            f"{t['epochs']} epochs, Sinkhorn {sinkhorn_iterations(t)} it., K={t['rollout_steps']}")
     if r["complete"]:
         total = f"{r['seconds']:.1f}"
     else:  # the epochs not timed at the rate of the timed ones after the first

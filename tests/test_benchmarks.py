@@ -59,6 +59,21 @@ def test_train_summary_marks_an_estimate(results):
     assert len(rows) == 1 and "| 86.4 |" in rows[0] and "est." not in rows[0]
 
 
+def test_train_summary_reads_the_cost_nested_or_flat(results):
+    """Summaries from before the cost was its own configuration (flat ``sinkhorn_iterations``)
+    and after (under ``cost``) give the same row."""
+    ts = importlib.import_module("train_summary")
+    flat = {"learning_rate": 5e-4, "batch_size": 32, "epochs": 120, "sinkhorn_iterations": 50, "rollout_steps": 1}
+    nested = {**{k: v for k, v in flat.items() if k != "sinkhorn_iterations"}, "cost": {"sinkhorn_iterations": 50}}
+    base = {"device": "NVIDIA H200", "jax": "0.11.2", "date": "2026-12-13", "best_val": 2e-3, "best_epoch": 30,
+            "first_epoch_s": 18.7, "epoch_s_median": 0.57, "complete": True, "epochs_done": 120, "epochs": 120,
+            "seconds": 86.4}
+    ts.write_results({**base, "train_config": flat})
+    before = results.read_text()
+    ts.write_results({**base, "train_config": nested})
+    assert results.read_text() == before and "Sinkhorn 50 it." in before
+
+
 def test_readme_tables_are_results_tables():
     rb = importlib.import_module("readme_benchmarks")
     readme = (ROOT / "README.md").read_text()
