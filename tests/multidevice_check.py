@@ -72,7 +72,8 @@ def check_train() -> dict:
     E, F, N = particles.shape[:3]
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)
     # batch 6 over 4 devices: two zero-weight windows pad it; eval batch 5 likewise
-    tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, sinkhorn_iterations=5, eval_batch=5, devices=1)
+    tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, eval_batch=5, devices=1,
+                         cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=5))
     r1 = T.train(particles, grippers, actions, mcfg, tcfg, progress=False)
     r4 = T.train(particles, grippers, actions, mcfg, dataclasses.replace(tcfg, devices=0), progress=False)
 
@@ -80,11 +81,12 @@ def check_train() -> dict:
     import optax
 
     from soijax import distributed as dist
+    from soijax.data import windows
     from soijax.dynamics.parallel import make_sharded_steps
 
     params = M.init_params(mcfg, jax.random.PRNGKey(0), N)
     data = T.device_data(particles, grippers, actions, mcfg.history)
-    idx = T.windows(np.arange(E), F, 1)[:7]
+    idx = windows(np.arange(E), F, 1)[:7]
     w = np.ones(7, np.float32)
     _, ev1 = T.make_steps(mcfg, tcfg, optax.adam(1e-3))
     mesh = dist.make_mesh(0)

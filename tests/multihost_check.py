@@ -18,6 +18,8 @@ import sys
 
 
 def _problem():
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -31,7 +33,8 @@ def _problem():
     particles, grippers, actions, ring = synthetic_episodes()
     N = particles.shape[2]
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)
-    tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, sinkhorn_iterations=5, eval_batch=5)
+    tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, eval_batch=5,
+                         cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=5))
     ctrl = lambda params: Controller(mcfg, params, PlannerConfig(samples=8, refine=2, lbfgs_steps=2, horizon=2,  # noqa
                                                                  linesearch="none"),
                                      cost=CostConfig(sinkhorn_iterations=5))
