@@ -31,7 +31,7 @@ import numpy as np
 import optax
 
 from soijax import costs
-from soijax.data import split_episodes, windows
+from soijax.data import splits  # module, not names: training re-exports neither split_episodes nor windows
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
 from soijax.dynamics.loss import batch_loss_sum
@@ -232,9 +232,9 @@ def train(
         raise ValueError(f"episodes of {n_frames} frames are too short for rollout_steps={config.rollout_steps}")
     if not (np.all(np.isfinite(particles)) and np.all(np.isfinite(actions))):
         raise ValueError("the dataset holds NaN or infinite values")
-    tr, va, _ = split_episodes(n_ep, config.split, config.seed)
-    w_train = windows(tr, n_frames, config.rollout_steps)
-    w_val = windows(va, n_frames, config.rollout_steps)
+    tr, va, _ = splits.split_episodes(n_ep, config.split, config.seed)
+    w_train = splits.windows(tr, n_frames, config.rollout_steps)
+    w_val = splits.windows(va, n_frames, config.rollout_steps)
     data = device_data(particles, grippers, actions, model_config.history)
     fp = fingerprint({"particles": particles, "grippers": np.asarray(grippers), "actions": np.asarray(actions)})
 
