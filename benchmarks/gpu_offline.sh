@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # For an offline GPU host: install the wheels carried in .whl/ (the Python packages the host
-# lacks, downloaded beforehand on a machine with a network), run gpu_session.sh PART... into
+# lacks, downloaded beforehand on a machine with a network), run gpu_suite.sh PART... into
 # /tmp/soijax_gpu, and pack the results into one archive, RESULTS_DIR/gpu.tgz, every 20 s and
 # at the end (a run cut short, e.g. by the host's time limit, still leaves what it measured;
 # a later run on the same host skips what /tmp/soijax_gpu already holds).
@@ -20,6 +20,6 @@ pack() { tar czf "$RESULTS_DIR/.gpu.tgz" -C /tmp soijax_gpu && mv "$RESULTS_DIR/
 packer=$!
 for part in "$@"; do
   echo "== part $part $(date -u +%T)"
-  bash benchmarks/gpu_session.sh $R "$part" 2>&1 | grep -vi warp | tee -a $R/log_$part.txt
+  bash benchmarks/gpu_suite.sh $R "$part" 2>&1 | grep -vi warp | tee -a $R/log_$part.txt
 done
 kill $packer; pack

@@ -20,7 +20,7 @@ The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readm
 note on what bounds the MPC solve on a GPU, the scaling over devices and how each number was
 made. A compile time marked * was measured while other programs compiled beside it (an
 upper bound; RESULTS.md says how). GPU machines were scarce on 2026-12-13; parts 2, 3 and 4
-are not run yet (`bash benchmarks/gpu_session.sh RESULTS_DIR 2`, then `3`, `4`, on a GPU host).
+are not run yet (`bash benchmarks/gpu_suite.sh RESULTS_DIR 2`, then `3`, `4`, on a GPU host).
 
 ![MPC solve time against samples, particles, horizon and L-BFGS steps, one H100](benchmarks/planner_scaling.png)
 """

@@ -3,15 +3,15 @@
 # RESULTS_DIR (this script's first argument) as it finishes (a run cut short keeps what it
 # made). The work comes in parts of under 10 minutes each, so that a host which limits a
 # command's time can run them one at a time:
-#   bash benchmarks/gpu_session.sh RESULTS_DIR 1      # GNN inference; paper solve, bf16, shooting alone, sweeps
-#   bash benchmarks/gpu_session.sh RESULTS_DIR 2      # samples sweep with refinement, line searches, jaxopt, variants
-#   bash benchmarks/gpu_session.sh RESULTS_DIR batch  # a batch of 1024 scenes
-#   bash benchmarks/gpu_session.sh RESULTS_DIR 3      # profiler traces (paper solve, shooting alone)
-#   bash benchmarks/gpu_session.sh RESULTS_DIR 4      # whole-loop CUDA graphs
-#   bash benchmarks/gpu_session.sh RESULTS_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
-#   bash benchmarks/gpu_session.sh RESULTS_DIR gen    # generation, 600 episodes x 121 frames
-#   bash benchmarks/gpu_session.sh RESULTS_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
-#   bash benchmarks/gpu_session.sh RESULTS_DIR ablation # the loss ablation at the paper's scale (resumable)
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR 1      # GNN inference; paper solve, bf16, shooting alone, sweeps
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR 2      # samples sweep with refinement, line searches, jaxopt, variants
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR batch  # a batch of 1024 scenes
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR 3      # profiler traces (paper solve, shooting alone)
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR 4      # whole-loop CUDA graphs
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR gen    # generation, 600 episodes x 121 frames
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR ablation # the loss ablation at the paper's scale (resumable)
 # A paper-sized solve compiles for about 1.5 minutes, so parts 1 and 2 first compile all their
 # programs in PRECOMPILE (default 8) parallel processes into the persistent compilation cache,
 # then time them one by one from it (run_planner_suite.sh). On an offline GPU host,
@@ -20,7 +20,7 @@
 # then, here: python benchmarks/bench_planner.py --from-json RESULTS_DIR/paper_*.json ... (see README)
 set -uo pipefail
 cd "$(dirname "$0")/.."
-RESULTS_DIR=${1:?usage: gpu_session.sh RESULTS_DIR PART}
+RESULTS_DIR=${1:?usage: gpu_suite.sh RESULTS_DIR PART}
 PART=${2:-1}
 mkdir -p "$RESULTS_DIR"
 export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/soijax_jc}
