@@ -174,9 +174,7 @@ def read_resume(path) -> dict:
     """The resumable state at ``path`` (epoch, key, arrays, …); a clear error for a file it cannot read."""
     try:
         return read_msgpack(path, TRAIN_STATE_FORMAT, (TRAIN_STATE_VERSION,), what="training state")
-    except FileNotFoundError:
-        raise
-    except ValueError as e:
+    except ValueError as e:  # a missing file (FileNotFoundError) is no ValueError and passes as it is
         raise ValueError(f"{e}; delete it to start over") from e
 
 
