@@ -11,6 +11,7 @@ try:
 except ImportError:  # mujoco missing: the planner and costs still work
     pass
 
+from soijax.sim.batch import HostBatch, MjxBatch, PlantBatch, make_batch
 from soijax.sim.cphysics import rest_mjx_data, step_reference
 from soijax.sim.env import (
     ACTION_DIM,
@@ -43,8 +44,8 @@ from soijax.sim.scene import (
 )
 
 __all__ = [
-    "ACTION_DIM", "HostLoop", "Loop", "LoopParams", "MjxLoop", "Plant", "SceneSpec", "SimParams", "build_mjcf",
-    "closing_residual", "compile_model", "gripper_pose", "handle_positions", "loop_vertices", "make_loop",
-    "make_plant", "particles", "resample_closed", "reset", "rest_mjx_data", "rest_vertices", "rollout",
-    "set_grippers", "state_layout", "state_size", "step", "step_frames", "step_reference",
+    "ACTION_DIM", "HostBatch", "HostLoop", "Loop", "LoopParams", "MjxBatch", "MjxLoop", "Plant", "PlantBatch",
+    "SceneSpec", "SimParams", "build_mjcf", "closing_residual", "compile_model", "gripper_pose", "handle_positions",
+    "loop_vertices", "make_batch", "make_loop", "make_plant", "particles", "resample_closed", "reset", "rest_mjx_data",
+    "rest_vertices", "rollout", "set_grippers", "state_layout", "state_size", "step", "step_frames", "step_reference",
 ]
