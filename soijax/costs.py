@@ -10,17 +10,34 @@ evaluation and reports, not for gradients.
 Distances
 ---------
 * ``chamfer``       -- the paper's CD: summed squared nearest-neighbour distances
-  in both directions.
+  in both directions (or summed Euclidean ones, ``squared=False``).
 * ``chamfer_mean``  -- scale-free per-point mean variant (squared or not).
 * ``sinkhorn_emd``  -- EMD approximated with an entropic (Sinkhorn, ott-jax)
   transport plan held constant, so its gradient is the envelope gradient.
-* ``CostConfig``    -- the hybrid cost's weights, Sinkhorn settings and reduction:
-  the one definition that training, planning and evaluation share.
+* ``CostConfig``    -- the hybrid cost's weights, Chamfer kind, Sinkhorn settings and
+  reduction: the one definition that training, planning and evaluation share.
 * ``hybrid``        -- ``alpha * CD + beta * EMD`` (training loss / planning cost),
   driven by a ``CostConfig``.
 * ``hybrid_metric`` -- host-side reporting metric in metres.
 * ``exact_emd`` / ``exact_assignment`` -- Hungarian-algorithm EMD and bijection.
 * ``geodesic_distance`` -- GD along the kNN graph of both sets.
+
+Units of the hybrid cost
+------------------------
+By default (``CostConfig()``: ``chamfer="euclidean"``, ``reduction="mean"``) the
+hybrid cost is ``alpha * chamfer_mean(squared=False) + beta * EMD_mean``: both
+terms are per-point Euclidean lengths, so the cost is in metres, like the
+reporting metric ``hybrid_metric``, and ``alpha`` / ``beta`` weigh two terms of
+the same size (their ratio is a few units at any error scale).  The paper writes
+``alpha * CD + beta * EMD`` with CD the SUMMED SQUARED nearest-neighbour
+distances and EMD a summed length: squared metres plus metres.  At centimetre
+errors the squared term is then hundreds to thousands of times smaller than the
+EMD term and ``alpha`` hardly matters (measured in ``CostConfig``'s docstring).
+That literal form is ``CostConfig.paper_literal()`` (``chamfer="squared"``,
+``reduction="sum"``).  Before the ``chamfer`` field existed the Chamfer term was
+always the squared one (the default cost was ``chamfer="squared"`` with
+``reduction="mean"``), so ``CostConfig.from_dict`` reads a recorded cost without
+that field as ``chamfer="squared"``.
 
 Choosing epsilon (metre-scale scenes)
 -------------------------------------
@@ -78,6 +95,7 @@ __all__ = [
     "ALPHA",
     "BETA",
     "CostConfig",
+    "CHAMFERS",
     "REDUCTIONS",
     "SOLVERS",
     "resolve_unroll",
@@ -97,6 +115,7 @@ ALPHA = 0.15
 BETA = 0.85
 SOLVERS = ("ott", "fused")
 REDUCTIONS = ("mean", "sum")
+CHAMFERS = ("euclidean", "squared")
 
 # Fraction of the iteration budget over which epsilon is annealed down to its
 # target; the remaining iterations run at the target to settle the marginals.
@@ -139,20 +158,26 @@ def _dists(x, y):
 # ----------------------------------------------------------------------------
 
 
-def chamfer(x, y):
-    """Paper's Chamfer distance (squared distances, summed over both sets).
+def chamfer(x, y, squared=True):
+    """Summed Chamfer distance; by default the paper's (squared distances).
 
-    ``CD = sum_{x in X} min_y |x - y|^2 + sum_{y in Y} min_x |x - y|^2``.
+    ``CD = sum_{x in X} min_y D(x, y) + sum_{y in Y} min_x D(x, y)`` with ``D`` the
+    squared distance ``|x - y|^2`` (``squared=True``, the paper's CD) or the
+    Euclidean distance ``|x - y|`` (``squared=False``; gradient finite at
+    coincident points).
 
     Args:
       x: (n, d) points.
       y: (m, d) points; m may differ from n.
+      squared: see above (a Python bool).
 
     Returns:
-      Scalar, in squared length units.
+      Scalar, in squared length units (``squared=True``) or length units.
     """
-    d2 = _sq_dists(x, y)
-    return jnp.sum(jnp.min(d2, axis=1)) + jnp.sum(jnp.min(d2, axis=0))
+    d = _sq_dists(x, y)
+    if not squared:  # Python bool, fixed at trace time
+        d = safe_sqrt(d)
+    return jnp.sum(jnp.min(d, axis=1)) + jnp.sum(jnp.min(d, axis=0))
 
 
 def chamfer_mean(x, y, squared=True):
@@ -356,12 +381,41 @@ def resolve_unroll(setting: Optional[bool]) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class CostConfig:
-    """The hybrid cost ``alpha * CD + beta * EMD`` and how its EMD is computed.
+    """The hybrid cost ``alpha * CD + beta * EMD`` and how its terms are computed.
 
-    The defaults are the planner's (``fused`` solver, 30 iterations): every kernel
-    on the solve's critical path counts there.  Training uses ott's solver and 50
-    iterations (``soijax.dynamics.TrainConfig``'s default ``cost``), the settings
-    the shipped models were trained with; a later change will unify the two.
+    One configuration for training and planning: ``soijax.dynamics.TrainConfig``'s
+    default ``cost`` is ``CostConfig()``, a checkpoint records the cost its model was
+    trained with (``Checkpoint.cost``), and the demo plans with that cost.  The
+    Sinkhorn defaults (``fused`` solver, 30 iterations, epsilon 2e-3 m) are the
+    planner's, where every kernel on the solve's critical path counts; the fused
+    solver gives ott's plan, loss and gradient to float rounding (tested).
+
+    Units.  With the defaults (``chamfer="euclidean"``, ``reduction="mean"``) the cost
+    is ``alpha * chamfer_mean(squared=False) + beta * EMD_mean``, two per-point
+    Euclidean lengths: metres, the units of ``hybrid_metric``.  ``chamfer="squared"``
+    mixes squared metres into it, which makes the Chamfer term negligible at the
+    errors that matter.  Ratio of the two terms, ``beta * EMD / (alpha * CD)``,
+    with the default weights, for a 64-particle loop of radius 0.15 m and Gaussian
+    perturbations of the given rms displacement per point (8 draws each, Sinkhorn
+    EMD at the defaults, float32):
+
+    * ``chamfer="squared"`` (the old cost): ~1,800 at 0.3 cm (1,745-1,825), ~140 at
+      7 cm (134-152);
+    * ``chamfer="euclidean"`` (the default): 5.8 at 0.3 cm (5.79-5.81), 7.6 at 7 cm
+      (7.1-8.2).
+
+    With squared distances ``alpha`` is hardly felt, and the balance between the terms
+    shifts by an order of magnitude with the size of the error; with Euclidean
+    distances it stays near ``beta / alpha`` (5.7).
+
+    Forms.  ``reduction="mean"``: ``alpha * chamfer_mean(x, y, squared=(chamfer ==
+    "squared")) + beta * EMD_mean``, scale-free in the number of points.
+    ``reduction="sum"``: ``alpha * CD_sum + beta * EMD_sum`` with ``CD_sum`` the summed
+    nearest-neighbour distances in both directions (squared ones for
+    ``chamfer="squared"``, i.e. the paper's ``chamfer(x, y)``), ``EMD_sum = n * EMD_mean``.
+    ``CostConfig.paper_literal()`` is the paper's formula as written (summed squared
+    Chamfer + summed EMD).  Every cost recorded before the ``chamfer`` field existed
+    used ``chamfer="squared"``, and ``from_dict`` reads it so.
 
     Attributes:
       alpha, beta: weights of the Chamfer and EMD terms (>= 0, not both 0).
@@ -372,7 +426,11 @@ class CostConfig:
       sinkhorn_unroll: (``"fused"`` only) unroll the iterations; ``None``: on
         accelerators only (``resolve_unroll``).
       reduction: ``"mean"`` (per-point, scale-free: the training loss and planning
-        cost) or ``"sum"`` (the paper's form).
+        cost) or ``"sum"`` (summed over the points; with ``chamfer="squared"`` the
+        paper's formula, ``paper_literal``).
+      chamfer: ``"euclidean"`` (nearest-neighbour Euclidean distances, metres; the
+        gradient is finite at coincident points, ``safe_sqrt``) or ``"squared"``
+        (squared distances, the paper's CD and the cost before this field existed).
     """
 
     alpha: float = ALPHA
@@ -382,6 +440,7 @@ class CostConfig:
     sinkhorn_solver: str = "fused"
     sinkhorn_unroll: Optional[bool] = None
     reduction: str = "mean"
+    chamfer: str = "euclidean"
 
     def __post_init__(self):
         if not (self.sinkhorn_epsilon > 0):
@@ -393,40 +452,66 @@ class CostConfig:
             raise ValueError(f"CostConfig.sinkhorn_solver must be one of {SOLVERS}, got {self.sinkhorn_solver!r}")
         if self.reduction not in REDUCTIONS:
             raise ValueError(f"CostConfig.reduction must be one of {REDUCTIONS}, got {self.reduction!r}")
+        if self.chamfer not in CHAMFERS:
+            raise ValueError(f"CostConfig.chamfer must be one of {CHAMFERS}, got {self.chamfer!r}")
         for name in ("alpha", "beta"):
             if not (getattr(self, name) >= 0):
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.alpha == 0 and self.beta == 0:
             raise ValueError("CostConfig.alpha and CostConfig.beta are both 0: the cost would be constant")
 
+    @classmethod
+    def paper_literal(cls, **overrides) -> "CostConfig":
+        """The paper's formula as written: ``alpha * sum of squared NN distances + beta * summed EMD``.
+
+        ``chamfer="squared"``, ``reduction="sum"`` (mixed units, m² + m; see the class
+        docstring); ``overrides`` set any other field (or these two).
+        """
+        return cls(**{"chamfer": "squared", "reduction": "sum", **overrides})
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "CostConfig":
+        """A ``CostConfig`` from ``to_dict``'s output; unknown keys are an error.
+
+        A dict without ``"chamfer"`` was recorded before the field existed (in a
+        checkpoint's cost, a training-resume state or a training configuration), when
+        the Chamfer term was always the squared one: it is read as
+        ``chamfer="squared"``, the cost that model was really trained with, not as
+        today's default.
+        """
         from soijax.config import from_dict
 
+        if "chamfer" not in d:  # recorded before the field: always trained with the squared Chamfer
+            d = {**d, "chamfer": "squared"}
         return from_dict(cls, d)
 
 
 def hybrid(x, y, config: CostConfig = CostConfig()):
     """Hybrid distance ``alpha * CD + beta * EMD`` with the weights and settings of ``config``.
 
-    reduction="sum": the paper's form, ``alpha * chamfer + beta * EMD_sum``
-    (mixed units: squared metres + metres).  reduction="mean":
-    ``alpha * chamfer_mean(squared=True) + beta * EMD_mean``, scale-free in
-    the number of points; this is the training loss and planning cost.
+    reduction="mean": ``alpha * chamfer_mean(squared=(chamfer == "squared")) +
+    beta * EMD_mean``, scale-free in the number of points; with the default
+    ``chamfer="euclidean"`` it is in metres.  This is the training loss and the
+    planning cost.  reduction="sum": ``alpha * CD_sum + beta * EMD_sum``, CD_sum
+    the nearest-neighbour distances (squared for ``chamfer="squared"``) summed
+    over both sets; with ``chamfer="squared"`` it is the paper's formula
+    (``CostConfig.paper_literal()``; mixed units: squared metres + metres).
 
     Args:
       x: (n, d) points.
       y: (m, d) points.
-      config: weights, Sinkhorn settings (see ``sinkhorn_plan``) and reduction.
+      config: weights, Chamfer kind, Sinkhorn settings (see ``sinkhorn_plan``) and
+        reduction.
 
     Returns:
-      Scalar.
+      Scalar (metres with the default ``CostConfig()``).
     """
     c = config
-    cd = chamfer(x, y) if c.reduction == "sum" else chamfer_mean(x, y, squared=True)
+    squared = c.chamfer == "squared"  # a Python bool, fixed at trace time
+    cd = chamfer(x, y, squared) if c.reduction == "sum" else chamfer_mean(x, y, squared)
     emd = sinkhorn_emd(x, y, epsilon=c.sinkhorn_epsilon, iterations=c.sinkhorn_iterations, reduction=c.reduction,
                        solver=c.sinkhorn_solver, unroll=resolve_unroll(c.sinkhorn_unroll))
     return c.alpha * cd + c.beta * emd

@@ -29,14 +29,20 @@ _emd_sum = jax.jit(lambda x, y: costs.sinkhorn_emd(x, y, reduction="sum"))
 # same references as the EMD tests
 REF = costs.CostConfig(sinkhorn_epsilon=1e-3, sinkhorn_iterations=100, sinkhorn_solver="ott")
 REF_SUM = dataclasses.replace(REF, reduction="sum")
+REF_SQ = dataclasses.replace(REF, chamfer="squared")  # the cost before CostConfig.chamfer existed
+PAPER = costs.CostConfig.paper_literal(sinkhorn_epsilon=1e-3, sinkhorn_iterations=100, sinkhorn_solver="ott")
 _hybrid = jax.jit(lambda x, y: costs.hybrid(x, y, REF))
 _hybrid_sum = jax.jit(lambda x, y: costs.hybrid(x, y, REF_SUM))
+_hybrid_sq = jax.jit(lambda x, y: costs.hybrid(x, y, REF_SQ))
+_hybrid_paper = jax.jit(lambda x, y: costs.hybrid(x, y, PAPER))
 _hybrid_mean_b = jax.jit(jax.vmap(lambda x, y: costs.hybrid(x, y, REF)))
 
 _grad_chamfer = jax.jit(jax.grad(costs.chamfer))
 _grad_chamfer_mean = jax.jit(jax.grad(costs.chamfer_mean), static_argnames="squared")
 _grad_emd_sum = jax.jit(jax.grad(lambda x, y: costs.sinkhorn_emd(x, y, reduction="sum")))
 _grad_hybrid = jax.jit(jax.grad(lambda x, y: costs.hybrid(x, y, REF)))
+_grad_hybrid_default = jax.jit(jax.grad(lambda x, y: costs.hybrid(x, y, costs.CostConfig())))
+_grad_hybrid_paper = jax.jit(jax.grad(lambda x, y: costs.hybrid(x, y, PAPER)))
 
 
 # ---------------------------------------------------------------------------
@@ -58,12 +64,13 @@ def _loops(seed, batch, n, radius, noise, shift):
     return x, y
 
 
-def _np_chamfer(x, y):
-    """Brute-force double loop: sum_x min_y |x-y|^2 + sum_y min_x |x-y|^2."""
+def _np_chamfer(x, y, squared=True):
+    """Brute-force double loop: sum_x min_y D + sum_y min_x D, D = |x-y|^2 (squared) or |x-y|."""
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
-    a = sum(min(float(np.sum((xi - yj) ** 2)) for yj in y) for xi in x)
-    b = sum(min(float(np.sum((xi - yj) ** 2)) for xi in x) for yj in y)
+    dist = (lambda a, b: float(np.sum((a - b) ** 2))) if squared else (lambda a, b: float(np.sqrt(np.sum((a - b) ** 2))))
+    a = sum(min(dist(xi, yj) for yj in y) for xi in x)
+    b = sum(min(dist(xi, yj) for xi in x) for yj in y)
     return a + b
 
 
@@ -131,6 +138,26 @@ def test_chamfer_mean_matches_numpy(cloud_pair, squared):
     x, y = cloud_pair
     got = float(_chamfer_mean(x, y, squared=squared))
     np.testing.assert_allclose(got, _np_chamfer_mean(x, y, squared), rtol=1e-5)
+
+
+def test_euclidean_chamfer_matches_brute_force_unsquared_distances(cloud_pair):
+    # per-point nearest-neighbour Euclidean distances (not squared), summed and averaged
+    x, y = cloud_pair
+    a, b = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    nn_x = [min(np.sqrt(np.sum((p - q) ** 2)) for q in b) for p in a]  # each x to its nearest y
+    nn_y = [min(np.sqrt(np.sum((p - q) ** 2)) for p in a) for q in b]
+    np.testing.assert_allclose(float(costs.chamfer(x, y, squared=False)), sum(nn_x) + sum(nn_y), rtol=1e-5)
+    np.testing.assert_allclose(_np_chamfer(x, y, squared=False), sum(nn_x) + sum(nn_y), rtol=1e-12)
+    brute_mean = 0.5 * (np.mean(nn_x) + np.mean(nn_y))
+    np.testing.assert_allclose(float(_chamfer_mean(x, y, squared=False)), brute_mean, rtol=1e-5)
+    # the default hybrid cost's Chamfer term is this one, in either reduction; the squared one is unchanged
+    np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig(beta=0.0))), 0.15 * brute_mean, rtol=1e-5)
+    np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig(beta=0.0, reduction="sum"))),
+                               0.15 * (sum(nn_x) + sum(nn_y)), rtol=1e-5)
+    np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig(beta=0.0, chamfer="squared"))),
+                               0.15 * _np_chamfer_mean(x, y, True), rtol=1e-5)
+    np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig.paper_literal(beta=0.0))),
+                               0.15 * _np_chamfer(x, y), rtol=1e-5)
 
 
 def test_chamfer_zero_for_identical_sets(cloud_pair):
@@ -326,18 +353,55 @@ def test_reductions_and_hybrid_composition():
     mean = float(_emd_mean(x, y, 1e-3))
     total = float(_emd_sum(x, y))
     np.testing.assert_allclose(total, 64 * mean, rtol=1e-5)
+    # default chamfer="euclidean": per-point lengths, metres
     np.testing.assert_allclose(
         float(_hybrid_sum(x, y)),
-        0.15 * _np_chamfer(x, y) + 0.85 * total,
+        0.15 * _np_chamfer(x, y, squared=False) + 0.85 * total,
         rtol=1e-4,
     )
     np.testing.assert_allclose(
         float(_hybrid(x, y)),
+        0.15 * _np_chamfer_mean(x, y, False) + 0.85 * mean,
+        rtol=1e-4,
+    )
+    # chamfer="squared": the cost as it was before the field existed, unchanged
+    np.testing.assert_allclose(
+        float(_hybrid_sq(x, y)),
         0.15 * _np_chamfer_mean(x, y, True) + 0.85 * mean,
         rtol=1e-4,
     )
     with pytest.raises(ValueError):
         costs.sinkhorn_emd(x, y, reduction="max")
+
+
+def test_paper_literal_is_the_summed_formula():
+    # the paper as written: alpha * sum of squared NN distances (both ways) + beta * sum_i |x_i - lambda(x_i)|
+    x, y = _loops(10, 1, 64, 0.15, 0.01, (0.02, 0.0, 0.0))
+    x, y = x[0], y[0]
+    assert PAPER.chamfer == "squared" and PAPER.reduction == "sum" and PAPER.sinkhorn_iterations == 100
+    assert costs.CostConfig.paper_literal() == costs.CostConfig(chamfer="squared", reduction="sum")
+    d = np.linalg.norm(x.astype(np.float64)[:, None] - y.astype(np.float64)[None], axis=-1)
+    cd_sum = np.sum(d.min(axis=1) ** 2) + np.sum(d.min(axis=0) ** 2)
+    np.testing.assert_allclose(float(_hybrid_paper(x, y)), 0.15 * cd_sum + 0.85 * costs.exact_emd(x, y, "sum"),
+                               rtol=0.02)  # the Sinkhorn EMD's tolerance (module docstring)
+    np.testing.assert_allclose(float(_hybrid_paper(x, y)), 0.15 * cd_sum + 0.85 * float(_emd_sum(x, y)), rtol=1e-5)
+
+
+def test_default_hybrid_cost_is_a_length():
+    # metres: scaling both sets by s scales the cost by s (within the Sinkhorn's tolerance at a fixed,
+    # absolute epsilon; exactly when epsilon scales too); the squared Chamfer does not
+    x, y = _loops(14, 4, 64, 0.15, 0.01, (0.02, 0.0, 0.0))
+    cfg = costs.CostConfig()
+    run = lambda c: jax.jit(jax.vmap(lambda a, b: costs.hybrid(a, b, c)))  # noqa: E731
+    base = np.asarray(run(cfg)(x, y), np.float64)
+    for s in (0.5, 2.0):
+        scaled = np.asarray(run(cfg)(s * x, s * y), np.float64)
+        # 5 %: at s = 0.5 the fixed 2 mm epsilon adds ~3 % entropic bias (measured; module docstring)
+        np.testing.assert_allclose(scaled, s * base, rtol=0.05)
+        exact = np.asarray(run(dataclasses.replace(cfg, sinkhorn_epsilon=s * cfg.sinkhorn_epsilon))(s * x, s * y))
+        np.testing.assert_allclose(exact, s * base, rtol=1e-4)
+    sq = dataclasses.replace(cfg, alpha=1.0, beta=0.0, chamfer="squared")
+    np.testing.assert_allclose(np.asarray(run(sq)(2 * x, 2 * y)), 4 * np.asarray(run(sq)(x, y)), rtol=1e-5)
 
 
 def test_hybrid_follows_its_cost_config():
@@ -346,23 +410,38 @@ def test_hybrid_follows_its_cost_config():
     cfg = costs.CostConfig(alpha=0.4, beta=0.25, sinkhorn_epsilon=3e-3, sinkhorn_iterations=20, sinkhorn_solver="fused")
     emd = costs.sinkhorn_emd(x, y, 3e-3, 20, "mean", solver="fused")
     np.testing.assert_allclose(float(jax.jit(lambda a, b: costs.hybrid(a, b, cfg))(x, y)),
-                               0.4 * _np_chamfer_mean(x, y, True) + 0.25 * float(emd), rtol=1e-5)
+                               0.4 * _np_chamfer_mean(x, y, False) + 0.25 * float(emd), rtol=1e-5)
     only_cd = dataclasses.replace(cfg, beta=0.0)
-    np.testing.assert_allclose(float(costs.hybrid(x, y, only_cd)), 0.4 * _np_chamfer_mean(x, y, True), rtol=1e-5)
+    np.testing.assert_allclose(float(costs.hybrid(x, y, only_cd)), 0.4 * _np_chamfer_mean(x, y, False), rtol=1e-5)
+    only_sq = dataclasses.replace(only_cd, chamfer="squared")
+    np.testing.assert_allclose(float(costs.hybrid(x, y, only_sq)), 0.4 * _np_chamfer_mean(x, y, True), rtol=1e-5)
 
 
 def test_cost_config_defaults_are_the_planners():
-    # the planner's fused 30 iterations; training's default (ott, 50) is TrainConfig's
-    assert costs.CostConfig() == costs.CostConfig(0.15, 0.85, 2e-3, 30, "fused", None, "mean")
+    # the planner's fused 30 iterations and the Euclidean Chamfer; TrainConfig's default cost is the same
+    assert costs.CostConfig() == costs.CostConfig(0.15, 0.85, 2e-3, 30, "fused", None, "mean", "euclidean")
     assert costs.CostConfig().alpha == costs.ALPHA and costs.CostConfig().beta == costs.BETA
     cfg = costs.CostConfig(sinkhorn_unroll=True, reduction="sum")
     assert costs.CostConfig.from_dict(cfg.to_dict()) == cfg
+    for chamfer in costs.CHAMFERS:
+        cfg = costs.CostConfig(chamfer=chamfer)
+        assert costs.CostConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_cost_config_from_dict_reads_a_record_without_chamfer_as_squared():
+    # every cost recorded before the field existed was trained with the squared Chamfer
+    old = {k: v for k, v in costs.CostConfig(sinkhorn_iterations=50, sinkhorn_solver="ott").to_dict().items()
+           if k != "chamfer"}
+    assert costs.CostConfig.from_dict(old) == costs.CostConfig(sinkhorn_iterations=50, sinkhorn_solver="ott",
+                                                               chamfer="squared")
+    assert costs.CostConfig.from_dict({}) == costs.CostConfig(chamfer="squared")
+    assert costs.CostConfig.from_dict({"chamfer": "euclidean"}) == costs.CostConfig()
 
 
 @pytest.mark.parametrize("field, value", [
     ("sinkhorn_epsilon", 0.0), ("sinkhorn_epsilon", -1e-3), ("sinkhorn_epsilon", float("nan")),
     ("sinkhorn_iterations", 0), ("sinkhorn_iterations", 2.5), ("sinkhorn_solver", "pot"), ("reduction", "max"),
-    ("alpha", -0.1), ("beta", float("nan")),
+    ("alpha", -0.1), ("beta", float("nan")), ("chamfer", "l1"), ("chamfer", None),
 ])
 def test_cost_config_refuses_a_bad_value_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"CostConfig.{field}"):
@@ -409,9 +488,36 @@ def test_grad_hybrid(equal_pair):
     x, y = equal_pair
 
     def ref(a):
-        return 0.15 * _np_chamfer_mean(a, y, True) + 0.85 * costs.exact_emd(a, y)
+        return 0.15 * _np_chamfer_mean(a, y, False) + 0.85 * costs.exact_emd(a, y)
 
     assert _rel_err(_grad_hybrid(x, y), _fd_grad(ref, x)) < 0.05
+
+
+@pytest.mark.parametrize("anneal, relaxation", [(30.0, 1.7), (1.0, 1.0)])
+def test_fused_hybrid_loss_and_gradient_equal_ott(anneal, relaxation):
+    # training took ott's solver before TrainConfig's cost became the planner's fused one: the loss
+    # and its gradient (what the optimiser sees) agree to float rounding, on the training settings
+    x, y = _loops(15, 4, 64, 0.15, 0.01, (0.01, 0.02, 0.0))
+    x = x + 0.003 * np.random.default_rng(16).normal(size=x.shape).astype(np.float32)
+
+    def f(solver):
+        def one(a, b):
+            cd = costs.chamfer_mean(a, b, squared=False)
+            emd = costs.sinkhorn_emd(a, b, 2e-3, 30, "mean", anneal, relaxation, solver)
+            return 0.15 * cd + 0.85 * emd
+
+        return jax.jit(jax.vmap(jax.value_and_grad(one)))
+
+    (v_ott, g_ott), (v_fused, g_fused) = f("ott")(x, y), f("fused")(x, y)
+    np.testing.assert_allclose(np.asarray(v_fused), np.asarray(v_ott), rtol=1e-4)
+    for a, b in zip(np.asarray(g_fused), np.asarray(g_ott)):
+        assert _rel_err(a, b) < 1e-3
+    # the library's own default cost is this fused loss, and the ott variant of it is the same
+    default = jax.jit(jax.vmap(jax.value_and_grad(lambda a, b: costs.hybrid(a, b, costs.CostConfig()))))
+    if anneal == 30.0:
+        v, g = default(x, y)
+        np.testing.assert_allclose(np.asarray(v), np.asarray(v_fused), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g_fused), atol=1e-6)
 
 
 def test_gradients_finite_at_coincident_points(equal_pair):
@@ -425,6 +531,10 @@ def test_gradients_finite_at_coincident_points(equal_pair):
         _grad_emd_sum(x, x),
         _grad_emd_sum(x, y),
         _grad_hybrid(x, x),
+        _grad_hybrid(x, y),
+        _grad_hybrid_default(x, x),  # the default, Euclidean Chamfer: safe_sqrt at zero distances
+        _grad_hybrid_default(x, y),
+        _grad_hybrid_paper(x, y),
     ):
         assert np.all(np.isfinite(np.asarray(g)))
 
