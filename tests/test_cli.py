@@ -8,10 +8,11 @@ import pytest
 
 from soijax import cli
 from soijax.config import add_options, from_dict, from_options, to_dict
+from soijax.costs import CostConfig
 from soijax.data import load_dataset
 from soijax.dynamics import TrainConfig, load_checkpoint, save_checkpoint
 from soijax.planning import PlannerConfig
-from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig
+from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig, planning_cost
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +115,15 @@ def test_demo_refuses_a_checkpoint_without_a_scene(tmp_path, capsys):
 def test_shipped_model_records_its_scene_and_training_cost():
     ck = load_checkpoint(DEMO_CHECKPOINT)
     assert ck.scene.describe() == "custom loop (16 links, 64 particles)" and ck.scene.bounds.eps == 0.03
-    # what it was trained with (experiments/make_demo_model.sh): ott's solver, 30 iterations
-    assert ck.cost == dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=30)
+    # what it was trained with (experiments/make_demo_model.sh): ott's solver, 30 iterations, and (recorded
+    # before CostConfig.chamfer existed, so read as such) the squared Chamfer
+    assert ck.cost == CostConfig(sinkhorn_iterations=30, sinkhorn_solver="ott", chamfer="squared")
     assert ck.extra["train_config"]["sinkhorn_iterations"] == 30 and "generate_config" not in ck.extra
+
+
+def test_demo_plans_with_the_checkpoints_cost_unless_given_one():
+    ck = load_checkpoint(DEMO_CHECKPOINT)
+    assert planning_cost(DemoConfig(), ck) == ck.cost  # the loss the model learned, sinkhorn_unroll as recorded
+    given = CostConfig(alpha=0.2)
+    assert planning_cost(DemoConfig(cost=given), ck) is given
+    assert planning_cost(DemoConfig(), ck._replace(cost=None)) == CostConfig()  # a checkpoint without one

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import numpy as np
@@ -64,7 +64,11 @@ class DemoConfig:
       perception: plan on particles perceived (GPS, :mod:`soijax.perception`) from the
         four simulated RGB-D cameras, with depth noise, instead of the simulator's
         ground-truth particles; the distances reported stay against the ground truth.
-      planner, cost: the MPC's settings.
+      planner: the MPC's settings.
+      cost: the planning cost; None (the default): the cost the checkpoint's model was
+        trained with (``Checkpoint.cost``), so that the planner minimises the loss the
+        model learned, or ``CostConfig()`` for a checkpoint that records none. A
+        ``--demo.cost.FIELD`` option on the command line starts from ``CostConfig()``.
     """
 
     checkpoint: str = ""
@@ -78,7 +82,18 @@ class DemoConfig:
     # lighter than the paper's solve (256 samples, 11 L-BFGS steps) so that the demo
     # stays well under a minute on two CPU cores; the GPU benchmarks use the paper's
     planner: PlannerConfig = PlannerConfig(samples=64, refine=2, lbfgs_steps=6)
-    cost: CostConfig = CostConfig()
+    cost: Optional[CostConfig] = None
+
+
+def planning_cost(config: DemoConfig, ckpt) -> CostConfig:
+    """The cost the demo plans with: ``config.cost``, else the checkpoint's, else ``CostConfig()``.
+
+    The checkpoint's ``sinkhorn_unroll`` is kept as recorded: ``None`` resolves on the
+    device the demo runs on (``soijax.costs.resolve_unroll``).
+    """
+    if config.cost is not None:
+        return config.cost
+    return ckpt.cost if getattr(ckpt, "cost", None) is not None else CostConfig()
 
 
 class DemoResult(NamedTuple):
@@ -111,7 +126,12 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     if not cons.is_feasible(bounds, plant.gripper_pose(), target_actions):
         raise ValueError("the scripted target sequence breaks the constraint set; lower target_steps")
     target, target_grip = rollout_target(plant, target_actions, n)
-    controller = Controller(ckpt.model_config, ckpt.params, config.planner, bounds, config.cost)
+    cost = planning_cost(config, ckpt)
+    source = "the checkpoint's" if config.cost is None else "--demo.cost"
+    echo(f"planning cost ({source}): "
+         f"{cost.alpha}·CD + {cost.beta}·EMD, {cost.chamfer} Chamfer, {cost.reduction}, "
+         f"Sinkhorn {cost.sinkhorn_solver} {cost.sinkhorn_iterations} it., ε {cost.sinkhorn_epsilon} m")
+    controller = Controller(ckpt.model_config, ckpt.params, config.planner, bounds, cost)
     perception = None
     if config.perception:
         from soijax.perception import PerceptionConfig
@@ -139,4 +159,5 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     return DemoResult(log, initial_cm, final_cm, success, fig, seconds)
 
 
-__all__ = ["DEMO_CHECKPOINT", "DemoConfig", "DemoResult", "rollout_target", "run_demo", "squeeze_and_turn"]
+__all__ = ["DEMO_CHECKPOINT", "DemoConfig", "DemoResult", "planning_cost", "rollout_target", "run_demo",
+           "squeeze_and_turn"]
