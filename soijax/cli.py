@@ -1,4 +1,4 @@
-"""The ``soijax`` command: ``soijax demo | generate | train | inspect``.
+"""The ``soijax`` command: ``soijax demo | generate | train | evaluate | inspect``.
 
 Every subcommand's settings are dataclasses; each field is an option named by its
 dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
@@ -78,6 +78,17 @@ def _train(args) -> int:
     return 0
 
 
+def _evaluate(args) -> int:
+    from soijax.config import from_options
+    from soijax.tasks.evaluate import EvaluateConfig, evaluate, format_summary
+
+    cfg = from_options(args, "eval", EvaluateConfig())
+    result = evaluate(cfg, progress=not args.quiet, fresh=args.fresh)
+    print(format_summary(result.summary))
+    print(f"log: {result.path} ({result.ran} trials run now, {len(result.records)} in all)")
+    return 0
+
+
 def _inspect(args) -> int:
     import numpy as np
 
@@ -142,6 +153,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(p, "model", ModelConfig())
     add_options(p, "train", TrainConfig())
     p.set_defaults(func=_train)
+
+    from soijax.tasks.evaluate import EvaluateConfig
+    from soijax.tasks.trials import task_names
+
+    p = sub.add_parser(
+        "evaluate", help="batched closed-loop trials of a task; one JSONL line per trial, resumable",
+        description="Run the trials of a manipulation task with a model, as a batch, logging each trial to a "
+                    "JSONL file; a killed run resumes. Tasks: " + ", ".join(task_names()) + ". Objects: "
+                    + ", ".join(PRESETS) + ". Example: soijax evaluate --eval.task servo:LO-SO --eval.object bag "
+                    "--eval.trials 60 --eval.model PATH")
+    p.add_argument("--fresh", action="store_true", help="start the log over instead of resuming it")
+    add_options(p, "eval", EvaluateConfig())
+    p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("inspect", help="summarise a dataset, write a figure of a few frames; refuses damaged files")
     p.add_argument("dataset")

@@ -1,0 +1,508 @@
+"""Batched trials of a task: ``soijax evaluate``, one JSONL log line per trial, resumable.
+
+:func:`evaluate` draws the trials of a :class:`~soijax.tasks.trials.Task` on an object
+(:func:`~soijax.tasks.trials.draw_trial`), runs them in fixed chunks of ``batch``
+scenes at once — a :class:`~soijax.sim.batch.PlantBatch` (MJX ``vmap``ped over trials
+on an accelerator, C MuJoCo scenes on a CPU) driven by one
+:meth:`~soijax.planning.Controller.solve_batch` per control step — and appends each
+trial's record (actions, distances, solve times, success) to a JSONL file as soon as
+its chunk finishes. A run killed at any point (SIGKILL included) resumes where it
+stopped: the log's first line records the run's configuration and model, a second run
+of the same configuration skips the chunks whose trials are all logged, and every
+trial's result depends only on its own seed (:func:`~soijax.tasks.trials.trial_key`),
+never on the chunk it ran in, so the table is the same. A different configuration on
+an existing log is refused (``fresh=True`` starts it over).
+
+The log
+-------
+One JSON object per line: ``{"kind": "header", ...}`` first (the configuration, the
+model's path, fingerprint and configuration, the scene, soijax and jax versions, the
+date); ``{"kind": "run", ...}`` each time a process starts on it (device, compile
+seconds); then ``{"kind": "trial", ...}`` per trial (see :func:`trial_record`).
+:func:`read_log` reads it back (a torn last line, from a kill mid-write, is ignored)
+and :func:`summarize` makes the table's numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Dict, List, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from soijax.costs import CostConfig, hybrid_metric
+from soijax.planning.mpc import PlannerConfig, shift
+from soijax.tasks import trials as trials_lib
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+MODELS = ASSETS / "models"
+PERCEPTION = ("none", "gps", "lps")
+
+# on two CPU cores the paper's solve (256 samples, 8 refined by 11 L-BFGS steps) of the
+# paper-sized model takes tens of seconds; this one keeps a trial at a few seconds a step
+CPU_PLANNER = PlannerConfig(samples=64, refine=2, lbfgs_steps=6)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+    """One evaluation run.
+
+    Attributes:
+      task: a task name (:func:`soijax.tasks.trials.task_names`).
+      object: the object preset the trials are drawn on (bag, collar, hem).
+      trials: how many trials (the paper: 60 per case).
+      steps: control steps per trial.
+      threshold: success threshold on the final hybrid distance, m (the paper's 5 cm).
+      seed: the run's seed; trial ``i``'s own seed derives from it.
+      model: checkpoint path; empty: the model shipped for the object
+        (:func:`default_model`: paper-sized on an accelerator, small on a CPU).
+      out: the JSONL log; empty: ``runs/evaluate/<object>_<task>[_<perception>].jsonl``.
+      batch: trials run at once (fixed chunks); 0: all of them on an accelerator, 4 on a CPU.
+      backend: simulator, ``"auto"`` (MJX on an accelerator, C MuJoCo on a CPU),
+        ``"mujoco"`` or ``"mjx"``.
+      perception: ``"none"`` (the planner gets the simulator's particles), ``"gps"`` or
+        ``"lps"`` (particles perceived from the four rendered RGB-D cameras with depth
+        noise); distances are always measured on the simulator's particles.
+      planner: MPC settings; None: the paper's on an accelerator, :data:`CPU_PLANNER` on a CPU.
+      cost: planning cost; None: the one the model was trained with (its checkpoint's).
+    """
+
+    task: str = "servo:LO-SO"
+    object: str = "bag"
+    trials: int = 60
+    steps: int = 20
+    threshold: float = 0.05
+    seed: int = 0
+    model: str = ""
+    out: str = ""
+    batch: int = 0
+    backend: str = "auto"
+    perception: str = "none"
+    planner: Optional[PlannerConfig] = None
+    cost: Optional[CostConfig] = None
+
+    def __post_init__(self):
+        trials_lib.parse(self.task)
+        from soijax.sim.objects import preset
+
+        preset(self.object)
+        for name in ("trials", "steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"EvaluateConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch < 0:
+            raise ValueError(f"EvaluateConfig.batch must be >= 0 (0: automatic), got {self.batch}")
+        if not self.threshold > 0:
+            raise ValueError(f"EvaluateConfig.threshold must be positive, got {self.threshold}")
+        if self.perception not in PERCEPTION:
+            raise ValueError(f"EvaluateConfig.perception must be one of {PERCEPTION}, got {self.perception!r}")
+        if self.backend not in ("auto", "mujoco", "mjx"):
+            raise ValueError(f"EvaluateConfig.backend must be auto, mujoco or mjx, got {self.backend!r}")
+
+    @property
+    def task_spec(self) -> trials_lib.Task:
+        return trials_lib.Task(self.task, steps=self.steps, threshold=self.threshold)
+
+    def log_path(self) -> Path:
+        if self.out:
+            return Path(self.out)
+        tail = "" if self.perception == "none" else f"_{self.perception}"
+        return Path("runs") / "evaluate" / f"{self.object}_{self.task.replace(':', '_')}{tail}.jsonl"
+
+
+def on_accelerator() -> bool:
+    return jax.default_backend() != "cpu"
+
+
+def default_model(obj: str, size: str = "auto") -> Path:
+    """The checkpoint shipped for object ``obj``: ``size`` ``"paper"`` (hidden 300),
+    ``"small"`` (hidden 64, what a CPU runs quickly) or ``"auto"`` (paper on an accelerator)."""
+    if size == "auto":
+        size = "paper" if on_accelerator() else "small"
+    if size not in ("paper", "small"):
+        raise ValueError(f"model size must be paper, small or auto, got {size!r}")
+    path = MODELS / f"{obj}-{size}.msgpack"
+    if not path.exists():
+        raise FileNotFoundError(f"no {size} model is shipped for {obj!r} ({path}); pass --eval.model PATH, or make "
+                                f"one with experiments/make_models.sh")
+    return path
+
+
+def check_scene(ckpt, obj: str, path) -> None:
+    """Refuse a checkpoint trained on another object than ``obj`` (or on no recorded scene)."""
+    from soijax.sim.objects import preset
+
+    scene = ckpt.scene
+    if scene is None:
+        raise ValueError(f"{path} records no scene, so it cannot be checked against {obj!r}; retrain it with "
+                         f"`soijax train` (which records the dataset's scene)")
+    p = preset(obj)
+    trained_on = scene.object or "a custom loop"
+    if (scene.object and scene.object != p.name) or scene.loop != p.loop or scene.sim != p.sim:
+        raise ValueError(f"{path} was trained on {trained_on} ({scene.loop.n_links} links, radius "
+                         f"{scene.loop.radius} m), not on the {p.name} ({p.loop.n_links} links, radius "
+                         f"{p.loop.radius} m): a model only knows the object it learned; pass the {p.name}'s model")
+    if scene.bounds != p.bounds:
+        raise ValueError(f"{path} was trained with bounds {scene.bounds}, the {p.name} preset has {p.bounds}")
+
+
+def file_digest(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# ----------------------------------------------------------------------------- the log
+
+
+def read_log(path) -> Dict:
+    """``{"header": dict | None, "runs": [...], "trials": {index: record}}`` of a JSONL log.
+
+    A last line cut short by a kill is ignored; any other unreadable line is an error.
+    """
+    path = Path(path)
+    out = {"header": None, "runs": [], "trials": {}}
+    if not path.exists():
+        return out
+    lines = path.read_bytes().split(b"\n")
+    for k, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            if k == len(lines) - 1:  # torn last line (no newline yet): the kill came mid-write
+                break
+            raise ValueError(f"{path}: line {k + 1} is not JSON; the log is damaged (move it away to start over)")
+        kind = rec.get("kind")
+        if kind == "header":
+            out["header"] = rec
+        elif kind == "run":
+            out["runs"].append(rec)
+        elif kind == "trial":
+            out["trials"][int(rec["index"])] = rec
+    return out
+
+
+def _append(path: Path, records: List[dict]) -> None:
+    """Append whole lines and flush them to disk: what was written survives a kill.
+
+    A torn last line (a kill in the middle of a write) is cut off first, so that the log
+    stays one JSON object per line."""
+    text = "".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records)
+    with open(path, "ab+") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size:
+            f.seek(max(0, size - (1 << 20)))
+            tail = f.read()
+            if not tail.endswith(b"\n"):
+                cut = tail.rfind(b"\n")
+                f.truncate(size - len(tail) + cut + 1 if cut >= 0 else max(0, size - len(tail)))
+        f.seek(0, os.SEEK_END)
+        f.write(text.encode())
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _round(a, digits: int = 7):
+    return np.round(np.asarray(a, np.float64), digits).tolist()
+
+
+def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grippers, actions, solve_ms,
+                 residual, batch: int) -> dict:
+    """The log line of one finished trial.
+
+    ``particles`` (S+1, n, 3) and ``grippers`` (S+1, 2, 4) are the simulator's, before each
+    step and at the end; ``actions`` (S, 8); ``solve_ms`` (S,) the wall time of each
+    batched solve (``batch`` scenes at once); ``residual`` (S+1,) the closing gap, m.
+    Distances in cm; ``error_cm`` is what the tables average over successful trials: the
+    final distance for servoing, the episode's mean shape error for preserving.
+    """
+    dist = np.array([hybrid_metric(p, trial.target_particles) for p in particles])
+    rec = {
+        "kind": "trial", "index": trial.index, "key": trial.key, "task": trial.task, "object": trial.object,
+        "start_category": trial.start_category, "target_category": trial.target_category, "draws": trial.draws,
+        "initial_cm": 100 * float(dist[0]), "final_cm": 100 * float(dist[-1]),
+        "ratio": float(dist[-1] / dist[0]), "success": bool(dist[-1] < task.threshold),
+        "distance_cm": _round(100 * dist, 4),
+    }
+    if task.kind == "preserve":
+        shape = np.array([trials_lib.shape_error(p, g, trial.start_particles, trial.start_grippers)
+                          for p, g in zip(particles, grippers)])
+        rec["shape_error_cm"] = _round(100 * shape, 4)
+        rec["mean_shape_error_cm"] = 100 * float(shape[1:].mean())
+        rec["error_cm"] = rec["mean_shape_error_cm"]
+    else:
+        rec["error_cm"] = rec["final_cm"]
+    rec.update({
+        "actions": _round(actions, 9), "solve_ms": _round(solve_ms, 3), "batch": int(batch),
+        "closing_gap_mm": 1e3 * float(np.max(residual)),
+        "start": _round(trial.start_particles, 5), "target": _round(trial.target_particles, 5),
+        "final": _round(particles[-1], 5), "start_grippers": _round(trial.start_grippers, 6),
+        "target_grippers": _round(trial.target_grippers, 6), "final_grippers": _round(grippers[-1], 6),
+    })
+    return rec
+
+
+# ----------------------------------------------------------------------------- running
+
+
+class _SceneView:
+    """Scene ``i`` of a plant batch as the cameras and perception see a plant."""
+
+    def __init__(self, batch, i: int):
+        self._batch, self._i = batch, i
+        self.mj_model = batch.mj_model
+
+    def mj_data(self):
+        return self._batch.mj_data(self._i)
+
+    def gripper_pose(self):
+        return self._batch.gripper_pose()[self._i]
+
+
+def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_particles: int,
+              observers=None, on_step=None):
+    """Run the trials of ``chunk`` at once, one batched solve per step.
+
+    ``plants``: a :class:`~soijax.sim.batch.PlantBatch` of ``len(chunk)`` scenes.
+    ``observers``: one ``observe(scene) -> (n, 3)`` per trial, or None for the simulator's
+    particles. Each trial's random-shooting stream is ``PRNGKey(trial.key)`` split once a
+    step, as :func:`soijax.planning.run_closed_loop` splits its seed, so a trial run here
+    takes the same actions as that trial run alone there.
+
+    Returns (particles (B, S+1, n, 3), grippers (B, S+1, 2, 4), actions (B, S, 8),
+    solve_ms (S,), residual (B, S+1)), all from the simulator.
+    """
+    from soijax.dynamics import model as model_lib
+
+    b = len(chunk)
+    h = controller.model_config.history
+    plants.set_states(np.stack([t.start_state for t in chunk]))
+
+    def look():
+        truth = plants.particles(n_particles)
+        if observers is None:
+            return truth, truth
+        seen = np.stack([obs(_SceneView(plants, i)) for i, obs in enumerate(observers)])
+        return seen, truth
+
+    targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([t.key % (2**31) for t in chunk], jnp.int32))
+    split = jax.jit(jax.vmap(jax.random.split))
+    shift_b = jax.jit(jax.vmap(shift))
+    warm = jnp.zeros((b, controller.planner.horizon, 8), jnp.float32)
+    seen, truth = look()
+    hist = [seen] * h
+    parts, grips, resid = [truth], [plants.gripper_pose()], [plants.closing_residual().max(axis=1)]
+    actions, solve_ms = [], []
+    for _ in range(steps):
+        pair = split(keys)
+        keys, sub = pair[:, 0], pair[:, 1]
+        state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:], axis=1), jnp.float32),
+                                   jnp.asarray(grips[-1], jnp.float32))
+        t0 = time.perf_counter()
+        res = controller.solve_batch(state, targets, sub, warm)
+        a = np.asarray(res.actions[:, 0])
+        solve_ms.append(1e3 * (time.perf_counter() - t0))
+        warm = shift_b(res.actions)
+        plants.step(a)
+        seen, truth = look()
+        hist.append(seen)
+        parts.append(truth)
+        grips.append(plants.gripper_pose())
+        resid.append(plants.closing_residual().max(axis=1))
+        actions.append(a)
+        if on_step is not None:
+            on_step()
+    return (np.stack(parts, 1), np.stack(grips, 1), np.stack(actions, 1), np.array(solve_ms),
+            np.stack(resid, 1))
+
+
+class EvaluateResult(NamedTuple):
+    path: Path
+    summary: dict
+    records: List[dict]
+    ran: int  # trials run by this call (the rest were in the log already)
+
+
+def _header(config: EvaluateConfig, model_path, ckpt, planner, cost, batch, backend) -> dict:
+    import soijax
+
+    return {
+        "kind": "header", "format": 1,
+        "config": {"task": config.task, "object": config.object, "trials": config.trials, "steps": config.steps,
+                   "threshold": config.threshold, "seed": config.seed, "batch": batch, "backend": backend,
+                   "perception": config.perception, "planner": dataclasses.asdict(planner), "cost": cost.to_dict()},
+        "model": {"path": str(model_path), "sha256": file_digest(model_path),
+                  "config": dataclasses.asdict(ckpt.model_config),
+                  "dataset_fingerprint": (ckpt.extra or {}).get("dataset_fingerprint")},
+        "scene": ckpt.scene.to_dict(), "task_spec": dataclasses.asdict(config.task_spec),
+        "soijax": getattr(soijax, "__version__", "?"), "jax": jax.__version__,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def _same_run(a: dict, b: dict) -> bool:
+    return a["config"] == b["config"] and a["model"]["sha256"] == b["model"]["sha256"]
+
+
+def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False, echo=print,
+             controller=None) -> EvaluateResult:
+    """Run (or resume) the trials of ``config``; return the log's path, summary and records.
+
+    ``controller``: a :class:`~soijax.planning.Controller` to reuse across calls (it must be
+    the model of ``config``; its compiled solve is kept), else one is built.
+    """
+    from soijax.dynamics.checkpoint import load_checkpoint
+    from soijax.planning.closed_loop import Controller
+    from soijax.sim.batch import make_batch
+    from soijax.sim.objects import preset
+
+    obj = preset(config.object)
+    model_path = Path(config.model) if config.model else default_model(config.object)
+    ckpt = load_checkpoint(model_path)
+    check_scene(ckpt, config.object, model_path)
+    n = ckpt.scene.n_particles
+    planner = config.planner or (PlannerConfig() if on_accelerator() else CPU_PLANNER)
+    cost = config.cost or ckpt.cost or CostConfig()
+    batch = config.batch or (config.trials if on_accelerator() else 4)
+    batch = min(batch, config.trials)
+    backend = config.backend
+    if backend == "auto":
+        backend = "mjx" if on_accelerator() else "mujoco"
+    task = config.task_spec
+
+    path = config.log_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = _header(config, model_path, ckpt, planner, cost, batch, backend)
+    log = read_log(path)
+    if fresh and path.exists():
+        path.unlink()
+        log = read_log(path)
+    if log["header"] is None:
+        if log["trials"]:
+            raise ValueError(f"{path} holds trials but no header line; move it away to start over")
+        _append(path, [header])
+    elif not _same_run(log["header"], header):
+        raise ValueError(f"{path} is the log of another run (its configuration or model differs from this one); "
+                         f"pass --fresh to start it over, or another --eval.out")
+    done = log["trials"]
+    todo = [k for k in range(0, config.trials, batch)
+            if any(i not in done for i in range(k, min(k + batch, config.trials)))]
+    ran = 0
+    if todo:
+        if controller is None:
+            controller = Controller(ckpt.model_config, ckpt.params, planner, obj.bounds, cost)
+        plants = make_batch(backend, obj.loop, obj.sim, batch)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=config.trials, initial=len(done), desc=f"{config.object} {config.task}", unit="trial")
+        t_run = time.time()
+        compile_s = None
+        for k in todo:
+            idx = list(range(k, min(k + batch, config.trials)))
+            chunk = [trials_lib.draw_trial(task, config.object, i, config.seed, n) for i in idx]
+            chunk = chunk + [chunk[-1]] * (batch - len(chunk))  # the last chunk padded: one compiled shape
+            observers = None
+            if config.perception != "none":
+                from soijax.perception import PerceptionConfig, observer
+
+                observers = [observer(PerceptionConfig(n_particles=n), method=config.perception, seed=t.key)
+                             for t in chunk]
+            if compile_s is None:  # compile outside the timed steps, on this chunk's shapes
+                t0 = time.perf_counter()
+                _warm_up(controller, chunk, n, batch)
+                compile_s = time.perf_counter() - t0
+                _append(path, [{"kind": "run", "device": jax.devices()[0].device_kind, "backend": backend,
+                                "compile_s": round(compile_s, 2), "jax": jax.__version__,
+                                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}])
+            parts, grips, acts, solve_ms, resid = run_chunk(plants, controller, chunk, config.steps, n, observers)
+            recs = [trial_record(chunk[j], task, parts[j], grips[j], acts[j], solve_ms, resid[j], batch)
+                    for j in range(len(idx)) if idx[j] not in done]
+            _append(path, recs)
+            for r in recs:
+                done[r["index"]] = r
+            ran += len(recs)
+            if bar is not None:
+                bar.update(len(recs))
+                ok = [r["success"] for r in done.values()]
+                bar.set_postfix(success=f"{100 * np.mean(ok):.0f}%")
+        if bar is not None:
+            bar.close()
+        echo(f"{config.object} {config.task}: {ran} trials in {time.time() - t_run:.0f} s "
+             f"(compile {compile_s:.0f} s) on {jax.devices()[0].device_kind}")
+    records = [done[i] for i in sorted(done) if i < config.trials]
+    return EvaluateResult(path, summarize(records), records, ran)
+
+
+def _warm_up(controller, chunk, n, batch) -> None:
+    from soijax.dynamics import model as model_lib
+
+    h = controller.model_config.history
+    p = jnp.asarray(np.stack([t.start_particles for t in chunk]), jnp.float32)
+    state = model_lib.DynState(jnp.repeat(p[:, None], h, axis=1), jnp.asarray(np.stack([t.start_grippers for t in chunk]),
+                                                                              jnp.float32))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch))
+    jax.block_until_ready(controller.solve_batch(state, jnp.asarray(np.stack([t.target_particles for t in chunk]),
+                                                                    jnp.float32), keys).actions)
+
+
+# ----------------------------------------------------------------------------- the numbers
+
+
+def summarize(records: List[dict]) -> dict:
+    """The table's numbers for one case, from its trial records.
+
+    ``mean_cm`` ± ``std_cm``: the error (``error_cm``) over the *successful* trials, as the
+    paper reports it; ``success_rate`` in %; medians of the initial and final distances
+    and of their ratio over all trials; ``solve_ms``: median per batched step (with the
+    batch size), ``scenes_per_s``: scenes solved per second in those steps.
+    """
+    if not records:
+        return {"trials": 0}
+    ok = [r for r in records if r["success"]]
+    err = np.array([r["error_cm"] for r in ok])
+    solve = np.concatenate([r["solve_ms"] for r in records])
+    batch = records[0]["batch"]
+    out = {
+        "task": records[0]["task"], "object": records[0]["object"], "trials": len(records), "successes": len(ok),
+        "success_rate": 100.0 * len(ok) / len(records),
+        "mean_cm": float(err.mean()) if len(ok) else float("nan"),
+        "std_cm": float(err.std()) if len(ok) else float("nan"),
+        "median_initial_cm": float(np.median([r["initial_cm"] for r in records])),
+        "min_initial_cm": float(np.min([r["initial_cm"] for r in records])),
+        "median_final_cm": float(np.median([r["final_cm"] for r in records])),
+        "median_ratio": float(np.median([r["ratio"] for r in records])),
+        "solve_ms": float(np.median(solve)), "batch": batch,
+        "scenes_per_s": float(1e3 * batch / np.median(solve)),
+    }
+    if "mean_shape_error_cm" in records[0]:
+        out["median_shape_error_cm"] = float(np.median([r["mean_shape_error_cm"] for r in records]))
+    return out
+
+
+def format_summary(s: dict) -> str:
+    """A few lines of a :func:`summarize` result, for the terminal."""
+    if not s.get("trials"):
+        return "no trials"
+    lines = [f"{s['object']} {s['task']}: {s['successes']}/{s['trials']} succeeded ({s['success_rate']:.1f} %), "
+             f"error over the successful {s['mean_cm']:.2f} ± {s['std_cm']:.2f} cm",
+             f"  distance to target, median: initial {s['median_initial_cm']:.2f} cm (min {s['min_initial_cm']:.2f}), "
+             f"final {s['median_final_cm']:.2f} cm, final/initial {s['median_ratio']:.3f}"]
+    if "median_shape_error_cm" in s:
+        lines.append(f"  shape error over the episode, median of the trials' means: {s['median_shape_error_cm']:.2f} cm")
+    lines.append(f"  solve: median {s['solve_ms']:.0f} ms a step for {s['batch']} scenes at once "
+                 f"({s['scenes_per_s']:.1f} scenes/s)")
+    return "\n".join(lines)
+
+
+__all__ = ["CPU_PLANNER", "format_summary", "EvaluateConfig", "EvaluateResult", "check_scene", "default_model", "evaluate",
+           "read_log", "run_chunk", "summarize", "trial_record"]

@@ -1,0 +1,151 @@
+"""``soijax evaluate``: batched trials equal to one-by-one closed loops, a JSONL log that
+survives SIGKILL and resumes to the same table, refusals of wrong models and logs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from soijax.costs import CostConfig
+from soijax.dynamics import ModelConfig
+from soijax.dynamics.checkpoint import save_checkpoint
+from soijax.dynamics.model import init_params
+from soijax.planning import Controller, PlannerConfig, run_closed_loop
+from soijax.sim.host import HostLoop
+from soijax.sim.objects import preset
+from soijax.sim.scene import SceneSpec
+from soijax.tasks import evaluate as E
+from soijax.tasks import trials as T
+
+N = 16
+PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1)
+COST = CostConfig(sinkhorn_iterations=5)
+STEPS = 2
+
+
+def _model(path: Path, obj: str = "bag") -> Path:
+    p = preset(obj)
+    mcfg = ModelConfig(hidden=16, propagation_steps=1)
+    params = init_params(mcfg, jax.random.PRNGKey(0), N)
+    scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object=obj)
+    save_checkpoint(path, params, mcfg, scene=scene, cost=COST)
+    return path
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("evaluate")
+    model = _model(d / "bag.msgpack")
+    from soijax.dynamics.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(model)
+    controller = Controller(ckpt.model_config, ckpt.params, PLANNER, preset("bag").bounds, COST)
+    cfg = E.EvaluateConfig(task="servo:LO-SO", object="bag", trials=3, steps=STEPS, model=str(model),
+                           out=str(d / "full.jsonl"), batch=2, backend="mujoco", planner=PLANNER)
+    full = E.evaluate(cfg, progress=False, controller=controller, echo=lambda *a: None)
+    return d, model, ckpt, controller, cfg, full
+
+
+def _table(records):
+    return [(r["index"], r["actions"], r["distance_cm"], r["success"]) for r in records]
+
+
+def test_log_records(setup):
+    d, model, ckpt, controller, cfg, full = setup
+    assert full.ran == 3 and [r["index"] for r in full.records] == [0, 1, 2]
+    log = E.read_log(full.path)
+    assert log["header"]["config"]["task"] == "servo:LO-SO" and log["header"]["model"]["sha256"]
+    assert len(log["runs"]) == 1 and log["runs"][0]["compile_s"] >= 0
+    for r in full.records:
+        assert np.shape(r["actions"]) == (STEPS, 8) and len(r["distance_cm"]) == STEPS + 1
+        assert r["initial_cm"] >= 6.0 and r["success"] == (r["final_cm"] < 5.0)
+        assert r["batch"] == 2 and len(r["solve_ms"]) == STEPS
+    s = full.summary
+    assert s["trials"] == 3 and 0 <= s["success_rate"] <= 100
+    assert s["median_initial_cm"] == pytest.approx(np.median([r["initial_cm"] for r in full.records]))
+
+
+def test_batched_equals_one_by_one(setup):
+    """Each trial of the batch takes the actions it takes alone in run_closed_loop."""
+    d, model, ckpt, controller, cfg, full = setup
+    task = cfg.task_spec
+    p = preset("bag")
+    for rec in full.records[:2]:
+        trial = T.draw_trial(task, "bag", rec["index"], cfg.seed, N)
+        plant = HostLoop(p.loop, p.sim)
+        plant.set_state(trial.start_state)
+        log = run_closed_loop(plant, controller, trial.target_particles, STEPS, N, seed=trial.key % 2**31)
+        np.testing.assert_allclose(np.asarray(rec["actions"]), log.actions, atol=2e-6)
+        np.testing.assert_allclose(np.asarray(rec["distance_cm"]), 100 * log.distance, atol=1e-3)
+
+
+def test_resume_after_sigkill_gives_the_same_table(setup):
+    d, model, ckpt, controller, cfg, full = setup
+    out = d / "killed.jsonl"
+    cmd = [sys.executable, "-m", "soijax.cli", "--quiet", "evaluate", "--eval.task", cfg.task, "--eval.object", "bag",
+           "--eval.trials", "3", "--eval.steps", str(STEPS), "--eval.model", str(model), "--eval.out", str(out),
+           "--eval.batch", "2", "--eval.backend", "mujoco", "--eval.planner.horizon", "2",
+           "--eval.planner.samples", "8", "--eval.planner.refine", "1", "--eval.planner.lbfgs_steps", "1"]
+    env = dict(os.environ, SOIJAX_JAX_CACHE=os.environ.get("SOIJAX_TEST_CACHE", "/tmp/soijax_jax_cache"))
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if out.exists() and len(E.read_log(out)["trials"]) >= 2:
+            break
+        time.sleep(0.2)
+    if proc.poll() is not None:  # finished before the kill: the machine was fast; kill nothing, check anyway
+        pytest.skip(f"the run ended before it could be killed: {proc.stdout.read().decode()[-500:]}")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed = E.read_log(out)
+    assert sorted(killed["trials"]) == [0, 1], "killed after the first chunk"
+    with open(out, "ab") as f:  # a line torn by the kill is ignored and ended by the next append
+        f.write(b'{"kind": "trial", "ind')
+    resumed = E.evaluate(E.EvaluateConfig(**{**cfg.__dict__, "out": str(out)}), progress=False,
+                         controller=controller, echo=lambda *a: None)
+    assert resumed.ran == 1
+    assert _table(resumed.records) == _table(full.records)
+    timing = ("solve_ms", "scenes_per_s")  # wall times differ between runs; every other number is the same
+    same = lambda s: json.dumps({k: v for k, v in s.items() if k not in timing}, sort_keys=True)  # noqa: E731
+    assert same(resumed.summary) == same(full.summary)
+    again = E.evaluate(E.EvaluateConfig(**{**cfg.__dict__, "out": str(out)}), progress=False,
+                       controller=controller, echo=lambda *a: None)
+    assert again.ran == 0 and _table(again.records) == _table(full.records)
+
+
+def test_refusals(setup, tmp_path):
+    d, model, ckpt, controller, cfg, full = setup
+    with pytest.raises(ValueError, match="trained on bag.*not on the collar"):
+        E.evaluate(E.EvaluateConfig(task="servo:SO-RO", object="collar", trials=1, model=str(model),
+                                    out=str(tmp_path / "c.jsonl")), progress=False)
+    other = E.EvaluateConfig(**{**cfg.__dict__, "seed": 1})
+    with pytest.raises(ValueError, match="log of another run"):
+        E.evaluate(other, progress=False)
+    with pytest.raises(ValueError, match="EvaluateConfig.trials"):
+        E.EvaluateConfig(trials=0)
+    with pytest.raises(ValueError, match="unknown task"):
+        E.EvaluateConfig(task="servo:XX")
+    with pytest.raises(ValueError, match="unknown object"):
+        E.EvaluateConfig(object="sock")
+    with pytest.raises(ValueError, match="EvaluateConfig.perception"):
+        E.EvaluateConfig(perception="lidar")
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"kind": "header"}\nnot json\n{"kind": "trial", "index": 0}\n')
+    with pytest.raises(ValueError, match="line 2 is not JSON"):
+        E.read_log(bad)
+
+
+def test_summary_counts_only_successes():
+    recs = [{"task": "t", "object": "bag", "success": s, "error_cm": e, "initial_cm": 8.0, "final_cm": e,
+             "ratio": e / 8, "solve_ms": [10.0, 20.0], "batch": 2} for s, e in [(True, 1.0), (True, 3.0), (False, 9.0)]]
+    s = E.summarize(recs)
+    assert s["success_rate"] == pytest.approx(200 / 3) and s["mean_cm"] == 2.0 and s["std_cm"] == 1.0
+    assert s["median_final_cm"] == 3.0 and s["scenes_per_s"] == pytest.approx(2e3 / 15)
+    assert "2/3 succeeded (66.7 %)" in E.format_summary(s)
