@@ -567,6 +567,22 @@ def test_checkpoint_foreign_msgpack(params, tmp_path):
         ckpt_lib.load_checkpoint(tmp_path / "nan.msgpack")
 
 
+def test_checkpoint_cost_recorded_before_chamfer_reads_as_squared(params, tmp_path):
+    # checkpoints written before CostConfig.chamfer existed were trained with the squared Chamfer
+    path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, scene=None, cost=TCFG.cost)
+    assert ckpt_lib.load_checkpoint(path).cost == TCFG.cost and TCFG.cost.chamfer == "euclidean"
+    state = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
+    old_cost = {k: v for k, v in TCFG.cost.to_dict().items() if k != "chamfer"}
+    old = dict(state, payload=dict(state["payload"], cost=json.dumps(old_cost)))
+    (tmp_path / "old.msgpack").write_bytes(msgpack.packb(old))
+    assert ckpt_lib.load_checkpoint(tmp_path / "old.msgpack").cost == dataclasses.replace(TCFG.cost, chamfer="squared")
+
+
+def test_train_config_cost_is_the_planners():
+    # one cost for training and planning: what a model learns is what the planner minimises
+    assert T.TrainConfig().cost == costs.CostConfig()
+
+
 def test_checkpoint_without_a_scene_round_trips_as_none(params, tmp_path):
     path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, scene=None, cost=TCFG.cost)
     ck = ckpt_lib.load_checkpoint(path)

@@ -19,7 +19,8 @@ import pytest
 
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train
-from soijax.dynamics.training import read_resume, resume_path
+from soijax.dynamics.training import TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, read_resume, resume_path
+from soijax.fileio import write_msgpack
 
 DATA = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=16, seed=5)
 MODEL = ModelConfig(hidden=16, propagation_steps=1)
@@ -133,3 +134,34 @@ def test_damaged_training_state_is_refused_with_what_to_do(dataset_dir, tmp_path
     resume_path(out).write_bytes(b"\x85\xa6format")  # truncated
     with pytest.raises(ValueError, match="not a readable training state.*delete it to start over"):
         train(*ds.action_frames(), MODEL, TRAIN, checkpoint=out, progress=False)
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_state_recorded_before_cost_chamfer_resumes_as_the_squared_chamfer(dataset_dir, tmp_path):
+    # resume states written before CostConfig.chamfer existed have no "chamfer" in their key's cost: such a
+    # run trained with the squared Chamfer, so it resumes under chamfer="squared" and no other
+    ds = load_dataset(str(dataset_dir))
+    out = tmp_path / "m.msgpack"
+    squared = dataclasses.replace(TRAIN, epochs=2, cost=dataclasses.replace(TRAIN.cost, chamfer="squared"))
+
+    def stop(epoch, entry):
+        raise _Stop
+
+    with pytest.raises(_Stop):  # killed after epoch 0, its state on disk
+        train(*ds.action_frames(), MODEL, squared, checkpoint=out, progress=False, on_epoch=stop)
+    state = read_resume(resume_path(out))
+    key = json.loads(state["key"])
+    assert key["train"]["cost"].pop("chamfer") == "squared"
+    write_msgpack(resume_path(out), TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, dict(state, key=json.dumps(key)))
+
+    euclidean = dataclasses.replace(squared, cost=dataclasses.replace(squared.cost, chamfer="euclidean"))
+    with pytest.raises(ValueError, match="another run"):
+        train(*ds.action_frames(), MODEL, euclidean, checkpoint=out, progress=False)
+    seen = []
+    result = train(*ds.action_frames(), MODEL, squared, checkpoint=out, progress=False,
+                   on_epoch=lambda epoch, entry: seen.append(epoch))
+    assert seen == [1] and [h["epoch"] for h in result.history] == [0, 1]  # resumed, not started over
+    assert load_checkpoint(out).cost == squared.cost

@@ -8,6 +8,9 @@ or ``null`` for a model trained without one), ``cost`` (JSON text of the
 configuration, dataset fingerprint, epoch, losses, …) and ``params`` (the Flax
 parameter tree as nested maps of arrays, float32, bit-exact on restore). Files are
 written to a temporary name and renamed, so a kill never leaves half a checkpoint.
+The cost is read with :meth:`~soijax.costs.CostConfig.from_dict`, so a cost recorded
+before ``CostConfig.chamfer`` existed reads as ``chamfer="squared"``, the Chamfer term
+those models were trained with.
 
 Version 1 (before the scene and the cost were part of the format) is refused with a
 message saying so: a model run on a scene other than the one it learned fails

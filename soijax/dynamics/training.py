@@ -53,7 +53,8 @@ class TrainConfig:
       epochs: passes over the training windows.
       batch_size: windows per optimiser step.
       learning_rate: Adam learning rate.
-      cost: the loss, ``α·CD + β·EMD`` with its Sinkhorn settings.
+      cost: the loss, ``α·CD + β·EMD`` with its Sinkhorn settings; by default the
+        planner's ``CostConfig()`` (one cost for training and planning, in metres).
       rollout_steps: ``K``, steps the loss rolls the model out for.
       split: train / validation / test fractions of the episodes.
       seed: initialisation, shuffling and split seed.
@@ -67,9 +68,11 @@ class TrainConfig:
     epochs: int = 120
     batch_size: int = 32
     learning_rate: float = 5e-4
-    # ott's solver and 50 iterations, not the planner's 30 fused ones: what training has
-    # always used (the shipped models' loss); a later change unifies the two
-    cost: costs.CostConfig = costs.CostConfig(sinkhorn_iterations=50, sinkhorn_solver="ott")
+    # the planner's cost (fused solver, 30 iterations, ε 2e-3 m, Euclidean Chamfer: metres), so
+    # that a model is planned with the loss it learned; the fused solver's loss and gradient are
+    # ott's to float rounding (tests/test_costs.py). The default before was ott's solver, 50
+    # iterations and the squared Chamfer; a checkpoint records the cost it was trained with.
+    cost: costs.CostConfig = costs.CostConfig()
     rollout_steps: int = 1
     split: tuple = (0.7, 0.15, 0.15)
     seed: int = 0
@@ -157,6 +160,21 @@ def _resume_key(config: TrainConfig, model_config, fp: str) -> str:
                       default=list)
 
 
+def _canonical_key(key) -> Any:
+    """A resume key with its cost read through :meth:`CostConfig.from_dict`, for comparison.
+
+    A state written before a field joined the cost records the cost without it
+    (``chamfer``: such a run trained with the squared Chamfer, which ``from_dict`` fills
+    in), so it is compared as the cost it really was, not as raw text.
+    """
+    try:
+        d = json.loads(key)
+        d["train"]["cost"] = costs.CostConfig.from_dict(d["train"]["cost"]).to_dict()
+    except (TypeError, KeyError, ValueError):  # not a key of this format: compares unequal to any real one
+        return key
+    return json.dumps(d, sort_keys=True, default=list)
+
+
 def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, history, rng) -> None:
     from flax import serialization
 
@@ -185,7 +203,7 @@ def _load_resume(path: Path, key: str, params, opt_state, rng):
     if not path.exists():
         return None
     state = read_resume(path)
-    if state.get("key") != key:
+    if _canonical_key(state.get("key")) != _canonical_key(key):
         raise ValueError(f"{path} belongs to another run (a different training or model configuration, or "
                          f"another dataset); delete it or choose another --out")
     rng.bit_generator.state = json.loads(state["rng"])
