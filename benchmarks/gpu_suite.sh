@@ -12,6 +12,9 @@
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR gen    # generation, 600 episodes x 121 frames
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR ablation # the loss ablation at the paper's scale (resumable)
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR models OBJ        # OBJ's shipped models (experiments/make_models.sh)
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR eval OBJ [TASK..] # 60 trials of OBJ's cases (default: all of its
+#                                                              # table cases) with RESULTS_DIR/models/OBJ-paper
 # A paper-sized solve compiles for about 1.5 minutes, so parts 1 and 2 first compile all their
 # programs in PRECOMPILE (default 8) parallel processes into the persistent compilation cache,
 # then time them one by one from it (run_planner_suite.sh). On an offline GPU host,
@@ -48,6 +51,20 @@ scaling)  # the paper-sized workloads over 1, 2, ... devices (a one-GPU machine 
 ablation)  # five trainings of 120 epochs (about 90 s each on an H200); a killed run resumes from RESULTS_DIR/ablation
   timeout 570 python3 experiments/dynamics_ablation.py --study loss --episodes 600 --epochs 120 --hidden 300 \
     --out "$RESULTS_DIR/ablation" --quiet 2>&1 | tail -12 ;;
+models)
+  OBJ=${3:?usage: gpu_suite.sh RESULTS_DIR models OBJECT}
+  OUT_DIR="$RESULTS_DIR/models" CURVES_DIR="$RESULTS_DIR/models" DATA_ROOT=/tmp/soijax_data SOIJAX="python3 -m soijax.cli" \
+    timeout ${MODELS_TIMEOUT:-560} bash experiments/make_models.sh "$OBJ" ;;
+eval)
+  OBJ=${3:?usage: gpu_suite.sh RESULTS_DIR eval OBJECT [TASK ...]}
+  shift 3
+  TASKS=${*:-$(python3 -c "from soijax.tasks.trials import *; print(' '.join(t for o, t in SERVO_TABLE + PRESERVE_BAG_TABLE + PRESERVE_OBJECT_TABLE if o == '$OBJ'))")}
+  mkdir -p "$RESULTS_DIR/logs"
+  for T in $TASKS; do
+    timeout ${EVAL_TIMEOUT:-560} python3 -m soijax.cli --quiet evaluate --eval.task "$T" --eval.object "$OBJ" \
+      --eval.trials ${TRIALS:-60} --eval.model "$RESULTS_DIR/models/$OBJ-paper.msgpack" \
+      --eval.out "$RESULTS_DIR/logs/${OBJ}_${T/:/_}.jsonl" 2>&1 | grep -vi warp
+  done ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$RESULTS_DIR/gen_600x120.json" 2>&1 | tail -2 ;;

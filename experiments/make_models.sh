@@ -13,6 +13,7 @@
 # (paper-sized training about 90 s on an H200); on two CPU cores the small model alone takes
 # about 15 minutes and the paper one hours.
 #   bash experiments/make_models.sh OBJECT [paper|small ...]      (default: both)
+# A smoke run of the recipe (not the shipped models): EPISODES=4 TRAIN_ARGS="--train.epochs 1" ...
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SOIJAX=${SOIJAX:-.venv/bin/soijax}
@@ -23,7 +24,7 @@ DATA=${DATA_ROOT:-runs/data}/$OBJ
 OUT=${OUT_DIR:-soijax/assets/models}
 CURVES=${CURVES_DIR:-experiments/results/models}
 mkdir -p "$OUT" "$CURVES"
-$SOIJAX --quiet generate "$DATA" --object "$OBJ" --data.n_episodes 600 --data.actions_per_episode 20 \
+$SOIJAX --quiet generate "$DATA" --object "$OBJ" --data.n_episodes ${EPISODES:-600} --data.actions_per_episode 20 \
   --data.frames_per_action 6 --data.batch_size ${GEN_BATCH:-600} --data.seed 0
 for size in $SIZES; do
   case $size in
@@ -31,7 +32,7 @@ for size in $SIZES; do
     small) args=(--model.hidden 64 --train.epochs 20) ;;
     *) echo "unknown size $size (paper or small)" >&2; exit 2 ;;
   esac
-  $SOIJAX --quiet train "$DATA" --out "$OUT/$OBJ-$size.msgpack" "${args[@]}"
-  mv -f "$OUT/$OBJ-$size.png" "$CURVES/$OBJ-$size.png"
+  $SOIJAX --quiet train "$DATA" --out "$OUT/$OBJ-$size.msgpack" "${args[@]}" ${TRAIN_ARGS:-}
+  [ "$OUT" -ef "$CURVES" ] || mv -f "$OUT/$OBJ-$size.png" "$CURVES/$OBJ-$size.png"
   rm -f "$OUT/$OBJ-$size.msgpack.resume"
 done

@@ -80,7 +80,7 @@ def _train(args) -> int:
 
 def _evaluate(args) -> int:
     from soijax.config import from_options
-    from soijax.tasks.evaluate import EvaluateConfig, evaluate, format_summary
+    from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary
 
     cfg = from_options(args, "eval", EvaluateConfig())
     result = evaluate(cfg, progress=not args.quiet, fresh=args.fresh)
@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(p, "train", TrainConfig())
     p.set_defaults(func=_train)
 
-    from soijax.tasks.evaluate import EvaluateConfig
+    from soijax.tasks.evaluation import EvaluateConfig
     from soijax.tasks.trials import task_names
 
     p = sub.add_parser(

@@ -21,7 +21,7 @@ from soijax.planning import Controller, PlannerConfig, run_closed_loop
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset
 from soijax.sim.scene import SceneSpec
-from soijax.tasks import evaluate as E
+from soijax.tasks import evaluation as E
 from soijax.tasks import trials as T
 
 N = 16
@@ -48,7 +48,7 @@ def setup(tmp_path_factory):
     ckpt = load_checkpoint(model)
     controller = Controller(ckpt.model_config, ckpt.params, PLANNER, preset("bag").bounds, COST)
     cfg = E.EvaluateConfig(task="servo:LO-SO", object="bag", trials=3, steps=STEPS, model=str(model),
-                           out=str(d / "full.jsonl"), batch=2, backend="mujoco", planner=PLANNER)
+                           out=str(d / "full.jsonl"), batch=2, backend="mujoco", planner=PLANNER, solver="batch")
     full = E.evaluate(cfg, progress=False, controller=controller, echo=lambda *a: None)
     return d, model, ckpt, controller, cfg, full
 
@@ -86,12 +86,25 @@ def test_batched_equals_one_by_one(setup):
         np.testing.assert_allclose(np.asarray(rec["distance_cm"]), 100 * log.distance, atol=1e-3)
 
 
+def test_each_solver_takes_the_batch_actions(setup):
+    """The CPU's default, one solve per trial in turn, takes the actions of the batched solve."""
+    from soijax.sim.batch import HostBatch
+
+    d, model, ckpt, controller, cfg, full = setup
+    p = preset("bag")
+    chunk = [T.draw_trial(cfg.task_spec, "bag", i, cfg.seed, N) for i in (0, 1)]
+    parts, grips, acts, solve_ms, resid = E.run_chunk(HostBatch(p.loop, p.sim, 2), controller, chunk, STEPS, N,
+                                                      solver="each")
+    for j in (0, 1):
+        np.testing.assert_allclose(acts[j], np.asarray(full.records[j]["actions"]), atol=2e-6)
+
+
 def test_resume_after_sigkill_gives_the_same_table(setup):
     d, model, ckpt, controller, cfg, full = setup
     out = d / "killed.jsonl"
     cmd = [sys.executable, "-m", "soijax.cli", "--quiet", "evaluate", "--eval.task", cfg.task, "--eval.object", "bag",
            "--eval.trials", "3", "--eval.steps", str(STEPS), "--eval.model", str(model), "--eval.out", str(out),
-           "--eval.batch", "2", "--eval.backend", "mujoco", "--eval.planner.horizon", "2",
+           "--eval.batch", "2", "--eval.backend", "mujoco", "--eval.solver", "batch", "--eval.planner.horizon", "2",
            "--eval.planner.samples", "8", "--eval.planner.refine", "1", "--eval.planner.lbfgs_steps", "1"]
     env = dict(os.environ, SOIJAX_JAX_CACHE=os.environ.get("SOIJAX_TEST_CACHE", "/tmp/soijax_jax_cache"))
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

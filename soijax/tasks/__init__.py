@@ -1,6 +1,6 @@
 """Manipulation tasks: the paper's servoing and preserving trials, batched evaluation, the demo."""
 
-from soijax.tasks.evaluate import EvaluateConfig, EvaluateResult, evaluate, read_log, summarize
+from soijax.tasks.evaluation import EvaluateConfig, EvaluateResult, evaluate, read_log, summarize
 from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig, DemoResult, rollout_target, run_demo, squeeze_and_turn
 from soijax.tasks.trials import Task, Trial, carry, draw_trial, shape_error, task_names
 

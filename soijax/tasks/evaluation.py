@@ -47,8 +47,11 @@ MODELS = ASSETS / "models"
 PERCEPTION = ("none", "gps", "lps")
 
 # on two CPU cores the paper's solve (256 samples, 8 refined by 11 L-BFGS steps) of the
-# paper-sized model takes tens of seconds; this one keeps a trial at a few seconds a step
-CPU_PLANNER = PlannerConfig(samples=64, refine=2, lbfgs_steps=6)
+# paper-sized model takes tens of seconds; this one, with the small model, about half a
+# second (measured: 0.9 s beside other jobs, against 2.7 s for 64 samples, horizon 6, the
+# best 2 refined by 6 steps)
+CPU_PLANNER = PlannerConfig(horizon=4, samples=32, refine=2, lbfgs_steps=3)
+SOLVERS = ("auto", "batch", "each")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +76,10 @@ class EvaluateConfig:
         noise); distances are always measured on the simulator's particles.
       planner: MPC settings; None: the paper's on an accelerator, :data:`CPU_PLANNER` on a CPU.
       cost: planning cost; None: the one the model was trained with (its checkpoint's).
+      solver: ``"batch"`` (one :meth:`~soijax.planning.Controller.solve_batch` of the whole
+        chunk a step), ``"each"`` (one :meth:`~soijax.planning.Controller.solve` per trial)
+        or ``"auto"``: batch on an accelerator; each on a CPU, where a batch of 4 took as
+        long as 4 solves and twice as long to compile (measured: 105 s against 63 s).
     """
 
     task: str = "servo:LO-SO"
@@ -88,6 +95,7 @@ class EvaluateConfig:
     perception: str = "none"
     planner: Optional[PlannerConfig] = None
     cost: Optional[CostConfig] = None
+    solver: str = "auto"
 
     def __post_init__(self):
         trials_lib.parse(self.task)
@@ -103,6 +111,8 @@ class EvaluateConfig:
             raise ValueError(f"EvaluateConfig.threshold must be positive, got {self.threshold}")
         if self.perception not in PERCEPTION:
             raise ValueError(f"EvaluateConfig.perception must be one of {PERCEPTION}, got {self.perception!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"EvaluateConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.backend not in ("auto", "mujoco", "mjx"):
             raise ValueError(f"EvaluateConfig.backend must be auto, mujoco or mjx, got {self.backend!r}")
 
@@ -267,12 +277,13 @@ class _SceneView:
 
 
 def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_particles: int,
-              observers=None, on_step=None):
+              observers=None, on_step=None, solver: str = "batch"):
     """Run the trials of ``chunk`` at once, one batched solve per step.
 
     ``plants``: a :class:`~soijax.sim.batch.PlantBatch` of ``len(chunk)`` scenes.
     ``observers``: one ``observe(scene) -> (n, 3)`` per trial, or None for the simulator's
-    particles. Each trial's random-shooting stream is ``PRNGKey(trial.key)`` split once a
+    particles. ``solver``: ``"batch"`` (one batched solve a step) or ``"each"`` (a solve per
+    trial, in turn). Each trial's random-shooting stream is ``PRNGKey(trial.key)`` split once a
     step, as :func:`soijax.planning.run_closed_loop` splits its seed, so a trial run here
     takes the same actions as that trial run alone there.
 
@@ -307,10 +318,14 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
         state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:], axis=1), jnp.float32),
                                    jnp.asarray(grips[-1], jnp.float32))
         t0 = time.perf_counter()
-        res = controller.solve_batch(state, targets, sub, warm)
-        a = np.asarray(res.actions[:, 0])
+        if solver == "batch":
+            plan = controller.solve_batch(state, targets, sub, warm).actions
+        else:
+            plan = jnp.stack([controller.solve(jax.tree.map(lambda x: x[i], state), targets[i], sub[i], warm[i]).actions
+                              for i in range(b)])
+        a = np.asarray(plan[:, 0])
         solve_ms.append(1e3 * (time.perf_counter() - t0))
-        warm = shift_b(res.actions)
+        warm = shift_b(plan)
         plants.step(a)
         seen, truth = look()
         hist.append(seen)
@@ -331,13 +346,14 @@ class EvaluateResult(NamedTuple):
     ran: int  # trials run by this call (the rest were in the log already)
 
 
-def _header(config: EvaluateConfig, model_path, ckpt, planner, cost, batch, backend) -> dict:
+def _header(config: EvaluateConfig, model_path, ckpt, planner, cost, batch, backend, solver) -> dict:
     import soijax
 
     return {
         "kind": "header", "format": 1,
         "config": {"task": config.task, "object": config.object, "trials": config.trials, "steps": config.steps,
                    "threshold": config.threshold, "seed": config.seed, "batch": batch, "backend": backend,
+                   "solver": solver,
                    "perception": config.perception, "planner": dataclasses.asdict(planner), "cost": cost.to_dict()},
         "model": {"path": str(model_path), "sha256": file_digest(model_path),
                   "config": dataclasses.asdict(ckpt.model_config),
@@ -373,6 +389,9 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
     cost = config.cost or ckpt.cost or CostConfig()
     batch = config.batch or (config.trials if on_accelerator() else 4)
     batch = min(batch, config.trials)
+    solver = config.solver
+    if solver == "auto":
+        solver = "batch" if on_accelerator() else "each"
     backend = config.backend
     if backend == "auto":
         backend = "mjx" if on_accelerator() else "mujoco"
@@ -380,7 +399,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
 
     path = config.log_path()
     path.parent.mkdir(parents=True, exist_ok=True)
-    header = _header(config, model_path, ckpt, planner, cost, batch, backend)
+    header = _header(config, model_path, ckpt, planner, cost, batch, backend, solver)
     log = read_log(path)
     if fresh and path.exists():
         path.unlink()
@@ -419,12 +438,13 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
                              for t in chunk]
             if compile_s is None:  # compile outside the timed steps, on this chunk's shapes
                 t0 = time.perf_counter()
-                _warm_up(controller, chunk, n, batch)
+                _warm_up(controller, chunk, n, batch, solver)
                 compile_s = time.perf_counter() - t0
                 _append(path, [{"kind": "run", "device": jax.devices()[0].device_kind, "backend": backend,
                                 "compile_s": round(compile_s, 2), "jax": jax.__version__,
                                 "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}])
-            parts, grips, acts, solve_ms, resid = run_chunk(plants, controller, chunk, config.steps, n, observers)
+            parts, grips, acts, solve_ms, resid = run_chunk(plants, controller, chunk, config.steps, n, observers,
+                                                            solver=solver)
             recs = [trial_record(chunk[j], task, parts[j], grips[j], acts[j], solve_ms, resid[j], batch)
                     for j in range(len(idx)) if idx[j] not in done]
             _append(path, recs)
@@ -443,16 +463,19 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
     return EvaluateResult(path, summarize(records), records, ran)
 
 
-def _warm_up(controller, chunk, n, batch) -> None:
+def _warm_up(controller, chunk, n, batch, solver) -> None:
     from soijax.dynamics import model as model_lib
 
     h = controller.model_config.history
     p = jnp.asarray(np.stack([t.start_particles for t in chunk]), jnp.float32)
     state = model_lib.DynState(jnp.repeat(p[:, None], h, axis=1), jnp.asarray(np.stack([t.start_grippers for t in chunk]),
                                                                               jnp.float32))
+    targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch))
-    jax.block_until_ready(controller.solve_batch(state, jnp.asarray(np.stack([t.target_particles for t in chunk]),
-                                                                    jnp.float32), keys).actions)
+    if solver == "batch":
+        jax.block_until_ready(controller.solve_batch(state, targets, keys).actions)
+    else:
+        jax.block_until_ready(controller.solve(jax.tree.map(lambda x: x[0], state), targets[0], keys[0]).actions)
 
 
 # ----------------------------------------------------------------------------- the numbers
