@@ -54,17 +54,32 @@ ablation)  # five trainings of 120 epochs (about 90 s each on an H200); a killed
 models)
   OBJ=${3:?usage: gpu_suite.sh RESULTS_DIR models OBJECT}
   OUT_DIR="$RESULTS_DIR/models" CURVES_DIR="$RESULTS_DIR/models" DATA_ROOT=/tmp/soijax_data SOIJAX="python3 -m soijax.cli" \
-    timeout ${MODELS_TIMEOUT:-560} bash experiments/make_models.sh "$OBJ" ;;
-eval)
+    timeout ${MODELS_TIMEOUT:-560} bash experiments/make_models.sh "$OBJ" ${SIZES:-paper small} ;;
+eval)  # every case in one process, so that an object's compiled solve serves all its cases
   OBJ=${3:?usage: gpu_suite.sh RESULTS_DIR eval OBJECT [TASK ...]}
   shift 3
-  TASKS=${*:-$(python3 -c "from soijax.tasks.trials import *; print(' '.join(t for o, t in SERVO_TABLE + PRESERVE_BAG_TABLE + PRESERVE_OBJECT_TABLE if o == '$OBJ'))")}
   mkdir -p "$RESULTS_DIR/logs"
-  for T in $TASKS; do
-    timeout ${EVAL_TIMEOUT:-560} python3 -m soijax.cli --quiet evaluate --eval.task "$T" --eval.object "$OBJ" \
-      --eval.trials ${TRIALS:-60} --eval.model "$RESULTS_DIR/models/$OBJ-paper.msgpack" \
-      --eval.out "$RESULTS_DIR/logs/${OBJ}_${T/:/_}.jsonl" 2>&1 | grep -vi warp
-  done ;;
+  timeout ${EVAL_TIMEOUT:-560} python3 - "$RESULTS_DIR" "$OBJ" "$@" <<'PY' 2>&1 | grep -vi warp
+import sys
+from soijax.tasks import trials as T
+from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary
+import os
+out, obj, tasks = sys.argv[1], sys.argv[2], sys.argv[3:]
+tasks = tasks or [t for o, t in T.SERVO_TABLE + T.PRESERVE_BAG_TABLE + T.PRESERVE_OBJECT_TABLE if o == obj]
+from soijax.planning import Controller, PlannerConfig
+controller = None
+for task in tasks:
+    cfg = EvaluateConfig(task=task, object=obj, trials=int(os.environ.get("TRIALS", 60)), planner=PlannerConfig(),
+                         model=f"{out}/models/{obj}-paper.msgpack", out=f"{out}/logs/{obj}_{task.replace(':', '_')}.jsonl")
+    if controller is None:
+        from soijax.dynamics.checkpoint import load_checkpoint
+        from soijax.sim.objects import preset
+        ckpt = load_checkpoint(cfg.model)
+        controller = Controller(ckpt.model_config, ckpt.params, PlannerConfig(), preset(obj).bounds, ckpt.cost)
+    r = evaluate(cfg, progress=False, controller=controller)
+    print(format_summary(r.summary), flush=True)
+PY
+  ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$RESULTS_DIR/gen_600x120.json" 2>&1 | tail -2 ;;

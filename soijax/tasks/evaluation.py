@@ -415,6 +415,10 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
     todo = [k for k in range(0, config.trials, batch)
             if any(i not in done for i in range(k, min(k + batch, config.trials)))]
     ran = 0
+    if controller is not None and (controller.planner != planner or controller.cost != cost
+                                   or controller.bounds != obj.bounds):
+        raise ValueError("the controller passed to evaluate plans with other settings than the run's (planner, cost "
+                         "or bounds); build it from the same EvaluateConfig, or pass none")
     if todo:
         if controller is None:
             controller = Controller(ckpt.model_config, ckpt.params, planner, obj.bounds, cost)
