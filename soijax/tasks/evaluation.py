@@ -321,8 +321,7 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
         if solver == "batch":
             plan = controller.solve_batch(state, targets, sub, warm).actions
         else:
-            plan = jnp.stack([controller.solve(jax.tree.map(lambda x: x[i], state), targets[i], sub[i], warm[i]).actions
-                              for i in range(b)])
+            plan = jnp.stack([controller.solve(*_scene(state, targets, sub, warm, i)).actions for i in range(b)])
         a = np.asarray(plan[:, 0])
         solve_ms.append(1e3 * (time.perf_counter() - t0))
         warm = shift_b(plan)
@@ -337,6 +336,12 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
             on_step()
     return (np.stack(parts, 1), np.stack(grips, 1), np.stack(actions, 1), np.array(solve_ms),
             np.stack(resid, 1))
+
+
+@jax.jit
+def _scene(state, targets, keys, warm, i):
+    """Scene ``i`` of batched solve inputs; ``i`` traced, so one compile serves every scene."""
+    return jax.tree.map(lambda x: x[i], (state, targets, keys, warm))
 
 
 class EvaluateResult(NamedTuple):
@@ -476,10 +481,11 @@ def _warm_up(controller, chunk, n, batch, solver) -> None:
                                                                               jnp.float32))
     targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch))
+    warm = jnp.zeros((batch, controller.planner.horizon, 8), jnp.float32)
     if solver == "batch":
-        jax.block_until_ready(controller.solve_batch(state, targets, keys).actions)
-    else:
-        jax.block_until_ready(controller.solve(jax.tree.map(lambda x: x[0], state), targets[0], keys[0]).actions)
+        jax.block_until_ready(controller.solve_batch(state, targets, keys, warm).actions)
+    else:  # the same calls as run_chunk's, so that no compile is left for the timed steps
+        jax.block_until_ready(controller.solve(*_scene(state, targets, keys, warm, 0)).actions)
 
 
 # ----------------------------------------------------------------------------- the numbers
@@ -520,8 +526,9 @@ def format_summary(s: dict) -> str:
     """A few lines of a :func:`summarize` result, for the terminal."""
     if not s.get("trials"):
         return "no trials"
-    lines = [f"{s['object']} {s['task']}: {s['successes']}/{s['trials']} succeeded ({s['success_rate']:.1f} %), "
-             f"error over the successful {s['mean_cm']:.2f} ± {s['std_cm']:.2f} cm",
+    err = (f"error over the successful {s['mean_cm']:.2f} ± {s['std_cm']:.2f} cm" if s["successes"]
+           else "no error to average (none succeeded)")
+    lines = [f"{s['object']} {s['task']}: {s['successes']}/{s['trials']} succeeded ({s['success_rate']:.1f} %), {err}",
              f"  distance to target, median: initial {s['median_initial_cm']:.2f} cm (min {s['min_initial_cm']:.2f}), "
              f"final {s['median_final_cm']:.2f} cm, final/initial {s['median_ratio']:.3f}"]
     if "median_shape_error_cm" in s:
