@@ -13,8 +13,8 @@
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR ablation # the loss ablation at the paper's scale (resumable)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR models OBJ        # OBJ's shipped models (experiments/make_models.sh)
-#   bash benchmarks/gpu_suite.sh RESULTS_DIR eval OBJ [TASK..] # 60 trials of OBJ's cases (default: all of its
-#                                                              # table cases) with RESULTS_DIR/models/OBJ-paper
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR eval [TABLE]      # experiments/manipulation_tables.py at 60 trials
+#                                                              # with RESULTS_DIR/models/OBJ-paper (TABLE: all)
 # A paper-sized solve compiles for about 1.5 minutes, so parts 1 and 2 first compile all their
 # programs in PRECOMPILE (default 8) parallel processes into the persistent compilation cache,
 # then time them one by one from it (run_planner_suite.sh). On an offline GPU host,
@@ -55,31 +55,9 @@ models)
   OBJ=${3:?usage: gpu_suite.sh RESULTS_DIR models OBJECT}
   OUT_DIR="$RESULTS_DIR/models" CURVES_DIR="$RESULTS_DIR/models" DATA_ROOT=/tmp/soijax_data SOIJAX="python3 -m soijax.cli" \
     timeout ${MODELS_TIMEOUT:-560} bash experiments/make_models.sh "$OBJ" ${SIZES:-paper small} ;;
-eval)  # every case in one process, so that an object's compiled solve serves all its cases
-  OBJ=${3:?usage: gpu_suite.sh RESULTS_DIR eval OBJECT [TASK ...]}
-  shift 3
-  mkdir -p "$RESULTS_DIR/logs"
-  timeout ${EVAL_TIMEOUT:-560} python3 - "$RESULTS_DIR" "$OBJ" "$@" <<'PY' 2>&1 | grep -vi warp
-import sys
-from soijax.tasks import trials as T
-from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary
-import os
-out, obj, tasks = sys.argv[1], sys.argv[2], sys.argv[3:]
-tasks = tasks or [t for o, t in T.SERVO_TABLE + T.PRESERVE_BAG_TABLE + T.PRESERVE_OBJECT_TABLE if o == obj]
-from soijax.planning import Controller, PlannerConfig
-controller = None
-for task in tasks:
-    cfg = EvaluateConfig(task=task, object=obj, trials=int(os.environ.get("TRIALS", 60)), planner=PlannerConfig(),
-                         model=f"{out}/models/{obj}-paper.msgpack", out=f"{out}/logs/{obj}_{task.replace(':', '_')}.jsonl")
-    if controller is None:
-        from soijax.dynamics.checkpoint import load_checkpoint
-        from soijax.sim.objects import preset
-        ckpt = load_checkpoint(cfg.model)
-        controller = Controller(ckpt.model_config, ckpt.params, PlannerConfig(), preset(obj).bounds, ckpt.cost)
-    r = evaluate(cfg, progress=False, controller=controller)
-    print(format_summary(r.summary), flush=True)
-PY
-  ;;
+eval)  # the manipulation tables at 60 trials a case with RESULTS_DIR/models/OBJ-paper.msgpack (resumable)
+  timeout ${EVAL_TIMEOUT:-560} python3 experiments/manipulation_tables.py --table ${3:-all} --trials ${TRIALS:-60} \
+    --models "$RESULTS_DIR/models" --model-size paper --out "$RESULTS_DIR/manipulation" --quiet 2>&1 | grep -vi warp ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$RESULTS_DIR/gen_600x120.json" 2>&1 | tail -2 ;;

@@ -273,6 +273,8 @@ class Runner:
         log = log_path(Path(a.logs), method, obj, task, a.perception)
         if log in self.done:
             return self.done[log]
+        if a.from_logs:
+            return self._from_log(method, obj, task, log)
         path = model_path(obj, self.explicit, a.models, a.model_size)
         ckpt = load_checkpoint(path)
         planner, cost = base_planner(a), planning_cost(a, ckpt)
@@ -302,7 +304,29 @@ class Runner:
                "model": {"path": header["model"]["path"], "sha256": header["model"]["sha256"],
                          "config": header["model"]["config"]},
                "log_runs": full["runs"], "calls": calls, "wall_s": round(sum(c["wall_s"] for c in calls), 2),
-               "ran_this_call": res.ran, "wall_s_this_call": round(wall, 2)}
+               "ran_this_call": res.ran, "wall_s_this_call": round(wall, 2),
+               "device": full["runs"][-1]["device"] if full["runs"] else device_kind()}
+        self.done[log] = out
+        return out
+
+    def _from_log(self, method: str, obj: str, task: str, log: Path) -> dict:
+        """A case read from its log alone (``--from-logs``): e.g. a GPU host's logs tabled here."""
+        full = read_log(log)
+        header = full["header"]
+        if header is None:
+            raise SystemExit(f"--from-logs: {log} is missing or has no header")
+        records = [full["trials"][i] for i in sorted(full["trials"]) if i < self.args.trials]
+        if len(records) < self.args.trials:
+            raise SystemExit(f"--from-logs: {log} holds {len(records)} of the {self.args.trials} trials; "
+                             f"run the table without --from-logs (where the log was made) to finish it")
+        calls = [c for c in _read_calls(log) if c.get("log_created") == header["created"]]
+        out = {"method": method, "object": obj, "task": task, "log": str(log), "records": records,
+               "summary": summarize(records), "config": header["config"], "run_config": header["config"],
+               "model": {"path": header["model"]["path"], "sha256": header["model"]["sha256"],
+                         "config": header["model"]["config"]},
+               "log_runs": full["runs"], "calls": calls, "wall_s": round(sum(c["wall_s"] for c in calls), 2),
+               "ran_this_call": 0, "wall_s_this_call": 0.0,
+               "device": full["runs"][-1]["device"] if full["runs"] else "?"}
         self.done[log] = out
         return out
 
@@ -513,16 +537,17 @@ def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
     cfg0 = first[0]["run_config"]  # as the log's header resolved it (backend, solver, batch)
     model_line = "; ".join(f"{k}: `{v['path']}` (sha256 {v['sha256'][:12]}…)" for k, v in models.items())
     png = out / f"{table}{suffix}.png"
+    device = first[0]["device"]  # where the trials ran (the log's), not where the table is written
     title = (f"{TITLES[table]} ({METHODS[methods[0]].label}, perception {a.perception}, {a.trials} trials a case, "
-             f"{device_kind()})")
+             f"{device})")
     chosen = figure(png, first, title)
     md = (f"# {TITLES[table]}{'' if a.perception == 'none' else f' (perception: {a.perception})'}\n\n"
           f"Simulation: {a.trials} trials a case, {a.steps} control step{'' if a.steps == 1 else 's'}, "
           f"success threshold {100 * a.threshold:.1f} cm, seed {a.seed}, perception {a.perception}, simulator "
           f"{cfg0['backend']}, {cfg0['batch']} trials at once, solver {cfg0.get('solver', 'batch')}; planner "
           f"{describe_planner(cfg0['planner'])}, Sinkhorn iterations {cfg0['cost']['sinkhorn_iterations']}; "
-          f"models {model_line}; device {device_kind()}, jax "
-          f"{jax.__version__}, {date}. Made by `python experiments/manipulation_tables.py "
+          f"models {model_line}; device {device}, jax "
+          f"{first[0]['log_runs'][-1]['jax'] if first[0]['log_runs'] else jax.__version__}, {date}. Made by `python experiments/manipulation_tables.py "
           f"{' '.join(a.argv)}`; the per-case logs are in `{a.logs}`.\n\n" + body
           + f"\nThe figure `{png.name}`: for each case, the " + "median-error successful trial (else the "
           "median-final-distance one): start (grey), target (green) and achieved (red) loops, grippers as "
@@ -535,7 +560,7 @@ def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
     (out / f"{table}{suffix}.csv").write_text(buf.getvalue())
     info = {
         "table": table, "argv": a.argv, "args": {k: v for k, v in vars(a).items() if k != "argv"},
-        "seed": a.seed, "perception": a.perception, "device": device_kind(), "backend": jax.default_backend(),
+        "seed": a.seed, "perception": a.perception, "device": device, "written_on": device_kind(),
         "jax": jax.__version__, "date": date, "wall_s": round(time.time() - t0, 2), "models": models,
         "methods": {m: {"label": METHODS[m].label,
                         "cases": [{k: v for k, v in c.items() if k != "records"} for c in results[m]],
@@ -569,6 +594,8 @@ def main(argv=None) -> int:
     ap.add_argument("--solver", choices=("auto", "batch", "each"), default="auto",
                     help="one batched solve a step, or a solve per trial (auto: batch on an accelerator)")
     ap.add_argument("--fresh", action="store_true", help="start the cases' logs over")
+    ap.add_argument("--from-logs", action="store_true",
+                    help="run nothing: table the complete logs already in --logs (e.g. made on a GPU host)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     add_planner_args(ap)
     args = ap.parse_args(argv)

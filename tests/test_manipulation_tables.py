@@ -175,3 +175,18 @@ def test_heatmap_resumes_and_refuses_other_settings(heatmap):
     assert after["cells"] == before["cells"] and len(after["calls"]) == len(before["calls"]) + 1
     with pytest.raises(SystemExit, match="other settings"):
         hm.main(args + ["--seed", "1"])
+
+
+def test_tables_from_logs_alone(tables, tmp_path):
+    """--from-logs tables the logs as they are (e.g. a GPU host's), running nothing: same numbers."""
+    mt, out, models, args = tables
+    logs = out / "logs"
+    again = tmp_path / "again"
+    cli = ["--table", "servo", "--from-logs", "--logs", str(logs), "--out", str(again), "--trials", "2", "--steps", "1",
+           "--threshold", "0.08", "--quiet"]
+    assert mt.main(cli) == 0
+    timing = {"solve_ms", "scenes_per_s", "wall_s"}
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in timing} for r in rows]  # noqa: E731
+    assert strip(_csv(again / "servo.csv")[1]) == strip(_csv(out / "servo.csv")[1])
+    with pytest.raises(SystemExit, match="holds 2 of the 3 trials"):
+        mt.main(cli[:-5] + ["--trials", "3", "--quiet"])
