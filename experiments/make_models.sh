@@ -5,13 +5,13 @@
 #   2. OBJ-paper.msgpack: the paper's GNN (hidden 300, 3 message-passing steps, history 1) and
 #      training (Adam 5e-4, batch 32, 120 epochs, 70/15/15 split, best-validation weights), every
 #      `soijax train` default;
-#   3. OBJ-small.msgpack: hidden 64, 20 epochs on the same dataset (the model a CPU plans with
+#   3. OBJ-small.msgpack: hidden 64, 12 epochs on the same dataset (the model a CPU plans with
 #      quickly; bag-small is the demo's model).
 # Each checkpoint records its scene, loss, dataset fingerprint and history; the full per-epoch
 # history goes beside it (.history.json), the loss curve to experiments/results/models/.
 # A killed run resumes (generation and training both do). On one GPU: a few minutes an object
 # (paper-sized training about 90 s on an H200); on two CPU cores the small model alone takes
-# about 15 minutes and the paper one hours.
+# about 10-15 minutes an object (a busy machine: 25) and the paper one hours.
 #   bash experiments/make_models.sh OBJECT [paper|small ...]      (default: both)
 # A smoke run of the recipe (not the shipped models): EPISODES=4 TRAIN_ARGS="--train.epochs 1" ...
 set -euo pipefail
@@ -29,7 +29,7 @@ $SOIJAX --quiet generate "$DATA" --object "$OBJ" --data.n_episodes ${EPISODES:-6
 for size in $SIZES; do
   case $size in
     paper) args=() ;;
-    small) args=(--model.hidden 64 --train.epochs 20) ;;
+    small) args=(--model.hidden 64 --train.epochs 12) ;;
     *) echo "unknown size $size (paper or small)" >&2; exit 2 ;;
   esac
   $SOIJAX --quiet train "$DATA" --out "$OUT/$OBJ-$size.msgpack" "${args[@]}" ${TRAIN_ARGS:-}

@@ -114,11 +114,9 @@ def test_demo_refuses_a_checkpoint_without_a_scene(tmp_path, capsys):
 
 def test_shipped_model_records_its_scene_and_training_cost():
     ck = load_checkpoint(DEMO_CHECKPOINT)
-    assert ck.scene.describe() == "custom loop (16 links, 64 particles)" and ck.scene.bounds.eps == 0.03
-    # what it was trained with (experiments/make_demo_model.sh): ott's solver, 30 iterations, and (recorded
-    # before CostConfig.chamfer existed, so read as such) the squared Chamfer
-    assert ck.cost == CostConfig(sinkhorn_iterations=30, sinkhorn_solver="ott", chamfer="squared")
-    assert ck.extra["train_config"]["sinkhorn_iterations"] == 30 and "generate_config" not in ck.extra
+    assert ck.scene.describe() == "bag loop (16 links, 64 particles)" and ck.scene.bounds.eps == 0.03
+    # trained with the one cost training and planning share (tests/test_models.py checks the recipe)
+    assert ck.cost == CostConfig()
 
 
 def test_demo_plans_with_the_checkpoints_cost_unless_given_one():

@@ -22,7 +22,8 @@ from soijax.dynamics.checkpoint import load_checkpoint
 from soijax.planning.closed_loop import Controller, EpisodeLog, run_closed_loop
 from soijax.planning.mpc import PlannerConfig
 
-DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "demo_model.msgpack"
+# the bag's small model (experiments/make_models.sh bag small): quick to plan with on a CPU
+DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "models" / "bag-small.msgpack"
 
 
 def squeeze_and_turn(steps: int, approach: float = 0.01, lift: float = 0.004, turn: float = 0.08) -> np.ndarray:

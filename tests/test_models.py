@@ -1,0 +1,69 @@
+"""The models shipped in soijax/assets/models/: what experiments/make_models.sh makes, each on its object."""
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from soijax.costs import CostConfig
+from soijax.dynamics import ModelConfig, TrainConfig
+from soijax.dynamics.checkpoint import load_checkpoint
+from soijax.sim.objects import PRESETS
+from soijax.tasks.evaluation import MODELS, check_scene, default_model
+from soijax.tasks.servoing import DEMO_CHECKPOINT
+
+ROOT = Path(__file__).resolve().parent.parent
+RECIPE = ROOT / "experiments" / "make_models.sh"
+
+
+def _recipe_args():
+    """``{size: {"--model.hidden": "64", ...}}`` and the generate options, read from the recipe itself."""
+    text = RECIPE.read_text()
+    sizes = {}
+    for size, args in re.findall(r"^\s+(paper|small)\) args=\((.*?)\) ;;", text, re.M):
+        words = args.split()
+        sizes[size] = dict(zip(words[::2], words[1::2]))
+    gen = {k: v1 or v2 for k, v1, v2 in re.findall(r"--data\.(\w+) (?:\$\{\w+:-(\d+)\}|(\d+))", text)}
+    return sizes, gen
+
+
+def _shipped():
+    return sorted(MODELS.glob("*.msgpack"))
+
+
+def test_every_object_has_its_small_model_and_the_demo_uses_the_bags():
+    for obj in PRESETS:
+        assert default_model(obj, "small").exists()
+    assert DEMO_CHECKPOINT == default_model("bag", "small")
+
+
+@pytest.mark.parametrize("path", _shipped(), ids=lambda p: p.stem)
+def test_shipped_model_is_what_its_recipe_makes(path):
+    obj, size = path.stem.rsplit("-", 1)
+    sizes, gen = _recipe_args()
+    ck = load_checkpoint(path)
+    check_scene(ck, obj, path)  # the object's own scene and bounds
+    assert ck.scene.object == obj and ck.scene.n_particles == 64
+    want_m = ModelConfig(hidden=int(sizes[size].get("--model.hidden", ModelConfig().hidden)))
+    assert ck.model_config == want_m, "the model configuration the recipe gives"
+    t = ck.extra["train_config"]
+    want_t = TrainConfig(epochs=int(sizes[size].get("--train.epochs", TrainConfig().epochs)))
+    assert t["epochs"] == want_t.epochs and t["batch_size"] == want_t.batch_size
+    assert t["learning_rate"] == want_t.learning_rate and t["rollout_steps"] == want_t.rollout_steps
+    assert ck.cost == CostConfig() == want_t.cost, "one cost for training and planning"
+    assert re.fullmatch(r"[0-9a-f]{64}", ck.extra["dataset_fingerprint"])
+    history = json.loads(path.with_suffix(".history.json").read_text())
+    assert [h["epoch"] for h in history] == list(range(want_t.epochs)), "every epoch's history ships beside it"
+    best = min(history, key=lambda h: h["val"])
+    assert ck.extra["epoch"] == best["epoch"] and ck.extra["val_loss"] == pytest.approx(best["val"])
+    assert gen == {"n_episodes": "600", "actions_per_episode": "20", "frames_per_action": "6",
+                   "batch_size": "600", "seed": "0"}
+
+
+def test_a_model_is_refused_on_another_object():
+    ck = load_checkpoint(DEMO_CHECKPOINT)
+    with pytest.raises(ValueError, match="trained on bag .* not on the collar"):
+        check_scene(ck, "collar", DEMO_CHECKPOINT)
+    with pytest.raises(ValueError, match="records no scene"):
+        check_scene(ck._replace(scene=None), "bag", DEMO_CHECKPOINT)
