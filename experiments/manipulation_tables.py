@@ -520,6 +520,15 @@ def describe_planner(p: dict) -> str:
             f"L-BFGS steps ({p['linesearch']} line search)")
 
 
+def _shown(path: str) -> str:
+    """A path as the tables print it: relative to the working directory when inside it."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
     a = runner.args
     t0 = time.time()
@@ -535,7 +544,7 @@ def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
             models.setdefault(f"{m}/{c['object']}", c["model"])
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     cfg0 = first[0]["run_config"]  # as the log's header resolved it (backend, solver, batch)
-    model_line = "; ".join(f"{k}: `{v['path']}` (sha256 {v['sha256'][:12]}…)" for k, v in models.items())
+    model_line = "; ".join(f"{k}: `{_shown(v['path'])}` (sha256 {v['sha256'][:12]}…)" for k, v in models.items())
     png = out / f"{table}{suffix}.png"
     device = first[0]["device"]  # where the trials ran (the log's), not where the table is written
     title = (f"{TITLES[table]} ({METHODS[methods[0]].label}, perception {a.perception}, {a.trials} trials a case, "
