@@ -49,12 +49,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from manipulation_tables import (add_planner_args, base_planner, clean, device_kind, enable_cache,  # noqa: E402
-                                 model_path, planning_cost)
-
-from soijax.tasks import trials as trials_lib  # noqa: E402
-from soijax.tasks.evaluation import EvaluateConfig, check_scene, evaluate, file_digest, read_log  # noqa: E402
+from soijax.tasks import trials as trials_lib
+from soijax.tasks.evaluation import EvaluateConfig, check_scene, evaluate, file_digest, read_log
+from soijax.tasks.experiment import (add_planner_args, base_planner, clean, device_kind, enable_cache, model_path,
+                                     planning_cost)
 
 BUDGET_MS = 20.0
 PAPER_CHOICE = (6, 11)  # the paper's horizon and gradient steps

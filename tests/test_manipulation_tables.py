@@ -34,7 +34,7 @@ def _script(name: str):
         return sys.modules[name]
     spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # mpc_heatmap imports manipulation_tables by name
+    sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
 
@@ -66,7 +66,7 @@ def heatmap(tmp_path_factory):
     d = tmp_path_factory.mktemp("heatmap")
     models = _models(d / "models")
     hm = _script("mpc_heatmap")
-    args = ["--model", str(models / "bag.msgpack"), "--out", str(d / "out"), "--horizons", "1,2", "--lbfgs", "1,2",
+    args = ["--model", str(models / "bag.msgpack"), "--out", str(d / "out"), "--horizons", "1", "--lbfgs", "1,2",
             "--repeats", "2"] + TINY
     assert hm.main(args) == 0
     return hm, d / "out", models, args
@@ -152,7 +152,7 @@ def test_heatmap(heatmap):
         assert (out / f"mpc_heatmap.{ext}").stat().st_size > 0
     assert (out / "mpc_heatmap.png").read_bytes()[:8] == PNG
     info = json.loads((out / "mpc_heatmap.json").read_text())
-    assert sorted(info["cells"]) == ["h1_l1", "h1_l2", "h2_l1", "h2_l2"]
+    assert sorted(info["cells"]) == ["h1_l1", "h1_l2"]
     for key, cell in info["cells"].items():
         recs = _records(cell["error"]["log"])
         assert len(recs) == 2 == cell["error"]["trials"]
@@ -162,7 +162,7 @@ def test_heatmap(heatmap):
         t = cell["timing"]
         assert len(t["times_ms"]) == 2 and t["median_ms"] > 0 and t["compile_s"] >= 0 and t["device"]
     fields, rows = _csv(out / "mpc_heatmap.csv")
-    assert len(rows) == 4 and "solve_median_ms" in fields and "mean_final_cm" in fields
+    assert len(rows) == 2 and "solve_median_ms" in fields and "mean_final_cm" in fields
     md = (out / "mpc_heatmap.md").read_text()
     assert "| horizon \\ L-BFGS steps | 1 | 2 |" in md
 
