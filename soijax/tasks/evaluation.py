@@ -276,6 +276,17 @@ class _SceneView:
         return self._batch.gripper_pose()[self._i]
 
 
+# module level, so that every chunk of every run calls the same compiled functions
+_split = jax.jit(jax.vmap(jax.random.split))
+_shift = jax.jit(jax.vmap(shift))
+
+
+@jax.jit
+def _scene(state, targets, keys, warm, i):
+    """Scene ``i`` of batched solve inputs; ``i`` traced, so one compile serves every scene."""
+    return jax.tree.map(lambda x: x[i], (state, targets, keys, warm))
+
+
 def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_particles: int,
               observers=None, on_step=None, solver: str = "batch"):
     """Run the trials of ``chunk`` at once, one batched solve per step.
@@ -305,15 +316,13 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
 
     targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([t.key % (2**31) for t in chunk], jnp.int32))
-    split = jax.jit(jax.vmap(jax.random.split))
-    shift_b = jax.jit(jax.vmap(shift))
     warm = jnp.zeros((b, controller.planner.horizon, 8), jnp.float32)
     seen, truth = look()
     hist = [seen] * h
     parts, grips, resid = [truth], [plants.gripper_pose()], [plants.closing_residual().max(axis=1)]
     actions, solve_ms = [], []
     for _ in range(steps):
-        pair = split(keys)
+        pair = _split(keys)
         keys, sub = pair[:, 0], pair[:, 1]
         state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:], axis=1), jnp.float32),
                                    jnp.asarray(grips[-1], jnp.float32))
@@ -324,7 +333,7 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
             plan = jnp.stack([controller.solve(*_scene(state, targets, sub, warm, i)).actions for i in range(b)])
         a = np.asarray(plan[:, 0])
         solve_ms.append(1e3 * (time.perf_counter() - t0))
-        warm = shift_b(plan)
+        warm = _shift(plan)
         plants.step(a)
         seen, truth = look()
         hist.append(seen)
@@ -336,12 +345,6 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
             on_step()
     return (np.stack(parts, 1), np.stack(grips, 1), np.stack(actions, 1), np.array(solve_ms),
             np.stack(resid, 1))
-
-
-@jax.jit
-def _scene(state, targets, keys, warm, i):
-    """Scene ``i`` of batched solve inputs; ``i`` traced, so one compile serves every scene."""
-    return jax.tree.map(lambda x: x[i], (state, targets, keys, warm))
 
 
 class EvaluateResult(NamedTuple):
@@ -405,10 +408,9 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
     path = config.log_path()
     path.parent.mkdir(parents=True, exist_ok=True)
     header = _header(config, model_path, ckpt, planner, cost, batch, backend, solver)
-    log = read_log(path)
     if fresh and path.exists():
         path.unlink()
-        log = read_log(path)
+    log = read_log(path)
     if log["header"] is None:
         if log["trials"]:
             raise ValueError(f"{path} holds trials but no header line; move it away to start over")
