@@ -35,11 +35,11 @@ trials, which the paper does not (a mean over the successes alone hides the fail
 
 Methods
 -------
-Each row of a table is a method of :data:`METHODS` (``--method``, repeatable): today only
-``gnn``, the learned model with the MPC. A baseline (MSM, FEM, VS, G-DOOM) joins as one
-more :class:`Method` whose ``controller`` builds, for an object, something with
-``solve_batch``, ``planner`` and ``model_config.history`` that ``evaluate`` can drive;
-its logs go to ``<logs>/<method>/`` and its row appears in every table.
+Each row of a table is a method of :data:`METHODS` (``--method``, repeatable; ``--method
+paper`` is the paper's rows of each table): ``gnn``, the learned model with the MPC; the
+baselines ``msm``, ``fem`` and ``gdoom``, each a fitted model file planned by the same MPC
+on the same cost (:mod:`soijax.baselines`); and ``vs``, model-free visual servoing. Each
+method's logs go to ``<logs>/<method>/`` and its row appears in every table it is run for.
 
 Models: ``--model OBJ=PATH`` (repeatable), else ``--models DIR`` (``DIR/<obj>.msgpack``
 or ``DIR/<obj>-<size>.msgpack``), else the shipped ``soijax/assets/models/<obj>-<size>``
@@ -65,9 +65,9 @@ from typing import Callable, Dict, List, NamedTuple
 import jax
 import numpy as np
 
-from soijax.planning import Controller
 from soijax.tasks import trials as trials_lib
-from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary, read_log, summarize
+from soijax.tasks.evaluation import (EvaluateConfig, build_controller, default_model, evaluate, format_summary,
+                                     read_log, summarize)
 from soijax.tasks.experiment import (add_planner_args, base_planner, clean, device_kind, enable_cache, model_path,
                                      parse_models, planning_cost)
 
@@ -89,17 +89,23 @@ TITLES = {
 
 
 class Method(NamedTuple):
-    """A row of the tables: a label and how to build its controller for an object."""
+    """A row of the tables: its label, the controller (``mpc`` or ``vs``) and the MPC's model kind."""
 
     label: str
-    controller: Callable  # (object, checkpoint, planner, bounds, cost) -> controller
+    controller: str = "mpc"
+    model: str = "gnn"  # a kind of soijax.dynamics.interface.KINDS; ignored by vs
 
 
-def _gnn_controller(obj, ckpt, planner, bounds, cost):
-    return Controller(ckpt.model_config, ckpt.params, planner, bounds, cost)
-
-
-METHODS: Dict[str, Method] = {"gnn": Method("GNN (ours)", _gnn_controller)}
+METHODS: Dict[str, Method] = {
+    "gnn": Method("GNN (ours)"),
+    "msm": Method("MSM", model="msm"),
+    "fem": Method("FEM", model="fem"),
+    "gdoom": Method("G-DOOM (keypoints)", model="gdoom"),
+    "vs": Method("VS", controller="vs"),
+}
+# the paper's rows, in its order, for each table ("--method paper")
+PAPER_METHODS = {"preserve-bag": ["msm", "fem", "gnn"], "preserve-objects": ["vs", "msm", "fem", "gdoom", "gnn"],
+                 "servo": ["vs", "msm", "fem", "gdoom", "gnn"]}
 
 
 # ----------------------------------------------------------------------------- the paper's numbers
@@ -174,8 +180,7 @@ class Runner:
         self.done: Dict[Path, dict] = {}
 
     def case(self, method: str, obj: str, task: str) -> dict:
-        from soijax.dynamics.checkpoint import load_checkpoint
-        from soijax.sim.objects import preset
+        from soijax.dynamics.interface import load_model
 
         a = self.args
         log = log_path(Path(a.logs), method, obj, task, a.perception)
@@ -183,15 +188,21 @@ class Runner:
             return self.done[log]
         if a.from_logs:
             return self._from_log(method, obj, task, log)
-        path = model_path(obj, self.explicit, a.models, a.model_size)
-        ckpt = load_checkpoint(path)
-        planner, cost = base_planner(a), planning_cost(a, ckpt)
+        m = METHODS[method]
+        if m.controller == "vs":
+            path, cost = "", planning_cost(a, None)
+        else:
+            path = (model_path(obj, self.explicit, a.models, a.model_size) if m.model == "gnn"
+                    else default_model(obj, kind=m.model))
+            cost = planning_cost(a, load_model(path))
+        planner = base_planner(a)
         cfg = EvaluateConfig(task=task, object=obj, trials=a.trials, steps=a.steps, threshold=a.threshold,
                              seed=a.seed, model=str(path), out=str(log), batch=a.batch, backend=a.backend,
-                             solver=a.solver, perception=a.perception, planner=planner, cost=cost)
+                             solver=a.solver, perception=a.perception, planner=planner, cost=cost,
+                             controller=m.controller)
         key = (method, obj, str(path), planner, cost)
         if key not in self.controllers:
-            self.controllers[key] = METHODS[method].controller(obj, ckpt, planner, preset(obj).bounds, cost)
+            self.controllers[key] = build_controller(cfg)[0]
         if a.fresh and _calls_path(log).exists():
             _calls_path(log).unlink()
         t0 = time.time()
@@ -490,12 +501,23 @@ def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
     return info
 
 
+def table_methods(table: str, asked) -> List[str]:
+    """The rows of ``table``: ``--method`` in the order given, ``paper`` expanded to the paper's rows."""
+    out = []
+    for m in asked or ["gnn"]:
+        for k in (PAPER_METHODS[table] if m == "paper" else [m]):
+            if k not in out:
+                out.append(k)
+    return out
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", choices=sorted(TABLES) + ["all"], required=True)
-    ap.add_argument("--method", action="append", choices=sorted(METHODS), default=None,
-                    help="a row of the tables (repeatable); default: gnn")
+    ap.add_argument("--method", action="append", choices=sorted(METHODS) + ["paper"], default=None,
+                    help="a row of the tables (repeatable); paper: each table's rows in the paper (MSM, FEM and "
+                         "GNN; VS, MSM, FEM, G-DOOM and GNN); default: gnn")
     ap.add_argument("--trials", type=int, default=60, help="trials a case (the paper: 60)")
     ap.add_argument("--steps", type=int, default=20, help="control steps a trial")
     ap.add_argument("--threshold", type=float, default=0.05, help="success threshold, m")
@@ -519,10 +541,9 @@ def main(argv=None) -> int:
     args.argv = argv
     args.logs = args.logs or str(Path(args.out) / "logs")
     enable_cache()
-    methods = args.method or ["gnn"]
     runner = Runner(args)
     for table in (sorted(TABLES, key=list(TABLES).index) if args.table == "all" else [args.table]):
-        write_table(table, runner, methods)
+        write_table(table, runner, table_methods(table, args.method))
     return 0
 
 

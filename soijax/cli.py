@@ -1,4 +1,4 @@
-"""The ``soijax`` command: ``soijax demo | generate | train | evaluate | inspect``.
+"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | inspect``.
 
 Every subcommand's settings are dataclasses; each field is an option named by its
 dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
@@ -78,6 +78,31 @@ def _train(args) -> int:
     return 0
 
 
+def _fit(args) -> int:
+    import importlib
+    import inspect
+
+    from soijax.config import from_options
+    from soijax.dynamics.interface import KINDS
+    from soijax.fileio import atomic_write_bytes
+
+    if args.kind == "gnn":
+        raise ValueError("the GNN is trained with `soijax train DATASET --out PATH`; `soijax fit` fits the "
+                         "baselines (--kind msm, fem or gdoom)")
+    module = importlib.import_module(KINDS[args.kind].split(":")[0])
+    fit_default = inspect.signature(module.fit_dataset).parameters["fit"].default  # the kind's own budget
+    fcfg = from_options(args, "fit", fit_default)
+    out = Path(args.out or f"{args.kind}.msgpack")
+    result = module.fit_dataset(args.dataset, out, fit=fcfg, progress=not args.quiet)
+    history = out.with_suffix(".history.json")
+    if not history.exists():
+        atomic_write_bytes(history, json.dumps(result.history, indent=1).encode())
+    print(f"{args.kind}: held-out loss {100 * result.initial['test']:.3f} cm before fitting, {100 * result.test:.3f} cm "
+          f"after (validation {100 * result.best_val:.3f} cm at epoch {result.best_epoch}); {result.seconds:.0f} s; "
+          f"model {out}")
+    return 0
+
+
 def _evaluate(args) -> int:
     from soijax.config import from_options
     from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary
@@ -154,6 +179,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(p, "train", TrainConfig())
     p.set_defaults(func=_train)
 
+    from soijax.baselines.fitting import FitConfig
+
+    p = sub.add_parser("fit", help="fit a baseline dynamics model (mass-spring, FEM, keypoint graph) to a dataset",
+                       description="Fit a baseline model of soijax.baselines to a dataset's training split, on the "
+                                   "GNN's split and loss; writes a model file `soijax evaluate --eval.model PATH` "
+                                   "plans with. The --fit.* defaults shown are the generic ones; each kind starts "
+                                   "from its own budget (its fit_dataset's), and options given replace its fields.")
+    p.add_argument("dataset", help="dataset directory (from `soijax generate`)")
+    p.add_argument("--kind", required=True, choices=("msm", "fem", "gdoom"), help="which baseline")
+    p.add_argument("--out", default="", help="model file (default KIND.msgpack); its history goes beside it")
+    add_options(p, "fit", FitConfig())
+    p.set_defaults(func=_fit)
+
     from soijax.tasks.evaluation import EvaluateConfig
     from soijax.tasks.trials import task_names
 
@@ -162,7 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the trials of a manipulation task with a model, as a batch, logging each trial to a "
                     "JSONL file; a killed run resumes. Tasks: " + ", ".join(task_names()) + ". Objects: "
                     + ", ".join(PRESETS) + ". Example: soijax evaluate --eval.task servo:LO-SO --eval.object bag "
-                    "--eval.trials 60 --eval.model PATH")
+                    "--eval.trials 60 --eval.model PATH. Methods: --eval.model gnn|msm|fem|gdoom (the model "
+                    "shipped for the object, or a model file's path) with the MPC, or --eval.controller vs "
+                    "(model-free visual servoing).")
     p.add_argument("--fresh", action="store_true", help="start the log over instead of resuming it")
     add_options(p, "eval", EvaluateConfig())
     p.set_defaults(func=_evaluate)

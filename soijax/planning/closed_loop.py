@@ -12,7 +12,7 @@ was traced, which a test holds to one.
 from __future__ import annotations
 
 import time
-from typing import Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -34,12 +34,59 @@ def particle_cost(config: CostConfig):
     return stage_cost
 
 
+class ClosedLoopController(Protocol):
+    """What :func:`run_closed_loop` and :func:`soijax.tasks.evaluate` drive: any controller
+    that returns feasible actions (the MPC :class:`Controller`, or a model-free one such as
+    :class:`soijax.baselines.vs.VisualServo`).
+
+    ``memory`` is what the controller carries from one control step to the next, for one
+    scene (the MPC: its shifted previous plan; visual servoing: its Jacobian estimate).
+    ``act`` returns a :class:`~soijax.planning.mpc.PlanResult` whose ``actions[0]`` is
+    executed, and the next memory; ``act_batch`` does the same for ``B`` scenes (every
+    argument with a leading axis ``B``, the memory stacked).
+    """
+
+    planner: PlannerConfig
+    bounds: cons.Bounds
+    traces: int
+
+    @property
+    def history(self) -> int: ...
+
+    @property
+    def horizon(self) -> int: ...
+
+    def initial_memory(self) -> Any: ...
+
+    def act(self, obs: model_lib.DynState, target: jax.Array, key: jax.Array, memory) -> tuple: ...
+
+    def act_batch(self, obs: model_lib.DynState, targets: jax.Array, keys: jax.Array, memory) -> tuple: ...
+
+
+def stack_memory(memory, b: int):
+    """``b`` copies of one scene's memory, stacked on a leading axis."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), memory)
+
+
+def _as_model(model, n_particles: int):
+    """A :class:`~soijax.dynamics.interface.PlanningModel`; a bare ``ModelConfig`` is the GNN."""
+    from soijax.dynamics.interface import GNN
+
+    return GNN(model, n_particles) if isinstance(model, model_lib.ModelConfig) else model
+
+
 class Controller:
-    """A jitted MPC solve for one learned model; ``solve`` never retraces for equal shapes."""
+    """A jitted MPC solve for one dynamics model; ``solve`` never retraces for equal shapes.
+
+    ``model``: any :class:`~soijax.dynamics.interface.PlanningModel` (the GNN, a baseline),
+    or a :class:`~soijax.dynamics.model.ModelConfig`, which means the GNN. The planner
+    minimises the hybrid cost between the model's predicted ``points`` and the target's
+    ``target_points``; the observation is turned into the model's state inside the solve.
+    """
 
     def __init__(
         self,
-        model_config: model_lib.ModelConfig,
+        model,
         params,
         planner: PlannerConfig = PlannerConfig(),
         bounds: cons.Bounds = cons.Bounds(),
@@ -50,15 +97,19 @@ class Controller:
         over chunks of a ``vmap``), bounding memory; None: all scenes in one ``vmap``."""
         if scene_batch is not None and scene_batch < 1:
             raise ValueError(f"scene_batch must be >= 1 or None, got {scene_batch}")
-        self.model_config, self.params = model_config, params
+        self.model = model = _as_model(model, 128)
+        self.params = params
         self.planner, self.bounds, self.cost = planner, bounds, cost
         self.traces = 0
-        stage_cost = particle_cost(cost)
 
-        def _solve(params, state, grippers, target, key, warm):
+        def stage_cost(state, target_points):
+            return costs.hybrid(model.points(state), target_points, cost)
+
+        def _solve(params, obs, grippers, target, key, warm):
             self.traces += 1  # runs only while tracing
-            dynamics = lambda s, a: model_lib.step(model_config, params, s, a)  # noqa: E731
-            return plan(dynamics, stage_cost, state, grippers, target, key, planner, bounds, warm)
+            dynamics = lambda s, a: model.step(params, s, a)  # noqa: E731
+            return plan(dynamics, stage_cost, model.state(obs), grippers, model.target_points(target), key,
+                        planner, bounds, warm)
 
         self._solve = jax.jit(_solve)
         # many independent scenes at once (experiments, benchmarks): vmap over scenes
@@ -68,6 +119,19 @@ class Controller:
             def batched(params, *scenes):
                 return jax.lax.map(lambda scene: _solve(params, *scene), scenes, batch_size=scene_batch)
         self._batched = jax.jit(batched)
+
+    @property
+    def model_config(self):
+        """The GNN's :class:`~soijax.dynamics.model.ModelConfig` (for a GNN controller), else the model's config."""
+        return self.model.config
+
+    @property
+    def history(self) -> int:
+        return self.model.history
+
+    @property
+    def horizon(self) -> int:
+        return self.planner.horizon
 
     def solve(self, state: model_lib.DynState, target: jax.Array, key: jax.Array, warm: Optional[jax.Array] = None):
         if warm is None:
@@ -80,6 +144,22 @@ class Controller:
         if warm is None:
             warm = jnp.zeros((b, self.planner.horizon, 8), jnp.float32)
         return self._batched(self.params, states, states.grippers, targets, keys, warm)
+
+    # the closed-loop protocol: the memory is the warm start, the previous plan shifted by a step
+    def initial_memory(self) -> jax.Array:
+        return jnp.zeros((self.planner.horizon, 8), jnp.float32)
+
+    def act(self, obs: model_lib.DynState, target: jax.Array, key: jax.Array, memory):
+        res = self.solve(obs, target, key, memory)
+        return res, _shift(res.actions)
+
+    def act_batch(self, obs: model_lib.DynState, targets: jax.Array, keys: jax.Array, memory):
+        res = self.solve_batch(obs, targets, keys, memory)
+        return res, _shift_batch(res.actions)
+
+
+_shift = jax.jit(shift)
+_shift_batch = jax.jit(jax.vmap(shift))
 
 
 class EpisodeLog(NamedTuple):
@@ -124,7 +204,8 @@ def run_closed_loop(
     Args:
       plant: a stateful scene, :class:`soijax.sim.HostLoop` (C MuJoCo) or
         :class:`soijax.sim.MjxLoop`; it is advanced in place.
-      controller: the jitted MPC.
+      controller: any :class:`ClosedLoopController`: the jitted MPC :class:`Controller`, or a
+        model-free controller (visual servoing).
       target: (n, 3) target particles.
       observe: ``plant -> (n, 3)`` particles (e.g. perception); the simulator's
         ground truth when None.
@@ -133,7 +214,7 @@ def run_closed_loop(
         (:func:`soijax.perception.observer`, GPS with depth noise) instead of the
         ground truth; ignored when ``observe`` is given. Default None: ground truth.
     """
-    h = controller.model_config.history
+    h = controller.history
     if observe is None and perception is not None:
         from soijax.perception import observer
 
@@ -146,7 +227,7 @@ def run_closed_loop(
 
     target_j = jnp.asarray(target, jnp.float32)
     key = jax.random.PRNGKey(seed)
-    warm = None
+    memory = controller.initial_memory()
     o, t = look()
     obs, truth = [o], [t]
     hist = [obs[-1]] * h
@@ -162,10 +243,9 @@ def run_closed_loop(
         key, sub = jax.random.split(key)
         state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:]), jnp.float32), jnp.asarray(grips[-1], jnp.float32))
         t0 = time.perf_counter()
-        res: PlanResult = controller.solve(state, target_j, sub, warm)
+        res, memory = controller.act(state, target_j, sub, memory)
         a = np.asarray(res.actions[0])
         solve_ms.append((time.perf_counter() - t0) * 1e3)
-        warm = shift(res.actions)
         plant.step(a)
         o, t = look()
         obs.append(o)

@@ -39,12 +39,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from soijax.costs import CostConfig, hybrid_metric
-from soijax.planning.mpc import PlannerConfig, shift
+from soijax.planning.mpc import PlannerConfig
 from soijax.tasks import trials as trials_lib
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 MODELS = ASSETS / "models"
 PERCEPTION = ("none", "gps", "lps")
+MODEL_KINDS = ("gnn", "msm", "fem", "gdoom")
 
 # on two CPU cores the paper's solve (256 samples, 8 refined by 11 L-BFGS steps) of the
 # paper-sized model takes tens of seconds; this one, with the small model, about half a
@@ -52,6 +53,7 @@ PERCEPTION = ("none", "gps", "lps")
 # best 2 refined by 6 steps)
 CPU_PLANNER = PlannerConfig(horizon=4, samples=32, refine=2, lbfgs_steps=3)
 SOLVERS = ("auto", "batch", "each")
+CONTROLLERS = ("mpc", "vs")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,8 +67,15 @@ class EvaluateConfig:
       steps: control steps per trial.
       threshold: success threshold on the final hybrid distance, m (the paper's 5 cm).
       seed: the run's seed; trial ``i``'s own seed derives from it.
-      model: checkpoint path; empty: the model shipped for the object
-        (:func:`default_model`: paper-sized on an accelerator, small on a CPU).
+      model: the dynamics model the MPC plans with: a kind (``gnn``, ``msm``, ``fem``,
+        ``gdoom``: the file shipped for the object, :func:`default_model`; the GNN
+        paper-sized on an accelerator, small on a CPU) or a model file's path (any kind,
+        read by :func:`soijax.dynamics.interface.load_model`); empty: ``gnn``. Ignored by
+        ``controller="vs"``.
+      controller: ``"mpc"`` (the planner with ``model``) or ``"vs"`` (model-free visual
+        servoing, :mod:`soijax.baselines.vs`).
+      particles: particles a scene is observed with when the controller has no model file
+        to say (``vs``); 0: as many as the object's shipped GNN.
       out: the JSONL log; empty: ``runs/evaluate/<object>_<task>[_<perception>].jsonl``.
       batch: trials run at once (fixed chunks); 0: all of them on an accelerator, 4 on a CPU.
       backend: simulator, ``"auto"`` (MJX on an accelerator, C MuJoCo on a CPU),
@@ -96,6 +105,8 @@ class EvaluateConfig:
     planner: Optional[PlannerConfig] = None
     cost: Optional[CostConfig] = None
     solver: str = "auto"
+    controller: str = "mpc"
+    particles: int = 0
 
     def __post_init__(self):
         trials_lib.parse(self.task)
@@ -113,6 +124,10 @@ class EvaluateConfig:
             raise ValueError(f"EvaluateConfig.perception must be one of {PERCEPTION}, got {self.perception!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"EvaluateConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"EvaluateConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if self.particles < 0:
+            raise ValueError(f"EvaluateConfig.particles must be >= 0 (0: the model's), got {self.particles}")
         if self.backend not in ("auto", "mujoco", "mjx"):
             raise ValueError(f"EvaluateConfig.backend must be auto, mujoco or mjx, got {self.backend!r}")
 
@@ -124,16 +139,41 @@ class EvaluateConfig:
         if self.out:
             return Path(self.out)
         tail = "" if self.perception == "none" else f"_{self.perception}"
-        return Path("runs") / "evaluate" / f"{self.object}_{self.task.replace(':', '_')}{tail}.jsonl"
+        method = self.method
+        head = "" if method == "gnn" else f"{method}_"
+        return Path("runs") / "evaluate" / f"{head}{self.object}_{self.task.replace(':', '_')}{tail}.jsonl"
+
+    @property
+    def method(self) -> str:
+        """``vs``, or the model kind the MPC plans with (a path's kind is read from the file)."""
+        if self.controller == "vs":
+            return "vs"
+        if not self.model or self.model in MODEL_KINDS:
+            return self.model or "gnn"
+        from soijax.dynamics.interface import load_model
+
+        return load_model(self.model).model.kind
 
 
 def on_accelerator() -> bool:
     return jax.default_backend() != "cpu"
 
 
-def default_model(obj: str, size: str = "auto") -> Path:
-    """The checkpoint shipped for object ``obj``: ``size`` ``"paper"`` (hidden 300),
-    ``"small"`` (hidden 64, what a CPU runs quickly) or ``"auto"`` (paper on an accelerator)."""
+def default_model(obj: str, size: str = "auto", kind: str = "gnn") -> Path:
+    """The model file shipped for object ``obj``.
+
+    ``kind`` ``"gnn"``: ``size`` ``"paper"`` (hidden 300), ``"small"`` (hidden 64, what a CPU
+    runs quickly) or ``"auto"`` (paper on an accelerator). The baselines (``msm``, ``fem``,
+    ``gdoom``) are shipped in one size, ``<obj>-<kind>.msgpack``.
+    """
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; known: {', '.join(MODEL_KINDS)}")
+    if kind != "gnn":
+        path = MODELS / f"{obj}-{kind}.msgpack"
+        if not path.exists():
+            raise FileNotFoundError(f"no {kind} model is shipped for {obj!r} ({path}); fit one with "
+                                    f"`soijax fit DATASET --fit.kind {kind} --out PATH` and pass --eval.model PATH")
+        return path
     if size == "auto":
         size = "paper" if on_accelerator() else "small"
     if size not in ("paper", "small"):
@@ -278,13 +318,12 @@ class _SceneView:
 
 # module level, so that every chunk of every run calls the same compiled functions
 _split = jax.jit(jax.vmap(jax.random.split))
-_shift = jax.jit(jax.vmap(shift))
 
 
 @jax.jit
-def _scene(state, targets, keys, warm, i):
+def _scene(state, targets, keys, memory, i):
     """Scene ``i`` of batched solve inputs; ``i`` traced, so one compile serves every scene."""
-    return jax.tree.map(lambda x: x[i], (state, targets, keys, warm))
+    return jax.tree.map(lambda x: x[i], (state, targets, keys, memory))
 
 
 def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_particles: int,
@@ -303,8 +342,10 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
     """
     from soijax.dynamics import model as model_lib
 
+    from soijax.planning.closed_loop import stack_memory
+
     b = len(chunk)
-    h = controller.model_config.history
+    h = controller.history
     plants.set_states(np.stack([t.start_state for t in chunk]))
 
     def look():
@@ -316,7 +357,7 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
 
     targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([t.key % (2**31) for t in chunk], jnp.int32))
-    warm = jnp.zeros((b, controller.planner.horizon, 8), jnp.float32)
+    memory = stack_memory(controller.initial_memory(), b)
     seen, truth = look()
     hist = [seen] * h
     parts, grips, resid = [truth], [plants.gripper_pose()], [plants.closing_residual().max(axis=1)]
@@ -328,12 +369,14 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
                                    jnp.asarray(grips[-1], jnp.float32))
         t0 = time.perf_counter()
         if solver == "batch":
-            plan = controller.solve_batch(state, targets, sub, warm).actions
+            res, memory = controller.act_batch(state, targets, sub, memory)
+            first = res.actions[:, 0]
         else:
-            plan = jnp.stack([controller.solve(*_scene(state, targets, sub, warm, i)).actions for i in range(b)])
-        a = np.asarray(plan[:, 0])
+            outs = [controller.act(*_scene(state, targets, sub, memory, i)) for i in range(b)]
+            first = jnp.stack([r.actions[0] for r, _ in outs])
+            memory = jax.tree.map(lambda *m: jnp.stack(m), *[m for _, m in outs])
+        a = np.asarray(first)
         solve_ms.append(1e3 * (time.perf_counter() - t0))
-        warm = _shift(plan)
         plants.step(a)
         seen, truth = look()
         hist.append(seen)
@@ -354,26 +397,67 @@ class EvaluateResult(NamedTuple):
     ran: int  # trials run by this call (the rest were in the log already)
 
 
-def _header(config: EvaluateConfig, model_path, ckpt, planner, cost, batch, backend, solver) -> dict:
+def _header(config: EvaluateConfig, model_info: dict, scene, planner, cost, batch, backend, solver) -> dict:
     import soijax
 
+    cfg = {"task": config.task, "object": config.object, "trials": config.trials, "steps": config.steps,
+           "threshold": config.threshold, "seed": config.seed, "batch": batch, "backend": backend,
+           "solver": solver, "perception": config.perception, "planner": dataclasses.asdict(planner),
+           "cost": cost.to_dict()}
+    if config.controller != "mpc":  # logs from before other controllers existed stay resumable
+        cfg["controller"] = config.controller
     return {
-        "kind": "header", "format": 1,
-        "config": {"task": config.task, "object": config.object, "trials": config.trials, "steps": config.steps,
-                   "threshold": config.threshold, "seed": config.seed, "batch": batch, "backend": backend,
-                   "solver": solver,
-                   "perception": config.perception, "planner": dataclasses.asdict(planner), "cost": cost.to_dict()},
-        "model": {"path": str(model_path), "sha256": file_digest(model_path),
-                  "config": dataclasses.asdict(ckpt.model_config),
-                  "dataset_fingerprint": (ckpt.extra or {}).get("dataset_fingerprint")},
-        "scene": ckpt.scene.to_dict(), "task_spec": dataclasses.asdict(config.task_spec),
+        "kind": "header", "format": 1, "config": cfg, "model": model_info,
+        "scene": scene.to_dict(), "task_spec": dataclasses.asdict(config.task_spec),
         "soijax": getattr(soijax, "__version__", "?"), "jax": jax.__version__,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 
 
+def _model_info(path, fitted) -> dict:
+    info = {"path": str(path), "sha256": file_digest(path), "config": dataclasses.asdict(fitted.model.config),
+            "dataset_fingerprint": (fitted.extra or {}).get("dataset_fingerprint")}
+    if fitted.model.kind != "gnn":  # a GNN's header reads as it did before other kinds existed
+        info["kind"] = fitted.model.kind
+    return info
+
+
+def build_controller(config: EvaluateConfig, planner=None, cost=None):
+    """``(controller, model_info, scene, n_particles, planner, cost)`` for ``config``: the MPC with
+    its model (checked against the object), or visual servoing."""
+    from soijax.dynamics.interface import load_model
+    from soijax.planning.closed_loop import Controller
+    from soijax.sim.objects import preset
+
+    obj = preset(config.object)
+    planner = planner or config.planner or (PlannerConfig() if on_accelerator() else CPU_PLANNER)
+    if config.controller == "vs":
+        from soijax.baselines.vs import VisualServo, VSConfig
+        from soijax.dynamics.checkpoint import load_checkpoint
+
+        reference = load_checkpoint(default_model(config.object))  # the scene (and particle count) trials use
+        n = config.particles or reference.scene.n_particles
+        scene = dataclasses.replace(reference.scene, n_particles=n)
+        vs_config = VSConfig()
+        cost = cost or config.cost or CostConfig()
+        info = {"kind": "vs", "path": None, "sha256": None, "config": dataclasses.asdict(vs_config)}
+        return VisualServo(vs_config, obj.bounds, n), info, scene, n, planner, cost
+    model = config.model or "gnn"
+    path = default_model(config.object, kind=model) if model in MODEL_KINDS else Path(model)
+    fitted = load_model(path)
+    check_scene(fitted, config.object, path)
+    n = fitted.scene.n_particles
+    if config.particles and config.particles != n:
+        raise ValueError(f"{path} was fitted on {n} particles a scene, not the {config.particles} asked for "
+                         f"(EvaluateConfig.particles); leave it at 0")
+    cost = cost or config.cost or fitted.cost or CostConfig()
+    controller = Controller(fitted.model, fitted.params, planner, obj.bounds, cost)
+    return controller, _model_info(path, fitted), fitted.scene, n, planner, cost
+
+
 def _same_run(a: dict, b: dict) -> bool:
-    return a["config"] == b["config"] and a["model"]["sha256"] == b["model"]["sha256"]
+    return (a["config"] == b["config"] and a["model"]["sha256"] == b["model"]["sha256"]
+            and a["model"].get("kind") == b["model"].get("kind"))
 
 
 def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False, echo=print,
@@ -383,18 +467,11 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
     ``controller``: a :class:`~soijax.planning.Controller` to reuse across calls (it must be
     the model of ``config``; its compiled solve is kept), else one is built.
     """
-    from soijax.dynamics.checkpoint import load_checkpoint
-    from soijax.planning.closed_loop import Controller
     from soijax.sim.batch import make_batch
     from soijax.sim.objects import preset
 
     obj = preset(config.object)
-    model_path = Path(config.model) if config.model else default_model(config.object)
-    ckpt = load_checkpoint(model_path)
-    check_scene(ckpt, config.object, model_path)
-    n = ckpt.scene.n_particles
-    planner = config.planner or (PlannerConfig() if on_accelerator() else CPU_PLANNER)
-    cost = config.cost or ckpt.cost or CostConfig()
+    built, model_info, scene, n, planner, cost = build_controller(config)
     batch = config.batch or (config.trials if on_accelerator() else 4)
     batch = min(batch, config.trials)
     solver = config.solver
@@ -407,7 +484,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
 
     path = config.log_path()
     path.parent.mkdir(parents=True, exist_ok=True)
-    header = _header(config, model_path, ckpt, planner, cost, batch, backend, solver)
+    header = _header(config, model_info, scene, planner, cost, batch, backend, solver)
     if fresh and path.exists():
         path.unlink()
     log = read_log(path)
@@ -422,13 +499,14 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
     todo = [k for k in range(0, config.trials, batch)
             if any(i not in done for i in range(k, min(k + batch, config.trials)))]
     ran = 0
-    if controller is not None and (controller.planner != planner or controller.cost != cost
-                                   or controller.bounds != obj.bounds):
+    if controller is not None and (getattr(controller, "planner", None) != getattr(built, "planner", None)
+                                   or getattr(controller, "cost", None) != getattr(built, "cost", None)
+                                   or controller.bounds != obj.bounds or type(controller) is not type(built)):
         raise ValueError("the controller passed to evaluate plans with other settings than the run's (planner, cost "
                          "or bounds); build it from the same EvaluateConfig, or pass none")
     if todo:
         if controller is None:
-            controller = Controller(ckpt.model_config, ckpt.params, planner, obj.bounds, cost)
+            controller = built
         plants = make_batch(backend, obj.loop, obj.sim, batch)
         bar = None
         if progress:
@@ -476,18 +554,19 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
 
 def _warm_up(controller, chunk, n, batch, solver) -> None:
     from soijax.dynamics import model as model_lib
+    from soijax.planning.closed_loop import stack_memory
 
-    h = controller.model_config.history
+    h = controller.history
     p = jnp.asarray(np.stack([t.start_particles for t in chunk]), jnp.float32)
     state = model_lib.DynState(jnp.repeat(p[:, None], h, axis=1), jnp.asarray(np.stack([t.start_grippers for t in chunk]),
                                                                               jnp.float32))
     targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch))
-    warm = jnp.zeros((batch, controller.planner.horizon, 8), jnp.float32)
+    memory = stack_memory(controller.initial_memory(), batch)
     if solver == "batch":
-        jax.block_until_ready(controller.solve_batch(state, targets, keys, warm).actions)
+        jax.block_until_ready(controller.act_batch(state, targets, keys, memory)[0].actions)
     else:  # the same calls as run_chunk's, so that no compile is left for the timed steps
-        jax.block_until_ready(controller.solve(*_scene(state, targets, keys, warm, 0)).actions)
+        jax.block_until_ready(controller.act(*_scene(state, targets, keys, memory, 0))[0].actions)
 
 
 # ----------------------------------------------------------------------------- the numbers

@@ -47,7 +47,8 @@ def base_planner(args) -> PlannerConfig:
 
 
 def planning_cost(args, ckpt) -> CostConfig:
-    cost = ckpt.cost or CostConfig()
+    """The model's own cost (``ckpt``: a checkpoint or model file; None: the default cost), with the overrides."""
+    cost = (ckpt.cost if ckpt is not None else None) or CostConfig()
     if getattr(args, "sinkhorn_iterations", None) is not None:
         cost = dataclasses.replace(cost, sinkhorn_iterations=args.sinkhorn_iterations)
     return cost
