@@ -96,6 +96,9 @@ def load_checkpoint(path) -> Checkpoint:
     except UnsupportedVersion as e:
         if e.found == 1:
             raise ValueError(_v1_message(path)) from None
+        if e.found == 3:  # a baseline's model file (soijax.dynamics.interface.save_model), not a GNN
+            raise ValueError(f"{path} is a baseline's model file, not a GNN checkpoint; read it with "
+                             f"soijax.dynamics.interface.load_model (soijax evaluate --eval.model reads both)") from None
         raise
     try:
         config = from_dict(ModelConfig, json.loads(payload["model_config"]))

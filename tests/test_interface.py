@@ -1,0 +1,142 @@
+"""The dynamics-model interface: any PlanningModel is planned, closed-loop run and fitted like the GNN.
+
+A toy model (the loop translated by a fitted fraction of the grippers' mean motion) stands
+in for a baseline, so that these tests check the interface, not a baseline's physics.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from soijax import constraints as cons
+from soijax.baselines import FitConfig, fit, ring_nodes, ring_particles
+from soijax.costs import CostConfig
+from soijax.data import GenerateConfig, generate, load_dataset
+from soijax.dynamics import ModelConfig
+from soijax.dynamics.interface import GNN, PlanningModel, load_model, save_model
+from soijax.dynamics.model import DynState, apply_action, init_params
+from soijax.planning import Controller, PlannerConfig, run_closed_loop
+from soijax.sim.host import HostLoop
+from soijax.sim.objects import preset
+
+N = 16
+PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1)
+COST = CostConfig(sinkhorn_iterations=5)
+
+
+@dataclasses.dataclass(frozen=True)
+class Follow:
+    """The loop moves rigidly by ``gain`` × the grippers' mean translation."""
+
+    n_particles: int = N
+    kind = "follow"
+    config = None
+    history = 1
+
+    def init_params(self, key):
+        return {"gain": jnp.zeros(())}
+
+    def state(self, obs):
+        return DynState(obs.particles[-1:], obs.grippers)
+
+    def step(self, params, state, action):
+        move = 0.5 * (action[:3] + action[4:7])
+        return DynState(state.particles + params["gain"] * move, apply_action(state.grippers, action))
+
+    def points(self, state):
+        return state.particles[-1]
+
+    def target_points(self, target):
+        return target
+
+    def grippers(self, state):
+        return state.grippers
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data") / "ds"
+    p = preset("bag")
+    cfg = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=N, seed=5,
+                         loop=p.loop, sim=p.sim, bounds=p.bounds, object="bag")
+    generate(cfg, str(d), progress=False)
+    return load_dataset(str(d))
+
+
+def test_models_satisfy_the_protocol():
+    assert isinstance(Follow(), PlanningModel)
+    assert isinstance(GNN(ModelConfig(hidden=8)), PlanningModel)
+
+
+def test_fit_beats_the_initial_parameters_on_held_out_episodes(dataset):
+    p, g, a = dataset.action_frames()
+    res = fit(Follow(), p, g, a, FitConfig(epochs=6, batch_size=4, learning_rate=0.2, cost=COST), progress=False)
+    assert res.test < res.initial["test"]
+    assert res.best_epoch >= 1 and float(res.params["gain"]) > 0.2  # the loop does follow its grippers
+    assert len(res.history) == 6 and all(np.isfinite(h["val"]) for h in res.history)
+
+
+def test_fit_config_validates():
+    with pytest.raises(ValueError, match="FitConfig.epochs"):
+        FitConfig(epochs=0)
+    with pytest.raises(ValueError, match="FitConfig.learning_rate"):
+        FitConfig(learning_rate=0.0)
+
+
+def test_controller_plans_any_model_in_the_closed_loop():
+    """The MPC plans the toy model's step; the executed actions satisfy the bounds; no retrace."""
+    obj = preset("bag")
+    plant = HostLoop(obj.loop, obj.sim)
+    start = plant.particles(N)
+    target = start + np.array([0.03, 0.0, 0.0])
+    model = Follow()
+    ctrl = Controller(model, {"gain": jnp.ones(())}, PLANNER, obj.bounds, COST)
+    log = run_closed_loop(plant, ctrl, target, 3, N, seed=0)
+    assert ctrl.traces == 1
+    assert cons.is_feasible(obj.bounds, log.grippers[0], log.actions)
+    # the grippers' mean motion, which is all the toy model sees, goes towards +x, where the target is
+    assert (log.actions[:, 0] + log.actions[:, 4]).sum() > 0
+
+
+def test_gnn_through_the_interface_plans_as_before():
+    """Controller(ModelConfig) and Controller(GNN(ModelConfig)) are the same solve."""
+    mcfg = ModelConfig(hidden=8, propagation_steps=1)
+    params = init_params(mcfg, jax.random.PRNGKey(0), N)
+    obj = preset("bag")
+    plant = HostLoop(obj.loop, obj.sim)
+    obs = DynState(jnp.asarray(plant.particles(N), jnp.float32)[None], jnp.asarray(plant.gripper_pose(), jnp.float32))
+    target = obs.particles[0] + 0.02
+    key = jax.random.PRNGKey(3)
+    a = Controller(mcfg, params, PLANNER, obj.bounds, COST).solve(obs, target, key)
+    b = Controller(GNN(mcfg, N), params, PLANNER, obj.bounds, COST).solve(obs, target, key)
+    np.testing.assert_array_equal(np.asarray(a.actions), np.asarray(b.actions))
+
+
+def test_model_files_round_trip(tmp_path, dataset):
+    mcfg = ModelConfig(hidden=8, propagation_steps=1)
+    params = init_params(mcfg, jax.random.PRNGKey(0), N)
+    path = save_model(tmp_path / "g.msgpack", GNN(mcfg, N), params, scene=dataset.scene, cost=COST)
+    fm = load_model(path)
+    assert fm.model == GNN(mcfg, N) and fm.cost == COST and fm.scene == dataset.scene
+    jax.tree.map(np.testing.assert_array_equal, fm.params, params)
+    bad = tmp_path / "bad.msgpack"
+    bad.write_bytes(path.read_bytes()[:50])
+    with pytest.raises(ValueError):
+        load_model(bad)
+
+
+def test_ring_nodes_ignore_the_particles_order():
+    th = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    p = np.stack([0.15 * np.cos(th), 0.06 * np.sin(th) + 0.3, 0.5 + 0.01 * np.sin(2 * th)], 1).astype(np.float32)
+    perm = np.random.default_rng(0).permutation(64)
+    a = ring_nodes(jnp.asarray(p), 12)
+    b = ring_nodes(jnp.asarray(p[perm]), 12)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    # the nodes lie on the loop, and the particles resampled from them cover it evenly
+    d = np.linalg.norm(np.asarray(a)[:, None] - p[None], axis=-1).min(axis=1)
+    assert d.max() < 0.01
+    q = np.asarray(ring_particles(ring_nodes(jnp.asarray(p), 32), 64))  # chords of 32 nodes: sagitta < 1 cm
+    assert q.shape == (64, 3) and np.linalg.norm(q[:, None] - p[None], axis=-1).min(axis=1).max() < 0.01
