@@ -44,6 +44,14 @@ def _converter(default: Any, annotation: Any):
     return type(default)
 
 
+def _metavar(default: Any, annotation: Any) -> str:
+    """What an option takes, for the help: its type's name (``Optional[int]``: INT, not NONETYPE)."""
+    if default is None:
+        inner = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return inner[0].__name__.upper() if len(inner) == 1 and isinstance(inner[0], type) else "VALUE"
+    return type(default).__name__.upper()
+
+
 def _optional_dataclass(annotation):
     """``X`` for an annotation ``Optional[X]`` with ``X`` a dataclass, else None."""
     if typing.get_origin(annotation) is not typing.Union:
@@ -74,8 +82,8 @@ def add_options(parser: argparse.ArgumentParser, name: str, instance, _note: str
             continue
         shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
         group.add_argument(
-            f"--{dotted}", dest=dotted, type=_converter(value, ann), default=None, metavar=type(value).__name__.upper(),
-            help=f"default: {shown}",
+            f"--{dotted}", dest=dotted, type=_converter(value, ann), default=None, metavar=_metavar(value, ann),
+            help=f"default: {shown}" + (" (none/auto: unset)" if value is None else ""),
         )
 
 

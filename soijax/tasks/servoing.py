@@ -18,7 +18,6 @@ import numpy as np
 from soijax import constraints as cons
 from soijax import sim as sim_lib
 from soijax.costs import CostConfig
-from soijax.dynamics.checkpoint import load_checkpoint
 from soijax.planning.closed_loop import Controller, EpisodeLog, run_closed_loop
 from soijax.planning.mpc import PlannerConfig
 
@@ -54,7 +53,11 @@ class DemoConfig:
     """The closed-loop servoing demo.
 
     Attributes:
-      checkpoint: model file; empty means the one shipped in the package.
+      checkpoint: model file (any kind); empty means the one shipped in the package for ``model``.
+      model: the dynamics model the MPC plans with when ``checkpoint`` is empty: ``gnn``
+        (the shipped small bag model), or a baseline's shipped bag model, ``msm``, ``fem``
+        or ``gdoom`` (:mod:`soijax.baselines`).
+      controller: ``mpc`` (the planner with the model) or ``vs`` (model-free visual servoing).
       steps: control steps of the closed loop (10 per second of simulated time).
       target_steps: scripted actions that make the target shape.
       threshold: success threshold on the hybrid distance, m.
@@ -73,6 +76,8 @@ class DemoConfig:
     """
 
     checkpoint: str = ""
+    model: str = "gnn"
+    controller: str = "mpc"
     steps: int = 20
     target_steps: int = 10
     threshold: float = 0.05
@@ -84,6 +89,17 @@ class DemoConfig:
     # stays well under a minute on two CPU cores; the GPU benchmarks use the paper's
     planner: PlannerConfig = PlannerConfig(samples=64, refine=2, lbfgs_steps=6)
     cost: Optional[CostConfig] = None
+
+    def __post_init__(self):
+        if self.model not in ("gnn", "msm", "fem", "gdoom"):
+            raise ValueError(f"DemoConfig.model must be gnn, msm, fem or gdoom, got {self.model!r}")
+        if self.controller not in ("mpc", "vs"):
+            raise ValueError(f"DemoConfig.controller must be mpc or vs, got {self.controller!r}")
+        for name in ("steps", "target_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.threshold > 0:
+            raise ValueError(f"DemoConfig.threshold must be positive, got {self.threshold}")
 
 
 def planning_cost(config: DemoConfig, ckpt) -> CostConfig:
@@ -110,9 +126,18 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     """Servo the loop from its rest shape to a scripted target; print numbers, write a PNG."""
     from soijax.viz import loops_gif, loops_png
 
+    from soijax.dynamics.interface import load_model
+
     t0 = time.time()
-    path = Path(config.checkpoint) if config.checkpoint else DEMO_CHECKPOINT
-    ckpt = load_checkpoint(path)
+    if config.checkpoint:
+        path = Path(config.checkpoint)
+    elif config.model == "gnn" or config.controller == "vs":  # vs: the GNN's file says the scene
+        path = DEMO_CHECKPOINT
+    else:
+        from soijax.tasks.evaluation import default_model
+
+        path = default_model("bag", kind=config.model)
+    ckpt = load_model(path)
     if ckpt.scene is None:  # a model only knows the scene it learned: no guessing
         raise ValueError(f"{path} does not record the scene it was trained on, so the demo cannot know which "
                          f"loop to servo; train it with `soijax train` (which records the dataset's scene) or "
@@ -120,8 +145,9 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     scene = ckpt.scene
     n = scene.n_particles
     bounds = scene.bounds
-    echo(f"model: {path.name} (hidden {ckpt.model_config.hidden}, history {ckpt.model_config.history}), "
-         f"scene: {scene.loop.n_links}-link loop, {n} particles, simulator: {config.backend}")
+    what = ("model-free visual servoing" if config.controller == "vs" else
+            f"{ckpt.model.kind} model {path.name} (history {ckpt.model.history})")
+    echo(f"controller: {what}; scene: {scene.loop.n_links}-link loop, {n} particles, simulator: {config.backend}")
     plant = sim_lib.make_plant(config.backend, scene.loop, scene.sim)
     target_actions = squeeze_and_turn(config.target_steps)
     if not cons.is_feasible(bounds, plant.gripper_pose(), target_actions):
@@ -132,7 +158,12 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     echo(f"planning cost ({source}): "
          f"{cost.alpha}·CD + {cost.beta}·EMD, {cost.chamfer} Chamfer, {cost.reduction}, "
          f"Sinkhorn {cost.sinkhorn_solver} {cost.sinkhorn_iterations} it., ε {cost.sinkhorn_epsilon} m")
-    controller = Controller(ckpt.model_config, ckpt.params, config.planner, bounds, cost)
+    if config.controller == "vs":
+        from soijax.baselines.vs import VisualServo, VSConfig
+
+        controller = VisualServo(VSConfig(), bounds, n)
+    else:
+        controller = Controller(ckpt.model, ckpt.params, config.planner, bounds, cost)
     perception = None
     if config.perception:
         from soijax.perception import PerceptionConfig
