@@ -1,4 +1,4 @@
-"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | inspect``.
+"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | plan | inspect``.
 
 Every subcommand's settings are dataclasses; each field is an option named by its
 dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
@@ -114,6 +114,88 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _read_points(path: str, what: str, n: int):
+    """(n, 3) float32 points from a ``.npy`` file, or the ``what`` array of an ``.npz``; checked."""
+    import numpy as np
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no {what} file at {p}")
+    try:
+        data = np.load(p, allow_pickle=False)
+    except (OSError, EOFError, ValueError) as e:  # numpy's errors for a foreign or truncated file
+        raise ValueError(f"{p} is not a readable .npy or .npz array file ({type(e).__name__}); save the {what} with "
+                         f"numpy.save") from None
+    if isinstance(data, np.lib.npyio.NpzFile):
+        if what not in data.files:
+            raise ValueError(f"{p} holds {sorted(data.files)}, no array named {what!r}")
+        data = data[what]
+    a = np.asarray(data, np.float64)
+    if a.shape != (n, 3):
+        raise ValueError(f"{p}: the {what} must be ({n}, 3) points (the model's particle count), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{p}: the {what} holds NaN or infinite values")
+    return a.astype(np.float32)
+
+
+def _plan(args) -> int:
+    import time
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from soijax.config import from_options
+    from soijax.dynamics.interface import load_model
+    from soijax.dynamics.model import DynState
+    from soijax.planning import Controller, PlannerConfig
+    from soijax.sim import make_plant
+    from soijax.tasks.evaluation import CPU_PLANNER, on_accelerator
+
+    fitted = load_model(args.model)
+    if fitted.scene is None:
+        raise ValueError(f"{args.model} records no scene, so its bounds and particle count are unknown")
+    scene, n = fitted.scene, fitted.scene.n_particles
+    planner = from_options(args, "planner", PlannerConfig() if on_accelerator() else CPU_PLANNER)
+    target = _read_points(args.target, "target", n)
+    if args.observation:
+        obs = _read_points(args.observation, "particles", n)
+        grip = np.load(args.observation)["grippers"] if args.observation.endswith(".npz") else None
+        if grip is None or np.shape(grip) != (2, 4) or not np.all(np.isfinite(grip)):
+            raise ValueError(f"{args.observation}: an observation is an .npz with particles (n, 3) and grippers (2, 4)")
+    else:  # the scene at rest
+        plant = make_plant("mujoco", scene.loop, scene.sim)
+        obs, grip = plant.particles(n).astype(np.float32), plant.gripper_pose()
+    controller = Controller(fitted.model, fitted.params, planner, scene.bounds, fitted.cost)
+    state = DynState(jnp.broadcast_to(jnp.asarray(obs), (controller.history, n, 3)), jnp.asarray(grip, jnp.float32))
+    key = jax.random.PRNGKey(args.seed)
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(controller.solve(state, jnp.asarray(target), key))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for k in range(args.repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(controller.solve(state, jnp.asarray(target), jax.random.fold_in(key, k)).actions)
+        times.append(1e3 * (time.perf_counter() - t0))
+    actions = np.asarray(res.actions)
+    print(f"{fitted.model.kind} model {args.model}: {planner.samples} samples, horizon {planner.horizon}, "
+          f"{planner.refine} refined by {planner.lbfgs_steps} L-BFGS steps")
+    print(f"planned cost {float(res.cost):.5f} (best sample {float(res.shooting_cost):.5f}), gradient norm "
+          f"{float(res.grad_norm):.2e}, converged {bool(res.converged)}")
+    print("first action (dx dy dz dyaw per gripper): " + " ".join(f"{v:+.4f}" for v in actions[0]))
+    timing = f"median {np.median(times):.1f} ms over {len(times)} solves" if times else "no timed repeats"
+    print(f"solve: first {compile_s:.1f} s (compile), then {timing} on {jax.devices()[0].device_kind}")
+    if args.out:
+        from soijax.fileio import atomic_write_bytes
+
+        atomic_write_bytes(args.out, json.dumps({
+            "actions": actions.tolist(), "cost": float(res.cost), "shooting_cost": float(res.shooting_cost),
+            "converged": bool(res.converged), "grippers": np.asarray(res.grippers).tolist(),
+            "compile_s": compile_s, "solve_ms": times, "device": jax.devices()[0].device_kind}, indent=1).encode())
+        print(f"result: {args.out}")
+    return 0
+
+
 def _inspect(args) -> int:
     import numpy as np
 
@@ -206,6 +288,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true", help="start the log over instead of resuming it")
     add_options(p, "eval", EvaluateConfig())
     p.set_defaults(func=_evaluate)
+
+    from soijax.planning import PlannerConfig
+
+    p = sub.add_parser("plan", help="one MPC solve from a model file and a target file; prints the plan and its timing",
+                       description="One solve of the planner: the model file's model (any kind), a target of "
+                                   "(n, 3) particles (.npy, or the 'target' array of an .npz), from an observation "
+                                   "(.npz with 'particles' (n, 3) and 'grippers' (2, 4)) or the scene at rest. "
+                                   "Planner defaults: the paper's on an accelerator, evaluate's light one on a CPU.")
+    p.add_argument("model", help="model file (a GNN checkpoint or a baseline's, see `soijax fit`)")
+    p.add_argument("--target", required=True, help="target particles, .npy or .npz")
+    p.add_argument("--observation", default="", help=".npz with particles and grippers (default: the scene at rest)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=5, help="timed solves after the first (compiling) one")
+    p.add_argument("--out", default="", help="write the plan and timings here (JSON)")
+    add_options(p, "planner", PlannerConfig(), "; default: the paper's on an accelerator, CPU_PLANNER on a CPU")
+    p.set_defaults(func=_plan)
 
     p = sub.add_parser("inspect", help="summarise a dataset, write a figure of a few frames; refuses damaged files")
     p.add_argument("dataset")
