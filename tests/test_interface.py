@@ -140,3 +140,16 @@ def test_ring_nodes_ignore_the_particles_order():
     assert d.max() < 0.01
     q = np.asarray(ring_particles(ring_nodes(jnp.asarray(p), 32), 64))  # chords of 32 nodes: sagitta < 1 cm
     assert q.shape == (64, 3) and np.linalg.norm(q[:, None] - p[None], axis=-1).min(axis=1).max() < 0.01
+
+
+def test_ring_nodes_follow_a_level_loop_continuously():
+    """A level loop shifted and tilted a little: its nodes move about as much as the loop does
+    (an angle origin that switched axes turned them a quarter turn, 8-10x the shift)."""
+    th = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    p = np.stack([0.15 * np.cos(th), 0.12 * np.sin(th), 0.5 + 0.002 * np.cos(3 * th)], 1)
+    base = np.asarray(ring_nodes(jnp.asarray(p, jnp.float32), 16))
+    for shift, tilt in ((0.02, 0.0), (0.0, 0.05), (-0.01, -0.08)):
+        c, s = np.cos(tilt), np.sin(tilt)
+        q = p @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]]).T + np.array([shift, 0.0, 0.0])
+        moved = np.asarray(ring_nodes(jnp.asarray(q, jnp.float32), 16))
+        assert np.linalg.norm(moved - base, axis=1).max() < 2 * np.abs(q - p).max() + 1e-3

@@ -23,19 +23,21 @@ from soijax.sim.env import resample_closed
 def plane_frame(points: jax.Array):
     """``(centroid (3,), frame (3, 3))`` of points (n, 3): columns ``u, v, normal``.
 
-    ``normal`` is the direction of least variance, turned so that its largest
-    world component is positive (a sign convention, so that the ring runs the same way
-    for the same shape); ``u`` is the world axis least aligned with it projected on the
-    plane, so the angle origin is the same for shapes of the same kind.
+    ``normal`` is the direction of least variance, turned upwards (``normal_z >= 0``: the
+    paper's loops are held roughly level, their normals at least 50° from horizontal in
+    every dataset frame), so that the ring runs the same way for the same shape. ``u``,
+    the angle origin, is world +x projected on the plane (world +y for a plane nearly
+    normal to x). Both rules are continuous for the loops met here; an earlier rule (the
+    world axis least aligned with the normal) switched between x and y for level loops
+    and turned the nodes a quarter turn between frames.
     """
     c = jnp.mean(points, axis=0)
     d = points - c
     _, vecs = jnp.linalg.eigh(d.T @ d)
     normal = vecs[:, 0]
-    big = jnp.argmax(jnp.abs(normal))
-    normal = normal * jnp.where(normal[big] < 0, -1.0, 1.0)
+    normal = normal * jnp.where(normal[2] < 0, -1.0, 1.0)
     axes = jnp.eye(3, dtype=points.dtype)
-    ref = axes[jnp.argmin(jnp.abs(normal))]
+    ref = jnp.where(jnp.abs(normal[0]) > 0.9, axes[1], axes[0])
     u = ref - jnp.dot(ref, normal) * normal
     u = u / jnp.linalg.norm(u)
     v = jnp.cross(normal, u)
