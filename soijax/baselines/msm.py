@@ -11,8 +11,11 @@ nodes two apart (bending, span 2; ``MSMConfig.spans`` may add longer ones, which
 the bending stiffness), each with its rest length measured on the observed nodes.
 Velocities start at zero: the dataset's frames are taken after each action has settled.
 The node nearest each gripper (:func:`~soijax.baselines.ring.handle_nodes`) and the
-nodes within ``handle_radius`` of it are held by that gripper, with their offsets in
-its frame, as the simulator welds a handle link to its gripper.
+nodes within ``handle_reach`` mean spring lengths of it (by default its two ring
+neighbours) are held by that gripper, with their offsets in its frame: a gripper holds
+a short stretch of the loop rigidly, as the simulator welds a handle link to its
+gripper, and that stretch is what lets the gripper's yaw turn the loop. A reach in
+node spacings rather than metres holds the same share of the ring on every object.
 
 Step. The grippers move by the action (poses add). Over the first ``move_fraction`` of
 the ``substeps`` they are interpolated linearly from the old poses to the new (the
@@ -32,14 +35,15 @@ Integrator. Semi-implicit (symplectic) Euler with implicit damping,
 of an undamped spring system bounded (no drift over many substeps) and conserves
 linear momentum exactly, at one force evaluation per substep: cheap under the
 planner's ``vmap``, where an implicit step's linear solve per substep would dominate.
-The damping term is implicit, so any fitted damping is stable. Its stiffness limit,
-``h²·λ_max < 4 + 2h·c``, with ``λ_max ≤ 4 Σ k`` over a node's spring families
-(Gershgorin on the spring Jacobian, unstretched springs), is enforced by the
-parametrisation: each family's stiffness is ``k = 1 / (1/k_θ + 1/k_max)`` (the fitted
-spring in series with a limiting one), ``k_max = stability / h²`` with
-``stability = 0.4``, so ``h²·4·(k_s + k_b) < 3.2`` whatever the parameters; the margin
-covers the extra geometric stiffness of springs stretched by up to ~10 %. A real rim is
-much stiffer than that bound; in a quasi-static step only the ratio of gravity to
+The damping term is implicit, so any fitted damping is stable. Its stiffness limit is
+``h²·λ_max < 4 + 2h·c``; a spring's Jacobian block has norm at most its ``k`` while it
+is longer than half its rest length (the transverse term ``k (1 - L0/|d|)`` lies in
+``(-k, k)``), so by Gershgorin ``λ_max ≤ 4 Σ_s k_s`` over the spring families, and the
+step is stable whenever ``h² Σ_s k_s < 1``. The parametrisation enforces it: each
+family's stiffness is ``k = 1 / (1/k_θ + 1/k_max)`` (the fitted spring in series with a
+limiting one), ``k_max = stability / (S·h²)`` for ``S`` families, ``stability = 0.9``,
+so ``h² Σ_s k_s < 0.9`` whatever the parameters. A real rim is much stiffer than that
+bound at a few dozen substeps; in a quasi-static step only the ratio of gravity to
 stiffness matters, so the fitted gravity scale absorbs the difference.
 
 Parameters (``params``, log-space): ``log_stiffness`` and ``log_bending`` (``k_θ``,
@@ -82,23 +86,23 @@ class MSMConfig:
       substeps: integration substeps per control step.
       move_fraction: fraction of the substeps over which the grippers move; the rest settle.
       period: time one control step spans, s (the simulator's action period).
-      handle_radius: nodes within this distance of a gripper follow it, m (the nearest
-        node always does).
+      handle_reach: nodes within this many mean structural spring lengths (of the
+        observed ring) of a gripper follow it; the nearest node always does.
       gravity: gravitational acceleration, m/s² (0 turns gravity off).
-      stability: bound on ``k·h²`` of each spring family (see the module docstring); < 0.5.
+      stability: bound on ``h²·Σ k`` over the spring families (see the module docstring); < 1.
       keep_velocity: keep the nodes' velocities at the end of a step (default: zero them).
       init_stiffness, init_bending: initial ``k_θ`` of the structural and bending springs, 1/s².
       init_damping, init_settle_damping: initial damping of the move and settle phases, 1/s.
     """
 
-    nodes: int = 32
+    nodes: int = 24
     spans: tuple = (1, 2)
     substeps: int = 32
     move_fraction: float = 0.5
     period: float = 0.1
-    handle_radius: float = 0.02
+    handle_reach: float = 1.05
     gravity: float = 9.81
-    stability: float = 0.4
+    stability: float = 0.9
     keep_velocity: bool = False
     init_stiffness: float = 2e4
     init_bending: float = 2e3
@@ -117,12 +121,12 @@ class MSMConfig:
             raise ValueError(f"MSMConfig.move_fraction must lie in (0, 1], got {self.move_fraction}")
         if not self.period > 0:
             raise ValueError(f"MSMConfig.period must be positive, got {self.period}")
-        if self.handle_radius < 0:
-            raise ValueError(f"MSMConfig.handle_radius must be >= 0, got {self.handle_radius}")
+        if self.handle_reach < 0:
+            raise ValueError(f"MSMConfig.handle_reach must be >= 0, got {self.handle_reach}")
         if self.gravity < 0:
             raise ValueError(f"MSMConfig.gravity must be >= 0, got {self.gravity}")
-        if not 0 < self.stability < 0.5:
-            raise ValueError(f"MSMConfig.stability must lie in (0, 0.5), got {self.stability}")
+        if not 0 < self.stability < 1:
+            raise ValueError(f"MSMConfig.stability must lie in (0, 1), got {self.stability}")
         for name in ("init_stiffness", "init_bending", "init_damping", "init_settle_damping"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MSMConfig.{name} must be positive, got {getattr(self, name)}")
@@ -247,7 +251,7 @@ def held_positions(grippers: jax.Array, owner: jax.Array, offsets: jax.Array) ->
 
 def coefficients(config: MSMConfig, params) -> Coefficients:
     """The bounded physical coefficients of ``params`` (see the module docstring)."""
-    k_max = config.stability / config.dt ** 2
+    k_max = config.stability / (len(config.spans) * config.dt ** 2)
     k = jnp.exp(jnp.stack([params["log_stiffness"]] + [params["log_bending"]] * (len(config.spans) - 1)))
     g = config.gravity * jnp.exp(params["log_gravity"])
     zero = jnp.zeros_like(g)
@@ -293,10 +297,11 @@ class MassSpring:
         idx = jnp.arange(c.nodes)
         dist = jnp.linalg.norm(x[:, None, :] - grippers[None, :, :3], axis=-1)  # (m, 2)
         owner = jnp.where(idx == handles[1], 1, jnp.where(idx == handles[0], 0, jnp.argmin(dist, axis=1)))
-        held = (jnp.min(dist, axis=1) <= c.handle_radius) | (idx == handles[0]) | (idx == handles[1])
+        rest = spring_lengths(x, tuple(c.spans))
+        held = (jnp.min(dist, axis=1) <= c.handle_reach * jnp.mean(rest[0])) | (idx == handles[0]) | (idx == handles[1])
         g = grippers[owner]
         offsets = _rotate_z(x - g[:, :3], -g[:, 3])
-        return MSMState(x, jnp.zeros_like(x), spring_lengths(x, tuple(c.spans)), held, owner, offsets, grippers)
+        return MSMState(x, jnp.zeros_like(x), rest, held, owner, offsets, grippers)
 
     def step(self, params, state: MSMState, action: jax.Array) -> MSMState:
         """One control step (module docstring); differentiable in ``params`` and ``action``."""
@@ -327,7 +332,7 @@ class MassSpring:
 
 
 # the shipped models' fit: converged on each object's dataset (see fit_dataset)
-FIT = FitConfig(epochs=40, batch_size=32, learning_rate=3e-2, windows_per_epoch=1024, eval_windows=512)
+FIT = FitConfig(epochs=40, batch_size=32, learning_rate=0.1, windows_per_epoch=1024, eval_windows=0)
 
 
 def fit_dataset(path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit: FitConfig = FIT,
