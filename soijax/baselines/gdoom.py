@@ -1,0 +1,387 @@
+"""Keypoint graph dynamics baseline, after G-DOOM (Ma, Hsu & Lee, ICRA 2022).
+
+G-DOOM ("Learning Latent Graph Dynamics for Visual Manipulation of Deformable Objects")
+describes a deformable object by a few keypoints found in images by a Transporter
+network, infers a graph over them, learns graph dynamics on the keypoints with a
+contrastive objective in latent space, and plans with MPC on a cost over keypoints.
+:class:`KeypointGraph` is that model for our loops, as a
+:class:`~soijax.dynamics.interface.PlanningModel`, planned by the same solver on the
+same hybrid cost as the GNN.
+
+Keypoints. We observe particles (from perception or the simulator), not images, so
+the keypoints are :func:`~soijax.baselines.ring.ring_nodes` of the particles: ``K``
+points at evenly spaced angles around the loop about its centroid in its best-fit
+plane, starting from a canonical direction. They play the Transporter keypoints'
+role: a sparse set of points, the same number in every frame, indexed consistently
+from frame to frame and from a state to its target, found from the observation alone.
+They differ in being geometric, not learned: there is no image encoder (particles
+exist, so nothing has to be learned from pixels) and a keypoint is a fixed angle on
+the ring, not a feature the network chose, so it slides along the material as the
+loop deforms. The network is permutation equivariant over the keypoints and its ring
+features are invariant to a cyclic shift or reversal of their order, so only the
+ring's cyclic order matters, not where it starts or which way it runs.
+
+Graph. The ``K`` keypoints and the two grippers are the nodes of a complete directed
+graph. Every edge carries the sender's position relative to the receiver (scaled by
+``length_scale``), its length, the two end types (keypoint, gripper 0, gripper 1)
+and, between keypoints, their ring separation (``cos 2πΔ/K`` and a ring-neighbour
+flag). G-DOOM infers which edges exist; here the connectivity is the complete graph
+with the ring as a fixed prior, and a learned soft adjacency (``learned_adjacency``):
+each message is weighed by ``σ(w·z_ij + b)`` of its encoded edge, a state-dependent
+gate trained end to end by the prediction loss, in place of G-DOOM's separately
+inferred graph. Nodes carry their type, the action (scaled by ``action_scale``), a
+gripper node its own arm's action, every node its offsets and distances to the two
+grippers and, for ``history > 1``, the keypoints' past displacements. No absolute
+position enters a feature, so the model is translation invariant, like the GNN.
+
+Dynamics. An interaction network: node and edge encoders (2-layer MLPs), then
+``message_steps`` rounds of messages ``m_ij = relu(W [z_ij; h_i; h_j] + b)`` (the
+relation propagator of DPI-Net and of our GNN) gated and averaged over senders, and a residual node update ``h_i ← h_i + MLP(h_i, agg_i)``
+(weights shared between rounds), then a decoder that predicts each keypoint's
+displacement in units of ``motion_scale``. The grippers advance by the action (poses
+add). The state is the last ``history`` keypoint sets and the gripper poses.
+
+Objective. G-DOOM's contrastive latent objective is there to learn the keypoints and
+the dynamics together from images; our keypoints are given, so the dynamics are
+fitted by direct supervised keypoint prediction, with the same hybrid loss, windows
+and split as the GNN (:func:`~soijax.baselines.fitting.fit`): the loss compares the
+predicted keypoints with :func:`~soijax.baselines.ring.ring_nodes` of the next
+observed frame. The planner's cost is the same hybrid cost over keypoints
+(``points`` against ``target_points``). For an error comparable with the GNN's in
+centimetres, :func:`particle_error` resamples the predicted keypoints into particles
+(:func:`~soijax.baselines.ring.ring_particles`) and scores them against the true next
+particles; it also reports the floor of that comparison, the error of the true next
+frame's own keypoints resampled the same way, which no keypoint model can beat.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from soijax import costs
+from soijax.baselines import fitting
+from soijax.baselines.fitting import FitConfig, FitResult
+from soijax.baselines.ring import ring_nodes, ring_particles
+from soijax.dynamics.model import DynState, apply_action
+
+
+@dataclasses.dataclass(frozen=True)
+class GDOOMConfig:
+    """Keypoint graph settings.
+
+    Attributes:
+      keypoints: ``K``, keypoints around the loop (>= 3). 16: the true next frame's own
+        keypoints, resampled into particles (what :func:`particle_error` compares),
+        are 1.41 / 0.82 / 0.60 / 0.49 cm (hybrid distance) from its particles for
+        K = 8 / 12 / 16 / 24 on the bag's dataset (200 frames; hem 1.24 / 0.74 / 0.58 /
+        0.47, collar 0.72 / 0.42 / 0.30 / 0.23), about 0.4 cm of which at any K is the
+        resampling's phase along the loop. Past 16 the floor hardly falls, while the
+        graph grows as ``(K + 2)²``.
+      hidden: width of every MLP layer.
+      message_steps: message-passing rounds per prediction.
+      history: keypoint sets the state keeps (current one included).
+      length_scale: unit of relative positions and distances in the features, m.
+      action_scale: normalisation of each arm's ``(dx, dy, dz, dyaw)`` in the features.
+      motion_scale: the decoder's output unit, m.
+      learned_adjacency: gate each message by a learned function of its edge (a soft,
+        state-dependent adjacency); False: every edge of the complete graph counts fully.
+    """
+
+    keypoints: int = 16
+    hidden: int = 64
+    message_steps: int = 2
+    history: int = 1
+    length_scale: float = 0.1
+    action_scale: tuple = (0.02, 0.02, 0.02, 0.1)
+    motion_scale: float = 0.01
+    learned_adjacency: bool = True
+
+    def __post_init__(self):
+        if self.keypoints < 3:
+            raise ValueError(f"GDOOMConfig.keypoints must be >= 3, got {self.keypoints}")
+        for name in ("hidden", "message_steps", "history"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"GDOOMConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("length_scale", "motion_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"GDOOMConfig.{name} must be positive, got {getattr(self, name)}")
+        scale = tuple(self.action_scale)
+        if len(scale) != 4 or not all(s > 0 for s in scale):
+            raise ValueError(f"GDOOMConfig.action_scale must be 4 positive numbers, got {self.action_scale}")
+        object.__setattr__(self, "action_scale", tuple(float(s) for s in scale))  # JSON gives a list
+
+
+class KeypointState(NamedTuple):
+    """The keypoint model's state.
+
+    Attributes:
+      keypoints: (h, K, 3) the last ``h`` keypoint sets, oldest first.
+      grippers: (2, 4) gripper poses ``(x, y, z, yaw)``.
+    """
+
+    keypoints: jax.Array
+    grippers: jax.Array
+
+    @property
+    def current(self) -> jax.Array:
+        return self.keypoints[-1]
+
+
+NODE_TYPES = 3  # keypoint, gripper 0, gripper 1
+
+
+def graph_features(config: GDOOMConfig, state: KeypointState, action: jax.Array):
+    """Node features (K+2, F_n), edge features (K+2, K+2, F_e) and the edge mask (K+2, K+2).
+
+    Edge ``[i, j]`` is the message from sender ``j`` to receiver ``i``; the mask drops
+    the self-edges.
+    """
+    k = config.keypoints
+    x = state.current
+    grip = state.grippers[:, :3].astype(x.dtype)
+    pos = jnp.concatenate([x, grip], axis=0)  # (N, 3)
+    n = k + 2
+    types = jnp.concatenate([jnp.tile(jnp.eye(NODE_TYPES, dtype=x.dtype)[:1], (k, 1)),
+                             jnp.eye(NODE_TYPES, dtype=x.dtype)[1:]], axis=0)  # (N, 3)
+    a = action.astype(x.dtype) / jnp.tile(jnp.asarray(config.action_scale, x.dtype), 2)
+    own = jnp.concatenate([jnp.zeros((k, 4), x.dtype), a.reshape(2, 4)], axis=0)
+    inv = 1.0 / config.length_scale
+    off = (pos[:, None, :] - grip[None]) * inv  # (N, 2, 3)
+    off_d = jnp.sqrt(jnp.sum(off * off, axis=-1) + 1e-12)  # (N, 2)
+    hist = state.keypoints
+    vel = jnp.moveaxis((hist[1:] - hist[:-1]) / config.motion_scale, 0, 1).reshape(k, -1)  # (K, 3(h-1))
+    vel = jnp.concatenate([vel, jnp.zeros((2, vel.shape[1]), x.dtype)], axis=0)
+    node = jnp.concatenate([types, jnp.broadcast_to(a, (n, 8)), own, off.reshape(n, 6), off_d, vel], axis=-1)
+
+    rel = (pos[None, :, :] - pos[:, None, :]) * inv  # sender j relative to receiver i
+    dist = jnp.sqrt(jnp.sum(rel * rel, axis=-1, keepdims=True) + 1e-12)
+    idx = jnp.arange(n)
+    sep = idx[None, :] - idx[:, None]
+    both = ((idx < k)[:, None] & (idx < k)[None, :]).astype(x.dtype)
+    ring_cos = jnp.cos(2 * jnp.pi * sep / k).astype(x.dtype) * both
+    neighbour = ((jnp.abs(sep) % k == 1) | (jnp.abs(sep) % k == k - 1)).astype(x.dtype) * both
+    send_t = jnp.broadcast_to(types[None, :, :], (n, n, NODE_TYPES))
+    recv_t = jnp.broadcast_to(types[:, None, :], (n, n, NODE_TYPES))
+    edge = jnp.concatenate([rel, dist, send_t, recv_t, ring_cos[..., None], neighbour[..., None]], axis=-1)
+    mask = 1.0 - jnp.eye(n, dtype=x.dtype)
+    return node, edge * mask[..., None], mask
+
+
+class MLP(nn.Module):
+    """Dense layers with ReLU between them, computed in the inputs' and parameters' dtype
+    (float64 under x64, which the gradient checks use)."""
+
+    features: Sequence[int]
+    activate_last: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        for i, f in enumerate(self.features):
+            x = nn.Dense(f, name=f"Dense_{i}")(x)
+            if i < len(self.features) - 1 or self.activate_last:
+                x = nn.relu(x)
+        return x
+
+
+class InteractionNetwork(nn.Module):
+    """Encoders, gated message passing and a displacement decoder; outputs (K, 3) in ``motion_scale``.
+
+    A message is ``relu(W_e z_ij + W_r h_i + W_s h_j + b)``, one layer on the
+    concatenation ``[z_edge, h_receiver, h_sender]`` evaluated block by block: ``W_e z + b``
+    once per prediction (the edges do not change between rounds), ``W_r h`` and ``W_s h``
+    once per node, so a round costs ``N²·w`` additions, not ``N²·3w·w`` multiply-adds
+    (N = K + 2 nodes, every pair an edge).
+    """
+
+    config: GDOOMConfig
+
+    @nn.compact
+    def __call__(self, node, edge, mask):
+        c = self.config
+        w, n = c.hidden, node.shape[0]
+        z_node = MLP((w, w), activate_last=True, name="node_encoder")(node)
+        z_edge = MLP((w, w), activate_last=True, name="edge_encoder")(edge)
+        gate = mask[..., None]
+        if c.learned_adjacency:
+            gate = gate * nn.sigmoid(nn.Dense(1, name="adjacency")(z_edge))
+        kernel = self.param("relation_kernel", nn.initializers.lecun_normal(), (3 * w, w))  # [z_edge, h_recv, h_send]
+        bias = self.param("relation_bias", nn.initializers.zeros_init(), (w,))
+        update = MLP((w, w), name="update")
+        edge_term = z_edge @ kernel[:w] + bias
+        h = z_node
+        for _ in range(c.message_steps):
+            recv, send = h @ kernel[w:2 * w], h @ kernel[2 * w:]
+            msg = nn.relu(edge_term + recv[:, None, :] + send[None, :, :]) * gate
+            agg = jnp.sum(msg, axis=1) / (n - 1)  # a mean, so the scale does not grow with K
+            h = h + update(jnp.concatenate([h, agg], axis=-1))
+        return MLP((w, 3), name="decoder")(h[: c.keypoints])
+
+
+def _dummy_state(config: GDOOMConfig) -> KeypointState:
+    t = 2 * jnp.pi * jnp.arange(config.keypoints) / config.keypoints
+    ring = 0.15 * jnp.stack([jnp.cos(t), jnp.sin(t), jnp.zeros_like(t)], axis=1)
+    grip = jnp.asarray([[0.15, 0.0, 0.0, 0.0], [-0.15, 0.0, 0.0, 0.0]])
+    return KeypointState(jnp.broadcast_to(ring, (config.history,) + ring.shape), grip)
+
+
+@dataclasses.dataclass(frozen=True)
+class KeypointGraph:
+    """Keypoint graph dynamics (module docstring) as a :class:`~soijax.dynamics.interface.PlanningModel`.
+
+    Attributes:
+      config: the :class:`GDOOMConfig`.
+      n_particles: particles :meth:`particles` resamples the keypoints into (the
+        dataset's particle count); the planner's cost does not use it.
+    """
+
+    config: GDOOMConfig = GDOOMConfig()
+    n_particles: int = 64
+    kind = "gdoom"
+
+    def __post_init__(self):
+        if self.n_particles < 3:
+            raise ValueError(f"KeypointGraph.n_particles must be >= 3, got {self.n_particles}")
+
+    @property
+    def history(self) -> int:
+        return self.config.history
+
+    def init_params(self, key: jax.Array):
+        node, edge, mask = graph_features(self.config, _dummy_state(self.config), jnp.zeros(8))
+        return InteractionNetwork(self.config).init(key, node, edge, mask)["params"]
+
+    def state(self, obs: DynState) -> KeypointState:
+        """Keypoints of each observed particle set (h, n, 3) -> (h, K, 3), and the gripper poses."""
+        kp = jax.vmap(lambda p: ring_nodes(p, self.config.keypoints))(obs.particles)
+        return KeypointState(kp, obs.grippers.astype(kp.dtype))
+
+    def motion(self, params, state: KeypointState, action: jax.Array) -> jax.Array:
+        """(K, 3) predicted keypoint displacements, m."""
+        node, edge, mask = graph_features(self.config, state, action)
+        return InteractionNetwork(self.config).apply({"params": params}, node, edge, mask) * self.config.motion_scale
+
+    def step(self, params, state: KeypointState, action: jax.Array) -> KeypointState:
+        nxt = state.current + self.motion(params, state, action).astype(state.keypoints.dtype)
+        kp = jnp.concatenate([state.keypoints[1:], nxt[None]], axis=0)
+        return KeypointState(kp, apply_action(state.grippers, action.astype(state.grippers.dtype)))
+
+    def points(self, state: KeypointState) -> jax.Array:
+        """(K, 3) the current keypoints: what the cost compares."""
+        return state.current
+
+    def target_points(self, target: jax.Array) -> jax.Array:
+        """(K, 3) keypoints of a target's particles (n, 3)."""
+        return ring_nodes(target, self.config.keypoints)
+
+    def grippers(self, state: KeypointState) -> jax.Array:
+        return state.grippers
+
+    def particles(self, state: KeypointState) -> jax.Array:
+        """(n_particles, 3) the current keypoints resampled into particles along the ring."""
+        return ring_particles(state.current, self.n_particles)
+
+
+def particle_error(model: KeypointGraph, params, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
+                   fit: FitConfig = FitConfig(), which: str = "test", max_windows: int = 0, batch: int = 256) -> dict:
+    """One-step particle error of ``model`` on a split's windows, comparable with the GNN's.
+
+    The predicted keypoints are resampled into particles (:meth:`KeypointGraph.particles`)
+    and compared with the true next particles. Returns means over the windows, m:
+    ``hybrid`` (the training cost ``fit.cost``, the GNN's loss), ``metric``
+    (:func:`soijax.costs.hybrid_metric`, exact EMD), the floors of both (the true next
+    frame's keypoints resampled the same way) and ``windows``. ``which``: ``"val"`` or
+    ``"test"``; ``max_windows``: a fixed random subset of them (0: all).
+    """
+    from soijax.data.splits import split_episodes, windows
+
+    if which not in ("val", "test"):
+        raise ValueError(f"which must be 'val' or 'test', got {which!r}")
+    eps = split_episodes(particles.shape[0], fit.split, fit.seed)[1 if which == "val" else 2]
+    w = windows(eps, particles.shape[1], 1)
+    if max_windows and max_windows < len(w):
+        w = w[np.sort(np.random.default_rng(fit.seed).choice(len(w), max_windows, replace=False))]
+    h = model.history
+
+    def one(x_hist, g, a, y):
+        s = model.step(params, model.state(DynState(x_hist, g)), a)
+        pred = model.particles(s)
+        floor = ring_particles(ring_nodes(y, model.config.keypoints), model.n_particles)
+        return pred, floor, costs.hybrid(pred, y, fit.cost), costs.hybrid(floor, y, fit.cost)
+
+    run = jax.jit(jax.vmap(one))
+    out = {"hybrid": [], "hybrid_floor": [], "metric": [], "metric_floor": []}
+    for s in range(0, len(w), batch):
+        e, t = w[s:s + batch, 0], w[s:s + batch, 1]
+        # the history repeats the first frame before an episode starts, as the fitter's windows do
+        hist = np.stack([particles[e, np.maximum(t + i - h + 1, 0)] for i in range(h)], axis=1)
+        y = particles[e, t + 1]
+        pred, floor, hy, hf = run(jnp.asarray(hist, jnp.float32), jnp.asarray(grippers[e, t], jnp.float32),
+                                  jnp.asarray(actions[e, t], jnp.float32), jnp.asarray(y, jnp.float32))
+        pred, floor = np.asarray(pred), np.asarray(floor)
+        out["hybrid"] += list(np.asarray(hy))
+        out["hybrid_floor"] += list(np.asarray(hf))
+        out["metric"] += [costs.hybrid_metric(p, q) for p, q in zip(pred, y)]
+        out["metric_floor"] += [costs.hybrid_metric(p, q) for p, q in zip(floor, y)]
+    res = {k: float(np.mean(v)) for k, v in out.items()}
+    res["windows"] = int(len(w))
+    return res
+
+
+# the shipped models' fit (see fit_dataset): a learned network wants a smaller Adam step
+# than the physical baselines' log-parameters (1e-3 was slower to the same loss, measured
+# on the bag); 30 epochs of 4096 windows (about 15 passes over the training windows) fit
+# in about 10 minutes on two shared CPU cores, where the validation loss has levelled off
+# to within a few per cent
+FIT = FitConfig(epochs=30, batch_size=32, learning_rate=3e-3, windows_per_epoch=4096, eval_windows=1024)
+
+
+def fit_dataset(path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), fit: FitConfig = FIT,
+                progress: bool = True) -> FitResult:
+    """Train :class:`KeypointGraph` on a dataset's training split and write the model file.
+
+    The model file ``out_path`` (:func:`~soijax.dynamics.interface.save_model`) records the
+    dataset's scene, the fit's cost, and in ``extra`` the fit configuration, the initial,
+    best validation and test keypoint losses (m), the best epoch, the wall time, the
+    dataset's path and fingerprint, and the test particle error of :func:`particle_error`;
+    the full history goes beside it (``.history.json``).
+    """
+    from soijax.data import load_dataset
+    from soijax.dynamics.interface import save_model
+    from soijax.dynamics.training import fingerprint
+    from soijax.fileio import atomic_write_bytes
+
+    ds = load_dataset(str(path_to_dataset))
+    particles, grippers, actions = ds.action_frames()
+    model = KeypointGraph(config, int(particles.shape[2]))
+    t0 = time.time()
+    result = fitting.fit(model, particles, grippers, actions, fit, progress=progress)
+    seconds = time.time() - t0
+    extra = {
+        "fit_config": dataclasses.asdict(fit),
+        "initial_val": result.initial["val"],
+        "initial_test": result.initial["test"],
+        "best_val": result.best_val,
+        "test": result.test,
+        "best_epoch": result.best_epoch,
+        "seconds": seconds,
+        "dataset": str(path_to_dataset),
+        "dataset_fingerprint": fingerprint({"particles": particles, "grippers": grippers, "actions": actions}),
+        "test_particles": particle_error(model, result.params, particles, grippers, actions, fit, "test"),
+    }
+    out = Path(out_path)
+    save_model(out, model, result.params, scene=ds.scene, cost=fit.cost, extra=extra)
+    atomic_write_bytes(out.with_suffix(".history.json"), json.dumps(result.history, indent=1).encode())
+    return result
+
+
+__all__ = ["FIT", "GDOOMConfig", "InteractionNetwork", "KeypointGraph", "KeypointState", "fit_dataset",
+           "graph_features", "particle_error"]
