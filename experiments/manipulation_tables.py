@@ -463,7 +463,8 @@ def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
             models.setdefault(f"{m}/{c['object']}", c["model"])
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     cfg0 = first[0]["run_config"]  # as the log's header resolved it (backend, solver, batch)
-    model_line = "; ".join(f"{k}: `{_shown(v['path'])}` (sha256 {v['sha256'][:12]}…)" for k, v in models.items())
+    model_line = "; ".join(f"{k}: `{_shown(v['path'])}` (sha256 {v['sha256'][:12]}…)" if v.get("path")
+                           else f"{k}: none (model-free)" for k, v in models.items())
     png = out / f"{table}{suffix}.png"
     device = first[0]["device"]  # where the trials ran (the log's), not where the table is written
     title = (f"{TITLES[table]} ({METHODS[methods[0]].label}, perception {a.perception}, {a.trials} trials a case, "
