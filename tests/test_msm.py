@@ -46,23 +46,27 @@ def test_config_names_the_bad_field():
         MSMConfig(stability=1.0)
 
 
+STATE = jax.jit(MODEL.state)
+STEP = jax.jit(MODEL.step)  # one compile for every test that steps MODEL (parameters are traced)
+
+
 def test_a_loop_at_rest_stays_at_rest(frames):
-    still = MassSpring(dataclasses.replace(CONFIG, gravity=0.0), 16)
-    s = still.state(_obs(frames))
-    nxt = jax.jit(still.step)(PARAMS, s, jnp.zeros(8))
+    s = STATE(_obs(frames))
+    weightless = dict(PARAMS, log_gravity=jnp.asarray(-jnp.inf))  # gravity scale exp(-inf) = 0
+    nxt = STEP(weightless, s, jnp.zeros(8))
     np.testing.assert_allclose(np.asarray(nxt.nodes), np.asarray(s.nodes), atol=1e-6)
     np.testing.assert_array_equal(np.asarray(nxt.grippers), np.asarray(s.grippers))
     # not trivially: with gravity the same state sags
-    sag = jax.jit(MODEL.step)(PARAMS, MODEL.state(_obs(frames)), jnp.zeros(8))
+    sag = STEP(PARAMS, s, jnp.zeros(8))
     assert float(jnp.max(s.nodes[:, 2] - sag.nodes[:, 2])) > 1e-4
 
 
 def test_held_nodes_follow_their_gripper_rigidly(frames):
-    s = MODEL.state(_obs(frames))
+    s = STATE(_obs(frames))
     held = np.asarray(s.held)
     assert held.sum() >= 4 and set(np.asarray(s.owner)[held]) == {0, 1}  # each gripper holds its node and neighbours
     action = jnp.array([0.01, -0.005, 0.004, 0.2, -0.006, 0.0, -0.003, -0.15])
-    nxt = jax.jit(MODEL.step)(PARAMS, s, action)
+    nxt = STEP(PARAMS, s, action)
     g0, g1 = np.asarray(s.grippers), np.asarray(nxt.grippers)
     np.testing.assert_allclose(g1, g0 + np.asarray(action).reshape(2, 4), atol=1e-7)
     for k in range(2):
@@ -125,19 +129,19 @@ def test_gradients_match_finite_differences(frames):
     action = frames[2][0, 1]
     with jax.enable_x64(True):
         params = jax.tree.map(lambda p: jnp.asarray(p, jnp.float64), PARAMS)
-        s = MODEL.state(_obs(frames, dtype=jnp.float64))
+        s = jax.jit(MODEL.state)(_obs(frames, dtype=jnp.float64))
         wj, a0 = jnp.asarray(w), jnp.asarray(action, jnp.float64)
 
         def scalar(a, p):
             return jnp.sum(wj * MODEL.points(MODEL.step(p, s, a)))
 
-        f = jax.jit(scalar)
-        ga, gp = jax.jit(jax.grad(scalar, argnums=(0, 1)))(a0, params)
+        vg = jax.jit(jax.value_and_grad(scalar, argnums=(0, 1)))  # one compile for the gradient and the differences
+        f = lambda a, p: float(vg(a, p)[0])  # noqa: E731
+        ga, gp = vg(a0, params)[1]
         h = 1e-6
-        fd_a = np.array([(float(f(a0.at[i].add(h), params)) - float(f(a0.at[i].add(-h), params))) / (2 * h)
-                         for i in range(8)])
-        fd_p = {k: (float(f(a0, dict(params, **{k: params[k] + h}))) - float(f(a0, dict(params, **{k: params[k] - h}))))
-                / (2 * h) for k in params}
+        fd_a = np.array([(f(a0.at[i].add(h), params) - f(a0.at[i].add(-h), params)) / (2 * h) for i in range(8)])
+        fd_p = {k: (f(a0, dict(params, **{k: params[k] + h})) - f(a0, dict(params, **{k: params[k] - h}))) / (2 * h)
+                for k in params}
     assert np.asarray(ga).dtype == np.float64 and np.abs(np.asarray(ga)).max() > 1e-2
     np.testing.assert_allclose(np.asarray(ga), fd_a, rtol=1e-5, atol=1e-7)
     for k in params:
@@ -161,8 +165,8 @@ def test_fitted_model_beats_its_initial_parameters_on_held_out_data(fitted):
 def test_planned_actions_satisfy_the_bounds(frames, dataset):
     bounds = dataset.scene.bounds
     particles, grippers, _ = frames
-    s = MODEL.state(_obs(frames, 1, 0))
-    cfg = PlannerConfig(horizon=2, samples=4, refine=1, lbfgs_steps=1)
+    s = STATE(_obs(frames, 1, 0))
+    cfg = PlannerConfig(horizon=2, samples=4, refine=1, lbfgs_steps=1, linesearch="none")  # compiles fastest
     result = jax.jit(lambda s, g, t, k: plan(lambda s, a: MODEL.step(PARAMS, s, a),
                                              lambda s, t: hybrid(MODEL.points(s), t, CostConfig()),
                                              s, g, t, k, cfg, bounds))(

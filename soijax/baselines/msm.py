@@ -24,9 +24,10 @@ its gripper rigidly: translation plus the rotation by the gripper's yaw about it
 position. The free nodes feel Hookean springs on length, ``f = k (|d| - s·L0) d/|d|``,
 gravity ``-γ_g·g·e_z`` and viscous damping, per unit node mass (uniform masses: the
 mass only sets the units of the fitted coefficients). The remaining substeps are a
-settle phase with its own, fitted, damping: the frames are quasi-static, and a
-strongly damped settle lets the fit decide how far towards equilibrium one control
-period relaxes. Velocities are zeroed at the end of the step (``keep_velocity=False``)
+settle phase with its own, fitted, damping: the frames are quasi-static, and a damping
+of its own lets the fit decide how far towards equilibrium one control period relaxes
+(it starts strongly damped; the fits below chose a heavily damped move and a lightly
+damped settle). Velocities are zeroed at the end of the step (``keep_velocity=False``)
 because the next observed frame is settled: a state stepped from an observation and
 a state built from the frame it predicts then have the same form.
 
@@ -35,7 +36,7 @@ Integrator. Semi-implicit (symplectic) Euler with implicit damping,
 of an undamped spring system bounded (no drift over many substeps) and conserves
 linear momentum exactly, at one force evaluation per substep: cheap under the
 planner's ``vmap``, where an implicit step's linear solve per substep would dominate.
-The damping term is implicit, so any fitted damping is stable. Its stiffness limit is
+The damping term is implicit, so any fitted damping is stable. The stiffness limit is
 ``h²·λ_max < 4 + 2h·c``; a spring's Jacobian block has norm at most its ``k`` while it
 is longer than half its rest length (the transverse term ``k (1 - L0/|d|)`` lies in
 ``(-k, k)``), so by Gershgorin ``λ_max ≤ 4 Σ_s k_s`` over the spring families, and the
@@ -54,6 +55,25 @@ damping of a 0.1 s and a 0.025 s relaxation time, gravity and rest lengths as ob
 
 The cost compares :func:`~soijax.baselines.ring.ring_particles` of the nodes (the
 dataset's particle count, evenly spaced along the ring) with the observed particles.
+
+Fitted (:func:`fit_dataset`, the shipped ``{bag,collar,hem}-msm.msgpack``). On every
+object the fit drives both stiffnesses to the stability bound and the gravity scale
+down to a few per cent (bag 0.033, collar 0.018, hem 0.027), with rest lengths 1.1-1.6 % longer
+than observed, a move damping of 42-56 /s and a settle damping of 1-6 /s: the loop
+the data show holds its shape (inextensible links, stiff joints) far better than
+springs that an explicit step of 3 ms can carry, and with springs this soft gravity
+only pulls the observed shape out of its equilibrium. Spans (1, 2) also leave the
+ring nearly floppy out of its plane: where the loop is close to planar, moving nodes
+out of that plane stretches no spring to first order (as in any planar spring
+network), and those are the modes gravity acts on. Held-out one-step hybrid loss
+(the test split): bag 2.03 → 0.99 cm, collar 1.69 → 0.56 cm, hem 2.23 → 1.05 cm
+from the initial parameters, against 1.40 / 0.78 / 1.48 cm for predicting no motion.
+Part of what remains is the resampling: the ring's particles of a frame against that
+frame's own particles already score 0.44 / 0.29 / 0.42 cm (24 nodes). More substeps
+(stiffer springs) and longer-range springs help: on the bag, 10-20 epochs of 512
+windows, 32 nodes, ``spans=(1, 2, 3, 4)`` and 64 substeps reached 0.80 cm validation
+against 0.99 for ``(1, 2)`` at 64 substeps, at about four times the shipped step's
+work (twice the substeps, twice the spring families, more nodes).
 """
 
 from __future__ import annotations
@@ -67,7 +87,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from soijax.baselines import fitting
 from soijax.baselines.fitting import FitConfig, FitResult
@@ -115,8 +134,10 @@ class MSMConfig:
         if self.substeps < 1:
             raise ValueError(f"MSMConfig.substeps must be >= 1, got {self.substeps}")
         spans = tuple(self.spans)
-        if not spans or spans[0] != 1 or any(s < 1 or 2 * s >= self.nodes for s in spans) or len(set(spans)) != len(spans):
-            raise ValueError(f"MSMConfig.spans must start with 1 and hold distinct spans in [1, nodes/2), got {self.spans}")
+        valid = all(1 <= s and 2 * s < self.nodes for s in spans) and len(set(spans)) == len(spans)
+        if not spans or spans[0] != 1 or not valid:
+            raise ValueError(f"MSMConfig.spans must start with 1 and hold distinct spans in [1, nodes/2), "
+                             f"got {self.spans}")
         if not 0 < self.move_fraction <= 1:
             raise ValueError(f"MSMConfig.move_fraction must lie in (0, 1], got {self.move_fraction}")
         if not self.period > 0:
