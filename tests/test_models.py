@@ -29,7 +29,36 @@ def _recipe_args():
 
 
 def _shipped():
-    return sorted(MODELS.glob("*.msgpack"))
+    """The GNN checkpoints (OBJ-paper, OBJ-small); the baselines' files are checked below."""
+    return sorted(p for p in MODELS.glob("*.msgpack") if p.stem.rsplit("-", 1)[1] in ("paper", "small"))
+
+
+BASELINES = ("msm", "fem", "gdoom")
+
+
+def _losses(extra: dict):
+    """(initial, fitted) held-out test loss a baseline's file records."""
+    initial = extra.get("initial_test", (extra.get("initial") or {}).get("test"))
+    return initial, extra.get("test", extra.get("best_test"))
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+@pytest.mark.parametrize("obj", sorted(PRESETS))
+def test_shipped_baseline_is_fitted_on_its_objects_dataset(obj, kind):
+    """Each baseline is shipped for each object, of its kind, on that object's scene, fitted on
+    the dataset the object's GNN learned from, and better on held-out episodes than unfitted."""
+    from soijax.dynamics.interface import load_model
+
+    path = default_model(obj, kind=kind)
+    fitted = load_model(path)
+    assert fitted.model.kind == kind
+    check_scene(fitted, obj, path)
+    gnn = load_checkpoint(default_model(obj, "small"))
+    assert fitted.extra["dataset_fingerprint"] == gnn.extra["dataset_fingerprint"]
+    initial, test = _losses(fitted.extra)
+    assert test < initial, f"{path}: held-out loss {test} not below the unfitted {initial}"
+    history = json.loads(path.with_suffix(".history.json").read_text())
+    assert len(history) >= 1 and all("val" in h for h in history)
 
 
 def test_every_object_has_its_small_model_and_the_demo_uses_the_bags():
