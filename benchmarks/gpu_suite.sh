@@ -14,7 +14,9 @@
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR ablation # the loss ablation at the paper's scale (resumable)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR models OBJ        # OBJ's shipped models (experiments/make_models.sh)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR eval [TABLE]      # experiments/manipulation_tables.py at 60 trials
-#                                                              # with RESULTS_DIR/models/OBJ-paper (TABLE: all)
+#                                                              # with RESULTS_DIR/models/OBJ-paper (TABLE: all),
+#                                                              # every method of the paper's rows (METHODS=...)
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR baselines         # one control step of each method, paper planner
 # A paper-sized solve compiles for about 1.5 minutes, so parts 1 and 2 first compile all their
 # programs in PRECOMPILE (default 8) parallel processes into the persistent compilation cache,
 # then time them one by one from it (run_planner_suite.sh). On an offline GPU host,
@@ -55,9 +57,14 @@ models)
   OBJ=${3:?usage: gpu_suite.sh RESULTS_DIR models OBJECT}
   OUT_DIR="$RESULTS_DIR/models" CURVES_DIR="$RESULTS_DIR/models" DATA_ROOT=/tmp/soijax_data SOIJAX="python3 -m soijax.cli" \
     timeout ${MODELS_TIMEOUT:-560} bash experiments/make_models.sh "$OBJ" ${SIZES:-paper small} ;;
-eval)  # the manipulation tables at 60 trials a case with RESULTS_DIR/models/OBJ-paper.msgpack (resumable)
+eval)  # the manipulation tables at 60 trials a case with RESULTS_DIR/models/OBJ-paper.msgpack (resumable), every
+  # method of the paper's rows (METHODS=gnn for the GNN alone); run it again until every case is logged
+  M=(); for m in ${METHODS:-paper}; do M+=(--method "$m"); done
   timeout ${EVAL_TIMEOUT:-560} python3 experiments/manipulation_tables.py --table ${3:-all} --trials ${TRIALS:-60} \
-    --models "$RESULTS_DIR/models" --model-size paper --out "$RESULTS_DIR/manipulation" --quiet 2>&1 | grep -vi warp ;;
+    "${M[@]}" --models "$RESULTS_DIR/models" --model-size paper --out "$RESULTS_DIR/manipulation" --quiet 2>&1 | grep -vi warp ;;
+baselines)  # one control step of every method at the paper's planner, and the models' fitting times
+  timeout 560 python3 benchmarks/bench_baselines.py --planner paper --no-write --json "$RESULTS_DIR/baselines.json" \
+    2>&1 | grep -vi warp | tail -8 ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
     --no-write --json "$RESULTS_DIR/gen_600x120.json" 2>&1 | tail -2 ;;
