@@ -187,7 +187,7 @@ def load_model(path) -> FittedModel:
 
     path = Path(path)
     try:
-        payload = read_msgpack(path, FORMAT, (3,), what="model file")
+        payload = read_msgpack(path, FORMAT, (3,), what="checkpoint")
     except UnsupportedVersion as e:
         if e.found not in (1, VERSION):
             raise
