@@ -79,13 +79,14 @@ class GDOOMConfig:
     """Keypoint graph settings.
 
     Attributes:
-      keypoints: ``K``, keypoints around the loop (>= 3). 16: the true next frame's own
-        keypoints, resampled into particles (what :func:`particle_error` compares),
-        are 1.41 / 0.82 / 0.60 / 0.49 cm (hybrid distance) from its particles for
-        K = 8 / 12 / 16 / 24 on the bag's dataset (200 frames; hem 1.24 / 0.74 / 0.58 /
-        0.47, collar 0.72 / 0.42 / 0.30 / 0.23), about 0.4 cm of which at any K is the
-        resampling's phase along the loop. Past 16 the floor hardly falls, while the
-        graph grows as ``(K + 2)²``.
+      keypoints: ``K``, keypoints around the loop (>= 3). Default 16, from the floor of
+        the particle comparison (:func:`particle_error`): a frame's own keypoints,
+        resampled into particles, are 1.41 / 0.82 / 0.60 / 0.49 cm (exact hybrid
+        distance) from its particles for K = 8 / 12 / 16 / 24 on the bag's dataset
+        (200 frames; hem 1.24 / 0.74 / 0.58 / 0.47, collar 0.72 / 0.42 / 0.30 / 0.23).
+        About 0.4 cm of it at any K is the phase of the resampled particles along the
+        loop, so past 16 the floor falls slowly while the graph grows as ``(K + 2)²``;
+        the one-step keypoint loss was the same at 12 and 16 (bag, 12 epochs).
       hidden: width of every MLP layer.
       message_steps: message-passing rounds per prediction.
       history: keypoint sets the state keeps (current one included).
@@ -337,11 +338,13 @@ def particle_error(model: KeypointGraph, params, particles: np.ndarray, grippers
 
 
 # the shipped models' fit (see fit_dataset): a learned network wants a smaller Adam step
-# than the physical baselines' log-parameters (1e-3 was slower to the same loss, measured
-# on the bag); 30 epochs of 4096 windows (about 15 passes over the training windows) fit
-# in about 10 minutes on two shared CPU cores, where the validation loss has levelled off
-# to within a few per cent
-FIT = FitConfig(epochs=30, batch_size=32, learning_rate=3e-3, windows_per_epoch=4096, eval_windows=1024)
+# than the physical baselines' log-parameters (1e-3 reached 0.42 cm in 12 epochs on the
+# bag where 3e-3 reached 0.38). 40 epochs of 4096 windows, about 20 passes over the
+# 8,400 training windows: 8 minutes of CPU time an object (9.5-15 minutes' wall time on
+# two shared cores). The last ten epochs' best validation loss beat the first thirty's
+# by 4 % (bag), 9 % (hem) and 4 % (collar): levelling off, not flat; a longer fit would
+# gain a little more.
+FIT = FitConfig(epochs=40, batch_size=32, learning_rate=3e-3, windows_per_epoch=4096, eval_windows=1024)
 
 
 def fit_dataset(path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), fit: FitConfig = FIT,
