@@ -52,6 +52,14 @@ centimetres, :func:`particle_error` resamples the predicted keypoints into parti
 (:func:`~soijax.baselines.ring.ring_particles`) and scores them against the true next
 particles; it also reports the floor of that comparison, the error of the true next
 frame's own keypoints resampled the same way, which no keypoint model can beat.
+
+Measured (the shipped models, :data:`FIT`, one step ahead, the 1,800 test windows of
+each object's 600-episode dataset). Keypoint loss before / after fitting: bag 1.49 /
+0.33 cm, hem 1.55 / 0.19 cm, collar 0.81 / 0.11 cm. Resampled into particles, exact
+hybrid distance to the true next particles: bag 0.69 cm (floor 0.61), hem 0.61 (0.59),
+collar 0.31 (0.30), where the small GNN (``<obj>-small``) is at 0.31, 0.23 and 0.12 cm on
+the same windows. The keypoints' motion is learned well; what a keypoint model loses
+is mostly the shape between its keypoints.
 """
 
 from __future__ import annotations
