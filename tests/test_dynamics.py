@@ -548,9 +548,13 @@ def test_checkpoint_foreign_msgpack(params, tmp_path):
     # right format tag, wrong version / missing fields / non-finite weights
     path = ckpt_lib.save_checkpoint(tmp_path / "ok.msgpack", params, CFG, scene=None, cost=TCFG.cost)
     state = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
-    v3 = dict(state, version=3)
-    (tmp_path / "v3.msgpack").write_bytes(msgpack.packb(v3))
-    with pytest.raises(ValueError, match="version 3 is not supported"):
+    v9 = dict(state, version=9)
+    (tmp_path / "v9.msgpack").write_bytes(msgpack.packb(v9))
+    with pytest.raises(ValueError, match="version 9 is not supported"):
+        ckpt_lib.load_checkpoint(tmp_path / "v9.msgpack")
+    # version 3 is a baseline's model file (soijax.dynamics.interface.save_model): said so, not "unsupported"
+    (tmp_path / "v3.msgpack").write_bytes(msgpack.packb(dict(state, version=3)))
+    with pytest.raises(ValueError, match="baseline's model file"):
         ckpt_lib.load_checkpoint(tmp_path / "v3.msgpack")
     for field in ("model_config", "scene", "cost"):
         damaged = dict(state, payload={k: v for k, v in state["payload"].items() if k != field})
