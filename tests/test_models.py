@@ -33,7 +33,7 @@ def _shipped():
     return sorted(p for p in MODELS.glob("*.msgpack") if p.stem.rsplit("-", 1)[1] in ("paper", "small"))
 
 
-BASELINES = ("msm", "fem", "gdoom")
+BASELINES = ("msm", "gdoom")  # the FEM's files are not shipped yet
 
 
 def _losses(extra: dict):
