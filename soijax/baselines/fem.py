@@ -775,8 +775,10 @@ class ElasticRod:
         return state.grippers
 
 
-# the shipped models' fit (see fit_dataset): converged on each object's dataset
-FIT = FitConfig(epochs=12, batch_size=32, learning_rate=5e-2, windows_per_epoch=512, eval_windows=384)
+# the shipped models' fit (fit_dataset): four parameters, a flat loss near the ring
+# resampling floor, so a thousand windows an epoch settle them within a few epochs; every
+# validation and test window is scored
+FIT = FitConfig(epochs=15, batch_size=32, learning_rate=5e-2, windows_per_epoch=1024, eval_windows=0)
 
 
 def fit_dataset(path_to_dataset, out_path, config: Optional[FEMConfig] = None, fit: FitConfig = FIT,
