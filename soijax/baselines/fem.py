@@ -115,8 +115,7 @@ from soijax.baselines.ring import handle_nodes, plane_frame, ring_nodes, ring_pa
 from soijax.dynamics.model import DynState
 
 GRAVITY = 9.81
-STRAINS = 4  # per node: stretch of the edge leaving it, two material curvatures, twist
-STENCIL = 11  # degrees of freedom a node's strains depend on: 3 nodes x 3, 2 material angles
+STENCIL = 11  # degrees of freedom a node's 4 strains depend on: 3 nodes x 3, 2 frame turns
 _TINY = 1e-12
 
 
@@ -754,6 +753,7 @@ class ElasticRod:
         return 1
 
     def init_params(self, key: jax.Array) -> dict:
+        """The configuration's rigidities and weight, in log-space (``key`` is unused: nothing is random)."""
         c = self.config
         return {name: jnp.asarray(math.log(v), jnp.float32) for name, v in (
             ("log_stretch", c.stretch_rigidity), ("log_bend", c.bend_rigidity), ("log_twist", c.twist_rigidity),
