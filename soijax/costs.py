@@ -113,7 +113,10 @@ __all__ = [
 
 ALPHA = 0.15
 BETA = 0.85
-SOLVERS = ("ott", "fused")
+SOLVERS = ("ott", "fused", "log")
+# a floor for sums of exponentials, so that a fully underflowed row or column gives a
+# finite (very negative) log instead of -inf (the log domain would give a finite one too)
+_TINY = 1e-30
 REDUCTIONS = ("mean", "sum")
 CHAMFERS = ("euclidean", "squared")
 
@@ -211,8 +214,11 @@ def _anneal_decay(anneal, iterations):
     return (1.0 / anneal) ** (1.0 / max(1.0, _ANNEAL_FRACTION * iterations))
 
 
-def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll=False):
-    """ott's annealed, over-relaxed log-domain Sinkhorn as one ``fori_loop`` (see ``sinkhorn_plan``)."""
+def _sinkhorn_plan_log(x, y, epsilon, iterations, anneal, relaxation, unroll=False):
+    """ott's annealed, over-relaxed log-domain Sinkhorn as one ``fori_loop``: the reference of ``"fused"``.
+
+    Two log-sum-exps, i.e. two ``n × m`` exponentials, per iteration (``solver="log"``).
+    """
     cost = _dists(x, y)  # (n, m)
     n, m = cost.shape
     log_a = -jnp.log(jnp.asarray(n, cost.dtype))
@@ -240,6 +246,94 @@ def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll=F
     f, g = jax.lax.fori_loop(0, iterations, body, (zeros(n), zeros(m)), unroll=unroll)
     f = lse_update(g, log_a, epsilon, 1)
     return jnp.exp((f[:, None] + g[None, :] - cost) / epsilon)
+
+
+def _annealed_iterations(anneal, iterations):
+    """How many of the first iterations run at an epsilon above the target (static)."""
+    if anneal <= 1.0:
+        return 0
+    decay = _anneal_decay(anneal, iterations)
+    return next((it for it in range(iterations) if anneal * decay**it <= 1.0), iterations)
+
+
+def _log_sum(k, v, shift):
+    """``log(k @ exp(v))`` for a nonnegative matrix ``k`` (n, m) and log-weights ``v`` (m,), stably."""
+    top = jnp.max(v)
+    return jnp.log(jnp.maximum(k @ jnp.exp(v - top), _TINY)) + top + shift
+
+
+def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll=False):
+    """The iterations of :func:`_sinkhorn_plan_log`, with one ``n × m`` exponential where it had two.
+
+    A log-domain half-step needs ``LSE_i((f_i − C_ij)/ε)``. With the kernel
+    ``K = exp((f + g − C)/ε − c)`` (``c`` its largest exponent) both half-steps of an
+    iteration are matrix-vector products on ``K``: the column sums give the ``g``
+    update, and the row sums of ``K`` scaled by ``exp(Δg/ε)`` give the ``f`` update
+    that follows it. While ε is annealed ``K`` is formed once per iteration (one
+    exponential instead of two); once ε reaches its target ``K`` is formed once and
+    every later half-step, the final one and the plan itself are scalings of it
+    (Sinkhorn's matrix scaling with the potentials kept in the log domain, so that the
+    scalings never overflow). Same updates, same order, same plan to float rounding
+    (tested against ``"log"`` and ott): 22 exponentials of ``n × m`` for the planner's 30
+    iterations instead of 62.
+
+    One kernel can hold both sides' sums only while the potentials are roughly
+    consistent at the kernel's ε (otherwise whole rows or columns underflow). Annealing
+    from ``anneal · ε`` keeps them so (measured: plans within 1e-4 / n of ``"log"`` on loops
+    30 cm apart and on unit cubes); without annealing, or when no iteration is left at
+    the target ε, the log-domain iterations run instead.
+    """
+    n_anneal = _annealed_iterations(anneal, iterations)
+    if n_anneal == 0 or n_anneal >= iterations:
+        return _sinkhorn_plan_log(x, y, epsilon, iterations, anneal, relaxation, unroll)
+    cost = _dists(x, y)  # (n, m)
+    n, m = cost.shape
+    log_a = -jnp.log(jnp.asarray(n, cost.dtype))
+    log_b = -jnp.log(jnp.asarray(m, cost.dtype))
+    w = relaxation
+    decay = _anneal_decay(anneal, iterations)
+
+    def kernel(f, g, eps):
+        z = (f[:, None] + g[None, :] - cost) / eps
+        c = jax.lax.stop_gradient(jnp.max(z))
+        return jnp.exp(z - c), c
+
+    def annealed(it, fg):
+        f, g = fg
+        eps = epsilon * jnp.maximum(anneal * decay ** it.astype(cost.dtype), 1.0)
+        k, c = kernel(f, g, eps)
+        # LSE_i((f_i − C_ij)/ε) = log Σ_i K_ij + c − g_j/ε
+        lse_col = jnp.log(jnp.maximum(jnp.sum(k, axis=0), _TINY)) + c - g / eps
+        g_new = (1.0 - w) * g + w * (eps * log_b - eps * lse_col)
+        # LSE_j((g'_j − C_ij)/ε) = log Σ_j K_ij exp((g'_j − g_j)/ε) + c − f_i/ε
+        lse_row = _log_sum(k, (g_new - g) / eps, c) - f / eps
+        f = (1.0 - w) * f + w * (eps * log_a - eps * lse_row)
+        return f, g_new
+
+    zeros = lambda k: jnp.zeros((k,), cost.dtype)  # noqa: E731
+    f0, g0 = jax.lax.fori_loop(0, n_anneal, annealed, (zeros(n), zeros(m)), unroll=unroll)
+    # from here on ε is the target: one kernel, the potentials' moves as scalings of it
+    k, c = kernel(f0, g0, epsilon)
+    kt = k.T
+
+    def lse_cols(f):  # LSE_i((f_i − C_ij)/ε), (m,)
+        return _log_sum(kt, (f - f0) / epsilon, c) - g0 / epsilon
+
+    def lse_rows(g):  # LSE_j((g_j − C_ij)/ε), (n,)
+        return _log_sum(k, (g - g0) / epsilon, c) - f0 / epsilon
+
+    def fixed(_, fg):
+        f, g = fg
+        g = (1.0 - w) * g + w * (epsilon * log_b - epsilon * lse_cols(f))
+        f = (1.0 - w) * f + w * (epsilon * log_a - epsilon * lse_rows(g))
+        return f, g
+
+    f, g = jax.lax.fori_loop(n_anneal, iterations, fixed, (f0, g0), unroll=unroll)
+    f = epsilon * log_a - epsilon * lse_rows(g)
+    # exp((f + g − C)/ε) = K · exp(c + (f − f0)/ε) ⊗ exp((g − g0)/ε)
+    row = jnp.exp(c + (f - f0) / epsilon)
+    col = jnp.exp((g - g0) / epsilon)
+    return k * row[:, None] * col[None, :]
 
 
 def sinkhorn_plan(
@@ -287,14 +381,15 @@ def sinkhorn_plan(
       iterations: number of Sinkhorn iterations.
       anneal: initial epsilon multiplier (<= 1 disables annealing).
       relaxation: over-relaxation weight of the dual updates, in [1, 1.8].
-      solver: ``"ott"`` (ott-jax's ``Sinkhorn``) or ``"fused"``: the same
-        iterations (same order of updates, schedule, relaxation and final
-        half-step) written as one ``fori_loop`` of two log-sum-exps, without
-        ott's per-iteration bookkeeping (under ``vmap`` its error ``cond``
-        becomes a select that computes the marginal error every iteration).
-        Both give the same plan to float rounding (tested); the planner uses
-        ``"fused"`` because every kernel on its critical path counts.
-      unroll: (``"fused"`` only) unroll the iterations in the compiled program.
+      solver: ``"ott"`` (ott-jax's ``Sinkhorn``), ``"log"``: the same iterations
+        (same order of updates, schedule, relaxation and final half-step) written as
+        one ``fori_loop`` of two log-sum-exps, without ott's per-iteration bookkeeping
+        (under ``vmap`` its error ``cond`` becomes a select that computes the marginal
+        error every iteration), or ``"fused"``: the same updates again, as matrix
+        scalings of one kernel, with one ``n × m`` exponential per annealed iteration
+        and none after (see ``_sinkhorn_plan_fused``). All three give the same plan to
+        float rounding (tested); the planner uses ``"fused"``.
+      unroll: (``"fused"`` and ``"log"``) unroll the iterations in the compiled program.
         On a GPU a rolled loop pays a device-to-host check of its counter per
         iteration; unrolled, the iterations are straight-line kernels.
 
@@ -306,8 +401,10 @@ def sinkhorn_plan(
     y = jax.lax.stop_gradient(y)
     if solver == "fused":
         return _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll)
+    if solver == "log":
+        return _sinkhorn_plan_log(x, y, epsilon, iterations, anneal, relaxation, unroll)
     if solver != "ott":
-        raise ValueError(f"solver must be 'ott' or 'fused', got {solver!r}")
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     if anneal > 1.0:
         eps = epsilon_scheduler.Epsilon(target=epsilon, init=anneal, decay=_anneal_decay(anneal, iterations))
     else:
@@ -422,8 +519,8 @@ class CostConfig:
       sinkhorn_epsilon: entropic regularisation, absolute, metres (> 0); see
         ``sinkhorn_plan`` and the module docstring for the choice.
       sinkhorn_iterations: Sinkhorn iterations (>= 1), run exactly.
-      sinkhorn_solver: ``"ott"`` or ``"fused"`` (same plan to float rounding).
-      sinkhorn_unroll: (``"fused"`` only) unroll the iterations; ``None``: on
+      sinkhorn_solver: ``"ott"``, ``"log"`` or ``"fused"`` (same plan to float rounding).
+      sinkhorn_unroll: (``"fused"`` and ``"log"``) unroll the iterations; ``None``: on
         accelerators only (``resolve_unroll``).
       reduction: ``"mean"`` (per-point, scale-free: the training loss and planning
         cost) or ``"sum"`` (summed over the points; with ``chamfer="squared"`` the

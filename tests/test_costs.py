@@ -328,6 +328,42 @@ def test_fused_sinkhorn_equals_ott_solver(anneal, relaxation, n, m):
         costs.sinkhorn_plan(x, y, solver="pot")
 
 
+def _scaling_cases():
+    """Scenes where one kernel for both half-steps could underflow: far apart, large, random."""
+    rng = np.random.default_rng(21)
+    t = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    loop = np.stack([0.15 * np.cos(t), 0.15 * np.sin(t), 0 * t], -1)
+    yield "30 cm apart", loop, loop * [0.6, 1.2, 1] + [0.3, 0.0, 0.05]
+    yield "0.3 m loops", 2 * loop, 2 * loop[:40] * [0.5, 1.3, 1] + 0.02 * rng.normal(size=(40, 3))
+    yield "unit cubes", rng.uniform(size=(48, 3)), rng.uniform(size=(64, 3))
+
+
+@pytest.mark.parametrize("epsilon, iterations, anneal", [(2e-3, 30, 30.0), (1e-3, 100, 30.0), (5e-3, 10, 10.0)])
+def test_fused_sinkhorn_is_the_log_domain_iteration(epsilon, iterations, anneal):
+    """``fused`` (one kernel, matrix scalings) runs the log-domain updates of ``log``: same plan."""
+    for name, x, y in _scaling_cases():
+        x, y = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
+        plans = {s: np.asarray(jax.jit(lambda a, b, s=s: costs.sinkhorn_plan(a, b, epsilon, iterations, anneal, 1.7, s))(
+            x, y)) for s in ("fused", "log")}
+        assert np.all(np.isfinite(plans["fused"])), name
+        np.testing.assert_allclose(plans["fused"], plans["log"], atol=3e-4 / len(x), err_msg=name)
+        emd = {s: float(jnp.sum(plans[s] * costs._dists(x, y))) for s in plans}
+        assert abs(emd["fused"] / emd["log"] - 1) < 2e-5, (name, emd)
+        # a 10 % larger ε is told apart, so the comparison can fail
+        other = np.asarray(costs.sinkhorn_plan(x, y, 1.1 * epsilon, iterations, anneal, 1.7, "log"))
+        assert np.abs(other - plans["log"]).max() > 10 * np.abs(plans["fused"] - plans["log"]).max(), name
+
+
+def test_fused_sinkhorn_falls_back_where_one_kernel_would_underflow():
+    """No annealing (or no iteration left at the target ε): the log-domain iterations, exactly."""
+    _, x, y = list(_scaling_cases())[2]
+    x, y = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
+    for iterations, anneal in ((1, 30.0), (20, 1.0)):
+        got = costs.sinkhorn_plan(x, y, 2e-3, iterations, anneal, 1.7, "fused")
+        ref = costs.sinkhorn_plan(x, y, 2e-3, iterations, anneal, 1.7, "log")
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+
+
 def test_fused_sinkhorn_emd_within_2_percent_of_exact():
     x, y = _loops(6, 4, 64, 0.15, 0.01, (0.01, 0.02, 0.0))
     emd = jax.jit(jax.vmap(lambda a, b: costs.sinkhorn_emd(a, b, 1e-3, 100, "mean", solver="fused")))
