@@ -28,6 +28,7 @@ import optax
 
 from soijax import constraints as cons
 from soijax.costs import resolve_unroll
+from soijax.planning.linesearch import scale_by_backtracking
 
 Dynamics = Callable[[Any, jax.Array], Any]
 StageCost = Callable[[Any, Any], jax.Array]
@@ -179,9 +180,8 @@ MAX_LINESEARCH_STEPS = {"backtracking": 6, "zoom": 10}
 def _linesearch(config: PlannerConfig):
     if config.linesearch == "zoom":
         return optax.scale_by_zoom_linesearch(max_linesearch_steps=MAX_LINESEARCH_STEPS["zoom"])
-    if config.linesearch == "backtracking":
-        return optax.scale_by_backtracking_linesearch(
-            max_backtracking_steps=MAX_LINESEARCH_STEPS["backtracking"], store_grad=True)
+    if config.linesearch == "backtracking":  # optax's trials, one backward pass a step (linesearch.py)
+        return scale_by_backtracking(max_backtracking_steps=MAX_LINESEARCH_STEPS["backtracking"])
     return None
 
 
