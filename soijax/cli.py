@@ -12,6 +12,7 @@ and several hosts when ``SOIJAX_COORDINATOR``, ``SOIJAX_NUM_PROCESSES`` and
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import os
 import sys
@@ -226,14 +227,46 @@ def _inspect(args) -> int:
     return 0
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse as pytest uses it: no abbreviated options (``--demo.plan`` is not
+    ``--demo.planner.*``), and a usage error is one line naming the fix, not the usage.
+
+    Every parser takes ``--quiet`` and ``--debug``, so that they may follow the subcommand
+    (``soijax demo --quiet``) as well as precede it.
+    """
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+        # SUPPRESS: a subcommand's parser leaves the flag as the top-level parser set it
+        self.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
+        self.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                          help="show the traceback of a failure (or set SOIJAX_DEBUG=1)")
+
+    def error(self, message):
+        unknown = [a for a in message.split(": ", 1)[-1].split() if a.startswith("--")]
+        if message.startswith("unrecognized arguments") and unknown:
+            close = difflib.get_close_matches(unknown[0].split("=")[0], self._option_string_actions, n=1)
+            if close:
+                message += f" (did you mean {close[0]}?)"
+        self.exit(2, f"{self.prog}: error: {message}; see `{self.prog} --help`\n")
+
+    def subcommand(self, name: str) -> argparse.ArgumentParser:
+        """The parser of subcommand ``name`` (this one if it has none of that name)."""
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction) and name in action.choices:
+                return action.choices[name]
+        return self
+
+
 def build_parser() -> argparse.ArgumentParser:
     from soijax.config import add_options
     from soijax.data import GenerateConfig
     from soijax.dynamics import ModelConfig, TrainConfig
     from soijax.tasks.servoing import DemoConfig
 
-    parser = argparse.ArgumentParser(prog="soijax", description=__doc__.splitlines()[0])
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser = Parser(prog="soijax", description=__doc__.splitlines()[0].replace("``", ""))
+    parser.set_defaults(quiet=False, debug=False)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="closed-loop shape servoing with the shipped model; prints numbers, writes a PNG")
@@ -313,17 +346,55 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one subcommand; returns the exit status (0 done, 1 failed, 2 bad input, 130 interrupted).
+
+    Expected failures (bad options, values or files) print one line, ``soijax CMD: error: ...``,
+    and no traceback; ``--debug`` (or ``SOIJAX_DEBUG=1``) lets the exception through.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # reported by the subcommand's parser, so that the message names it
+            parser.subcommand(args.command).error(f"unrecognized arguments: {' '.join(extra)}")
+    except SystemExit as e:  # argparse's --help (0) and usage errors (2), already printed
+        return e.code if isinstance(e.code, int) else 2
+    if args.debug or os.environ.get("SOIJAX_DEBUG", "").strip().lower() not in ("", "0", "false", "no"):
+        return _run(args)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        print(f"soijax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 -- every failure becomes one line; --debug shows the traceback
+        status, message = describe_error(e)
+        print(f"soijax {args.command}: {message}", file=sys.stderr)
+        return status
+
+
+def _run(args) -> int:
     from soijax.distributed import initialize
 
     initialize()  # a multi-host run when SOIJAX_COORDINATOR (or JAX_COORDINATOR_ADDRESS) is set
     _enable_cache()
-    try:
-        return args.func(args)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"soijax {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    return args.func(args)
+
+
+def describe_error(e: BaseException) -> tuple[int, str]:
+    """``(exit status, one line)`` for an exception a subcommand raised.
+
+    ValueError and FileNotFoundError are bad input (2): their message is the line. Another
+    OSError (a full disk, a read-only directory) is the machine's (1). Anything else is a bug
+    in soijax (1), and the line says how to see its traceback.
+    """
+    if isinstance(e, OSError) and e.errno is not None:  # raised by the OS: errno, strerror, filename
+        where = f": {e.filename}" if e.filename else ""
+        status = 2 if isinstance(e, (FileNotFoundError, NotADirectoryError, IsADirectoryError)) else 1
+        return status, f"error: {e.strerror or e}{where}; check the path, its permissions and the free disk space"
+    text = "; ".join(line.strip() for line in str(e).splitlines() if line.strip()) or type(e).__name__
+    if isinstance(e, (ValueError, FileNotFoundError)):
+        return 2, f"error: {text}"
+    return 1, (f"internal error: {type(e).__name__}: {text} (a bug in soijax; rerun with --debug or "
+               f"SOIJAX_DEBUG=1 to see the traceback)")
 
 
 if __name__ == "__main__":
