@@ -2,7 +2,10 @@
 
 Every field of a (possibly nested) dataclass becomes an option named by its dotted
 path: ``--planner.samples 512``, ``--loop.n_links 24``, ``--train.epochs 10``.
-Booleans take ``true``/``false``; tuples take comma-separated values. A field
+Booleans take ``true``/``false``; tuples take comma-separated values; numbers must be
+finite. A value of the wrong type is a usage error naming the option and the type it
+takes (``argument --planner.samples: expected an integer, got 'abc'``), and a value the
+dataclass's own validation refuses is a ValueError that names the options given. A field
 ``Optional[SomeDataclass]`` whose value is None (e.g. ``DemoConfig.cost``: "the
 checkpoint's") gets the options of ``SomeDataclass()``; setting any of them makes the
 field ``SomeDataclass()`` with those fields replaced, setting none leaves it None.
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import typing
 from typing import Any
 
@@ -29,27 +33,62 @@ def _parse_bool(s: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
 
 
+def _parse_int(s: str) -> int:
+    try:
+        return int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+
+
+def _parse_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not math.isfinite(v):  # no field means "infinite" or NaN; None-able ones take "none"
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {s!r}")
+    return v
+
+
+_PARSERS = {bool: _parse_bool, int: _parse_int, float: _parse_float, str: str}
+_NAMES = {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR"}
+
+
+def _parse_tuple(inner):
+    parse = _PARSERS.get(inner, inner)
+
+    def convert(s: str) -> tuple:
+        try:
+            return tuple(parse(x) for x in s.split(",") if x.strip() != "")
+        except argparse.ArgumentTypeError:
+            what = {int: "integers", float: "numbers"}.get(inner, "values")
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {s!r}") from None
+
+    return convert
+
+
 def _converter(default: Any, annotation: Any):
-    if isinstance(default, bool):
-        return _parse_bool
+    """The argparse ``type`` of a field: its message names the expected type (one line)."""
     if isinstance(default, tuple):
-        inner = type(default[0]) if default else float
-        return lambda s: tuple(inner(x) for x in s.split(",") if x != "")
+        return _parse_tuple(type(default[0]) if default else float)
     if default is None:  # Optional[X]: parse as X, "none" / "auto" for None
         inner = [a for a in typing.get_args(annotation) if a is not type(None)]
-        if len(inner) == 1 and inner[0] in (bool, int, float, str):
-            parse = _parse_bool if inner[0] is bool else inner[0]
+        if len(inner) == 1 and inner[0] in _PARSERS:
+            parse = _PARSERS[inner[0]]
             return lambda s: None if s.strip().lower() in ("none", "auto") else parse(s)
         return str
-    return type(default)
+    return _PARSERS.get(type(default), type(default))
 
 
 def _metavar(default: Any, annotation: Any) -> str:
     """What an option takes, for the help: its type's name (``Optional[int]``: INT, not NONETYPE)."""
     if default is None:
         inner = [a for a in typing.get_args(annotation) if a is not type(None)]
-        return inner[0].__name__.upper() if len(inner) == 1 and isinstance(inner[0], type) else "VALUE"
-    return type(default).__name__.upper()
+        return _NAMES.get(inner[0], "VALUE") if len(inner) == 1 else "VALUE"
+    if isinstance(default, tuple):
+        inner = _NAMES.get(type(default[0]) if default else float, "VALUE")
+        return f"{inner},{inner},..."
+    return _NAMES.get(type(default), "VALUE")
 
 
 def _optional_dataclass(annotation):
@@ -81,6 +120,7 @@ def add_options(parser: argparse.ArgumentParser, name: str, instance, _note: str
                         f"; default None: setting any of these starts from {cls}()")
             continue
         shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+        shown = "'' (empty)" if shown == "" else shown
         group.add_argument(
             f"--{dotted}", dest=dotted, type=_converter(value, ann), default=None, metavar=_metavar(value, ann),
             help=f"default: {shown}" + (" (none/auto: unset)" if value is None else ""),
@@ -107,7 +147,18 @@ def from_options(args: argparse.Namespace, name: str, instance):
         given = getattr(args, dotted, None)
         if given is not None:
             changes[f.name] = given
-    return dataclasses.replace(instance, **changes) if changes else instance
+    if not changes:
+        return instance
+    try:
+        return dataclasses.replace(instance, **changes)  # the dataclass validates its new values
+    except ValueError as e:  # say which options made the bad value
+        given = " ".join(f"--{k} {_shown(v)}" for k, v in sorted(vars(args).items())
+                         if k.startswith(name + ".") and v is not None)
+        raise ValueError(f"{e} (from {given})") from None
+
+
+def _shown(value) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
 def to_dict(instance) -> dict:
