@@ -24,7 +24,7 @@ import optax
 
 from soijax import costs
 from soijax.costs import CostConfig
-from soijax.data.splits import split_episodes, windows
+from soijax.data.splits import check_split, split_episodes, windows
 from soijax.dynamics.model import DynState
 
 
@@ -65,6 +65,7 @@ class FitConfig:
                 raise ValueError(f"FitConfig.{name} must be >= 0 (0: all), got {getattr(self, name)}")
         if not self.learning_rate > 0:
             raise ValueError(f"FitConfig.learning_rate must be positive, got {self.learning_rate}")
+        check_split(self.split, "FitConfig.split")
 
 
 class FitResult(NamedTuple):

@@ -76,15 +76,15 @@ class GenerateConfig:
 
     def __post_init__(self):
         if self.backend not in ("auto", "mjx", "mujoco"):
-            raise ValueError(f"backend must be 'auto', 'mjx' or 'mujoco', got {self.backend!r}")
+            raise ValueError(f"GenerateConfig.backend must be 'auto', 'mjx' or 'mujoco', got {self.backend!r}")
         if self.vmap_width is not None and self.vmap_width < 1:
-            raise ValueError(f"vmap_width must be at least 1, got {self.vmap_width}")
+            raise ValueError(f"GenerateConfig.vmap_width must be at least 1, got {self.vmap_width}")
         for name in ("n_episodes", "actions_per_episode", "n_particles", "batch_size", "frames_per_action"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+                raise ValueError(f"GenerateConfig.{name} must be at least 1, got {getattr(self, name)}")
         frame_boundaries(self.sim.move_steps + self.sim.settle_steps, self.frames_per_action)
         if int(self.camera_every) < 0:
-            raise ValueError(f"camera_every must be 0 (no images) or positive, got {self.camera_every}")
+            raise ValueError(f"GenerateConfig.camera_every must be 0 (no images) or positive, got {self.camera_every}")
         if self.camera_every and self.backend == "mjx":
             raise ValueError(
                 "camera_every > 0 needs the C MuJoCo backend (backend='mujoco' or 'auto'); with MJX, "

@@ -57,9 +57,9 @@ class PolicyConfig:
 
     def __post_init__(self):
         if self.max_tries < 1:
-            raise ValueError(f"max_tries must be at least 1, got {self.max_tries}")
+            raise ValueError(f"PolicyConfig.max_tries must be at least 1, got {self.max_tries}")
         if self.z_max is not None and not (self.z_max > self.z_min):
-            raise ValueError(f"need z_max > z_min, got z_min={self.z_min}, z_max={self.z_max}")
+            raise ValueError(f"PolicyConfig.z_max must exceed z_min, got z_min={self.z_min}, z_max={self.z_max}")
 
 
 def sample_ball(key: jax.Array, bounds: Bounds, n: int, dtype=jnp.float32) -> jax.Array:

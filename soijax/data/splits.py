@@ -11,6 +11,14 @@ from typing import Sequence, Tuple
 import numpy as np
 
 
+def check_split(fractions, name: str = "fractions") -> None:
+    """Refuse ``fractions`` other than three positive numbers summing to 1 (``name`` says whose)."""
+    f = np.asarray(fractions, dtype=np.float64)
+    if f.shape != (3,) or not np.all(f > 0) or abs(f.sum() - 1.0) > 1e-6:
+        raise ValueError(f"{name} must be three positive train, validation and test fractions summing to 1 "
+                         f"(e.g. 0.7,0.15,0.15), got {tuple(fractions)}")
+
+
 def split_episodes(
     n_episodes: int,
     fractions: Sequence[float] = (0.7, 0.15, 0.15),
@@ -26,9 +34,8 @@ def split_episodes(
       ValueError: ``n_episodes < 3``, or ``fractions`` not three positive numbers summing to 1.
     """
     n = int(n_episodes)
+    check_split(fractions)
     f = np.asarray(fractions, dtype=np.float64)
-    if f.shape != (3,) or not np.all(f > 0) or abs(f.sum() - 1.0) > 1e-6:
-        raise ValueError(f"fractions must be three positive numbers summing to 1, got {tuple(fractions)}")
     if n < 3:
         raise ValueError(f"need at least 3 episodes for a train/val/test split, got {n}")
     raw = f * n
@@ -50,4 +57,4 @@ def windows(episodes: np.ndarray, n_frames: int, rollout_steps: int) -> np.ndarr
     return np.stack(np.meshgrid(episodes, ts, indexing="ij"), -1).reshape(-1, 2)
 
 
-__all__ = ["split_episodes", "windows"]
+__all__ = ["check_split", "split_episodes", "windows"]

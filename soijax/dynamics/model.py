@@ -61,7 +61,16 @@ class ModelConfig:
 
     def __post_init__(self):
         if self.compute_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+            raise ValueError(f"ModelConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        for name in ("hidden", "propagation_steps", "history", "max_neighbors"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("radius", "handle_radius", "motion_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+        if len(self.action_scale) != 4 or not all(s > 0 for s in self.action_scale):
+            raise ValueError(f"ModelConfig.action_scale must be 4 positive numbers (dx, dy, dz, dyaw), "
+                             f"got {self.action_scale}")
 
 
 def _matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:

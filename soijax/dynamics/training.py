@@ -79,6 +79,16 @@ class TrainConfig:
     eval_batch: int = 64
     devices: int = 0
 
+    def __post_init__(self):
+        for name in ("epochs", "batch_size", "rollout_steps", "eval_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"TrainConfig.learning_rate must be positive, got {self.learning_rate}")
+        if self.devices < 0:
+            raise ValueError(f"TrainConfig.devices must be >= 0 (0: all), got {self.devices}")
+        splits.check_split(self.split, "TrainConfig.split")
+
 
 class TrainResult(NamedTuple):
     params: Any

@@ -156,16 +156,24 @@ class PerceptionConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.n_particles < 1:
-            raise ValueError(f"n_particles must be >= 1, got {self.n_particles}")
-        if not self.voxel_size > 0 or self.sor_k < 1 or not self.handle_radius > 0:
-            raise ValueError("need voxel_size > 0, sor_k >= 1 and handle_radius > 0")
+        for name in ("n_particles", "sor_k", "normal_max_nn", "oversample", "min_points", "handle_min_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PerceptionConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("icp_iterations", "cleanup_rounds"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PerceptionConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("voxel_size", "handle_radius", "sor_std_ratio", "normal_radius", "icp_voxel",
+                     "icp_max_correction", "lps_cell"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PerceptionConfig.{name} must be positive, got {getattr(self, name)}")
+        if not self.icp_max_distance >= 0:
+            raise ValueError(f"PerceptionConfig.icp_max_distance must be >= 0 (0: no ICP), got {self.icp_max_distance}")
         if not self.bpa_radii or min(self.bpa_radii) <= 0:
-            raise ValueError(f"bpa_radii must be positive multiples, got {self.bpa_radii}")
+            raise ValueError(f"PerceptionConfig.bpa_radii must be positive multiples, got {self.bpa_radii}")
         if self.sampling not in ("poisson", "uniform"):
-            raise ValueError(f"sampling must be 'poisson' or 'uniform', got {self.sampling!r}")
+            raise ValueError(f"PerceptionConfig.sampling must be 'poisson' or 'uniform', got {self.sampling!r}")
         if self.mesh_fallback not in ("raise", "points"):
-            raise ValueError(f"mesh_fallback must be 'raise' or 'points', got {self.mesh_fallback!r}")
+            raise ValueError(f"PerceptionConfig.mesh_fallback must be 'raise' or 'points', got {self.mesh_fallback!r}")
         for name in ("rim_hsv", "handle_hsv"):
             object.__setattr__(self, name, _flat_boxes(getattr(self, name), name))
 
@@ -192,7 +200,7 @@ def _flat_boxes(value, name: str) -> tuple:
     if len(items) == 4:
         items += [1.0, 1.0]
     if len(items) % 6:
-        raise ValueError(f"{name}: want 6 numbers per HSV box (hue_min, hue_max, sat_min, val_min, sat_max, "
+        raise ValueError(f"PerceptionConfig.{name}: want 6 numbers per HSV box (hue_min, hue_max, sat_min, val_min, sat_max, "
                          f"val_max), got {len(items)}")
     return tuple(float(x) for x in items)
 

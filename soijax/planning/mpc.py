@@ -81,17 +81,25 @@ class PlannerConfig:
 
     def __post_init__(self):
         if self.optimizer not in ("optax", "jaxopt"):
-            raise ValueError(f"unknown optimizer {self.optimizer!r} (want 'optax' or 'jaxopt')")
+            raise ValueError(f"PlannerConfig.optimizer must be 'optax' or 'jaxopt', got {self.optimizer!r}")
         if self.linesearch not in ("backtracking", "zoom", "none"):
-            raise ValueError(f"unknown linesearch {self.linesearch!r}")
+            raise ValueError(f"PlannerConfig.linesearch must be 'backtracking', 'zoom' or 'none', "
+                             f"got {self.linesearch!r}")
+        for name in ("horizon", "samples", "memory"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not (1 <= self.refine <= self.samples):
-            raise ValueError(f"need 1 <= refine <= samples, got refine={self.refine}, samples={self.samples}")
-        if self.horizon < 1 or self.lbfgs_steps < 0:
-            raise ValueError("horizon must be >= 1 and lbfgs_steps >= 0")
+            raise ValueError(f"PlannerConfig.refine must lie in [1, samples] = [1, {self.samples}], got {self.refine}")
+        if self.lbfgs_steps < 0:
+            raise ValueError(f"PlannerConfig.lbfgs_steps must be >= 0, got {self.lbfgs_steps}")
         if not (0 < self.shoot_radius < 1):
-            raise ValueError("shoot_radius must lie in (0, 1)")
+            raise ValueError(f"PlannerConfig.shoot_radius must lie in (0, 1), got {self.shoot_radius}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"PlannerConfig.learning_rate must be positive, got {self.learning_rate}")
+        if not self.tol >= 0:
+            raise ValueError(f"PlannerConfig.tol must be >= 0, got {self.tol}")
         if self.shooting_batch is not None and self.shooting_batch < 1:
-            raise ValueError(f"shooting_batch must be >= 1 or None, got {self.shooting_batch}")
+            raise ValueError(f"PlannerConfig.shooting_batch must be >= 1 or None, got {self.shooting_batch}")
 
 
 class PlanResult(NamedTuple):

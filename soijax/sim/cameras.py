@@ -198,14 +198,21 @@ class CameraConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError("image size must be positive")
+        for name in ("width", "height"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"CameraConfig.{name} (image size, px) must be >= 1, got {getattr(self, name)}")
         if not 0 < self.fovy < 180:
-            raise ValueError(f"fovy must be in (0, 180) degrees, got {self.fovy}")
+            raise ValueError(f"CameraConfig.fovy must be in (0, 180) degrees, got {self.fovy}")
         if not 0 <= self.dropout_rate < 1:
-            raise ValueError("dropout_rate must be in [0, 1)")
-        if self.noise_a < 0 or not 0 <= self.min_depth < self.max_depth:
-            raise ValueError("need noise_a >= 0 and 0 <= min_depth < max_depth")
+            raise ValueError(f"CameraConfig.dropout_rate must be in [0, 1), got {self.dropout_rate}")
+        if not self.noise_a >= 0:
+            raise ValueError(f"CameraConfig.noise_a must be >= 0, got {self.noise_a}")
+        if not 0 <= self.min_depth < self.max_depth:
+            raise ValueError(f"CameraConfig.min_depth and max_depth need 0 <= min_depth < max_depth, got "
+                             f"{self.min_depth}, {self.max_depth}")
+        if not self.distance > 0 or len(self.target) != 3 or not self.azimuths:
+            raise ValueError(f"CameraConfig needs distance > 0, a 3-vector target and at least one azimuth, got "
+                             f"distance={self.distance}, target={self.target}, azimuths={self.azimuths}")
 
     @property
     def fovx(self) -> float:

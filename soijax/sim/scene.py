@@ -45,9 +45,13 @@ class LoopParams:
 
     def __post_init__(self):
         if self.n_links < 8 or self.n_links % 4:
-            raise ValueError(f"n_links must be a multiple of 4 and at least 8, got {self.n_links}")
-        if self.radius <= 0 or self.mass <= 0:
-            raise ValueError("radius and mass must be positive")
+            raise ValueError(f"LoopParams.n_links must be a multiple of 4 and at least 8, got {self.n_links}")
+        for name in ("radius", "capsule_radius", "mass", "height"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LoopParams.{name} must be positive, got {getattr(self, name)}")
+        for name in ("bend_stiffness", "damping"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"LoopParams.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +78,17 @@ class SimParams:
     closing_solref: float = 0.004
     weld_solref: float = 0.004
     rest_actions: int = 20
+
+    def __post_init__(self):
+        for name in ("timestep", "closing_solref", "weld_solref"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SimParams.{name} must be positive, got {getattr(self, name)}")
+        for name in ("move_steps", "iterations", "ls_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"SimParams.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("settle_steps", "rest_actions"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"SimParams.{name} must be >= 0, got {getattr(self, name)}")
 
     @property
     def action_period(self) -> float:
@@ -103,7 +118,7 @@ class SceneSpec:
 
     def __post_init__(self):
         if int(self.n_particles) < 1:
-            raise ValueError(f"n_particles must be at least 1, got {self.n_particles}")
+            raise ValueError(f"SceneSpec.n_particles must be at least 1, got {self.n_particles}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
