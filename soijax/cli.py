@@ -60,9 +60,9 @@ def _train(args) -> int:
     from soijax.dynamics import ModelConfig, TrainConfig, loss_curve_png, train
     from soijax.fileio import atomic_write_bytes
 
-    ds = load_dataset(args.dataset)
-    mcfg = from_options(args, "model", ModelConfig())
+    mcfg = from_options(args, "model", ModelConfig())  # the options first: a typo fails before the data load
     tcfg = from_options(args, "train", TrainConfig())
+    ds = load_dataset(args.dataset)
     out = Path(args.out)
     particles, grippers, actions = ds.action_frames()  # the action boundaries, whatever frames_per_action
     result = train(
@@ -115,28 +115,84 @@ def _evaluate(args) -> int:
     return 0
 
 
-def _read_points(path: str, what: str, n: int):
-    """(n, 3) float32 points from a ``.npy`` file, or the ``what`` array of an ``.npz``; checked."""
+def _load_array_file(path: str, what: str):
+    """The array of a ``.npy`` file, or the arrays of an ``.npz`` (a dict-like), with messages for the rest."""
     import numpy as np
+
+    from soijax.fileio import looks_like
 
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"no {what} file at {p}")
+        raise FileNotFoundError(f"no {what} file at {p}" + (" (it is a directory)" if p.is_dir() else ""))
     try:
-        data = np.load(p, allow_pickle=False)
+        return np.load(p, allow_pickle=False)
     except (OSError, EOFError, ValueError) as e:  # numpy's errors for a foreign or truncated file
-        raise ValueError(f"{p} is not a readable .npy or .npz array file ({type(e).__name__}); save the {what} with "
-                         f"numpy.save") from None
+        with open(p, "rb") as f:
+            kind = looks_like(f.read(4096))
+        told = f"it is {kind}" if kind else f"truncated or foreign: {type(e).__name__}"
+        raise ValueError(f"{p} is not a readable .npy or .npz array file ({told}); save the {what} with "
+                         f"numpy.save or numpy.savez") from None
+
+
+def _array(data, path, name: str):
+    """``data`` itself (an .npy's array), or its array ``name`` (an .npz's)."""
+    import numpy as np
+
     if isinstance(data, np.lib.npyio.NpzFile):
-        if what not in data.files:
-            raise ValueError(f"{p} holds {sorted(data.files)}, no array named {what!r}")
-        data = data[what]
-    a = np.asarray(data, np.float64)
+        if name not in data.files:
+            raise ValueError(f"{path} holds {sorted(data.files)}, no array named {name!r}")
+        return data[name]
+    return data
+
+
+def _checked_points(a, path, what: str, n: int):
+    """``a`` as (n, 3) float32 points, finite."""
+    import numpy as np
+
+    if np.asarray(a).dtype.kind not in "fiu":
+        raise ValueError(f"{path}: the {what} must be numbers, got an array of dtype {np.asarray(a).dtype}")
+    a = np.asarray(a, np.float64)
     if a.shape != (n, 3):
-        raise ValueError(f"{p}: the {what} must be ({n}, 3) points (the model's particle count), got shape {a.shape}")
+        raise ValueError(f"{path}: the {what} must be ({n}, 3) points (the model's particle count), got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{p}: the {what} holds NaN or infinite values")
+        raise ValueError(f"{path}: the {what} holds NaN or infinite values")
     return a.astype(np.float32)
+
+
+def _read_points(path: str, what: str, n: int):
+    """(n, 3) float32 points from a ``.npy`` file, or the ``what`` array of an ``.npz``; checked."""
+    return _checked_points(_array(_load_array_file(path, what), path, what), path, what, n)
+
+
+def _read_observation(path: str, n: int, bounds):
+    """``(particles (n, 3), grippers (2, 4))`` of an observation ``.npz``; checked against ``bounds``."""
+    import numpy as np
+
+    data = _load_array_file(path, "observation")
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path} is one array; an observation is an .npz with particles (n, 3) and grippers "
+                         f"(2, 4): numpy.savez(path, particles=..., grippers=...)")
+    particles = _checked_points(_array(data, path, "particles"), path, "particles", n)
+    grip = np.asarray(_array(data, path, "grippers"))
+    if grip.shape != (2, 4) or grip.dtype.kind not in "fiu":
+        raise ValueError(f"{path}: the grippers must be (2, 4) poses (x, y, z, yaw per gripper), got shape "
+                         f"{grip.shape} of {grip.dtype}")
+    if not np.all(np.isfinite(grip)):
+        raise ValueError(f"{path}: the grippers hold NaN or infinite values")
+    d = float(np.linalg.norm(grip[0, :3] - grip[1, :3]))
+    if not bounds.d_lb <= d <= bounds.d_ub:
+        raise ValueError(f"{path}: the grippers are {d:.3f} m apart, outside the model's bounds "
+                         f"[{bounds.d_lb}, {bounds.d_ub}] m (Bounds.d_lb, Bounds.d_ub)")
+    return particles, grip.astype(np.float32)
+
+
+def _check_output(path: str, option: str) -> None:
+    """Refuse an output path whose directory does not exist, before any work is done."""
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        raise FileNotFoundError(f"{option} {path}: no directory {parent} to write it in; create it first")
+    if Path(path).is_dir():
+        raise ValueError(f"{option} {path} is a directory; give a file name")
 
 
 def _plan(args) -> int:
@@ -153,17 +209,20 @@ def _plan(args) -> int:
     from soijax.sim import make_plant
     from soijax.tasks.evaluation import CPU_PLANNER, on_accelerator
 
+    # every input is checked before the model is compiled
+    planner = from_options(args, "planner", PlannerConfig() if on_accelerator() else CPU_PLANNER)
+    if args.repeats < 0:
+        raise ValueError(f"--repeats must be >= 0 (timed solves after the first), got {args.repeats}")
+    if args.out:
+        _check_output(args.out, "--out")
     fitted = load_model(args.model)
     if fitted.scene is None:
-        raise ValueError(f"{args.model} records no scene, so its bounds and particle count are unknown")
+        raise ValueError(f"{args.model} records no scene, so its bounds and particle count are unknown; retrain it "
+                         f"with `soijax train` (which records the dataset's scene)")
     scene, n = fitted.scene, fitted.scene.n_particles
-    planner = from_options(args, "planner", PlannerConfig() if on_accelerator() else CPU_PLANNER)
     target = _read_points(args.target, "target", n)
     if args.observation:
-        obs = _read_points(args.observation, "particles", n)
-        grip = np.load(args.observation)["grippers"] if args.observation.endswith(".npz") else None
-        if grip is None or np.shape(grip) != (2, 4) or not np.all(np.isfinite(grip)):
-            raise ValueError(f"{args.observation}: an observation is an .npz with particles (n, 3) and grippers (2, 4)")
+        obs, grip = _read_observation(args.observation, n, scene.bounds)
     else:  # the scene at rest
         plant = make_plant("mujoco", scene.loop, scene.sim)
         obs, grip = plant.particles(n).astype(np.float32), plant.gripper_pose()

@@ -62,6 +62,33 @@ class UnsupportedVersion(ValueError):
                          f"{', '.join(map(str, self.supported))}); {fix}")
 
 
+_MAGIC = ((b"\x89PNG", "a PNG image"), (b"GIF8", "a GIF image"), (b"\xff\xd8\xff", "a JPEG image"),
+          (b"\x93NUMPY", "a NumPy .npy array"), (b"PK\x03\x04", "a zip archive (a NumPy .npz?)"),
+          (b"\x1f\x8b", "gzip-compressed"), (b"%PDF", "a PDF document"))
+
+
+def looks_like(data: bytes) -> str:
+    """What a file of other format seems to be, from its first bytes (``""``: can't tell).
+
+    For messages that name the mistake: an image or an array passed where soijax wants
+    one of its own files.
+    """
+    if not data:
+        return "empty (0 bytes)"
+    for magic, name in _MAGIC:
+        if data.startswith(magic):
+            return name
+    # soijax's msgpack files start with a map's byte (0x80-0x8f, 0xde, 0xdf), never with text
+    head = data[:512]
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return ""
+    if text.lstrip()[:1] in ("{", "["):
+        return "JSON text"
+    return "a text file" if all(c.isprintable() or c in "\n\r\t" for c in text) else ""
+
+
 def write_msgpack(path, kind: str, version: int, payload: Any) -> Path:
     """Write ``payload`` atomically as a ``kind`` file of ``version``; returns the path.
 
@@ -91,11 +118,16 @@ def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "") -> An
     path = Path(path)
     what = what or kind
     if not path.is_file():
-        raise FileNotFoundError(f"no {what} at {path}")
+        raise FileNotFoundError(f"no {what} at {path}" + (" (it is a directory)" if path.is_dir() else ""))
+    data = path.read_bytes()
+    foreign = looks_like(data)
+    if foreign:  # say what it is: the likeliest mistake is passing another file
+        raise ValueError(f"{path} is not a {what}: it is {foreign}; pass a {what} written by soijax")
     try:
-        state = serialization.msgpack_restore(path.read_bytes())
+        state = serialization.msgpack_restore(data)
     except Exception as e:  # msgpack raises several types on truncated input
-        raise ValueError(f"{path} is not a readable {what} (truncated or corrupted?): {type(e).__name__}: {e}") from e
+        raise ValueError(f"{path} is not a readable {what} (truncated or corrupted: {type(e).__name__}: {e}); "
+                         f"write it again, or pass another {what}") from e
     found = state.get("format") if isinstance(state, dict) else None
     if found != kind:
         tag = f"its format is {found!r}" if isinstance(found, str) else "it carries no soijax format tag"

@@ -293,11 +293,15 @@ def read_meta(path: str) -> Dict[str, Any]:
       FileNotFoundError: no such directory, or no ``meta.json`` in it.
       ValueError: unreadable JSON, another format, or a version not in :data:`READ_VERSIONS`.
     """
+    if os.path.isfile(path):
+        raise FileNotFoundError(f"{path!r} is a file, not a dataset: a dataset is the directory `soijax generate "
+                                f"DIR` writes ({META_FILE} and episodes_*.npz)")
     if not os.path.isdir(path):
-        raise FileNotFoundError(f"no dataset directory at {path!r}")
+        raise FileNotFoundError(f"no dataset directory at {path!r}; make one with `soijax generate {path}`")
     meta_path = os.path.join(path, META_FILE)
     if not os.path.isfile(meta_path):
-        raise FileNotFoundError(f"{path!r} is not a soijax dataset: it has no {META_FILE}")
+        raise FileNotFoundError(f"{path!r} is not a soijax dataset: it has no {META_FILE} (a dataset is the "
+                                f"directory `soijax generate DIR` writes)")
     try:
         with open(meta_path) as f:
             meta = json.load(f)

@@ -225,11 +225,14 @@ def read_log(path) -> Dict:
             continue
         try:
             rec = json.loads(line)
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, UnicodeDecodeError):  # a binary file passed as the log reads as not JSON
             if k == len(lines) - 1:  # torn last line (no newline yet): the kill came mid-write
                 break
             raise ValueError(f"{path}: line {k + 1} is not JSON; the log is damaged (move it away to start over)")
-        kind = rec.get("kind")
+        kind = rec.get("kind") if isinstance(rec, dict) else None
+        if not isinstance(kind, str) or (kind == "trial" and not isinstance(rec.get("index"), int)):
+            raise ValueError(f"{path}: line {k + 1} is not a record of an evaluation log (a JSON object with a "
+                             f"\"kind\"); pass another --eval.out, or move the file away to start over")
         if kind == "header":
             out["header"] = rec
         elif kind == "run":
