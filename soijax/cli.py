@@ -32,6 +32,7 @@ def _demo(args) -> int:
     from soijax.tasks.servoing import DemoConfig, run_demo
 
     cfg = from_options(args, "demo", DemoConfig())
+    _check_output(cfg.out, "--demo.out")
     result = run_demo(cfg, progress=not args.quiet)
     return 0 if result.success or not args.strict else 1
 
@@ -330,14 +331,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="closed-loop shape servoing with the shipped model; prints numbers, writes a PNG")
     p.add_argument("--strict", action="store_true", help="exit 1 if the episode fails")
+    from soijax.sim.objects import PRESETS
+
+    # the short spellings write the same destinations as --demo.object and --demo.task
+    p.add_argument("--object", dest="demo.object", default=None, metavar="NAME",
+                   help=f"{' | '.join(PRESETS)}: the object and its shipped model (same as --demo.object)")
+    p.add_argument("--task", dest="demo.task", default=None, metavar="TASK",
+                   help="a task of `soijax evaluate`, e.g. servo:LO-RO, preserve:any: its trial 0's start and target "
+                        "instead of the scripted squeeze (same as --demo.task)")
     add_options(p, "demo", DemoConfig())
     p.set_defaults(func=_demo)
 
     p = sub.add_parser("generate", help="collect random-policy episodes in MJX and write a dataset")
     p.add_argument("out", help="dataset directory")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset with another configuration")
-    from soijax.sim.objects import PRESETS
-
     p.add_argument("--object", default="", metavar="NAME",
                    help=f"object preset ({', '.join(PRESETS)}; see soijax.sim.objects): sets data.loop, data.sim "
                         "and data.bounds before the --data.* options apply")

@@ -68,6 +68,27 @@ def stack_memory(memory, b: int):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), memory)
 
 
+def check_inputs(state: model_lib.DynState, target, history: int, batch: bool = False) -> None:
+    """Refuse a solve's inputs of the wrong shape, or NumPy inputs holding NaN or infinity.
+
+    Shapes are checked for every array (they are static); values only for NumPy arrays,
+    since reading a JAX array's values would wait for the device, and the jitted solve
+    stays as it is. ``batch``: every input has a leading scene axis.
+    """
+    lead, extra = ("B, ", 1) if batch else ("", 0)
+    for name, x, tail in (("state.particles", state.particles, f"{history}, n, 3"),
+                          ("state.grippers", state.grippers, "2, 4"), ("target", target, "n, 3")):
+        shape = getattr(x, "shape", None)
+        if shape is None:
+            raise ValueError(f"{name} must be an array ({lead}{tail}), got {type(x).__name__}")
+        want = (history, None, 3) if name == "state.particles" else (2, 4) if name == "state.grippers" else (None, 3)
+        if len(shape) != len(want) + extra or any(w is not None and s != w for s, w in zip(shape[extra:], want)):
+            raise ValueError(f"{name} must be ({lead}{tail}) (the model's history is {history}), got shape "
+                             f"{tuple(shape)}")
+        if isinstance(x, np.ndarray) and not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} holds NaN or infinite values; the planner needs finite particles and poses")
+
+
 def _as_model(model, n_particles: int):
     """A :class:`~soijax.dynamics.interface.PlanningModel`; a bare ``ModelConfig`` is the GNN."""
     from soijax.dynamics.interface import GNN
@@ -134,12 +155,14 @@ class Controller:
         return self.planner.horizon
 
     def solve(self, state: model_lib.DynState, target: jax.Array, key: jax.Array, warm: Optional[jax.Array] = None):
+        check_inputs(state, target, self.history)
         if warm is None:
             warm = jnp.zeros((self.planner.horizon, 8), jnp.float32)
         return self._solve(self.params, state, state.grippers, target, key, warm)
 
     def solve_batch(self, states: model_lib.DynState, targets: jax.Array, keys: jax.Array, warm=None):
         """Solve ``B`` independent scenes in one call: every argument has a leading axis ``B``."""
+        check_inputs(states, targets, self.history, batch=True)
         b = targets.shape[0]
         if warm is None:
             warm = jnp.zeros((b, self.planner.horizon, 8), jnp.float32)

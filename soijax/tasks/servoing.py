@@ -54,9 +54,15 @@ class DemoConfig:
 
     Attributes:
       checkpoint: model file (any kind); empty means the one shipped in the package for ``model``.
+        With ``object`` set, its scene must be that object's (a model only knows what it learned).
       model: the dynamics model the MPC plans with when ``checkpoint`` is empty: ``gnn``
-        (the shipped small bag model), or a baseline's shipped bag model, ``msm``, ``fem``
-        or ``gdoom`` (:mod:`soijax.baselines`).
+        (the shipped small model of the object), or a baseline's shipped model, ``msm``,
+        ``fem`` or ``gdoom`` (:mod:`soijax.baselines`).
+      object: ``bag``, ``collar`` or ``hem`` (:mod:`soijax.sim.objects`); empty: the bag.
+      task: a task of the evaluation (:func:`soijax.tasks.trials.task_names`, e.g.
+        ``servo:LO-RO``): the episode starts and aims where that task's trial 0 of
+        ``seed`` does (:func:`soijax.tasks.trials.draw_trial`); empty: from rest towards
+        the scripted squeeze (:func:`squeeze_and_turn`, ``target_steps`` actions).
       controller: ``mpc`` (the planner with the model) or ``vs`` (model-free visual servoing).
       steps: control steps of the closed loop (10 per second of simulated time).
       target_steps: scripted actions that make the target shape.
@@ -77,6 +83,8 @@ class DemoConfig:
 
     checkpoint: str = ""
     model: str = "gnn"
+    object: str = ""
+    task: str = ""
     controller: str = "mpc"
     steps: int = 20
     target_steps: int = 10
@@ -100,6 +108,22 @@ class DemoConfig:
                 raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.threshold > 0:
             raise ValueError(f"DemoConfig.threshold must be positive, got {self.threshold}")
+        if self.backend not in ("auto", "mujoco", "mjx"):
+            raise ValueError(f"DemoConfig.backend must be auto, mujoco or mjx, got {self.backend!r}")
+        if self.object:
+            from soijax.sim.objects import PRESETS
+
+            if self.object not in PRESETS:
+                raise ValueError(f"DemoConfig.object must be one of {', '.join(PRESETS)} (or empty: the bag), "
+                                 f"got {self.object!r}")
+        if self.task:
+            from soijax.tasks.trials import parse, task_names
+
+            try:
+                parse(self.task)
+            except ValueError:
+                raise ValueError(f"DemoConfig.task must be one of {', '.join(task_names())} (or empty: the scripted "
+                                 f"squeeze), got {self.task!r}") from None
 
 
 def planning_cost(config: DemoConfig, ckpt) -> CostConfig:
@@ -128,20 +152,23 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
 
     from soijax.dynamics.interface import load_model
 
+    from soijax.tasks.evaluation import check_scene, default_model
+
     t0 = time.time()
+    obj = config.object or "bag"
     if config.checkpoint:
         path = Path(config.checkpoint)
     elif config.model == "gnn" or config.controller == "vs":  # vs: the GNN's file says the scene
-        path = DEMO_CHECKPOINT
+        path = DEMO_CHECKPOINT if obj == "bag" else default_model(obj, size="small")
     else:
-        from soijax.tasks.evaluation import default_model
-
-        path = default_model("bag", kind=config.model)
+        path = default_model(obj, kind=config.model)
     ckpt = load_model(path)
     if ckpt.scene is None:  # a model only knows the scene it learned: no guessing
         raise ValueError(f"{path} does not record the scene it was trained on, so the demo cannot know which "
                          f"loop to servo; train it with `soijax train` (which records the dataset's scene) or "
                          f"pass scene=Dataset.scene to soijax.dynamics.train")
+    if config.object:  # a model of another object (or particle count) is refused, not run
+        check_scene(ckpt, config.object, path)
     scene = ckpt.scene
     n = scene.n_particles
     bounds = scene.bounds
@@ -149,10 +176,19 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
             f"{ckpt.model.kind} model {path.name} (history {ckpt.model.history})")
     echo(f"controller: {what}; scene: {scene.loop.n_links}-link loop, {n} particles, simulator: {config.backend}")
     plant = sim_lib.make_plant(config.backend, scene.loop, scene.sim)
-    target_actions = squeeze_and_turn(config.target_steps)
-    if not cons.is_feasible(bounds, plant.gripper_pose(), target_actions):
-        raise ValueError("the scripted target sequence breaks the constraint set; lower target_steps")
-    target, target_grip = rollout_target(plant, target_actions, n)
+    if config.task:
+        from soijax.tasks.trials import Task, draw_trial
+
+        trial = draw_trial(Task(config.task), obj, 0, config.seed, n)
+        target, target_grip = trial.target_particles, trial.target_grippers
+        plant.set_state(trial.start_state)
+        echo(f"task {config.task} on the {obj}: trial 0 of seed {config.seed}, from a {trial.start_category} "
+             f"to a {trial.target_category} shape, {100 * trial.initial_distance:.2f} cm apart")
+    else:
+        target_actions = squeeze_and_turn(config.target_steps)
+        if not cons.is_feasible(bounds, plant.gripper_pose(), target_actions):
+            raise ValueError("the scripted target sequence breaks the constraint set; lower --demo.target_steps")
+        target, target_grip = rollout_target(plant, target_actions, n)
     cost = planning_cost(config, ckpt)
     source = "the checkpoint's" if config.cost is None else "--demo.cost"
     echo(f"planning cost ({source}): "
