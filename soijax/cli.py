@@ -1,4 +1,4 @@
-"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | plan | inspect``.
+"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | plan | perceive | inspect``.
 
 Every subcommand's settings are dataclasses; each field is an option named by its
 dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
@@ -257,6 +257,105 @@ def _plan(args) -> int:
     return 0
 
 
+def _scene_frames(obj_name: str, actions: int, cameras, noise: bool, seed: int, n: int):
+    """``(frames, grippers (2, 4), particles (n, 3))`` of an object's simulated scene, at rest or after
+    ``actions`` of the demo's scripted squeeze, seen by the camera rig (depth noise if ``noise``)."""
+    from soijax import constraints as cons
+    from soijax.sim import cameras as C
+    from soijax.sim import make_plant
+    from soijax.sim.objects import preset
+    from soijax.tasks.servoing import squeeze_and_turn
+
+    obj = preset(obj_name)
+    plant = make_plant("mujoco", obj.loop, obj.sim)
+    script = squeeze_and_turn(actions)
+    if actions and not cons.is_feasible(obj.bounds, plant.gripper_pose(), script):
+        raise ValueError(f"--actions {actions}: the scripted squeeze leaves the {obj.name}'s gripper bounds; use fewer")
+    for a in script:
+        plant.step(a)
+    frames = C.render_plant(plant, C.camera_rig(cameras))
+    if noise:
+        frames = C.add_noise(frames, seed, cameras)
+    return frames, plant.gripper_pose(), plant.particles(n)
+
+
+def _perceive(args) -> int:
+    import time
+
+    import numpy as np
+
+    from soijax import costs
+    from soijax.config import from_options
+    from soijax.perception import PerceptionConfig, load_frames, perceive, save_frames
+    from soijax.sim.cameras import CameraConfig
+    from soijax.sim.objects import preset
+    from soijax.viz import loops_png
+
+    config = from_options(args, "perception", PerceptionConfig())
+    cameras = from_options(args, "cameras", CameraConfig())
+    if bool(args.frames) == bool(args.scene):
+        raise ValueError("give a frames file (soijax perceive FRAMES.npz) or --scene OBJECT, not both or neither")
+    if args.scene:
+        preset(args.scene)  # an unknown object fails before any rendering
+    if args.actions < 0:
+        raise ValueError(f"--actions must be >= 0 (0: the scene at rest), got {args.actions}")
+    if args.save_frames and not args.scene:
+        raise ValueError("--save-frames writes a rendered scene's frames; it needs --scene OBJECT")
+    for option, path in (("--out", args.out), ("--figure", args.figure), ("--save-frames", args.save_frames)):
+        if path:
+            _check_output(path, option)
+    if args.scene:
+        t0 = time.perf_counter()
+        frames, grippers, reference = _scene_frames(args.scene, args.actions, cameras, not args.no_noise, args.seed,
+                                                    config.n_particles)
+        views, source = frames, (f"the {args.scene}'s scene" + (f" after {args.actions} scripted actions"
+                                 if args.actions else " at rest") + f", {len(frames)} rendered views "
+                                 f"({cameras.width}×{cameras.height}) in {time.perf_counter() - t0:.2f} s")
+        if args.save_frames:
+            save_frames(args.save_frames, frames, grippers, reference)
+            print(f"frames: {args.save_frames}")
+    else:
+        views, extras = load_frames(args.frames)
+        grippers, reference = extras.get("grippers"), extras.get("particles")
+        source = f"{args.frames}, {len(views)} views"
+    t0 = time.perf_counter()
+    perceive(views, config, args.method, grippers=grippers)
+    first_ms = 1e3 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()  # timed again: the first call loads Open3D (seconds)
+    result = perceive(views, config, args.method, grippers=grippers)
+    wall_ms = 1e3 * (time.perf_counter() - t0)
+    particles = np.asarray(result.particles, np.float32)
+    print(f"{args.method.upper()} on {source}: {len(particles)} particles from {len(result.cloud)} SOI points in "
+          f"{wall_ms:.1f} ms ({sum(result.timings.values()):.1f} ms in its stages; the first call, which loads "
+          f"Open3D, {first_ms:.0f} ms)")
+    for note in result.notes:
+        print(f"  note: {note}")
+    title = f"{args.method.upper()}: {len(particles)} particles, {wall_ms:.0f} ms"
+    if reference is not None:
+        d = np.linalg.norm(particles[:, None].astype(np.float64) - reference[None], axis=-1)
+        cd = 100 * 0.5 * float(d.min(axis=1).mean() + d.min(axis=0).mean())  # per-point Euclidean Chamfer
+        if len(reference) == len(particles):
+            emd = 100 * costs.exact_emd(particles, reference, "mean")
+            hybrid = 100 * costs.hybrid_metric(particles, reference)
+            print(f"error against the simulator's {len(reference)} particles: hybrid {hybrid:.2f} cm (CD {cd:.2f} cm, "
+                  f"EMD {emd:.2f} cm; the perceived ones lie on the loop's surface, the simulator's on its centre line)")
+            title += f"; hybrid {hybrid:.2f} cm from the simulator's"
+        else:
+            print(f"error against the {len(reference)} reference particles: CD {cd:.2f} cm")
+    if args.out:
+        from soijax.fileio import atomic_write
+
+        atomic_write(args.out, lambda f: np.save(f, particles))
+        print(f"particles: {args.out} ({particles.shape[0]}×3 float32, m)")
+    if args.figure:
+        loops = [result.cloud, particles] + ([reference] if reference is not None else [])
+        labels = [f"SOI cloud ({len(result.cloud)})", f"{args.method.upper()} particles"] + (
+            ["simulator"] if reference is not None else [])
+        handles = [None, result.handles] + ([grippers] if reference is not None else [])
+        print(f"figure: {loops_png(args.figure, loops, labels, handles, title=title)}")
+    return 0
+
+
 def _inspect(args) -> int:
     import numpy as np
 
@@ -403,6 +502,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="", help="write the plan and timings here (JSON)")
     add_options(p, "planner", PlannerConfig(), "; default: the paper's on an accelerator, CPU_PLANNER on a CPU")
     p.set_defaults(func=_plan)
+
+    from soijax.perception import PerceptionConfig
+    from soijax.sim.cameras import CameraConfig
+
+    p = sub.add_parser(
+        "perceive", help="SOI particles from RGB-D frames or a rendered scene (GPS or LPS); writes them and a figure",
+        description="Perception on its own: Global Particle Sampling (the paper's) or Local Particle Sampling on "
+                    "saved RGB-D frames (an .npz with rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3) "
+                    "and T_world_cam (V, 4, 4) camera-to-world, optional grippers (2, 4) and reference particles "
+                    "(n, 3)), or on an object's simulated scene rendered by the four cameras (--scene). Prints "
+                    "the particle count, the time and, with a reference, the error; writes the particles (.npy, "
+                    "n × 3, m) and a figure.")
+    p.add_argument("frames", nargs="?", default="", help="frames .npz (see above); or --scene")
+    p.add_argument("--scene", default="", metavar="OBJECT", help="render this object's simulated scene instead "
+                   f"({', '.join(PRESETS)})")
+    p.add_argument("--actions", type=int, default=0, metavar="N",
+                   help="--scene: steps of the demo's scripted squeeze before rendering (default 0: at rest)")
+    p.add_argument("--no-noise", action="store_true", help="--scene: no depth noise (default: the D435-like model)")
+    p.add_argument("--seed", type=int, default=0, help="--scene: depth-noise seed")
+    p.add_argument("--method", choices=("gps", "lps"), default="gps", help="default: gps")
+    p.add_argument("--out", default="perceived.npy", help="particles (.npy, n × 3); empty: not written")
+    p.add_argument("--figure", default="perceived.png", help="figure (PNG); empty: none")
+    p.add_argument("--save-frames", default="", metavar="PATH", help="--scene: also write the rendered frames "
+                   "(with the grippers and the simulator's particles) as a frames .npz")
+    add_options(p, "perception", PerceptionConfig())
+    add_options(p, "cameras", CameraConfig(), "; --scene only")
+    p.set_defaults(func=_perceive)
 
     p = sub.add_parser("inspect", help="summarise a dataset, write a figure of a few frames; refuses damaged files")
     p.add_argument("dataset")

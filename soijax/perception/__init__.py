@@ -6,7 +6,8 @@
 * :func:`local_particle_sampling` — LPS, the convex-hull baseline
   (:mod:`soijax.perception.lps`);
 * :func:`perceive` — either, by name (:mod:`soijax.perception.methods`); :func:`observer` — a ``plant -> particles``
-  function for :func:`soijax.planning.run_closed_loop` (:mod:`soijax.perception.observe`).
+  function for :func:`soijax.planning.run_closed_loop` (:mod:`soijax.perception.observe`);
+* :func:`load_frames` / :func:`save_frames` — RGB-D views in one ``.npz`` (:mod:`soijax.perception.methods`).
 
 Both samplers take the views and a :class:`PerceptionConfig` and return a
 :class:`Perception`; bad input raises :class:`PerceptionError` (a ``ValueError``).
@@ -22,11 +23,12 @@ from soijax.perception.gps import (
     paper_rows,
 )
 from soijax.perception.lps import local_particle_sampling
-from soijax.perception.methods import METHODS, perceive
+from soijax.perception.methods import FRAME_ARRAYS, METHODS, load_frames, perceive, save_frames
 from soijax.perception.observe import observer
 from soijax.perception.stages import HSVRange, PerceptionError
 
 __all__ = [
-    "HSVRange", "METHODS", "PAPER_MS", "PAPER_ROWS", "Perception", "PerceptionConfig", "PerceptionError",
-    "as_views", "global_particle_sampling", "local_particle_sampling", "observer", "paper_rows", "perceive",
+    "FRAME_ARRAYS", "HSVRange", "METHODS", "PAPER_MS", "PAPER_ROWS", "Perception", "PerceptionConfig",
+    "PerceptionError", "as_views", "global_particle_sampling", "load_frames", "local_particle_sampling", "observer",
+    "paper_rows", "perceive", "save_frames",
 ]
