@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import re
 import typing
 from typing import Any
 
@@ -108,6 +109,7 @@ def _fields(cls):
 def add_options(parser: argparse.ArgumentParser, name: str, instance, _note: str = "") -> None:
     """Add one ``--name.field`` option per leaf field of the dataclass ``instance``."""
     group = parser.add_argument_group(f"{name} ({type(instance).__name__}{_note})")
+    docs = field_docs(type(instance))
     for f, ann in _fields(type(instance)):
         value = getattr(instance, f.name)
         dotted = f"{name}.{f.name}"
@@ -115,16 +117,58 @@ def add_options(parser: argparse.ArgumentParser, name: str, instance, _note: str
             add_options(parser, dotted, value)
             continue
         if value is None and _optional_dataclass(ann) is not None:  # None: the options of its default instance
-            cls = _optional_dataclass(ann).__name__
             add_options(parser, dotted, _optional_dataclass(ann)(),
-                        f"; default None: setting any of these starts from {cls}()")
+                        "; unset by default: setting any of these starts from the defaults below")
             continue
         shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
-        shown = "'' (empty)" if shown == "" else shown
+        shown = "empty" if shown == "" else shown
         group.add_argument(
             f"--{dotted}", dest=dotted, type=_converter(value, ann), default=None, metavar=_metavar(value, ann),
-            help=f"default: {shown}" + (" (none/auto: unset)" if value is None else ""),
+            help=_help(docs.get(f.name, ""), "unset (none or auto unsets it)" if value is None else shown),
         )
+
+
+def _help(doc: str, shown) -> str:
+    return f"{doc} (default: {shown})" if doc else f"default: {shown}"
+
+
+_ROLE = re.compile(r":\w+:`~?([^`]+)`")
+
+
+def field_docs(cls) -> dict:
+    """``{field: first sentence}`` from the ``Attributes:`` section of ``cls``'s docstring, as plain text.
+
+    Entries are ``name: text`` (or ``a, b: text``, ``a / b: text``), continued on deeper-indented
+    lines; reStructuredText roles and literals are reduced to their text (the help shows no markup).
+    """
+    lines = (cls.__doc__ or "").splitlines()
+    try:
+        start = next(i for i, line in enumerate(lines) if line.strip() == "Attributes:") + 1
+    except StopIteration:
+        return {}
+    docs, names, indent = {}, [], None
+    for line in lines[start:]:
+        if not line.strip():
+            continue
+        depth = len(line) - len(line.lstrip())
+        indent = depth if indent is None else indent
+        if depth < indent:
+            break
+        head = re.match(r"([\w ,/]+?):\s+(.*)", line.strip()) if depth == indent else None
+        if head:
+            names = [n.strip() for n in re.split(r"[,/]", head.group(1)) if n.strip()]
+            for n in names:
+                docs[n] = head.group(2)
+        else:
+            for n in names:
+                docs[n] += " " + line.strip()
+    out = {}
+    for n, text in docs.items():
+        text = _ROLE.sub(lambda m: m.group(1).split(".")[-1] if m.group(0).startswith(":") and "~" in m.group(0)
+                         else m.group(1), text).replace("``", "")
+        first = re.match(r"(.+?)\.(\s+[A-Z]|$)", text)  # the first sentence: what the option is
+        out[n] = first.group(1) if first else text
+    return out
 
 
 def from_options(args: argparse.Namespace, name: str, instance):

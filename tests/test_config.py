@@ -61,4 +61,31 @@ def test_the_mechanism_is_generic():
     assert from_dict(_Outer, to_dict(_Outer(inner=_Inner(a=4)))) == _Outer(inner=_Inner(a=4))
     parser = argparse.ArgumentParser()
     add_options(parser, "o", _Outer())
-    assert "starts from _Inner()" in parser.format_help()
+    assert "unset by default: setting any of these starts from the defaults below" in parser.format_help()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Documented:
+    """Something.
+
+    Attributes:
+      count: how many, at least one. More about it
+        that the help leaves out.
+      low, high: the range, :class:`~soijax.constraints.Bounds`-like, in ``m``; e.g. 0.1.
+    """
+
+    count: int = 2
+    low: float = 0.0
+    high: float = 1.0
+
+
+def test_help_shows_each_fields_first_sentence_without_markup():
+    from soijax.config import field_docs
+
+    assert field_docs(_Documented) == {"count": "how many, at least one",
+                                       "low": "the range, Bounds-like, in m; e.g. 0.1",
+                                       "high": "the range, Bounds-like, in m; e.g. 0.1"}
+    parser = argparse.ArgumentParser()
+    add_options(parser, "d", _Documented())
+    text = " ".join(parser.format_help().split())
+    assert "--d.count INT how many, at least one (default: 2)" in text and "leaves out" not in text
