@@ -125,3 +125,19 @@ def test_demo_plans_with_the_checkpoints_cost_unless_given_one():
     given = CostConfig(alpha=0.2)
     assert planning_cost(DemoConfig(cost=given), ck) is given
     assert planning_cost(DemoConfig(), ck._replace(cost=None)) == CostConfig()  # a checkpoint without one
+
+
+def test_demo_runs_an_objects_task_with_its_shipped_model(tmp_path, capsys):
+    from soijax.tasks.trials import Task, draw_trial
+
+    png = tmp_path / "hem.png"
+    # the spelling (--object, --task) and a planner small enough to compile quickly
+    assert cli.main(["--quiet", "demo", "--object", "hem", "--task", "servo:LO-RO", "--demo.steps", "2",
+                     "--demo.out", str(png), "--demo.planner.horizon", "1", "--demo.planner.samples", "4",
+                     "--demo.planner.refine", "1", "--demo.planner.lbfgs_steps", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "gnn model hem-small.msgpack" in out and "task servo:LO-RO on the hem" in out
+    # it starts where the evaluation's trial 0 starts, as far from that trial's target
+    trial = draw_trial(Task("servo:LO-RO"), "hem", 0, 0, 64)
+    assert float(out.split("initial ")[1].split(" cm")[0]) == pytest.approx(100 * trial.initial_distance, abs=0.006)
+    assert png.stat().st_size > 10_000 and png.with_suffix(".gif").is_file()
