@@ -103,10 +103,11 @@ def write_msgpack(path, kind: str, version: int, payload: Any) -> Path:
     return path
 
 
-def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "") -> Any:
+def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "", fix: str = "") -> Any:
     """The payload of the ``kind`` file at ``path`` written by :func:`write_msgpack`.
 
-    ``what`` names the file in messages (default ``kind``). Arrays come back as NumPy.
+    ``what`` names the file in messages (default ``kind``); ``fix``, if given, ends the
+    message of a file that is not one (what to pass instead). Arrays come back as NumPy.
 
     Raises:
       FileNotFoundError: no file at ``path``.
@@ -120,18 +121,19 @@ def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "") -> An
     if not path.is_file():
         raise FileNotFoundError(f"no {what} at {path}" + (" (it is a directory)" if path.is_dir() else ""))
     data = path.read_bytes()
-    foreign = looks_like(data)
+    tail = f"; {fix}" if fix else ""
+    foreign = looks_like(data) if data else ""  # an empty file is a write cut short, not another kind
     if foreign:  # say what it is: the likeliest mistake is passing another file
-        raise ValueError(f"{path} is not a {what}: it is {foreign}; pass a {what} written by soijax")
+        raise ValueError(f"{path} is not a {what}: it is {foreign}{tail}")
     try:
         state = serialization.msgpack_restore(data)
     except Exception as e:  # msgpack raises several types on truncated input
-        raise ValueError(f"{path} is not a readable {what} (truncated or corrupted: {type(e).__name__}: {e}); "
-                         f"write it again, or pass another {what}") from e
+        why = "the file is empty" if not data else f"{type(e).__name__}: {e}"
+        raise ValueError(f"{path} is not a readable {what} (truncated or corrupted: {why}){tail}") from e
     found = state.get("format") if isinstance(state, dict) else None
     if found != kind:
         tag = f"its format is {found!r}" if isinstance(found, str) else "it carries no soijax format tag"
-        raise ValueError(f"{path} is not a {what}: {tag}, a {what} is {kind!r}")
+        raise ValueError(f"{path} is not a {what}: {tag}, a {what} is {kind!r}{tail}")
     if state.get("version") not in tuple(versions):
         raise UnsupportedVersion(path, kind, state.get("version"), versions, what)
     if "payload" not in state:

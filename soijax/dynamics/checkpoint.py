@@ -37,6 +37,8 @@ from soijax.sim.scene import SceneSpec
 
 FORMAT = "soijax-checkpoint"
 VERSION = 2
+# what a message about a file that is no model file tells the user to pass instead
+MODEL_FILE_FIX = "pass a model file written by `soijax train` or `soijax fit` (or a shipped one)"
 
 
 class Checkpoint(NamedTuple):
@@ -92,7 +94,7 @@ def load_checkpoint(path) -> Checkpoint:
     """Read a checkpoint; a missing, truncated, foreign or old-format file raises a clear error."""
     path = Path(path)
     try:
-        payload = read_msgpack(path, FORMAT, (VERSION,), what="checkpoint")
+        payload = read_msgpack(path, FORMAT, (VERSION,), what="checkpoint", fix=MODEL_FILE_FIX)
     except UnsupportedVersion as e:
         if e.found == 1:
             raise ValueError(_v1_message(path)) from None

@@ -181,13 +181,13 @@ def save_model(path, model, params, *, scene, cost: CostConfig, extra: Optional[
 
 def load_model(path) -> FittedModel:
     """Read a model file of any kind; a GNN checkpoint (version 2) reads as :class:`GNN`."""
-    from soijax.dynamics.checkpoint import FORMAT, VERSION, load_checkpoint
+    from soijax.dynamics.checkpoint import FORMAT, MODEL_FILE_FIX, VERSION, load_checkpoint
     from soijax.fileio import UnsupportedVersion, read_msgpack
     from soijax.sim.scene import SceneSpec
 
     path = Path(path)
     try:
-        payload = read_msgpack(path, FORMAT, (3,), what="checkpoint")
+        payload = read_msgpack(path, FORMAT, (3,), what="checkpoint", fix=MODEL_FILE_FIX)
     except UnsupportedVersion as e:
         if e.found not in (1, VERSION):
             raise
