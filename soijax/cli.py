@@ -318,6 +318,9 @@ def _perceive(args) -> int:
         views, extras = load_frames(args.frames)
         grippers, reference = extras.get("grippers"), extras.get("particles")
         source = f"{args.frames}, {len(views)} views"
+        if args.out.endswith(".npz") and grippers is None:
+            raise ValueError(f"--out {args.out}: an .npz is an observation for `soijax plan` (particles and grippers), "
+                             f"and {args.frames} holds no grippers; write the particles alone (--out NAME.npy)")
     t0 = time.perf_counter()
     perceive(views, config, args.method, grippers=grippers)
     first_ms = 1e3 * (time.perf_counter() - t0)
@@ -342,7 +345,13 @@ def _perceive(args) -> int:
             title += f"; hybrid {hybrid:.2f} cm from the simulator's"
         else:
             print(f"error against the {len(reference)} reference particles: CD {cd:.2f} cm")
-    if args.out:
+    if args.out.endswith(".npz"):  # an observation: what `soijax plan --observation` reads
+        from soijax.fileio import atomic_write
+
+        grip = np.asarray(grippers, np.float32)
+        atomic_write(args.out, lambda f: np.savez(f, particles=particles, grippers=grip))
+        print(f"observation: {args.out} (particles {particles.shape[0]}×3 and grippers 2×4, float32)")
+    elif args.out:
         from soijax.fileio import atomic_write
 
         atomic_write(args.out, lambda f: np.save(f, particles))
@@ -522,7 +531,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="--scene: no depth noise (default: the D435-like model)")
     p.add_argument("--seed", type=int, default=0, help="--scene: depth-noise seed")
     p.add_argument("--method", choices=("gps", "lps"), default="gps", help="default: gps")
-    p.add_argument("--out", default="perceived.npy", help="particles (.npy, n × 3); empty: not written")
+    p.add_argument("--out", default="perceived.npy", help="particles (.npy, n × 3), or an observation for `soijax "
+                   "plan` (.npz: particles and grippers); empty: not written")
     p.add_argument("--figure", default="perceived.png", help="figure (PNG); empty: none")
     p.add_argument("--save-frames", default="", metavar="PATH", help="--scene: also write the rendered frames "
                    "(with the grippers and the simulator's particles) as a frames .npz")

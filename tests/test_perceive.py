@@ -94,6 +94,21 @@ def test_perceiving_saved_frames_gives_the_rendered_scenes_particles(scene):
     assert "error against the 64 reference particles: CD" in out
 
 
+def test_an_npz_out_is_an_observation_for_plan(scene, tmp_path, capsys):
+    paths, _, _ = scene
+    rc, out = _run(["perceive", str(paths["frames"]), "--out", str(tmp_path / "obs.npz"), "--figure", ""])
+    assert rc == 0, out
+    obs = np.load(tmp_path / "obs.npz")
+    np.testing.assert_array_equal(obs["particles"], np.load(paths["out"]))
+    np.testing.assert_allclose(obs["grippers"], load_frames(paths["frames"])[1]["grippers"], atol=1e-6)
+    # frames without grippers cannot make an observation: refused before perceiving
+    views, _ = load_frames(paths["frames"])
+    bare = save_frames(tmp_path / "bare.npz", views)
+    assert cli.main(["perceive", str(bare), "--out", str(tmp_path / "o.npz")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds no grippers; write the particles alone (--out NAME.npy)" in err
+
+
 def test_a_scene_after_scripted_actions(tmp_path):
     frames = tmp_path / "moved.npz"
     rc, out = _run(["perceive", "--scene", "hem", "--actions", "3", "--no-noise", "--method", "lps",
