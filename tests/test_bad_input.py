@@ -232,7 +232,11 @@ def test_other_failures_are_one_line_too(error, status, fragment, files, monkeyp
 
 
 def test_help_has_no_internal_artefacts(capsys):
-    commands = ["demo", "generate", "train", "fit", "evaluate", "plan", "perceive", "inspect"]
+    import argparse
+
+    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    commands = list(sub.choices)  # every subcommand, those added later too
+    assert {"demo", "generate", "train", "fit", "evaluate", "plan", "perceive", "inspect"} <= set(commands)
     assert cli.main(["--help"]) == 0
     top = capsys.readouterr().out
     assert all(c in top for c in commands)
