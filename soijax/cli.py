@@ -1,4 +1,4 @@
-"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | plan | inspect``.
+"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | plan | perceive | inspect``.
 
 Every subcommand's settings are dataclasses; each field is an option named by its
 dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
@@ -12,6 +12,7 @@ and several hosts when ``SOIJAX_COORDINATOR``, ``SOIJAX_NUM_PROCESSES`` and
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import os
 import sys
@@ -31,6 +32,7 @@ def _demo(args) -> int:
     from soijax.tasks.servoing import DemoConfig, run_demo
 
     cfg = from_options(args, "demo", DemoConfig())
+    _check_output(cfg.out, "--demo.out")
     result = run_demo(cfg, progress=not args.quiet)
     return 0 if result.success or not args.strict else 1
 
@@ -59,9 +61,9 @@ def _train(args) -> int:
     from soijax.dynamics import ModelConfig, TrainConfig, loss_curve_png, train
     from soijax.fileio import atomic_write_bytes
 
-    ds = load_dataset(args.dataset)
-    mcfg = from_options(args, "model", ModelConfig())
+    mcfg = from_options(args, "model", ModelConfig())  # the options first: a typo fails before the data load
     tcfg = from_options(args, "train", TrainConfig())
+    ds = load_dataset(args.dataset)
     out = Path(args.out)
     particles, grippers, actions = ds.action_frames()  # the action boundaries, whatever frames_per_action
     result = train(
@@ -114,28 +116,84 @@ def _evaluate(args) -> int:
     return 0
 
 
-def _read_points(path: str, what: str, n: int):
-    """(n, 3) float32 points from a ``.npy`` file, or the ``what`` array of an ``.npz``; checked."""
+def _load_array_file(path: str, what: str):
+    """The array of a ``.npy`` file, or the arrays of an ``.npz`` (a dict-like), with messages for the rest."""
     import numpy as np
+
+    from soijax.fileio import looks_like
 
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"no {what} file at {p}")
+        raise FileNotFoundError(f"no {what} file at {p}" + (" (it is a directory)" if p.is_dir() else ""))
     try:
-        data = np.load(p, allow_pickle=False)
+        return np.load(p, allow_pickle=False)
     except (OSError, EOFError, ValueError) as e:  # numpy's errors for a foreign or truncated file
-        raise ValueError(f"{p} is not a readable .npy or .npz array file ({type(e).__name__}); save the {what} with "
-                         f"numpy.save") from None
+        with open(p, "rb") as f:
+            kind = looks_like(f.read(4096))
+        told = f"it is {kind}" if kind else f"truncated or foreign: {type(e).__name__}"
+        raise ValueError(f"{p} is not a readable .npy or .npz array file ({told}); save the {what} with "
+                         f"numpy.save or numpy.savez") from None
+
+
+def _array(data, path, name: str):
+    """``data`` itself (an .npy's array), or its array ``name`` (an .npz's)."""
+    import numpy as np
+
     if isinstance(data, np.lib.npyio.NpzFile):
-        if what not in data.files:
-            raise ValueError(f"{p} holds {sorted(data.files)}, no array named {what!r}")
-        data = data[what]
-    a = np.asarray(data, np.float64)
+        if name not in data.files:
+            raise ValueError(f"{path} holds {sorted(data.files)}, no array named {name!r}")
+        return data[name]
+    return data
+
+
+def _checked_points(a, path, what: str, n: int):
+    """``a`` as (n, 3) float32 points, finite."""
+    import numpy as np
+
+    if np.asarray(a).dtype.kind not in "fiu":
+        raise ValueError(f"{path}: the {what} must be numbers, got an array of dtype {np.asarray(a).dtype}")
+    a = np.asarray(a, np.float64)
     if a.shape != (n, 3):
-        raise ValueError(f"{p}: the {what} must be ({n}, 3) points (the model's particle count), got shape {a.shape}")
+        raise ValueError(f"{path}: the {what} must be ({n}, 3) points (the model's particle count), got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{p}: the {what} holds NaN or infinite values")
+        raise ValueError(f"{path}: the {what} holds NaN or infinite values")
     return a.astype(np.float32)
+
+
+def _read_points(path: str, what: str, n: int):
+    """(n, 3) float32 points from a ``.npy`` file, or the ``what`` array of an ``.npz``; checked."""
+    return _checked_points(_array(_load_array_file(path, what), path, what), path, what, n)
+
+
+def _read_observation(path: str, n: int, bounds):
+    """``(particles (n, 3), grippers (2, 4))`` of an observation ``.npz``; checked against ``bounds``."""
+    import numpy as np
+
+    data = _load_array_file(path, "observation")
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path} is one array; an observation is an .npz with particles (n, 3) and grippers "
+                         f"(2, 4): numpy.savez(path, particles=..., grippers=...)")
+    particles = _checked_points(_array(data, path, "particles"), path, "particles", n)
+    grip = np.asarray(_array(data, path, "grippers"))
+    if grip.shape != (2, 4) or grip.dtype.kind not in "fiu":
+        raise ValueError(f"{path}: the grippers must be (2, 4) poses (x, y, z, yaw per gripper), got shape "
+                         f"{grip.shape} of {grip.dtype}")
+    if not np.all(np.isfinite(grip)):
+        raise ValueError(f"{path}: the grippers hold NaN or infinite values")
+    d = float(np.linalg.norm(grip[0, :3] - grip[1, :3]))
+    if not bounds.d_lb <= d <= bounds.d_ub:
+        raise ValueError(f"{path}: the grippers are {d:.3f} m apart, outside the model's bounds "
+                         f"[{bounds.d_lb}, {bounds.d_ub}] m (Bounds.d_lb, Bounds.d_ub)")
+    return particles, grip.astype(np.float32)
+
+
+def _check_output(path: str, option: str) -> None:
+    """Refuse an output path whose directory does not exist, before any work is done."""
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        raise FileNotFoundError(f"{option} {path}: no directory {parent} to write it in; create it first")
+    if Path(path).is_dir():
+        raise ValueError(f"{option} {path} is a directory; give a file name")
 
 
 def _plan(args) -> int:
@@ -152,17 +210,20 @@ def _plan(args) -> int:
     from soijax.sim import make_plant
     from soijax.tasks.evaluation import CPU_PLANNER, on_accelerator
 
+    # every input is checked before the model is compiled
+    planner = from_options(args, "planner", PlannerConfig() if on_accelerator() else CPU_PLANNER)
+    if args.repeats < 0:
+        raise ValueError(f"--repeats must be >= 0 (timed solves after the first), got {args.repeats}")
+    if args.out:
+        _check_output(args.out, "--out")
     fitted = load_model(args.model)
     if fitted.scene is None:
-        raise ValueError(f"{args.model} records no scene, so its bounds and particle count are unknown")
+        raise ValueError(f"{args.model} records no scene, so its bounds and particle count are unknown; retrain it "
+                         f"with `soijax train` (which records the dataset's scene)")
     scene, n = fitted.scene, fitted.scene.n_particles
-    planner = from_options(args, "planner", PlannerConfig() if on_accelerator() else CPU_PLANNER)
     target = _read_points(args.target, "target", n)
     if args.observation:
-        obs = _read_points(args.observation, "particles", n)
-        grip = np.load(args.observation)["grippers"] if args.observation.endswith(".npz") else None
-        if grip is None or np.shape(grip) != (2, 4) or not np.all(np.isfinite(grip)):
-            raise ValueError(f"{args.observation}: an observation is an .npz with particles (n, 3) and grippers (2, 4)")
+        obs, grip = _read_observation(args.observation, n, scene.bounds)
     else:  # the scene at rest
         plant = make_plant("mujoco", scene.loop, scene.sim)
         obs, grip = plant.particles(n).astype(np.float32), plant.gripper_pose()
@@ -196,6 +257,114 @@ def _plan(args) -> int:
     return 0
 
 
+def _scene_frames(obj_name: str, actions: int, cameras, noise: bool, seed: int, n: int):
+    """``(frames, grippers (2, 4), particles (n, 3))`` of an object's simulated scene, at rest or after
+    ``actions`` of the demo's scripted squeeze, seen by the camera rig (depth noise if ``noise``)."""
+    from soijax import constraints as cons
+    from soijax.sim import cameras as C
+    from soijax.sim import make_plant
+    from soijax.sim.objects import preset
+    from soijax.tasks.servoing import squeeze_and_turn
+
+    obj = preset(obj_name)
+    plant = make_plant("mujoco", obj.loop, obj.sim)
+    script = squeeze_and_turn(actions)
+    if actions and not cons.is_feasible(obj.bounds, plant.gripper_pose(), script):
+        raise ValueError(f"--actions {actions}: the scripted squeeze leaves the {obj.name}'s gripper bounds; use fewer")
+    for a in script:
+        plant.step(a)
+    frames = C.render_plant(plant, C.camera_rig(cameras))
+    if noise:
+        frames = C.add_noise(frames, seed, cameras)
+    return frames, plant.gripper_pose(), plant.particles(n)
+
+
+def _perceive(args) -> int:
+    import time
+
+    import numpy as np
+
+    from soijax import costs
+    from soijax.config import from_options
+    from soijax.perception import PerceptionConfig, load_frames, perceive, save_frames
+    from soijax.sim.cameras import CameraConfig
+    from soijax.sim.objects import preset
+    from soijax.viz import loops_png
+
+    config = from_options(args, "perception", PerceptionConfig())
+    cameras = from_options(args, "cameras", CameraConfig())
+    if bool(args.frames) == bool(args.scene):
+        raise ValueError("give a frames file (soijax perceive FRAMES.npz) or --scene OBJECT, not both or neither")
+    if args.scene:
+        preset(args.scene)  # an unknown object fails before any rendering
+    if args.actions < 0:
+        raise ValueError(f"--actions must be >= 0 (0: the scene at rest), got {args.actions}")
+    if args.save_frames and not args.scene:
+        raise ValueError("--save-frames writes a rendered scene's frames; it needs --scene OBJECT")
+    for option, path in (("--out", args.out), ("--figure", args.figure), ("--save-frames", args.save_frames)):
+        if path:
+            _check_output(path, option)
+    if args.scene:
+        t0 = time.perf_counter()
+        frames, grippers, reference = _scene_frames(args.scene, args.actions, cameras, not args.no_noise, args.seed,
+                                                    config.n_particles)
+        views, source = frames, (f"the {args.scene}'s scene" + (f" after {args.actions} scripted actions"
+                                 if args.actions else " at rest") + f", {len(frames)} rendered views "
+                                 f"({cameras.width}×{cameras.height}) in {time.perf_counter() - t0:.2f} s")
+        if args.save_frames:
+            save_frames(args.save_frames, frames, grippers, reference)
+            print(f"frames: {args.save_frames}")
+    else:
+        views, extras = load_frames(args.frames)
+        grippers, reference = extras.get("grippers"), extras.get("particles")
+        source = f"{args.frames}, {len(views)} views"
+        if args.out.endswith(".npz") and grippers is None:
+            raise ValueError(f"--out {args.out}: an .npz is an observation for `soijax plan` (particles and grippers), "
+                             f"and {args.frames} holds no grippers; write the particles alone (--out NAME.npy)")
+    t0 = time.perf_counter()
+    perceive(views, config, args.method, grippers=grippers)
+    first_ms = 1e3 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()  # timed again: the first call loads Open3D (seconds)
+    result = perceive(views, config, args.method, grippers=grippers)
+    wall_ms = 1e3 * (time.perf_counter() - t0)
+    particles = np.asarray(result.particles, np.float32)
+    print(f"{args.method.upper()} on {source}: {len(particles)} particles from {len(result.cloud)} SOI points in "
+          f"{wall_ms:.1f} ms ({sum(result.timings.values()):.1f} ms in its stages; the first call, which loads "
+          f"Open3D, {first_ms:.0f} ms)")
+    for note in result.notes:
+        print(f"  note: {note}")
+    title = f"{args.method.upper()}: {len(particles)} particles, {wall_ms:.0f} ms"
+    if reference is not None:
+        d = np.linalg.norm(particles[:, None].astype(np.float64) - reference[None], axis=-1)
+        cd = 100 * 0.5 * float(d.min(axis=1).mean() + d.min(axis=0).mean())  # per-point Euclidean Chamfer
+        if len(reference) == len(particles):
+            emd = 100 * costs.exact_emd(particles, reference, "mean")
+            hybrid = 100 * costs.hybrid_metric(particles, reference)
+            print(f"error against the simulator's {len(reference)} particles: hybrid {hybrid:.2f} cm (CD {cd:.2f} cm, "
+                  f"EMD {emd:.2f} cm; the perceived ones lie on the loop's surface, the simulator's on its centre line)")
+            title += f"; hybrid {hybrid:.2f} cm from the simulator's"
+        else:
+            print(f"error against the {len(reference)} reference particles: CD {cd:.2f} cm")
+    if args.out.endswith(".npz"):  # an observation: what `soijax plan --observation` reads
+        from soijax.fileio import atomic_write
+
+        grip = np.asarray(grippers, np.float32)
+        atomic_write(args.out, lambda f: np.savez(f, particles=particles, grippers=grip))
+        print(f"observation: {args.out} (particles {particles.shape[0]}×3 and grippers 2×4, float32)")
+    elif args.out:
+        from soijax.fileio import atomic_write
+
+        atomic_write(args.out, lambda f: np.save(f, particles))
+        print(f"particles: {args.out} ({particles.shape[0]}×3 float32, m)")
+    if args.figure:
+        loops = [result.cloud, particles] + ([reference] if reference is not None else [])
+        labels = [f"SOI cloud ({len(result.cloud)})", f"{args.method.upper()} particles"] + (
+            ["simulator"] if reference is not None else [])
+        handles = [None, result.handles] + ([grippers] if reference is not None else [])
+        print(f"figure: {loops_png(args.figure, loops, labels, handles, title=title)}")
+    return 0
+
+
 def _inspect(args) -> int:
     import numpy as np
 
@@ -226,26 +395,64 @@ def _inspect(args) -> int:
     return 0
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse as pytest uses it: no abbreviated options (``--demo.plan`` is not
+    ``--demo.planner.*``), and a usage error is one line naming the fix, not the usage.
+
+    Every parser takes ``--quiet`` and ``--debug``, so that they may follow the subcommand
+    (``soijax demo --quiet``) as well as precede it.
+    """
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+        # SUPPRESS: a subcommand's parser leaves the flag as the top-level parser set it
+        self.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
+        self.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                          help="show the traceback of a failure (or set SOIJAX_DEBUG=1)")
+
+    def error(self, message):
+        unknown = [a for a in message.split(": ", 1)[-1].split() if a.startswith("--")]
+        if message.startswith("unrecognized arguments") and unknown:
+            close = difflib.get_close_matches(unknown[0].split("=")[0], self._option_string_actions, n=1)
+            if close:
+                message += f" (did you mean {close[0]}?)"
+        self.exit(2, f"{self.prog}: error: {message}; see `{self.prog} --help`\n")
+
+    def subcommand(self, name: str) -> argparse.ArgumentParser:
+        """The parser of subcommand ``name`` (this one if it has none of that name)."""
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction) and name in action.choices:
+                return action.choices[name]
+        return self
+
+
 def build_parser() -> argparse.ArgumentParser:
     from soijax.config import add_options
     from soijax.data import GenerateConfig
     from soijax.dynamics import ModelConfig, TrainConfig
     from soijax.tasks.servoing import DemoConfig
 
-    parser = argparse.ArgumentParser(prog="soijax", description=__doc__.splitlines()[0])
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser = Parser(prog="soijax", description=__doc__.splitlines()[0].replace("``", ""))
+    parser.set_defaults(quiet=False, debug=False)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="closed-loop shape servoing with the shipped model; prints numbers, writes a PNG")
     p.add_argument("--strict", action="store_true", help="exit 1 if the episode fails")
+    from soijax.sim.objects import PRESETS
+
+    # the short spellings write the same destinations as --demo.object and --demo.task
+    p.add_argument("--object", dest="demo.object", default=None, metavar="NAME",
+                   help=f"{' | '.join(PRESETS)}: the object and its shipped model (same as --demo.object)")
+    p.add_argument("--task", dest="demo.task", default=None, metavar="TASK",
+                   help="a task of `soijax evaluate`, e.g. servo:LO-RO, preserve:any: its trial 0's start and target "
+                        "instead of the scripted squeeze (same as --demo.task)")
     add_options(p, "demo", DemoConfig())
     p.set_defaults(func=_demo)
 
     p = sub.add_parser("generate", help="collect random-policy episodes in MJX and write a dataset")
     p.add_argument("out", help="dataset directory")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset with another configuration")
-    from soijax.sim.objects import PRESETS
-
     p.add_argument("--object", default="", metavar="NAME",
                    help=f"object preset ({', '.join(PRESETS)}; see soijax.sim.objects): sets data.loop, data.sim "
                         "and data.bounds before the --data.* options apply")
@@ -305,6 +512,34 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(p, "planner", PlannerConfig(), "; default: the paper's on an accelerator, CPU_PLANNER on a CPU")
     p.set_defaults(func=_plan)
 
+    from soijax.perception import PerceptionConfig
+    from soijax.sim.cameras import CameraConfig
+
+    p = sub.add_parser(
+        "perceive", help="SOI particles from RGB-D frames or a rendered scene (GPS or LPS); writes them and a figure",
+        description="Perception on its own: Global Particle Sampling (the paper's) or Local Particle Sampling on "
+                    "saved RGB-D frames (an .npz with rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3) "
+                    "and T_world_cam (V, 4, 4) camera-to-world, optional grippers (2, 4) and reference particles "
+                    "(n, 3)), or on an object's simulated scene rendered by the four cameras (--scene). Prints "
+                    "the particle count, the time and, with a reference, the error; writes the particles (.npy, "
+                    "n × 3, m) and a figure.")
+    p.add_argument("frames", nargs="?", default="", help="frames .npz (see above); or --scene")
+    p.add_argument("--scene", default="", metavar="OBJECT", help="render this object's simulated scene instead "
+                   f"({', '.join(PRESETS)})")
+    p.add_argument("--actions", type=int, default=0, metavar="N",
+                   help="--scene: steps of the demo's scripted squeeze before rendering (default 0: at rest)")
+    p.add_argument("--no-noise", action="store_true", help="--scene: no depth noise (default: the D435-like model)")
+    p.add_argument("--seed", type=int, default=0, help="--scene: depth-noise seed")
+    p.add_argument("--method", choices=("gps", "lps"), default="gps", help="default: gps")
+    p.add_argument("--out", default="perceived.npy", help="particles (.npy, n × 3), or an observation for `soijax "
+                   "plan` (.npz: particles and grippers); empty: not written")
+    p.add_argument("--figure", default="perceived.png", help="figure (PNG); empty: none")
+    p.add_argument("--save-frames", default="", metavar="PATH", help="--scene: also write the rendered frames "
+                   "(with the grippers and the simulator's particles) as a frames .npz")
+    add_options(p, "perception", PerceptionConfig())
+    add_options(p, "cameras", CameraConfig(), "; --scene only")
+    p.set_defaults(func=_perceive)
+
     p = sub.add_parser("inspect", help="summarise a dataset, write a figure of a few frames; refuses damaged files")
     p.add_argument("dataset")
     p.add_argument("--figure", default="soijax_inspect.png", help="where the figure goes")
@@ -313,17 +548,55 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one subcommand; returns the exit status (0 done, 1 failed, 2 bad input, 130 interrupted).
+
+    Expected failures (bad options, values or files) print one line, ``soijax CMD: error: ...``,
+    and no traceback; ``--debug`` (or ``SOIJAX_DEBUG=1``) lets the exception through.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # reported by the subcommand's parser, so that the message names it
+            parser.subcommand(args.command).error(f"unrecognized arguments: {' '.join(extra)}")
+    except SystemExit as e:  # argparse's --help (0) and usage errors (2), already printed
+        return e.code if isinstance(e.code, int) else 2
+    if args.debug or os.environ.get("SOIJAX_DEBUG", "").strip().lower() not in ("", "0", "false", "no"):
+        return _run(args)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        print(f"soijax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 -- every failure becomes one line; --debug shows the traceback
+        status, message = describe_error(e)
+        print(f"soijax {args.command}: {message}", file=sys.stderr)
+        return status
+
+
+def _run(args) -> int:
     from soijax.distributed import initialize
 
     initialize()  # a multi-host run when SOIJAX_COORDINATOR (or JAX_COORDINATOR_ADDRESS) is set
     _enable_cache()
-    try:
-        return args.func(args)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"soijax {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    return args.func(args)
+
+
+def describe_error(e: BaseException) -> tuple[int, str]:
+    """``(exit status, one line)`` for an exception a subcommand raised.
+
+    ValueError and FileNotFoundError are bad input (2): their message is the line. Another
+    OSError (a full disk, a read-only directory) is the machine's (1). Anything else is a bug
+    in soijax (1), and the line says how to see its traceback.
+    """
+    if isinstance(e, OSError) and e.errno is not None:  # raised by the OS: errno, strerror, filename
+        where = f": {e.filename}" if e.filename else ""
+        status = 2 if isinstance(e, (FileNotFoundError, NotADirectoryError, IsADirectoryError)) else 1
+        return status, f"error: {e.strerror or e}{where}; check the path, its permissions and the free disk space"
+    text = "; ".join(line.strip() for line in str(e).splitlines() if line.strip()) or type(e).__name__
+    if isinstance(e, (ValueError, FileNotFoundError)):
+        return 2, f"error: {text}"
+    return 1, (f"internal error: {type(e).__name__}: {text} (a bug in soijax; rerun with --debug or "
+               f"SOIJAX_DEBUG=1 to see the traceback)")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,10 @@
 
 Every field of a (possibly nested) dataclass becomes an option named by its dotted
 path: ``--planner.samples 512``, ``--loop.n_links 24``, ``--train.epochs 10``.
-Booleans take ``true``/``false``; tuples take comma-separated values. A field
+Booleans take ``true``/``false``; tuples take comma-separated values; numbers must be
+finite. A value of the wrong type is a usage error naming the option and the type it
+takes (``argument --planner.samples: expected an integer, got 'abc'``), and a value the
+dataclass's own validation refuses is a ValueError that names the options given. A field
 ``Optional[SomeDataclass]`` whose value is None (e.g. ``DemoConfig.cost``: "the
 checkpoint's") gets the options of ``SomeDataclass()``; setting any of them makes the
 field ``SomeDataclass()`` with those fields replaced, setting none leaves it None.
@@ -12,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+import re
 import typing
 from typing import Any
 
@@ -29,27 +34,62 @@ def _parse_bool(s: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
 
 
+def _parse_int(s: str) -> int:
+    try:
+        return int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+
+
+def _parse_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not math.isfinite(v):  # no field means "infinite" or NaN; None-able ones take "none"
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {s!r}")
+    return v
+
+
+_PARSERS = {bool: _parse_bool, int: _parse_int, float: _parse_float, str: str}
+_NAMES = {bool: "BOOL", int: "INT", float: "FLOAT", str: "STR"}
+
+
+def _parse_tuple(inner):
+    parse = _PARSERS.get(inner, inner)
+
+    def convert(s: str) -> tuple:
+        try:
+            return tuple(parse(x) for x in s.split(",") if x.strip() != "")
+        except argparse.ArgumentTypeError:
+            what = {int: "integers", float: "numbers"}.get(inner, "values")
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {s!r}") from None
+
+    return convert
+
+
 def _converter(default: Any, annotation: Any):
-    if isinstance(default, bool):
-        return _parse_bool
+    """The argparse ``type`` of a field: its message names the expected type (one line)."""
     if isinstance(default, tuple):
-        inner = type(default[0]) if default else float
-        return lambda s: tuple(inner(x) for x in s.split(",") if x != "")
+        return _parse_tuple(type(default[0]) if default else float)
     if default is None:  # Optional[X]: parse as X, "none" / "auto" for None
         inner = [a for a in typing.get_args(annotation) if a is not type(None)]
-        if len(inner) == 1 and inner[0] in (bool, int, float, str):
-            parse = _parse_bool if inner[0] is bool else inner[0]
+        if len(inner) == 1 and inner[0] in _PARSERS:
+            parse = _PARSERS[inner[0]]
             return lambda s: None if s.strip().lower() in ("none", "auto") else parse(s)
         return str
-    return type(default)
+    return _PARSERS.get(type(default), type(default))
 
 
 def _metavar(default: Any, annotation: Any) -> str:
     """What an option takes, for the help: its type's name (``Optional[int]``: INT, not NONETYPE)."""
     if default is None:
         inner = [a for a in typing.get_args(annotation) if a is not type(None)]
-        return inner[0].__name__.upper() if len(inner) == 1 and isinstance(inner[0], type) else "VALUE"
-    return type(default).__name__.upper()
+        return _NAMES.get(inner[0], "VALUE") if len(inner) == 1 else "VALUE"
+    if isinstance(default, tuple):
+        inner = _NAMES.get(type(default[0]) if default else float, "VALUE")
+        return f"{inner},{inner},..."
+    return _NAMES.get(type(default), "VALUE")
 
 
 def _optional_dataclass(annotation):
@@ -69,6 +109,7 @@ def _fields(cls):
 def add_options(parser: argparse.ArgumentParser, name: str, instance, _note: str = "") -> None:
     """Add one ``--name.field`` option per leaf field of the dataclass ``instance``."""
     group = parser.add_argument_group(f"{name} ({type(instance).__name__}{_note})")
+    docs = field_docs(type(instance))
     for f, ann in _fields(type(instance)):
         value = getattr(instance, f.name)
         dotted = f"{name}.{f.name}"
@@ -76,15 +117,58 @@ def add_options(parser: argparse.ArgumentParser, name: str, instance, _note: str
             add_options(parser, dotted, value)
             continue
         if value is None and _optional_dataclass(ann) is not None:  # None: the options of its default instance
-            cls = _optional_dataclass(ann).__name__
             add_options(parser, dotted, _optional_dataclass(ann)(),
-                        f"; default None: setting any of these starts from {cls}()")
+                        "; unset by default: setting any of these starts from the defaults below")
             continue
         shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+        shown = "empty" if shown == "" else shown
         group.add_argument(
             f"--{dotted}", dest=dotted, type=_converter(value, ann), default=None, metavar=_metavar(value, ann),
-            help=f"default: {shown}" + (" (none/auto: unset)" if value is None else ""),
+            help=_help(docs.get(f.name, ""), "unset (none or auto unsets it)" if value is None else shown),
         )
+
+
+def _help(doc: str, shown) -> str:
+    return f"{doc} (default: {shown})" if doc else f"default: {shown}"
+
+
+_ROLE = re.compile(r":\w+:`~?([^`]+)`")
+
+
+def field_docs(cls) -> dict:
+    """``{field: first sentence}`` from the ``Attributes:`` section of ``cls``'s docstring, as plain text.
+
+    Entries are ``name: text`` (or ``a, b: text``, ``a / b: text``), continued on deeper-indented
+    lines; reStructuredText roles and literals are reduced to their text (the help shows no markup).
+    """
+    lines = (cls.__doc__ or "").splitlines()
+    try:
+        start = next(i for i, line in enumerate(lines) if line.strip() == "Attributes:") + 1
+    except StopIteration:
+        return {}
+    docs, names, indent = {}, [], None
+    for line in lines[start:]:
+        if not line.strip():
+            continue
+        depth = len(line) - len(line.lstrip())
+        indent = depth if indent is None else indent
+        if depth < indent:
+            break
+        head = re.match(r"([\w ,/]+?):\s+(.*)", line.strip()) if depth == indent else None
+        if head:
+            names = [n.strip() for n in re.split(r"[,/]", head.group(1)) if n.strip()]
+            for n in names:
+                docs[n] = head.group(2)
+        else:
+            for n in names:
+                docs[n] += " " + line.strip()
+    out = {}
+    for n, text in docs.items():
+        text = _ROLE.sub(lambda m: m.group(1).split(".")[-1] if m.group(0).startswith(":") and "~" in m.group(0)
+                         else m.group(1), text).replace("``", "")
+        first = re.match(r"(.+?)\.(\s+[A-Z]|$)", text)  # the first sentence: what the option is
+        out[n] = first.group(1) if first else text
+    return out
 
 
 def from_options(args: argparse.Namespace, name: str, instance):
@@ -107,7 +191,18 @@ def from_options(args: argparse.Namespace, name: str, instance):
         given = getattr(args, dotted, None)
         if given is not None:
             changes[f.name] = given
-    return dataclasses.replace(instance, **changes) if changes else instance
+    if not changes:
+        return instance
+    try:
+        return dataclasses.replace(instance, **changes)  # the dataclass validates its new values
+    except ValueError as e:  # say which options made the bad value
+        given = " ".join(f"--{k} {_shown(v)}" for k, v in sorted(vars(args).items())
+                         if k.startswith(name + ".") and v is not None)
+        raise ValueError(f"{e} (from {given})") from None
+
+
+def _shown(value) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
 def to_dict(instance) -> dict:

@@ -62,6 +62,33 @@ class UnsupportedVersion(ValueError):
                          f"{', '.join(map(str, self.supported))}); {fix}")
 
 
+_MAGIC = ((b"\x89PNG", "a PNG image"), (b"GIF8", "a GIF image"), (b"\xff\xd8\xff", "a JPEG image"),
+          (b"\x93NUMPY", "a NumPy .npy array"), (b"PK\x03\x04", "a zip archive (a NumPy .npz?)"),
+          (b"\x1f\x8b", "gzip-compressed"), (b"%PDF", "a PDF document"))
+
+
+def looks_like(data: bytes) -> str:
+    """What a file of other format seems to be, from its first bytes (``""``: can't tell).
+
+    For messages that name the mistake: an image or an array passed where soijax wants
+    one of its own files.
+    """
+    if not data:
+        return "empty (0 bytes)"
+    for magic, name in _MAGIC:
+        if data.startswith(magic):
+            return name
+    # soijax's msgpack files start with a map's byte (0x80-0x8f, 0xde, 0xdf), never with text
+    head = data[:512]
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return ""
+    if text.lstrip()[:1] in ("{", "["):
+        return "JSON text"
+    return "a text file" if all(c.isprintable() or c in "\n\r\t" for c in text) else ""
+
+
 def write_msgpack(path, kind: str, version: int, payload: Any) -> Path:
     """Write ``payload`` atomically as a ``kind`` file of ``version``; returns the path.
 
@@ -76,10 +103,11 @@ def write_msgpack(path, kind: str, version: int, payload: Any) -> Path:
     return path
 
 
-def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "") -> Any:
+def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "", fix: str = "") -> Any:
     """The payload of the ``kind`` file at ``path`` written by :func:`write_msgpack`.
 
-    ``what`` names the file in messages (default ``kind``). Arrays come back as NumPy.
+    ``what`` names the file in messages (default ``kind``); ``fix``, if given, ends the
+    message of a file that is not one (what to pass instead). Arrays come back as NumPy.
 
     Raises:
       FileNotFoundError: no file at ``path``.
@@ -91,15 +119,21 @@ def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "") -> An
     path = Path(path)
     what = what or kind
     if not path.is_file():
-        raise FileNotFoundError(f"no {what} at {path}")
+        raise FileNotFoundError(f"no {what} at {path}" + (" (it is a directory)" if path.is_dir() else ""))
+    data = path.read_bytes()
+    tail = f"; {fix}" if fix else ""
+    foreign = looks_like(data) if data else ""  # an empty file is a write cut short, not another kind
+    if foreign:  # say what it is: the likeliest mistake is passing another file
+        raise ValueError(f"{path} is not a {what}: it is {foreign}{tail}")
     try:
-        state = serialization.msgpack_restore(path.read_bytes())
+        state = serialization.msgpack_restore(data)
     except Exception as e:  # msgpack raises several types on truncated input
-        raise ValueError(f"{path} is not a readable {what} (truncated or corrupted?): {type(e).__name__}: {e}") from e
+        why = "the file is empty" if not data else f"{type(e).__name__}: {e}"
+        raise ValueError(f"{path} is not a readable {what} (truncated or corrupted: {why}){tail}") from e
     found = state.get("format") if isinstance(state, dict) else None
     if found != kind:
         tag = f"its format is {found!r}" if isinstance(found, str) else "it carries no soijax format tag"
-        raise ValueError(f"{path} is not a {what}: {tag}, a {what} is {kind!r}")
+        raise ValueError(f"{path} is not a {what}: {tag}, a {what} is {kind!r}{tail}")
     if state.get("version") not in tuple(versions):
         raise UnsupportedVersion(path, kind, state.get("version"), versions, what)
     if "payload" not in state:
