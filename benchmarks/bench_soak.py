@@ -19,15 +19,18 @@ criteria are checked and printed:
 2. p99 solve time <= 1.5 x the median (the first solve, which compiles, excluded);
 3. resident memory flat: the end within 5 % of what it was at step 500.
 
-    python benchmarks/bench_soak.py --json soak.json                    # the issue's 10,000 steps, demo planner
-    python benchmarks/bench_soak.py --steps 500 --planner.samples 16 --planner.refine 1 --planner.lbfgs_steps 2
-    python benchmarks/bench_soak.py --from-json soak.json               # record a (possibly partial) run
+    python benchmarks/bench_soak.py --json soak.json --strict           # the issue's 10,000 steps, demo planner
+    python benchmarks/bench_soak.py --steps 1000 --planner.samples 16 --planner.refine 1 \
+        --planner.lbfgs_steps 2 --planner.horizon 3                      # a lighter planner, a shorter run
+    python benchmarks/bench_soak.py --from-json soak.json --figure benchmarks/soak.png   # record a run made elsewhere
 
-The default (the demo's model and planner, 10,000 steps) takes hours on two CPU cores;
-the JSON is rewritten every ``--flush-s`` seconds, so a killed run leaves its numbers
-(``complete: false``), which ``--from-json`` records as a partial row. Other processes on
-the same cores inflate the tail: the load average at the start and the end goes with the
-result. ``--strict`` exits non-zero when a criterion fails.
+The default (the demo's model and planner, 10,000 steps) takes hours on two CPU cores
+(the solve's time and about 35 ms of simulation and bookkeeping a step). The JSON is
+rewritten every ``--flush-s`` seconds, so a run killed hard leaves its numbers
+(``complete: false``), which ``--from-json`` records as a partial row; Ctrl-C or SIGTERM
+ends the run the same way but also prints and records what was measured. Other processes
+on the same cores inflate the tail: the load average at the start and the end goes with
+the result. ``--strict`` exits 1 when a criterion fails.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ import datetime
 import json
 import os
 import platform
+import signal
 import sys
 import time
 from collections import Counter
@@ -58,9 +62,10 @@ from soijax.tasks.experiment import enable_cache
 SECTION = "## Soak: a long closed loop (`benchmarks/bench_soak.py`)\n\n"
 HEADER = (
     "| configuration | device | steps (episodes) | median ms | p90 ms | p99 ms | max ms | p99/median "
+    "| CPU time: median ms, p99/median "
     "| compiles after first solve | RSS MB at baseline → end (growth) | criteria | load avg start → end "
     "| wall s | jax | date |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
 )
 FIGURE = Path(__file__).resolve().parent / "soak.png"
 BASELINE_STEP = 500  # the issue's: memory is judged from here on (warm-up, allocator pools)
@@ -110,6 +115,8 @@ class Probe:
     """A closed-loop controller that passes each step to ``inner`` and records it.
 
     Per control step ``i``: ``solve_ms[i]`` (the act, blocked until its result is ready),
+    ``cpu_ms[i]`` (the CPU time all of the process's threads spent in it: what other
+    processes on the same cores inflate far less than the wall time),
     ``rss_mb[i]`` (after the solve), ``trace_counts[i]`` (``inner.traces``), and
     ``compiles_before[i]`` and ``compiles[i]`` (``counter.count`` as the solve starts and
     ends: what was built between two solves, by the loop's own bookkeeping, lies between
@@ -121,6 +128,7 @@ class Probe:
         self.inner, self.counter, self.on_step = inner, counter, on_step
         self.planner, self.bounds = inner.planner, inner.bounds
         self.solve_ms = np.full(capacity, np.nan)
+        self.cpu_ms = np.full(capacity, np.nan)
         self.rss_mb = np.full(capacity, np.nan)
         self.trace_counts = np.zeros(capacity, np.int64)
         self.compiles = np.zeros(capacity, np.int64)
@@ -144,10 +152,11 @@ class Probe:
 
     def act(self, obs, target, key, memory):
         self.compiles_before[self.done] = self.counter.count
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res, memory = jax.block_until_ready(self.inner.act(obs, target, key, memory))
         i = self.done
         self.solve_ms[i] = 1e3 * (time.perf_counter() - t0)
+        self.cpu_ms[i] = 1e3 * (time.process_time() - c0)
         self.rss_mb[i] = rss_bytes() / 2**20
         self.trace_counts[i] = self.inner.traces
         self.compiles[i] = self.counter.count
@@ -303,11 +312,12 @@ def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | 
     def result(complete: bool) -> dict:
         k = probe.done
         stats = solve_stats(probe.solve_ms[:k]) if k else solve_stats([])
+        cpu = {f"cpu_{key}": v for key, v in solve_stats(probe.cpu_ms[:k] if k else []).items()}
         compiles = compile_stats(counter.names, probe.compiles[:k], probe.compiles_before[:k])
         r = {
             "steps": steps, "steps_done": int(k), "episode_steps": episode_steps,
             "episodes": episodes, "episodes_done": len(finals), "complete": complete,
-            "first_solve_s": float(probe.solve_ms[0] / 1e3) if k else float("nan"), **stats,
+            "first_solve_s": float(probe.solve_ms[0] / 1e3) if k else float("nan"), **stats, **cpu,
             "traces": int(controller.traces),
             **compiles,
             **(rss_stats(probe.rss_mb[:k], baseline_step) if k else {}),
@@ -322,6 +332,7 @@ def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | 
             "device": device_name(), "platform": jax.default_backend(), "versions": versions(),
             "python": platform.python_version(), "date": datetime.date.today().isoformat(),
             "series": {"solve_ms": np.round(probe.solve_ms[:k], 3).tolist(),
+                       "cpu_ms": np.round(probe.cpu_ms[:k], 3).tolist(),
                        "rss_mb": np.round(probe.rss_mb[:k], 3).tolist(),
                        "compiles": probe.compiles[:k].tolist(), "compiles_before": probe.compiles_before[:k].tolist(),
                        "traces": probe.trace_counts[:k].tolist()},
@@ -335,20 +346,24 @@ def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | 
     controller = Controller(ckpt.model, ckpt.params, planner, bounds, cost)
     with CompileCounter() as counter:
         probe = Probe(controller, counter, steps, on_step=None if bar is None else (lambda: bar.update(1)))
-        for e in range(episodes):
-            episode = pool[e % len(pool)]
-            plant.reset()  # re-reset as an evaluation does, then the trial's start
-            if episode.start_state is not None:
-                plant.set_state(episode.start_state)
-            log = run_closed_loop(plant, probe, episode.target, min(episode_steps, steps - probe.done), n,
-                                  seed=seed + e)
-            initials.append(float(log.distance[0]))
-            finals.append(float(log.distance[-1]))
-            del log  # the episode's arrays go: the soak keeps only its preallocated series
-            if on_flush is not None and time.perf_counter() - last_flush[0] >= flush_s:
-                on_flush(result(complete=False))
-                last_flush[0] = time.perf_counter()
-        out = result(complete=True)
+        interrupted = False
+        try:
+            for e in range(episodes):
+                episode = pool[e % len(pool)]
+                plant.reset()  # re-reset as an evaluation does, then the trial's start
+                if episode.start_state is not None:
+                    plant.set_state(episode.start_state)
+                log = run_closed_loop(plant, probe, episode.target, min(episode_steps, steps - probe.done), n,
+                                      seed=seed + e)
+                initials.append(float(log.distance[0]))
+                finals.append(float(log.distance[-1]))
+                del log  # the episode's arrays go: the soak keeps only its preallocated series
+                if on_flush is not None and time.perf_counter() - last_flush[0] >= flush_s:
+                    on_flush(result(complete=False))
+                    last_flush[0] = time.perf_counter()
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM (main): keep what was measured, as a partial run
+            interrupted = True
+        out = result(complete=not interrupted)
     if bar is not None:
         bar.close()
     if on_flush is not None:
@@ -410,13 +425,15 @@ def _verdict(r: dict) -> str:
 
 
 def write_results(r: dict) -> None:
-    planned = f"{r['steps']:,} steps" + ("" if r["complete"] else f", killed at {r['steps_done']:,}")
+    planned = f"{r['steps']:,} steps" + ("" if r["complete"] else f", stopped at {r['steps_done']:,}")
     key = f"| {planned}: {describe(r)} | {r['device']} ({r['platform']}) |"  # a rerun replaces the row
     jax_version = r["versions"].split(",")[0].removeprefix("jax ")
     la0, la1 = r["load_avg_start"][0], r["load_avg_end"][0]
+    cpu = f"{r['cpu_median_ms']:.1f}, {r['cpu_p99_over_median']:.2f}" if "cpu_median_ms" in r else "—"
     record_row(SECTION, HEADER, key,
                f" {r['steps_done']:,} ({r['episodes_done']}) | {r['median_ms']:.1f} | {r['p90_ms']:.1f} "
                f"| {r['p99_ms']:.1f} | {r['max_ms']:.1f} | {r['p99_over_median']:.2f} "
+               f"| {cpu} "
                f"| {r['compiles_after_first_solve']} (traces {r['traces']}) "
                f"| {r['rss_baseline_mb']:.0f} at {r['rss_baseline_step']} → {r['rss_end_mb']:.0f} "
                f"({r['rss_growth_pct']:+.1f} %) | {_verdict(r)} | {la0:.2f} → {la1:.2f} | {r['wall_s']:.0f} "
@@ -430,7 +447,8 @@ def summary(r: dict) -> str:
         f"({r['s_per_step']:.2f} s a step; 10,000 steps ≈ {r['s_per_step'] * 10_000 / 3600:.1f} h); "
         f"first solve {r['first_solve_s']:.1f} s (compile)",
         f"  solve ms: median {r['median_ms']:.1f}, p90 {r['p90_ms']:.1f}, p99 {r['p99_ms']:.1f}, max {r['max_ms']:.1f}; "
-        f"p99/median {r['p99_over_median']:.2f} (limit {P99_LIMIT})",
+        f"p99/median {r['p99_over_median']:.2f} (limit {P99_LIMIT}); CPU time a solve: median "
+        f"{r['cpu_median_ms']:.1f}, p99 {r['cpu_p99_ms']:.1f}, p99/median {r['cpu_p99_over_median']:.2f}",
         f"  compiles after the first solve: {r['compiles_after_first_solve']} {r['compiled_after_first_solve'] or ''}"
         f" (total {r['compiles_total']}, {r['compiles_by_first_solve']} by the end of the first solve; the first "
         f"step's first use of the loop's eager ops: {r['compiled_in_first_step_after_solve'] or 'none'}); "
@@ -450,6 +468,10 @@ def write_json(path, r: dict) -> None:
     with open(tmp, "w") as f:
         json.dump(r, f)
     os.replace(tmp, path)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def main(argv=None) -> int:
@@ -472,7 +494,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.from_json:
         record_json(args.from_json, write_results)
+        if args.figure:
+            print(f"figure: {plot(json.loads(Path(args.from_json[-1]).read_text()), args.figure)}")
         return 0
+    signal.signal(signal.SIGTERM, _interrupt)  # a plain kill ends the run as Ctrl-C does: numbers kept
     planner = config_lib.from_options(args, "planner", servoing.DemoConfig().planner)
     enable_cache()
     r = soak(args.steps, args.episode_steps, planner, args.model, args.targets,

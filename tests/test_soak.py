@@ -67,13 +67,14 @@ def test_the_loop_never_recompiles(run):
 def test_the_series_and_fields(bs, run):
     r, _ = run
     s = r["series"]
-    for name in ("solve_ms", "rss_mb", "compiles", "compiles_before", "traces"):
+    for name in ("solve_ms", "cpu_ms", "rss_mb", "compiles", "compiles_before", "traces"):
         assert len(s[name]) == STEPS, name
     assert all(v > 100 for v in s["rss_mb"])  # MB: jax alone holds more
     assert r["rss_baseline_step"] == 4 and r["rss_baseline_mb"] == pytest.approx(s["rss_mb"][3], abs=1e-3)
     assert r["rss_end_mb"] == pytest.approx(s["rss_mb"][-1], abs=1e-3)
     assert r["median_ms"] == pytest.approx(np.median(s["solve_ms"][1:]), rel=1e-3)
-    for key in ("p90_ms", "p99_ms", "max_ms", "p99_over_median", "rss_growth_pct", "wall_s", "s_per_step",
+    assert r["cpu_median_ms"] == pytest.approx(np.median(s["cpu_ms"][1:]), rel=1e-3)
+    for key in ("p90_ms", "p99_ms", "max_ms", "p99_over_median", "cpu_p99_over_median", "rss_growth_pct", "wall_s", "s_per_step",
                 "load_avg_start", "load_avg_end", "first_solve_s", "success_rate", "device", "versions", "date"):
         assert key in r, key
     assert set(r["criteria"]) == {"no_recompiles", "p99_within_1.5x_median", "rss_flat_5pct"}
@@ -140,7 +141,7 @@ def test_the_row_and_the_figure(bs, run, tmp_path, monkeypatch):
     text = results.read_text()
     assert bs.SECTION in text
     rows = [ln for ln in text.splitlines() if ln.startswith("| 7 steps")]
-    assert len(rows) == 2 and sum("killed at 3" in ln for ln in rows) == 1
+    assert len(rows) == 2 and sum("stopped at 3" in ln for ln in rows) == 1
     assert "8 samples, best 1 refined, T=2, 1 L-BFGS steps" in rows[0]
     png = bs.plot(r, tmp_path / "soak.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
