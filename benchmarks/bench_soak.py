@@ -19,10 +19,10 @@ criteria are checked and printed:
 2. p99 solve time <= 1.5 x the median (the first solve, which compiles, excluded);
 3. resident memory flat: the end within 5 % of what it was at step 500.
 
-    python benchmarks/bench_soak.py --json soak.json --strict           # the issue's 10,000 steps, demo planner
+    python benchmarks/bench_soak.py --json runs/soak.json --strict      # the issue's 10,000 steps, demo planner
     python benchmarks/bench_soak.py --steps 1000 --planner.samples 16 --planner.refine 1 \
         --planner.lbfgs_steps 2 --planner.horizon 3                      # a lighter planner, a shorter run
-    python benchmarks/bench_soak.py --from-json soak.json --figure benchmarks/soak.png   # record a run made elsewhere
+    python benchmarks/bench_soak.py --from-json runs/soak.json --figure benchmarks/soak.png   # record a run made elsewhere
 
 The default (the demo's model and planner, 10,000 steps) takes hours on two CPU cores
 (the solve's time and about 35 ms of simulation and bookkeeping a step). The JSON is
@@ -464,6 +464,7 @@ def summary(r: dict) -> str:
 
 def write_json(path, r: dict) -> None:
     """Write atomically: a kill mid-write leaves the previous flush."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     tmp = f"{path}.tmp"
     with open(tmp, "w") as f:
         json.dump(r, f)
@@ -504,6 +505,9 @@ def main(argv=None) -> int:
              tuple(t for t in args.tasks.split(",") if t), args.trials_per_task, args.seed,
              progress=not args.no_progress, flush_s=args.flush_s,
              on_flush=(lambda res: write_json(args.json, res)) if args.json else None)
+    if r["steps_done"] < 2:
+        print(f"soak stopped after {r['steps_done']} step(s): nothing to report")
+        return 1
     print(summary(r))
     if not args.no_write:
         write_results(r)
