@@ -16,9 +16,9 @@ __all__ = [
     "trajectory_cost", "unsquash",
 ]
 from soijax.costs import CostConfig  # noqa: E402  (the one cost definition, shared with training)
-from soijax.planning.closed_loop import Controller, EpisodeLog, particle_cost, run_closed_loop  # noqa: E402
+from soijax.planning.closed_loop import Controller, EpisodeLog, StepView, particle_cost, run_closed_loop  # noqa: E402
 
-__all__ += ["Controller", "CostConfig", "EpisodeLog", "particle_cost", "run_closed_loop"]
+__all__ += ["Controller", "CostConfig", "EpisodeLog", "StepView", "particle_cost", "run_closed_loop"]
 from soijax.planning.sharded import ShardedController, solve_batch_sharded  # noqa: E402
 
 __all__ += ["ShardedController", "solve_batch_sharded"]

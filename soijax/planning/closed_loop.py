@@ -188,6 +188,33 @@ class EpisodeLog(NamedTuple):
     observed: np.ndarray
 
 
+class StepView(NamedTuple):
+    """One control step of a closed loop, as :func:`run_closed_loop` hands it to ``on_step``.
+
+    Attributes:
+      index: the step, 0-based.
+      particles, observed, grippers: before the step: the simulator's particles (n, 3), what
+        the planner was given (n, 3) and the gripper poses (2, 4).
+      state: the controller's input (a :class:`~soijax.dynamics.model.DynState`, history included).
+      result: the controller's :class:`~soijax.planning.mpc.PlanResult`; ``actions[0]`` was executed.
+      solve_ms: wall time of the solve, ms.
+      next_particles, next_observed, next_grippers: the same three after the step.
+      target: (n, 3) the target particles.
+    """
+
+    index: int
+    particles: np.ndarray
+    observed: np.ndarray
+    grippers: np.ndarray
+    state: model_lib.DynState
+    result: PlanResult
+    solve_ms: float
+    next_particles: np.ndarray
+    next_observed: np.ndarray
+    next_grippers: np.ndarray
+    target: np.ndarray
+
+
 def run_closed_loop(
     plant,
     controller: Controller,
@@ -198,6 +225,7 @@ def run_closed_loop(
     observe: Optional[Callable] = None,
     progress: bool = False,
     perception=None,
+    on_step: Optional[Callable[[StepView], None]] = None,
 ) -> EpisodeLog:
     """Servo ``plant`` from its current state towards ``target`` (n, 3) for ``steps`` steps.
 
@@ -213,6 +241,8 @@ def run_closed_loop(
         perceived from the plant's rendered RGB-D cameras
         (:func:`soijax.perception.observer`, GPS with depth noise) instead of the
         ground truth; ignored when ``observe`` is given. Default None: ground truth.
+      on_step: called with a :class:`StepView` after each executed step (a live viewer, a
+        recorder: :mod:`soijax.viewer`); it does not change the episode.
     """
     h = controller.history
     if observe is None and perception is not None:
@@ -239,7 +269,7 @@ def run_closed_loop(
         from tqdm.auto import tqdm
 
         it = tqdm(it, desc="servo", unit="step")
-    for _ in it:
+    for k in it:
         key, sub = jax.random.split(key)
         state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:]), jnp.float32), jnp.asarray(grips[-1], jnp.float32))
         t0 = time.perf_counter()
@@ -255,6 +285,9 @@ def run_closed_loop(
         resid.append(float(np.max(plant.closing_residual())))
         actions.append(a)
         plan_cost.append(float(res.cost))
+        if on_step is not None:
+            on_step(StepView(k, truth[-2], obs[-2], grips[-2], state, res, solve_ms[-1], truth[-1], obs[-1],
+                             grips[-1], np.asarray(target)))
     distance = np.array([costs.hybrid_metric(p, target) for p in truth])
     return EpisodeLog(
         np.stack(truth), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
