@@ -1,4 +1,4 @@
-"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | plan | inspect``.
+"""The ``soijax`` command: ``soijax demo | generate | train | fit | evaluate | plan | view | inspect``.
 
 Every subcommand's settings are dataclasses; each field is an option named by its
 dotted path (``soijax train DATA --train.epochs 5 --model.hidden 64``), see
@@ -26,12 +26,38 @@ def _enable_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _start_viewer(args, label: str):
+    """The live viewer of ``--view`` (None without it); its URL printed before the run starts."""
+    if not args.view:
+        return None
+    from soijax.viewer import Viewer, has_display
+
+    viewer = Viewer(args.view_host, args.view_port, label=label)
+    print(f"viewer: {viewer.url} (the episode appears there step by step; from another machine: "
+          f"ssh -L {viewer.port}:localhost:{viewer.port} THIS_HOST)")
+    if not args.no_browser and has_display():
+        import webbrowser
+
+        webbrowser.open(viewer.url)
+    return viewer
+
+
+def _keep_viewing(args, viewer) -> None:
+    """After the run: keep the viewer serving (``--view-seconds``, else until Ctrl-C)."""
+    if viewer is not None:
+        from soijax.viewer import serve
+
+        serve(viewer, args.view_seconds, open_browser=False)
+
+
 def _demo(args) -> int:
     from soijax.config import from_options
     from soijax.tasks.servoing import DemoConfig, run_demo
 
     cfg = from_options(args, "demo", DemoConfig())
-    result = run_demo(cfg, progress=not args.quiet)
+    viewer = _start_viewer(args, "soijax demo")
+    result = run_demo(cfg, progress=not args.quiet, viewer=viewer)
+    _keep_viewing(args, viewer)
     return 0 if result.success or not args.strict else 1
 
 
@@ -108,9 +134,24 @@ def _evaluate(args) -> int:
     from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary
 
     cfg = from_options(args, "eval", EvaluateConfig())
-    result = evaluate(cfg, progress=not args.quiet, fresh=args.fresh)
+    viewer = _start_viewer(args, f"soijax evaluate {cfg.object} {cfg.task}")
+    first = []  # the first trial run now, as the viewer sees it
+
+    def on_episode(episode):
+        first[:] = [episode]
+        if viewer is not None:
+            viewer.show(episode)
+
+    watch = on_episode if viewer is not None or args.record else None
+    result = evaluate(cfg, progress=not args.quiet, fresh=args.fresh, on_episode=watch)
     print(format_summary(result.summary))
     print(f"log: {result.path} ({result.ran} trials run now, {len(result.records)} in all)")
+    if args.record and first:
+        from soijax.viewer import save_episode
+
+        print(f"episode of the first trial run now: {save_episode(args.record, first[0])} "
+              f"(soijax view {args.record})")
+    _keep_viewing(args, viewer)
     return 0
 
 
@@ -226,6 +267,25 @@ def _inspect(args) -> int:
     return 0
 
 
+def _view(args) -> int:
+    from soijax.viewer import view
+
+    view(args.episode, host=args.host, port=args.port, seconds=args.seconds, open_browser=not args.no_browser)
+    return 0
+
+
+def _add_view_options(p, what: str) -> None:
+    p.add_argument("--view", action="store_true", help=f"stream {what} into a browser viewer (soijax.viewer) and "
+                                                       "keep serving it afterwards")
+    p.add_argument("--view-host", default="127.0.0.1", help="address the viewer listens on (0.0.0.0: every "
+                                                            "interface); default only this machine")
+    p.add_argument("--view-port", type=int, default=8080, help="the viewer's port (the next free one if taken)")
+    p.add_argument("--view-seconds", type=float, default=None, metavar="S",
+                   help="after the run, serve the viewer S more seconds (default: until Ctrl-C)")
+    p.add_argument("--no-browser", action="store_true", help="print the viewer's URL, open no browser (a machine "
+                                                             "without a display never opens one)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from soijax.config import add_options
     from soijax.data import GenerateConfig
@@ -238,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="closed-loop shape servoing with the shipped model; prints numbers, writes a PNG")
     p.add_argument("--strict", action="store_true", help="exit 1 if the episode fails")
+    _add_view_options(p, "the episode")
     add_options(p, "demo", DemoConfig())
     p.set_defaults(func=_demo)
 
@@ -286,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "shipped for the object, or a model file's path) with the MPC, or --eval.controller vs "
                     "(model-free visual servoing).")
     p.add_argument("--fresh", action="store_true", help="start the log over instead of resuming it")
+    _add_view_options(p, "the first trial run")
+    p.add_argument("--record", default="", metavar="FILE",
+                   help="write the first trial run as an episode file (.npz) for `soijax view FILE`")
     add_options(p, "eval", EvaluateConfig())
     p.set_defaults(func=_evaluate)
 
@@ -304,6 +368,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="", help="write the plan and timings here (JSON)")
     add_options(p, "planner", PlannerConfig(), "; default: the paper's on an accelerator, CPU_PLANNER on a CPU")
     p.set_defaults(func=_plan)
+
+    p = sub.add_parser("view", help="open a recorded episode in a browser viewer (play, pause, step slider, layers)",
+                       description="Serve a recorded episode (from `soijax demo`, or `soijax evaluate --record`) "
+                                   "as a 3-D page: the loop's particles, the target, the grippers and their bounds, "
+                                   "the planner's predicted rollout and the distance over time. Prints the URL; on "
+                                   "a remote machine forward the port: ssh -L PORT:localhost:PORT HOST.")
+    p.add_argument("episode", help="episode file (.npz), e.g. soijax_demo.episode.npz")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
+    p.add_argument("--seconds", type=float, default=None, metavar="S", help="stop after S seconds (default: Ctrl-C)")
+    p.add_argument("--no-browser", action="store_true", help="print the URL, open no browser (a machine without a "
+                                                             "display never opens one)")
+    p.set_defaults(func=_view)
 
     p = sub.add_parser("inspect", help="summarise a dataset, write a figure of a few frames; refuses damaged files")
     p.add_argument("dataset")

@@ -308,9 +308,13 @@ class Viewer:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, label: str = "soijax viewer"):
+        import contextlib
+        import io
+
         import viser
 
-        self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: we print our own URL line
+            self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
         self.host = host
         self.episode: Optional[Episode] = None
         self.frame = 0
@@ -397,7 +401,11 @@ class Viewer:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
-        self.server.stop()
+        import contextlib
+        import io
+
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server.stop()
 
     # -- building
 
@@ -541,7 +549,8 @@ class Viewer:
     def _readout(self, ep: Episode, k: int) -> None:
         g = self._g
         d = 100 * ep.distance
-        head = f"**step {k} / {ep.steps}** (t = {k / STEPS_PER_SECOND:.1f} s)" + (f" — {ep.label}" if ep.label else "")
+        head = f"**step {k} / {ep.steps}** (t = {k / STEPS_PER_SECOND:.1f} s)"
+        head += f" — {ep.label}" if ep.label else ""
         lines = [head,
                  f"distance to target: **{d[k]:.2f} cm** (start {d[0]:.2f} cm, threshold "
                  f"{100 * ep.threshold:.0f} cm)"]

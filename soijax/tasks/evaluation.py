@@ -327,8 +327,12 @@ def _scene(state, targets, keys, memory, i):
 
 
 def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_particles: int,
-              observers=None, on_step=None, solver: str = "batch"):
+              observers=None, on_step=None, solver: str = "batch", view=None):
     """Run the trials of ``chunk`` at once, one batched solve per step.
+
+    ``view``: called after each step with the :class:`~soijax.planning.closed_loop.StepView`
+    of the chunk's first trial (a :class:`soijax.viewer.Recorder`), as
+    :func:`~soijax.planning.run_closed_loop` calls its ``on_step``.
 
     ``plants``: a :class:`~soijax.sim.batch.PlantBatch` of ``len(chunk)`` scenes.
     ``observers``: one ``observe(scene) -> (n, 3)`` per trial, or None for the simulator's
@@ -378,12 +382,20 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
         a = np.asarray(first)
         solve_ms.append(1e3 * (time.perf_counter() - t0))
         plants.step(a)
+        before = (parts[-1][0], hist[-1][0], grips[-1][0])
         seen, truth = look()
         hist.append(seen)
         parts.append(truth)
         grips.append(plants.gripper_pose())
         resid.append(plants.closing_residual().max(axis=1))
         actions.append(a)
+        if view is not None:
+            from soijax.planning.closed_loop import StepView
+
+            first_of = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
+            res0 = first_of(res) if solver == "batch" else outs[0][0]
+            view(StepView(len(actions) - 1, *before, first_of(state), res0, solve_ms[-1], truth[0], seen[0],
+                          grips[-1][0], np.asarray(chunk[0].target_particles)))
         if on_step is not None:
             on_step()
     return (np.stack(parts, 1), np.stack(grips, 1), np.stack(actions, 1), np.array(solve_ms),
@@ -461,11 +473,14 @@ def _same_run(a: dict, b: dict) -> bool:
 
 
 def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False, echo=print,
-             controller=None) -> EvaluateResult:
+             controller=None, on_episode=None) -> EvaluateResult:
     """Run (or resume) the trials of ``config``; return the log's path, summary and records.
 
     ``controller``: a :class:`~soijax.planning.Controller` to reuse across calls (it must be
     the model of ``config``; its compiled solve is kept), else one is built.
+    ``on_episode``: called with the :class:`soijax.viewer.Episode` so far of the first trial this
+    call runs, at its start and after each of its steps (a viewer's ``show``; the last call
+    holds the whole trial); the trials' results do not depend on it.
     """
     from soijax.sim.batch import make_batch
     from soijax.sim.objects import preset
@@ -532,8 +547,17 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
                 _append(path, [{"kind": "run", "device": jax.devices()[0].device_kind, "backend": backend,
                                 "compile_s": round(compile_s, 2), "jax": jax.__version__,
                                 "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}])
+            recorder = None
+            if on_episode is not None and ran == 0:
+                from soijax.viewer import Recorder, plan_predictor
+
+                t = chunk[0]
+                recorder = Recorder(t.target_particles, obj.bounds, config.threshold, plan_predictor(controller),
+                                    t.target_grippers, label=f"{config.object} {config.task}, trial {t.index}",
+                                    on_update=on_episode)
+                recorder.begin(t.start_particles, t.start_grippers)
             parts, grips, acts, solve_ms, resid = run_chunk(plants, controller, chunk, config.steps, n, observers,
-                                                            solver=solver)
+                                                            solver=solver, view=recorder)
             recs = [trial_record(chunk[j], task, parts[j], grips[j], acts[j], solve_ms, resid[j], batch)
                     for j in range(len(idx)) if idx[j] not in done]
             _append(path, recs)

@@ -61,7 +61,8 @@ class DemoConfig:
       steps: control steps of the closed loop (10 per second of simulated time).
       target_steps: scripted actions that make the target shape.
       threshold: success threshold on the hybrid distance, m.
-      out: where the figure goes (PNG); an animation goes beside it (GIF).
+      out: where the figure goes (PNG); an animation (GIF) and the recorded episode
+        (``.episode.npz``, for ``soijax view``: :mod:`soijax.viewer`) go beside it.
       seed: random-shooting seed.
       backend: simulator, ``"auto"`` (MJX on an accelerator, C MuJoCo on a CPU),
         ``"mujoco"`` or ``"mjx"``.
@@ -120,10 +121,20 @@ class DemoResult(NamedTuple):
     success: bool
     figure: Path
     seconds: float
+    episode: Optional[Path] = None  # the recorded episode (soijax view FILE)
 
 
-def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=print) -> DemoResult:
-    """Servo the loop from its rest shape to a scripted target; print numbers, write a PNG."""
+def episode_path(out) -> Path:
+    """Where the demo records its episode: beside its figure, ``NAME.episode.npz``."""
+    return Path(out).with_suffix(".episode.npz")
+
+
+def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=print, viewer=None) -> DemoResult:
+    """Servo the loop from its rest shape to a scripted target; print numbers, write a PNG and the episode.
+
+    ``viewer``: a :class:`soijax.viewer.Viewer` to stream each step into (the start first, while
+    the solve compiles); None: the episode is only recorded.
+    """
     from soijax.viz import loops_gif, loops_png
 
     from soijax.dynamics.interface import load_model
@@ -169,8 +180,13 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         from soijax.perception import PerceptionConfig
 
         perception = PerceptionConfig(n_particles=n)
+    from soijax.viewer import Recorder, plan_predictor, save_episode
+
+    recorder = Recorder(target, bounds, config.threshold, plan_predictor(controller), target_grip,
+                        label=f"demo: {what}", on_update=None if viewer is None else viewer.show)
+    recorder.begin(plant.particles(n), plant.gripper_pose())
     log = run_closed_loop(plant, controller, target, config.steps, n, config.seed, progress=progress,
-                          perception=perception)
+                          perception=perception, on_step=recorder)
     initial_cm, final_cm = 100 * float(log.distance[0]), 100 * float(log.distance[-1])
     success = bool(log.distance[-1] < config.threshold)
     fig = loops_png(
@@ -182,14 +198,15 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         distances=log.distance,
     )
     gif = loops_gif(Path(config.out).with_suffix(".gif"), log.particles, target, log.distance)
+    episode = save_episode(episode_path(config.out), recorder.episode())
     seconds = time.time() - t0
     echo(f"hybrid distance to target: initial {initial_cm:.2f} cm, final {final_cm:.2f} cm "
          f"(threshold {100 * config.threshold:.0f} cm) -> {'SUCCESS' if success else 'FAILURE'}")
     echo(f"solve time: first {log.solve_ms[0] / 1e3:.1f} s (compile), then median {np.median(log.solve_ms[1:]):.0f} ms "
          f"on {jax.devices()[0].device_kind}; closing gap <= {1e3 * log.closing_residual.max():.2f} mm")
-    echo(f"figure: {fig}, animation: {gif}  ({seconds:.0f} s in all)")
-    return DemoResult(log, initial_cm, final_cm, success, fig, seconds)
+    echo(f"figure: {fig}, animation: {gif}, episode: {episode} (soijax view {episode})  ({seconds:.0f} s in all)")
+    return DemoResult(log, initial_cm, final_cm, success, fig, seconds, episode)
 
 
-__all__ = ["DEMO_CHECKPOINT", "DemoConfig", "DemoResult", "planning_cost", "rollout_target", "run_demo",
-           "squeeze_and_turn"]
+__all__ = ["DEMO_CHECKPOINT", "DemoConfig", "DemoResult", "episode_path", "planning_cost", "rollout_target",
+           "run_demo", "squeeze_and_turn"]
