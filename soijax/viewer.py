@@ -152,14 +152,22 @@ def load_episode(path) -> Episode:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no episode file at {path}; `soijax demo` writes one beside its figure")
+    def unreadable(e: Exception) -> ValueError:
+        return ValueError(f"{path} is not a readable episode file (truncated or corrupted?): {type(e).__name__}; "
+                          f"record it again with `soijax demo`")
+
+    # zipfile, zlib and numpy raise several types on a truncated or foreign file
     try:
-        with np.load(path, allow_pickle=False) as z:
+        z = np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise unreadable(e) from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path} is a single NumPy array, not an episode file (an .npz from `soijax demo`)")
+    try:
+        with z:
             data = {k: z[k] for k in z.files}
-    except AttributeError:  # np.load gave a bare array (an .npy): no context manager
-        raise ValueError(f"{path} is a single NumPy array, not an episode file (an .npz from `soijax demo`)") from None
-    except Exception as e:  # zipfile, zlib and numpy raise several types on a truncated or foreign file
-        raise ValueError(f"{path} is not a readable episode file (truncated or corrupted?): {type(e).__name__}; "
-                         f"record it again with `soijax demo`") from None
+    except Exception as e:
+        raise unreadable(e) from None
     try:
         meta = json.loads(str(data["meta"]))
         fmt = meta.get("format")
@@ -368,6 +376,7 @@ class Viewer:
             if self.episode is not None and self.frame >= self.episode.steps:
                 self._draw(0)  # at the end: play from the start, as a video player does
             self.playing = True
+            self._acc = 0.0
             self._g["follow"].value = False
             self._g["play"].label = "Pause"
             self._g["play"].icon = self._icons.PLAYER_PAUSE
