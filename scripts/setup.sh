@@ -11,15 +11,26 @@ for lib in libusb-1.0.so.0 libGL.so.1 libEGL.so.1 libOSMesa.so; do
 done
 PY=${PYTHON:-python3}
 $PY -c 'import venv, ensurepip' 2>/dev/null || need_libs=1
-if [ "$need_libs" = 1 ]; then
+# the viewer's browser test drives a headless Chromium (playwright, pointed at the system browser)
+need_browser=0
+command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || need_browser=1
+if [ "$need_libs" = 1 ] || [ "$need_browser" = 1 ]; then
   SUDO=""
   [ "$(id -u)" -ne 0 ] && SUDO=sudo
+  $SUDO apt-get update -qq
+fi
+if [ "$need_libs" = 1 ]; then
   # Open3D needs libusb and libGL; MuJoCo's offscreen cameras render through EGL
   # (Mesa's software renderer without a GPU) or, failing that, OSMesa
   echo "setup: installing system packages (libusb-1.0-0 libgl1 libegl1 libegl-mesa0 libosmesa6 python3-venv)"
-  $SUDO apt-get update -qq
   $SUDO apt-get install -y -qq libusb-1.0-0 libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 >/dev/null
   $PY -c 'import venv, ensurepip' 2>/dev/null || $SUDO apt-get install -y -qq python3-venv >/dev/null
+fi
+if [ "$need_browser" = 1 ]; then
+  # Debian names it chromium, Ubuntu chromium-browser (a snap there, which may not install headless)
+  echo "setup: installing chromium (for the viewer's browser test)"
+  $SUDO apt-get install -y -qq chromium >/dev/null 2>&1 || $SUDO apt-get install -y -qq chromium-browser >/dev/null 2>&1 \
+    || echo "setup: could not install chromium; tests/test_viewer.py will skip its browser test"
 fi
 
 if [ ! -x .venv/bin/python ]; then

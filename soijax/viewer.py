@@ -41,8 +41,9 @@ target holds the grippers), ``/grippers/0`` and ``/1`` (frames at the gripper po
 a box ``/grippers/i/body``), ``/bounds/step/0`` and ``/1`` (spheres of radius ε: no action moves a
 gripper outside its sphere), ``/bounds/distance`` (the rails, centred between the grippers,
 on which each gripper keeps ``d_lb ≤ ‖R0 − R1‖ ≤ d_ub``: green while it holds, red if not),
-``/plan/rollout`` (the predicted particles over the horizon, light to dark), ``/plan/grippers``
-(the planned gripper paths) and ``/grid``.
+``/plan/rollout`` (the predicted particles over the horizon, light to dark, of the plan made at
+the step shown; at the last step, the last plan: :func:`plan_index`), ``/plan/grippers`` (the
+planned gripper paths) and ``/grid``.
 """
 
 from __future__ import annotations
@@ -301,6 +302,13 @@ def _shade(color, t: int) -> np.ndarray:
     return (255 - w * (255 - np.asarray(color, np.float64))).astype(np.uint8)
 
 
+def plan_index(ep: Episode, k: int) -> int:
+    """The plan shown at frame ``k``: the one made there, or at the last frame (no plan is made
+    there) the last one, whose first predicted state is the prediction of that frame: what a
+    live view, always at its newest frame, shows while the next solve runs."""
+    return min(k, ep.steps - 1)
+
+
 def has_display() -> bool:
     """Whether a browser can open a window here (a desktop, or an X/Wayland display)."""
     return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
@@ -476,7 +484,7 @@ class Viewer:
                                                           colors=GREEN, thickness=4.0, thickness_units="screen")
             centre = ep.particles[0].mean(axis=0).astype(np.float64)
             self.server.initial_camera.look_at = tuple(centre)
-            self.server.initial_camera.position = tuple(centre + np.array([0.22, -0.3, 0.22]))
+            self.server.initial_camera.position = tuple(centre + np.array([0.3, -0.42, 0.3]))
         for i in range(2):
             nd[f"/bounds/step/{i}"].radius = ep.bounds.eps
         # the target and the plan's shapes may differ between episodes: made afresh
@@ -519,7 +527,7 @@ class Viewer:
         if ep is None:
             return False
         if node.startswith("/plan/"):
-            return k < ep.steps and (node == "/plan/grippers" or ep.plan.shape[2] > 0)
+            return ep.steps > 0 and (node == "/plan/grippers" or ep.plan.shape[2] > 0)
         if node.startswith("/target_grippers/"):
             return bool(np.all(np.isfinite(ep.target_grippers)))
         return True
@@ -542,11 +550,12 @@ class Viewer:
         seg, holds = _rails(grips, ep.bounds)
         nd["/bounds/distance"].points = seg
         nd["/bounds/distance"].colors = np.broadcast_to(np.array(GREEN if holds else RED, np.uint8), (2, 2, 3)).copy()
-        if k < ep.steps:
+        if ep.steps:
+            j = plan_index(ep, k)
             t, m = ep.plan.shape[1:3]
             if m:
-                nd["/plan/rollout"].points = ep.plan[k].reshape(t * m, 3)
-            path = np.concatenate([grips[None, :, :3], ep.plan_grippers[k][:, :, :3]], axis=0)  # (T+1, 2, 3)
+                nd["/plan/rollout"].points = ep.plan[j].reshape(t * m, 3)
+            path = np.concatenate([ep.grippers[j][None, :, :3], ep.plan_grippers[j][:, :, :3]])  # (T+1, 2, 3)
             nd["/plan/grippers"].points = np.concatenate([np.stack([path[:-1, i], path[1:, i]], axis=1)
                                                           for i in range(2)]).astype(np.float32)
         for name in ("grippers", "planned rollout", "target"):
@@ -623,4 +632,4 @@ def view(path, host: str = "127.0.0.1", port: int = 8080, seconds: Optional[floa
 
 
 __all__ = ["ARRAYS", "Episode", "FORMAT", "LAYERS", "NODES", "Recorder", "VERSION", "Viewer", "check_episode",
-           "has_display", "load_episode", "plan_predictor", "save_episode", "serve", "view"]
+           "has_display", "load_episode", "plan_index", "plan_predictor", "save_episode", "serve", "view"]

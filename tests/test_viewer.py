@@ -296,10 +296,11 @@ def test_scene_holds_every_documented_node(viewer):
     viewer.show(ep)
     for name in V.NODES:
         assert viewer.server.scene.get_handle_by_name(name) is not None, name
-    # a fresh live view follows the last step; the last step has no plan to show
+    # a fresh live view follows the last step, where no plan is made: it shows the last plan
     assert viewer.frame == S
     np.testing.assert_array_equal(_points(viewer, "/loop/particles"), ep.particles[S])
-    assert not viewer.server.scene.get_handle_by_name("/plan/rollout").visible
+    assert viewer.server.scene.get_handle_by_name("/plan/rollout").visible
+    np.testing.assert_array_equal(_points(viewer, "/plan/rollout"), ep.plan[S - 1].reshape(T * N, 3))
     viewer.set_frame(2)
     np.testing.assert_array_equal(_points(viewer, "/loop/particles"), ep.particles[2])
     np.testing.assert_array_equal(_points(viewer, "/loop/observed"), ep.observed[2])
