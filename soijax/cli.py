@@ -134,6 +134,8 @@ def _evaluate(args) -> int:
     from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary
 
     cfg = from_options(args, "eval", EvaluateConfig())
+    if args.record and not Path(args.record).resolve().parent.is_dir():  # refused before the run, not after
+        raise FileNotFoundError(f"--record {args.record}: no directory {Path(args.record).parent}; make it first")
     viewer = _start_viewer(args, f"soijax evaluate {cfg.object} {cfg.task}")
     first = []  # the first trial run now, as the viewer sees it
 
@@ -151,6 +153,9 @@ def _evaluate(args) -> int:
 
         print(f"episode of the first trial run now: {save_episode(args.record, first[0])} "
               f"(soijax view {args.record})")
+    elif watch is not None and not first:
+        print("no trial ran now (the log holds them all), so there is no episode to show or record; --fresh runs "
+              "them again")
     _keep_viewing(args, viewer)
     return 0
 
