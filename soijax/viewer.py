@@ -14,23 +14,23 @@ An ``.npz`` (plain NumPy, ``numpy.load`` reads it without soijax) written atomic
 horizon ``T`` and ``m`` predicted points (the model's, ``m = 0`` for a controller without
 a model, e.g. visual servoing):
 
-=================  ================  ===========================================================
-array              shape             what
-=================  ================  ===========================================================
-``meta``           () str            JSON: ``format`` ("soijax-episode"), ``version``, ``bounds``
-                                     (eps, d_lb, d_ub, rot_radius), ``threshold`` (m), ``label``
-``particles``      (S+1, n, 3)       the simulator's particles, before each step and at the end
-``observed``       (S+1, n, 3)       what the planner was given (perception, or the same)
-``grippers``       (S+1, 2, 4)       gripper poses ``(x, y, z, yaw)``
-``target``         (n, 3)            target particles
-``target_grippers`` (2, 4)           the target's gripper poses (NaN where unknown)
-``actions``        (S, 8)            executed actions
-``plan``           (S, T, m, 3)      the model's predicted points along the plan made at step s
-``plan_grippers``  (S, T, 2, 4)      the gripper poses the plan leads to
-``distance``       (S+1,)            hybrid metric to the target (:func:`soijax.costs.hybrid_metric`), m
-``solve_ms``       (S,)              wall time of each solve, ms (the first includes compilation)
-``plan_cost``      (S,)              the planner's cost of each plan
-=================  ================  ===========================================================
+===================  ============  ==============================================================
+array                shape         what
+===================  ============  ==============================================================
+``meta``             () str        JSON: ``format`` ("soijax-episode"), ``version``, ``bounds``
+                                   (eps, d_lb, d_ub, rot_radius), ``threshold`` (m), ``label``
+``particles``        (S+1, n, 3)   the simulator's particles, before each step and at the end
+``observed``         (S+1, n, 3)   what the planner was given (perception, or the same)
+``grippers``         (S+1, 2, 4)   gripper poses ``(x, y, z, yaw)``
+``target``           (n, 3)        target particles
+``target_grippers``  (2, 4)        the target's gripper poses (NaN where unknown)
+``actions``          (S, 8)        executed actions
+``plan``             (S, T, m, 3)  the model's predicted points along the plan made at step s
+``plan_grippers``    (S, T, 2, 4)  the gripper poses the plan leads to
+``distance``         (S+1,)        hybrid metric to the target (:func:`soijax.costs.hybrid_metric`), m
+``solve_ms``         (S,)          wall time of each solve, ms (the first includes compilation)
+``plan_cost``        (S,)          the planner's cost of each plan
+===================  ============  ==============================================================
 
 Scene nodes
 -----------
@@ -119,7 +119,7 @@ def check_episode(ep: Episode, where: str = "episode") -> Episode:
     for k, shape in want.items():
         if min(shape) < 0 or arrays[k].shape != shape:
             raise ValueError(f"{where}: {k} has shape {arrays[k].shape}, want {shape} for {max(s, 0)} steps of "
-                             f"{max(n, 0)} particles; it was not written by soijax.viewer.save_episode")
+                             f"{max(n, 0)} particles (see soijax.viewer's episode file)")
     for k in ("particles", "observed", "grippers", "target", "actions", "distance"):
         if not np.all(np.isfinite(arrays[k])):
             raise ValueError(f"{where}: {k} holds NaN or infinite values")
@@ -321,6 +321,11 @@ class Viewer:
     episode so far; with "follow live" on, the last step is shown). ``frame`` is the step
     shown; ``play``, ``pause`` and ``set_frame`` are what the GUI's button and slider call.
     Port 0 picks a free port; a busy port is replaced by the next free one (viser's rule).
+
+    ``server`` is the :class:`viser.ViserServer` (its scene holds :data:`NODES`); ``gui`` its
+    controls by name: ``play`` (the Play/Pause button), ``step`` (the slider), ``speed`` (steps
+    per second), ``loop``, ``follow`` ("follow live"), ``status`` (the readout), ``plot`` (the
+    distance), and one switch per :data:`LAYERS` name.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, label: str = "soijax viewer"):
@@ -366,7 +371,7 @@ class Viewer:
             grew = self.episode is not None and ep.steps > self.episode.steps
             self.episode = ep
             self._scene(ep, first)
-            g = self._g
+            g = self.gui
             g["step"].max = max(ep.steps, 1)
             g["step"].disabled = ep.steps == 0
             if g["follow"].value and (first or grew):
@@ -385,15 +390,15 @@ class Viewer:
                 self._draw(0)  # at the end: play from the start, as a video player does
             self.playing = True
             self._acc = 0.0
-            self._g["follow"].value = False
-            self._g["play"].label = "Pause"
-            self._g["play"].icon = self._icons.PLAYER_PAUSE
+            self.gui["follow"].value = False
+            self.gui["play"].label = "Pause"
+            self.gui["play"].icon = self._icons.PLAYER_PAUSE
 
     def pause(self) -> None:
         with self._lock:
             self.playing = False
-            self._g["play"].label = "Play"
-            self._g["play"].icon = self._icons.PLAYER_PLAY
+            self.gui["play"].label = "Play"
+            self.gui["play"].icon = self._icons.PLAYER_PLAY
 
     def toggle(self) -> None:
         self.pause() if self.playing else self.play()
@@ -403,11 +408,11 @@ class Viewer:
         with self._lock:
             if not self.playing or self.episode is None:
                 return
-            self._acc += seconds * float(self._g["speed"].value)
+            self._acc += seconds * float(self.gui["speed"].value)
             while self._acc >= 1.0:
                 self._acc -= 1.0
                 if self.frame >= self.episode.steps:
-                    if self._g["loop"].value:
+                    if self.gui["loop"].value:
                         self._draw(0)
                     else:
                         self.pause()
@@ -454,7 +459,7 @@ class Viewer:
             for name in LAYERS:
                 g[name] = gui.add_checkbox(name, initial_value=True)
                 g[name].on_update(lambda _, name=name: self._layer(name))
-        self._g = g
+        self.gui = g
 
         @g["play"].on_click
         def _(_):
@@ -516,7 +521,7 @@ class Viewer:
 
     def _layer(self, name: str) -> None:
         with self._lock:
-            on = bool(self._g[name].value)
+            on = bool(self.gui[name].value)
             for node in LAYERS[name]:
                 if node in self._nodes:
                     self._nodes[node].visible = on and self._available(node)
@@ -536,7 +541,7 @@ class Viewer:
 
     def _draw(self, k: int, force: bool = False) -> None:
         """Show frame ``k`` of the episode (every node that changes with it, the GUI's readouts)."""
-        ep, nd, g = self.episode, self._nodes, self._g
+        ep, nd, g = self.episode, self._nodes, self.gui
         if k == self.frame and not force:
             return
         self.frame = k
@@ -565,7 +570,7 @@ class Viewer:
         self._readout(ep, k)
 
     def _readout(self, ep: Episode, k: int) -> None:
-        g = self._g
+        g = self.gui
         d = 100 * ep.distance
         head = f"**step {k} / {ep.steps}** (t = {k / STEPS_PER_SECOND:.1f} s)"
         head += f" — {ep.label}" if ep.label else ""
@@ -623,7 +628,7 @@ def view(path, host: str = "127.0.0.1", port: int = 8080, seconds: Optional[floa
     """``soijax view FILE``: serve a recorded episode (checked before the server starts)."""
     ep = load_episode(path)
     viewer = Viewer(host, port, label=f"soijax: {Path(path).name}")
-    viewer._g["follow"].value = False
+    viewer.gui["follow"].value = False
     viewer.show(ep)
     viewer.set_frame(0)
     echo(f"{path}: {ep.steps} steps, {ep.target.shape[0]} particles, distance {100 * ep.distance[0]:.2f} cm → "

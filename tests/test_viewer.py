@@ -323,7 +323,7 @@ def test_scene_holds_every_documented_node(viewer):
     assert path.shape == (2 * T, 2, 3)
     np.testing.assert_allclose(path[0, 0], ep.grippers[2, 0, :3], atol=1e-6)
     np.testing.assert_allclose(path[T - 1, 1], ep.plan_grippers[2, T - 1, 0, :3], atol=1e-6)
-    assert "step 2 / 5" in viewer._g["status"].content
+    assert "step 2 / 5" in viewer.gui["status"].content
 
 
 def test_layer_switches_hide_and_show_their_nodes(viewer):
@@ -332,34 +332,34 @@ def test_layer_switches_hide_and_show_their_nodes(viewer):
     target = viewer.server.scene.get_handle_by_name("/target")
     plan = viewer.server.scene.get_handle_by_name("/plan/rollout")
     assert target.visible and plan.visible
-    viewer._g["target"].value = False
-    viewer._g["planned rollout"].value = False
+    viewer.gui["target"].value = False
+    viewer.gui["planned rollout"].value = False
     assert not target.visible and not plan.visible
     viewer.set_frame(2)  # moving on does not bring them back
     assert not viewer.server.scene.get_handle_by_name("/target").visible
-    viewer._g["target"].value = True
-    viewer._g["planned rollout"].value = True
+    viewer.gui["target"].value = True
+    viewer.gui["planned rollout"].value = True
     assert viewer.server.scene.get_handle_by_name("/target").visible and plan.visible
 
 
 def test_play_pause_and_the_slider_change_the_shown_frame(viewer):
     ep = V.check_episode(synthetic())
     viewer.show(ep)
-    viewer._g["step"].value = 1  # what a drag of the slider does
-    assert viewer.frame == 1 and not viewer._g["follow"].value
+    viewer.gui["step"].value = 1  # what a drag of the slider does
+    assert viewer.frame == 1 and not viewer.gui["follow"].value
     np.testing.assert_array_equal(_points(viewer, "/loop/particles"), ep.particles[1])
-    viewer._g["speed"].value = 4.0
+    viewer.gui["speed"].value = 4.0
     viewer.pause()
     viewer.tick(10.0)
     assert viewer.frame == 1  # paused: time passes, the frame stays
     with viewer._lock:  # the playback thread ticks too: hold it off while stepping by hand
         viewer.play()
-        assert viewer.playing and viewer._g["play"].label == "Pause"
+        assert viewer.playing and viewer.gui["play"].label == "Pause"
         viewer.tick(0.5)  # 4 steps per second for half a second
-        assert viewer.frame == 3 and viewer._g["step"].value == 3
+        assert viewer.frame == 3 and viewer.gui["step"].value == 3
         np.testing.assert_array_equal(_points(viewer, "/loop/particles"), ep.particles[3])
         viewer.tick(10.0)  # runs to the end and stops there
-        assert viewer.frame == S and not viewer.playing and viewer._g["play"].label == "Play"
+        assert viewer.frame == S and not viewer.playing and viewer.gui["play"].label == "Play"
     viewer.play()  # at the end, play starts over, and the playback thread advances it
     deadline = time.time() + 20
     while viewer.frame < 2 and time.time() < deadline:
@@ -370,14 +370,14 @@ def test_play_pause_and_the_slider_change_the_shown_frame(viewer):
 
 def test_a_growing_episode_is_followed_live(viewer):
     ep = V.check_episode(synthetic())
-    viewer._g["follow"].value = True
+    viewer.gui["follow"].value = True
     rec = V.Recorder(ep.target, on_update=viewer.show)
     rec.begin(ep.particles[0], ep.grippers[0])
-    assert viewer.frame == 0 and viewer.episode.steps == 0 and viewer._g["step"].disabled
+    assert viewer.frame == 0 and viewer.episode.steps == 0 and viewer.gui["step"].disabled
     viewer.show(ep._replace(**{k: getattr(ep, k)[:3] for k in ("particles", "observed", "grippers", "distance")},
                             **{k: getattr(ep, k)[:2] for k in ("actions", "plan", "plan_grippers", "solve_ms",
                                                               "plan_cost")}))
-    assert viewer.frame == 2 and viewer._g["step"].max == 2
+    assert viewer.frame == 2 and viewer.gui["step"].max == 2
     viewer.show(ep)
     assert viewer.frame == S
 
@@ -412,10 +412,10 @@ def test_headless_chromium_loads_the_page_and_draws_the_loop(tmp_path):
                                                                   "-e '.[test]'")
     ep = synthetic()
     v = V.Viewer(port=0)
-    v._g["follow"].value = False
+    v.gui["follow"].value = False
     v.show(ep)
     v.set_frame(0)
-    v._g["speed"].value = 10.0
+    v.gui["speed"].value = 10.0
     try:
         with sync_api.sync_playwright() as p:
             browser = p.chromium.launch(executable_path=exe, headless=True, args=CHROMIUM_ARGS)
