@@ -430,15 +430,29 @@ def test_headless_chromium_loads_the_page_and_draws_the_loop(tmp_path):
                 time.sleep(0.1)
             assert v.clients() == 1, f"the page never connected; its console: {console[-5:]}"
             assert page.locator("canvas").count() >= 1
-            while True:  # the first frames can be blank: wait for the loop to be drawn
-                png = page.screenshot(timeout=180_000)
-                red, spread, colours = _red_pixels(png)
-                if red > 40 or time.time() > deadline:
-                    break
-                time.sleep(0.5)
+            def settled(previous=None):
+                """A screenshot once two in a row agree (the first frames are drawn piecemeal, shader by
+                shader), and differ from ``previous``'s red count when given (a change is on its way)."""
+                last = None
+                while True:
+                    png = page.screenshot(timeout=180_000)
+                    now = _red_pixels(png)
+                    if (now == last and now[0] > 0 and (previous is None or now[0] != previous)) \
+                            or time.time() > deadline:
+                        return png, now
+                    last = now
+                    time.sleep(0.3)
+
+            png, (red, spread, colours) = settled()
             (tmp_path / "viewer.png").write_bytes(png)
             assert spread > 10 and colours > 50, "the screenshot is blank (one colour)"
-            assert red > 40, f"only {red} pixels of the particles' colour; see {tmp_path / 'viewer.png'}"
+            # red is also on the frames' x axes and the distance plot: the particles are the red that
+            # goes when their layer is switched off
+            v.gui["simulator particles"].value = False
+            _, (red_off, _, _) = settled(previous=red)
+            v.gui["simulator particles"].value = True
+            assert red - red_off > 50, (f"{red} red pixels with the particles, {red_off} without: they are not drawn; "
+                                        f"see {tmp_path / 'viewer.png'}")
             # the page's Play button plays the episode on the server
             page.get_by_role("button", name="Play").click(force=True, timeout=10_000)
             while v.frame == 0 and time.time() < deadline:
