@@ -97,14 +97,16 @@ def scene(n: int, key):
 # measured, it compiled to the same executable.)
 # (compute_dtype: ModelConfig.compute_dtype, the GNN's matrix products in bf16 with f32 sums)
 # (shooting_batch, scene_batch: lax.map over chunks of this many samples / scenes; 0: one vmap)
+# (gather: ModelConfig.gather, "onehot" differentiates the edges' gathers as dense products)
 VARIANTS = dict(unroll_horizon=None, unroll_lbfgs=False, sinkhorn_unroll=None, sinkhorn_solver="fused",
-                matmul_precision="default", compute_dtype="float32", shooting_batch=0, scene_batch=0)
+                matmul_precision="default", compute_dtype="float32", shooting_batch=0, scene_batch=0,
+                gather="index")
 
 
 def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None):
     """``(solve(key) -> PlanResult, controller, variant)`` for one benchmark configuration."""
     variant = {**VARIANTS, **(variant or {})}
-    mcfg = ModelConfig(hidden=cfg["hidden"], compute_dtype=variant["compute_dtype"])
+    mcfg = ModelConfig(hidden=cfg["hidden"], compute_dtype=variant["compute_dtype"], gather=variant["gather"])
     params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
     planner = PlannerConfig(
         horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"], lbfgs_steps=cfg["lbfgs_steps"],

@@ -642,3 +642,30 @@ def test_bfloat16_keeps_activations_in_bfloat16(params, state, action):
                    if v.aval.shape[:2] == (N, CFG.max_neighbors) and v.aval.shape[-1] == CFG.hidden
                    and eqn.primitive.name not in ("dot_general", "convert_element_type")]
     assert edge_shaped and all(a.dtype == jnp.bfloat16 for a in edge_shaped)
+
+
+def test_onehot_gather_is_the_indexed_gather_with_a_dense_gradient():
+    """``ModelConfig.gather="onehot"``: the same step and the same gradients (w.r.t. actions,
+    particles and parameters) as the indexed gather, whose gradient is a scatter-add."""
+    cfg = M.ModelConfig(hidden=16)
+    n = 24
+    params = M.init_params(cfg, jax.random.PRNGKey(0), n)
+    t = jnp.linspace(0, 2 * jnp.pi, n, endpoint=False)
+    pts = jnp.stack([0.05 * jnp.cos(t), 0.05 * jnp.sin(t), 0.01 * jnp.sin(3 * t)], -1)
+    grippers = jnp.array([[0.05, 0, 0, 0], [-0.05, 0, 0, 0.0]])
+
+    def value_and_grads(c):
+        def loss(params, a, p):
+            return jnp.sum(jnp.sin(50 * M.step(c, params, M.DynState(p[None], grippers), a).current))
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))(params, 0.01 * jnp.arange(8.0) / 8, pts)
+
+    ref = value_and_grads(cfg)
+    got = value_and_grads(dataclasses.replace(cfg, gather="onehot"))
+    for r, g in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=1e-4, atol=1e-4 * float(jnp.abs(r).max()) + 1e-9)
+    # the dense gradient really is used: the one-hot product, not a scatter, in the backward program
+    hlo = jax.jit(jax.grad(lambda p: jnp.sum(M.gather(p, jnp.array([[1, 0], [0, 1]]), "onehot")))).lower(pts[:2]).as_text()
+    assert "scatter" not in hlo and "dot" in hlo
+    with pytest.raises(ValueError, match="ModelConfig.gather"):
+        M.ModelConfig(gather="sparse")

@@ -47,6 +47,11 @@ class ModelConfig:
         features, the graph and the predicted motion stay float32). A speed setting for
         accelerators, where the GNN's edge activations are most of the memory traffic,
         not part of the architecture: a checkpoint trained in one runs in the other.
+      gather: how an edge reads its sender's features: ``"index"`` (an indexed gather,
+        whose gradient is a scatter-add) or ``"onehot"`` (the same gather forward, its
+        gradient a dense product with the one-hot sender matrix: no scatter in the
+        backward pass, which on a GPU runs as small serialised atomic kernels). Same
+        function and gradient to float rounding (tested); a speed setting.
     """
 
     hidden: int = 300
@@ -58,8 +63,11 @@ class ModelConfig:
     action_scale: tuple = (0.02, 0.02, 0.02, 0.1)
     motion_scale: float = 0.01
     compute_dtype: str = "float32"
+    gather: str = "index"
 
     def __post_init__(self):
+        if self.gather not in ("index", "onehot"):
+            raise ValueError(f"ModelConfig.gather must be 'index' or 'onehot', got {self.gather!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"ModelConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         for name in ("hidden", "propagation_steps", "history", "max_neighbors"):
@@ -76,6 +84,34 @@ class ModelConfig:
 def _matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
     """``x @ w`` in ``dtype``, summed in float32."""
     return jnp.dot(x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32).astype(dtype)
+
+
+@jax.custom_vjp
+def _gather_onehot(x: jax.Array, idx: jax.Array) -> jax.Array:
+    return x[idx]
+
+
+def _gather_onehot_fwd(x, idx):
+    return x[idx], (idx, x.shape[0])
+
+
+def _gather_onehot_bwd(res, ct):
+    idx, n = res
+    onehot = jax.nn.one_hot(idx.reshape(-1), n, dtype=ct.dtype)  # (n·k, n)
+    flat = ct.reshape(onehot.shape[0], -1)
+    return (onehot.T @ flat).reshape((n,) + ct.shape[idx.ndim:]), None
+
+
+_gather_onehot.defvjp(_gather_onehot_fwd, _gather_onehot_bwd)
+
+
+def gather(x: jax.Array, idx: jax.Array, mode: str = "index") -> jax.Array:
+    """``x[idx]``: rows (n, ...) of ``x`` at integer ``idx`` (n, k) -> (n, k, ...).
+
+    ``mode="onehot"`` differentiates it as ``onehotᵀ @ cotangent`` (a matrix product)
+    instead of a scatter-add; the values are the same.
+    """
+    return _gather_onehot(x, idx) if mode == "onehot" else x[idx]
 
 
 class DynState(NamedTuple):
@@ -205,7 +241,7 @@ class ParticleGNN(nn.Module):
             # receivers are the rows; senders[i, k] sends along slot k of particle i
             # one product for W_r h and W_s h, one for W_1 agg + W_2 h: fewer, wider kernels
             recv, send = jnp.split(relation.blocks(h, 1, 2), 2, axis=-1)
-            effect = nn.relu(edge_term + recv[:, None, :] + send[senders]) * maskf
+            effect = nn.relu(edge_term + recv[:, None, :] + gather(send, senders, self.config.gather)) * maskf
             agg = jnp.sum(effect, axis=1, dtype=jnp.float32).astype(dt)  # 12 slots: sum in f32
             h = nn.relu(node_term + particle.stacked((agg, h), 1)) + h
         return MLP((w, w, 3), dtype=dt, name="motion_predictor")(h).astype(jnp.float32)
@@ -230,7 +266,7 @@ def features(config: ModelConfig, state: DynState, action: jax.Array):
     own = attrs[:, 1:2] * a[:4] + attrs[:, 2:3] * a[4:]  # the action of a particle's own arm
     n = p.shape[0]
     node = jnp.concatenate([attrs, vel, offsets, jnp.broadcast_to(a, (n, 8)), own], axis=-1)
-    rel = (p[g.senders] - p[:, None, :]) * inv_len
+    rel = (gather(p, g.senders, config.gather) - p[:, None, :]) * inv_len
     dist = jnp.linalg.norm(rel + 1e-9, axis=-1, keepdims=True)
     edge = jnp.concatenate([rel, dist, g.edge_type], axis=-1) * g.mask[..., None]
     return node, edge, g
