@@ -8,32 +8,30 @@
 # Then, here: python benchmarks/bench_planner.py --from-json RESULTS_DIR/new/*.json
 set -uo pipefail
 cd "$(dirname "$0")/.."
-R=${1:?usage: gpu_speed.sh RESULTS_DIR [BASE]}; BASE=${2:-.base}
+R=$(realpath -m "${1:?usage: gpu_speed.sh RESULTS_DIR [BASE]}"); BASE=${2:-.base}
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/soijax_jc} PRECOMPILE=${PRECOMPILE:-8}
-mkdir -p "$R/new" "$R/base"
+mkdir -p "$R/warm/new" "$R/warm/base" "$R/new" "$R/base"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null
 GROUPS_NEW=${GROUPS_NEW:-paper_none paper_backtracking lbfgs_0}
 GROUPS_BASE=${GROUPS_BASE:-paper_none paper_backtracking}
+NEW_PATH=$PWD${PYTHONPATH:+:$PYTHONPATH}; BASE_PATH=$(realpath "$BASE")${PYTHONPATH:+:$PYTHONPATH}
 t=$SECONDS
-# compile both trees' programs at once (each suite waits for its own compiles only)
-(PYTHONPATH=$PWD bash benchmarks/run_planner_suite.sh "$R/new" 1 $GROUPS_NEW > "$R/compile_new.log" 2>&1; true) &
-(cd "$BASE" && PYTHONPATH=$PWD PRECOMPILE=4 bash benchmarks/run_planner_suite.sh "$R/base" 1 $GROUPS_BASE \
+# compile both trees' programs at once into the cache (each suite then times its own once, in warm/)
+(PYTHONPATH=$NEW_PATH bash benchmarks/run_planner_suite.sh "$R/warm/new" 1 $GROUPS_NEW > "$R/compile_new.log" 2>&1; true) &
+(cd "$BASE" && PYTHONPATH=$BASE_PATH PRECOMPILE=4 bash benchmarks/run_planner_suite.sh "$R/warm/base" 1 $GROUPS_BASE \
   > "$R/compile_base.log" 2>&1; true) &
-wait; echo "compiled and timed once in $((SECONDS - t)) s"
-# the timed runs above used 1 repeat while others compiled: time again, quietly, alternating
+wait; echo "compiled in $((SECONDS - t)) s"
+ln -sfn "$R/warm/new/compile" "$R/new/compile"; ln -sfn "$R/warm/base/compile" "$R/base/compile"
+# timed one after another on the quiet GPU, before and after alternating, from the cache
 for g in $GROUPS_BASE; do
-  for side in base new; do
-    d=$PWD/$R/$side; mv "$d/$g.json" "$d/$g.warm.json" 2>/dev/null
-    if [ $side = base ]; then (cd "$BASE" && PYTHONPATH=$PWD PRECOMPILE=0 bash benchmarks/run_planner_suite.sh "$d" 20 $g)
-    else PYTHONPATH=$PWD PRECOMPILE=0 bash benchmarks/run_planner_suite.sh "$d" 20 $g; fi
-    python3 -c "import json,sys; r=json.load(open('$d/$g.json')); print('$side', '$g', round(r['median_ms'],2), 'ms median')" 2>/dev/null
-  done
+  (cd "$BASE" && PYTHONPATH=$BASE_PATH PRECOMPILE=0 bash benchmarks/run_planner_suite.sh "$R/base" 20 $g)
+  PYTHONPATH=$NEW_PATH PRECOMPILE=0 bash benchmarks/run_planner_suite.sh "$R/new" 20 $g
 done
-for g in $GROUPS_NEW; do case " $GROUPS_BASE " in *" $g "*) ;; *)
-  mv "$R/new/$g.json" "$R/new/$g.warm.json" 2>/dev/null
-  PYTHONPATH=$PWD PRECOMPILE=0 bash benchmarks/run_planner_suite.sh "$R/new" 20 $g
-  python3 -c "import json; r=json.load(open('$R/new/$g.json')); print('new', '$g', round(r['median_ms'],2), 'ms median')";; esac; done
+for g in $GROUPS_NEW; do PYTHONPATH=$NEW_PATH PRECOMPILE=0 bash benchmarks/run_planner_suite.sh "$R/new" 20 $g; done
+for f in "$R"/base/*.json "$R"/new/*.json; do
+  python3 -c "import json; r=json.load(open('$f')); print('$f'.split('/')[-2], '$f'.split('/')[-1], round(r['median_ms'], 2), 'ms median,', round(r['compile_s'], 1), 's compile')"
+done
 # kernels per solve (the same program, from the cache)
-(cd benchmarks && PYTHONPATH=.. timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} --linesearch none --json "../$R/new/trace_none.json" 2>&1 | tail -8)
-(cd "$BASE/benchmarks" && PYTHONPATH=.. timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} --linesearch none --json "$OLDPWD/$R/base/trace_none.json" 2>&1 | tail -8)
+(cd benchmarks && PYTHONPATH=$NEW_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} --linesearch none --json "$R/new/trace_none.json" 2>&1 | tail -8)
+(cd "$BASE/benchmarks" && PYTHONPATH=$BASE_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} --linesearch none --json "$R/base/trace_none.json" 2>&1 | tail -8)
 echo "all in $((SECONDS - t)) s"
