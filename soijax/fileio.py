@@ -5,6 +5,14 @@ directory, flushed to disk, then renamed over ``path``: a reader sees the old fi
 the new one, never a part of it. A kill mid-write leaves only the temporary file,
 which :mod:`soijax.data` recognises and removes when it resumes.
 
+Output locations are checked before a command starts its work
+(:func:`check_writable`): a directory it cannot write into, or a file system without
+room for what it will write, is an :class:`OutputError` naming the path and the fix,
+raised before minutes of compute are spent. A write that fails anyway (the disk filled
+up meanwhile, the file system went read-only) is the same error: :func:`atomic_write`
+turns ``ENOSPC``, ``EDQUOT``, ``EROFS`` and ``EACCES`` into it, leaving the old file in
+place and no temporary file behind.
+
 Checkpoints and the training-resume state are msgpack maps ``{"format": kind,
 "version": n, "payload": ...}`` (:func:`write_msgpack` / :func:`read_msgpack`): arrays
 in the payload (any pytree of dicts, lists, strings, numbers and NumPy arrays) are
@@ -13,17 +21,117 @@ restored bit-exactly, and a reader names what is wrong with a file it refuses.
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Sequence
 
 
+class OutputError(OSError, ValueError):
+    """An output location soijax cannot write: read-only, not a directory, or out of space.
+
+    Both an ``OSError`` (what it is) and a ``ValueError`` (so that the command line prints
+    its one-line message and exits 2, as for any other bad argument).
+    """
+
+
+# write errors that are the location's fault, not soijax's: each gets a message with its fix
+_WRITE_ERRNOS = {
+    errno.ENOSPC: "the file system is full",
+    errno.EDQUOT: "the disk quota is exceeded",
+    errno.EROFS: "the file system is read-only",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "permission denied",
+}
+
+# room kept free beyond a command's own estimate (the estimate ignores file-format overhead,
+# temporary copies and whatever else writes to the same disk meanwhile)
+MARGIN_BYTES = 16 << 20
+
+
+def _mb(n: float) -> str:
+    return f"{n / 1e6:.1f} MB" if n < 1e9 else f"{n / 1e9:.2f} GB"
+
+
+def _existing_dir(path: Path) -> Path:
+    """``path`` if it is a directory, else its nearest existing ancestor (where ``makedirs`` writes)."""
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_writable(path, need_bytes: int = 0, what: str = "output") -> Path:
+    """Check, before any work, that ``path`` (a directory, made if missing) can take ``need_bytes``.
+
+    ``path`` need not exist: its nearest existing ancestor is checked (that is where it
+    will be made). The check creates and removes a small probe file there, since
+    permission bits say nothing for root and nothing about read-only mounts, then asks
+    :func:`shutil.disk_usage` for the free space, which must exceed ``need_bytes`` plus
+    :data:`MARGIN_BYTES`. ``what`` names the output in messages (e.g. ``"dataset"``).
+    Returns the directory checked.
+
+    Raises:
+      OutputError: (an ``OSError`` and a ``ValueError``) the location is not a directory,
+        cannot be written, or has too little free space; the message names the path and
+        what to do.
+    """
+    path = Path(path)
+    base = _existing_dir(path)
+    if not base.is_dir():
+        raise OutputError(f"cannot write the {what} to {path}: {base} is not a directory; choose another output path")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write the {what} to {path}: {base} is not writable; choose a writable output "
+                          f"directory or fix its permissions")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".soijax-write-check.", suffix=".tmp", dir=base)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as e:
+        reason = _WRITE_ERRNOS.get(e.errno, e.strerror or type(e).__name__)
+        raise OutputError(f"cannot write the {what} to {path}: {reason} ({base}); choose a writable output "
+                          f"directory or fix its permissions") from e
+    free = shutil.disk_usage(base).free
+    if free < need_bytes + MARGIN_BYTES:
+        raise OutputError(f"not enough free disk space for the {what} at {path}: about {_mb(need_bytes)} to write "
+                          f"(+ {_mb(MARGIN_BYTES)} margin), {_mb(free)} free on {base}'s file system; free some "
+                          f"space or choose another output directory")
+    return base
+
+
+def write_failed(path, e: OSError) -> OSError:
+    """The error to raise for ``e``, an ``OSError`` met writing ``path``: an :class:`OutputError`
+    naming the path and the fix when the location is at fault (full, read-only, forbidden),
+    else ``e`` itself."""
+    if isinstance(e, OutputError) or e.errno not in _WRITE_ERRNOS:
+        return e
+    fix = ("free some space and run the same command again (it resumes)" if e.errno in (errno.ENOSPC, errno.EDQUOT)
+           else "choose a writable output location and run the command again")
+    return OutputError(f"could not write {path}: {_WRITE_ERRNOS[e.errno]}; {fix}")
+
+
+def _reraise(path, e: OSError):
+    err = write_failed(path, e)
+    if err is e:
+        raise e
+    raise err from e
+
+
 def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
-    """Write ``path`` atomically; ``write(f)`` fills the binary file ``f``."""
+    """Write ``path`` atomically; ``write(f)`` fills the binary file ``f``.
+
+    Raises:
+      OutputError: the location is full, read-only or forbidden (:func:`write_failed`);
+        ``path`` keeps its old content.
+    """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
+    except OSError as e:
+        _reraise(path, e)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -33,9 +141,11 @@ def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.remove(tmp)
+        if isinstance(e, OSError):
+            _reraise(path, e)
         raise
 
 

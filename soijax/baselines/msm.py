@@ -368,8 +368,9 @@ def fit_dataset(path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit:
     from soijax.data import load_dataset
     from soijax.dynamics.interface import save_model
     from soijax.dynamics.training import fingerprint
-    from soijax.fileio import atomic_write_bytes
+    from soijax.fileio import atomic_write_bytes, check_writable
 
+    check_writable(Path(out_path).parent, 0, "model file")  # before the fit, not after it
     ds = load_dataset(str(path_to_dataset))
     particles, grippers, actions = ds.action_frames()
     model = MassSpring(config, int(particles.shape[2]))

@@ -11,6 +11,12 @@ Resuming. A rerun into the same directory with the same config keeps the chunks 
 already exist and load cleanly and only computes the rest (resuming a killed run;
 temporary files a killed run left are removed); a directory holding a different config
 is refused unless ``overwrite=True``.
+
+Before any episode is computed, the output directory is checked (:func:`soijax.fileio.check_writable`):
+it must be writable, and its file system must have room for the chunks still to write
+(:func:`dataset_bytes`, less the chunks already there); otherwise an
+:class:`~soijax.fileio.OutputError` names the path and the fix. A rerun after a kill
+keeps ``meta.json``'s ``created`` time: the dataset is the one the first run started.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from soijax.data.config import GenerateConfig, resolve_backend
 from soijax.data.host import generate_batch_host
 from soijax.data.mjx_gen import cholesky_safe_width, make_batch_fn, rest_data
 from soijax.data.sharded import make_sharded_batch_fn
+from soijax.fileio import check_writable
 from soijax.sim import env as sim_env
 from soijax.sim.host import HostLoop
 from soijax.sim.scene import dof
@@ -48,6 +55,34 @@ def _holds_config(meta_path: str, cfg_dict: Dict[str, Any]) -> bool:
         return False
     return (isinstance(old, dict) and old.get("format") == fmt.FORMAT_NAME
             and old.get("version") == fmt.FORMAT_VERSION and old.get("config") == cfg_dict)
+
+
+def dataset_bytes(config: GenerateConfig, n_episodes: Optional[int] = None) -> int:
+    """Bytes of the arrays of ``n_episodes`` (default all) episodes of ``config``'s dataset.
+
+    The sum of :mod:`soijax.data.format`'s arrays at their dtypes (images included when
+    ``camera_every > 0``), without the few hundred bytes of ``.npz`` headers a chunk adds.
+    """
+    lay = fmt.config_layout(config)
+    schema = fmt.array_schema(config.camera_every)
+    sizes = {"E": 1, "F": lay.F, "A": lay.A, "N": lay.N, "S": lay.S or 0}
+    if lay.obs is not None:
+        frames, views, height, width = lay.obs
+        sizes.update(F_obs=len(frames), V=views, H=height, W=width)
+    per_episode = 0
+    for name, spec in schema.items():
+        if name == "obs_frame":  # once per chunk, not per episode
+            continue
+        per_episode += int(np.prod([sizes.get(d, d) for d in spec["shape"]])) * np.dtype(spec["dtype"]).itemsize
+    return per_episode * (config.n_episodes if n_episodes is None else n_episodes)
+
+
+def _created(meta_path: str, cfg_dict: Dict[str, Any]) -> Optional[str]:
+    """The ``created`` time of the same config's dataset at ``meta_path``, if there is one."""
+    if not _holds_config(meta_path, cfg_dict):
+        return None
+    with open(meta_path) as f:
+        return json.load(f).get("created")
 
 
 def _prepare_dir(out_dir: str, config: GenerateConfig, overwrite: bool, main_process: bool) -> None:
@@ -161,12 +196,19 @@ def generate(
         raise ValueError("camera_every > 0 needs the C MuJoCo backend")
     main_process, n_proc, proc = jax.process_index() == 0, jax.process_count(), jax.process_index()
     n_dev = dist.device_count(devices, local=True) if backend == "mjx" else 1
-    _prepare_dir(out_dir, config, overwrite, main_process)
     meta_path = os.path.join(out_dir, fmt.META_FILE)
+    have = 0  # bytes of chunks already on disk: a resumed run needs room only for the rest
+    if os.path.isdir(out_dir):
+        have = sum(os.path.getsize(os.path.join(out_dir, name)) for name in fmt.chunk_files(out_dir))
+    check_writable(out_dir, max(0, dataset_bytes(config) - have), "dataset")
+    created = _created(meta_path, fmt.json_config(config))
+    _prepare_dir(out_dir, config, overwrite, main_process)
 
     n, bsz = config.n_episodes, config.batch_size
     layout = fmt.config_layout(config)
     meta = fmt.build_meta(config, backend)
+    if created:  # resuming: the dataset is the first run's
+        meta["created"] = created
     width, padded = 1, bsz
     if backend == "mjx":
         width, padded = _mjx_width(config, n_dev)
@@ -215,4 +257,4 @@ def generate(
     return out_dir
 
 
-__all__ = ["ChunkCallback", "generate"]
+__all__ = ["ChunkCallback", "dataset_bytes", "generate"]

@@ -14,6 +14,11 @@ started again after a kill with the same configuration and dataset, :func:`train
 goes on from the last finished epoch and ends with the same weights as an
 uninterrupted run of the same seed (tested). The file is removed when the run
 completes. ``on_epoch`` is called after each epoch, once its state is on disk.
+
+Before the first epoch the checkpoint's directory is checked
+(:func:`soijax.fileio.check_writable`): writable, with room for the checkpoint and the
+resumable state (about five copies of the parameters: weights, best weights, Adam's two
+moments); else an :class:`~soijax.fileio.OutputError` says which path and what to do.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
 from soijax.dynamics.loss import batch_loss_sum
 from soijax.dynamics.parallel import make_sharded_steps
-from soijax.fileio import read_msgpack, write_msgpack
+from soijax.fileio import check_writable, read_msgpack, write_msgpack
 from soijax.sim.scene import SceneSpec
 
 TRAIN_STATE_FORMAT = "soijax-train-state"
@@ -256,6 +261,10 @@ def train(
 
     key = jax.random.PRNGKey(config.seed)
     params = model_lib.init_params(model_config, key, n_particles)
+    if checkpoint is not None and jax.process_index() == 0:
+        # checkpoint + resume state: weights, best weights, Adam's two moments, and the history
+        nbytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(params))
+        check_writable(Path(checkpoint).parent, 5 * nbytes + (1 << 20) + 512 * config.epochs, "checkpoint")
     optimizer = optax.adam(config.learning_rate)
     opt_state = optimizer.init(params)
     train_step, eval_loss = make_steps(model_config, config, optimizer)
