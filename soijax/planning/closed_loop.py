@@ -7,10 +7,17 @@ see :func:`soijax.sim.make_plant`) and warm-starts the next solve with the rest.
 solve is one jitted function whose shapes never change across the loop, so it compiles
 once; :attr:`Controller.traces` counts the times it
 was traced, which a test holds to one.
+
+An observation that fails (perception raises, or returns no usable loop) is never
+planned on: :class:`soijax.perception.observe.ObservationGuard` gives the planner the
+model's prediction instead, or holds the grippers still (the zero action), and the
+episode log records it (``perception_ok``, ``perception_reason``, ``held``); see
+:mod:`soijax.perception.observe`.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any, Callable, NamedTuple, Optional, Protocol
 
@@ -175,7 +182,14 @@ class EpisodeLog(NamedTuple):
       solve_ms: (S,) wall time of each solve, ms (the first includes compilation).
       closing_residual: (S+1,) worst closing-constraint gap of the simulated loop, m.
       observed: (S+1, n, 3) what the planner was given (``particles`` again unless
-        ``observe`` or ``perception`` replaced the ground truth).
+        ``observe`` or ``perception`` replaced the ground truth; the fallback belief after
+        a refused observation, NaN where there was none).
+      perception_ok: (S+1,) bool, whether each observation was accepted (always with the
+        ground truth).
+      perception_reason: S+1 strings, why each refused observation was refused ("" if accepted).
+      held: (S,) bool, steps that executed the zero action without planning (perception
+        fallback, or a planner state or action that was not finite); their ``plan_cost``
+        is NaN.
     """
 
     particles: np.ndarray
@@ -186,6 +200,46 @@ class EpisodeLog(NamedTuple):
     solve_ms: np.ndarray
     closing_residual: np.ndarray
     observed: np.ndarray
+    perception_ok: Optional[np.ndarray] = None
+    perception_reason: tuple = ()
+    held: Optional[np.ndarray] = None
+
+    @property
+    def perception_failures(self) -> int:
+        """Observations refused over the episode."""
+        return 0 if self.perception_ok is None else int(np.sum(~np.asarray(self.perception_ok)))
+
+
+@functools.lru_cache(maxsize=32)
+def _predict_fn(model):
+    return jax.jit(lambda params, state, a: model.points(model.step(params, model.state(state), a)))
+
+
+def model_predictor(controller) -> Optional[Callable]:
+    """``predict(state, action) -> (n, 3)``: the particles the controller's model expects after
+    ``action`` from planner state ``state`` (a :class:`~soijax.dynamics.model.DynState`), the
+    perception fallback's belief; None for a controller without a model (visual servoing).
+
+    Compiled on the first call only, so a loop whose perception never fails pays nothing.
+    """
+    model, params = getattr(controller, "model", None), getattr(controller, "params", None)
+    if model is None or params is None or not all(hasattr(model, f) for f in ("state", "step", "points")):
+        return None
+    try:
+        fn = _predict_fn(model)
+    except TypeError:  # an unhashable model: compiled per controller
+        fn = jax.jit(lambda params, state, a: model.points(model.step(params, model.state(state), a)))
+    return lambda state, a: np.asarray(fn(params, state, jnp.asarray(a, jnp.float32)))
+
+
+def planner_frames(hist: list, h: int) -> np.ndarray:
+    """(h, n, 3) the last ``h`` frames of ``hist``, a frame with no belief (NaN) replaced by the
+    frame after it, as the episode's first frame stands for the frames before it."""
+    frames = [np.asarray(f, np.float32) for f in hist[-h:]]
+    for i in range(len(frames) - 2, -1, -1):
+        if not np.all(np.isfinite(frames[i])):
+            frames[i] = frames[i + 1]
+    return np.stack(frames)
 
 
 def run_closed_loop(
@@ -198,6 +252,7 @@ def run_closed_loop(
     observe: Optional[Callable] = None,
     progress: bool = False,
     perception=None,
+    check=None,
 ) -> EpisodeLog:
     """Servo ``plant`` from its current state towards ``target`` (n, 3) for ``steps`` steps.
 
@@ -213,17 +268,34 @@ def run_closed_loop(
         perceived from the plant's rendered RGB-D cameras
         (:func:`soijax.perception.observer`, GPS with depth noise) instead of the
         ground truth; ignored when ``observe`` is given. Default None: ground truth.
+      check: a :class:`soijax.perception.observe.ObservationCheck` (None: its defaults):
+        when an observation of ``observe`` / ``perception`` is refused and when the loop
+        holds still. A refused observation (perception raised
+        :class:`~soijax.perception.PerceptionError`, or returned too few, non-finite or
+        implausibly moved points) is never planned on: the planner gets the model's
+        prediction of the current particles; after ``check.hold_after`` refusals in a
+        row, or with nothing to predict from, the step executes the zero action without
+        planning. Recorded in ``EpisodeLog.perception_ok``, ``perception_reason``, ``held``.
     """
     h = controller.history
     if observe is None and perception is not None:
         from soijax.perception import observer
 
         observe = observer(perception, n_particles=n_particles)
+    guard = None
+    if observe is not None:  # the simulator's particles need no checking
+        from soijax.perception.observe import ObservationCheck, ObservationGuard
+
+        guard = ObservationGuard(n_particles, check or ObservationCheck(), model_predictor(controller))
+    nothing = np.full((n_particles, 3), np.nan, np.float32)
 
     def look():
         """(what the planner is given, the simulator's particles): read once when they are the same."""
         truth = np.asarray(plant.particles(n_particles))
-        return (truth if observe is None else np.asarray(observe(plant))), truth
+        if guard is None:
+            return truth, truth
+        seen = guard.look(observe, plant)
+        return (nothing if seen is None else seen), truth
 
     target_j = jnp.asarray(target, jnp.float32)
     key = jax.random.PRNGKey(seed)
@@ -233,7 +305,7 @@ def run_closed_loop(
     hist = [obs[-1]] * h
     grips = [plant.gripper_pose()]
     resid = [float(np.max(plant.closing_residual()))]
-    actions, plan_cost, solve_ms = [], [], []
+    actions, plan_cost, solve_ms, held = [], [], [], []
     it = range(steps)
     if progress:
         from tqdm.auto import tqdm
@@ -241,11 +313,22 @@ def run_closed_loop(
         it = tqdm(it, desc="servo", unit="step")
     for _ in it:
         key, sub = jax.random.split(key)
-        state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:]), jnp.float32), jnp.asarray(grips[-1], jnp.float32))
+        frames = planner_frames(hist, h)
+        state = model_lib.DynState(jnp.asarray(frames), jnp.asarray(grips[-1], jnp.float32))
+        # never plan on garbage: a refused observation with no belief, or a state that is not finite
+        hold = guard is not None and (guard.hold() or not np.all(np.isfinite(frames)))
         t0 = time.perf_counter()
-        res, memory = controller.act(state, target_j, sub, memory)
-        a = np.asarray(res.actions[0])
+        a, c = np.zeros(8, np.float32), float("nan")
+        if not hold:
+            res, new_memory = controller.act(state, target_j, sub, memory)
+            a = np.asarray(res.actions[0])
+            if np.all(np.isfinite(a)):
+                memory, c = new_memory, float(res.cost)
+            else:  # a planner that failed: stand still rather than send NaN to the arms
+                a, hold = np.zeros(8, np.float32), True
         solve_ms.append((time.perf_counter() - t0) * 1e3)
+        if guard is not None:
+            guard.executed(state, a)
         plant.step(a)
         o, t = look()
         obs.append(o)
@@ -254,9 +337,12 @@ def run_closed_loop(
         grips.append(plant.gripper_pose())
         resid.append(float(np.max(plant.closing_residual())))
         actions.append(a)
-        plan_cost.append(float(res.cost))
+        plan_cost.append(c)
+        held.append(hold)
     distance = np.array([costs.hybrid_metric(p, target) for p in truth])
+    ok = np.ones(steps + 1, bool) if guard is None else np.array(guard.ok)
+    reasons = ("",) * (steps + 1) if guard is None else tuple(guard.reasons)
     return EpisodeLog(
         np.stack(truth), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
-        np.array(resid), np.stack(obs),
+        np.array(resid), np.stack(obs), ok, reasons, np.array(held, bool),
     )

@@ -19,8 +19,21 @@ One JSON object per line: ``{"kind": "header", ...}`` first (the configuration, 
 model's path, fingerprint and configuration, the scene, soijax and jax versions, the
 date); ``{"kind": "run", ...}`` each time a process starts on it (device, compile
 seconds); then ``{"kind": "trial", ...}`` per trial (see :func:`trial_record`).
-:func:`read_log` reads it back (a torn last line, from a kill mid-write, is ignored)
-and :func:`summarize` makes the table's numbers.
+:func:`read_log` reads it back (a last line without its newline, from a kill
+mid-write, is dropped, and cut off by the next append) and :func:`summarize` makes the
+table's numbers. Before anything is compiled the log's directory is checked
+(:func:`soijax.fileio.check_writable`): writable, with room for the trials' lines; a
+write that fails later on a full or read-only disk is an
+:class:`~soijax.fileio.OutputError` naming the log, which keeps whole lines only.
+
+Perception failures
+-------------------
+With ``perception="gps"`` or ``"lps"`` an observation that fails (perception raised, or
+gave too few, non-finite or implausibly moved points) is never planned on: the fallback
+of :mod:`soijax.perception.observe` (the model's prediction, then the zero action) takes
+over for that trial, and its record says so: ``perception_failures``,
+``perception_failed`` (``[observation, reason]`` pairs), ``held_steps`` and
+``perception_recovered`` (:func:`perception_record`).
 """
 
 from __future__ import annotations
@@ -39,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from soijax.costs import CostConfig, hybrid_metric
+from soijax.fileio import check_writable, write_failed
 from soijax.planning.mpc import PlannerConfig
 from soijax.tasks import trials as trials_lib
 
@@ -213,22 +227,26 @@ def file_digest(path) -> str:
 def read_log(path) -> Dict:
     """``{"header": dict | None, "runs": [...], "trials": {index: record}}`` of a JSONL log.
 
-    A last line cut short by a kill is ignored; any other unreadable line is an error.
+    Every record ends with a newline, written in one go (:func:`_append`): a last line
+    without one was cut short by a kill and is dropped unread, even when what is there
+    happens to parse (a kill just before the newline); the next append cuts it off. Any
+    other unreadable line is an error.
     """
     path = Path(path)
     out = {"header": None, "runs": [], "trials": {}}
     if not path.exists():
         return out
     lines = path.read_bytes().split(b"\n")
-    for k, line in enumerate(lines):
+    for k, line in enumerate(lines[:-1]):  # lines[-1]: after the last newline, empty or torn
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
-            if k == len(lines) - 1:  # torn last line (no newline yet): the kill came mid-write
-                break
             raise ValueError(f"{path}: line {k + 1} is not JSON; the log is damaged (move it away to start over)")
+        if not isinstance(rec, dict):
+            raise ValueError(f"{path}: line {k + 1} is not a JSON object; the log is damaged (move it away to start "
+                             f"over)")
         kind = rec.get("kind")
         if kind == "header":
             out["header"] = rec
@@ -245,18 +263,24 @@ def _append(path: Path, records: List[dict]) -> None:
     A torn last line (a kill in the middle of a write) is cut off first, so that the log
     stays one JSON object per line."""
     text = "".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records)
-    with open(path, "ab+") as f:
-        size = f.seek(0, os.SEEK_END)
-        if size:
-            f.seek(max(0, size - (1 << 20)))
-            tail = f.read()
-            if not tail.endswith(b"\n"):
-                cut = tail.rfind(b"\n")
-                f.truncate(size - len(tail) + cut + 1 if cut >= 0 else max(0, size - len(tail)))
-        f.seek(0, os.SEEK_END)
-        f.write(text.encode())
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(path, "ab+") as f:
+            size = f.seek(0, os.SEEK_END)
+            if size:
+                f.seek(max(0, size - (1 << 20)))
+                tail = f.read()
+                if not tail.endswith(b"\n"):
+                    cut = tail.rfind(b"\n")
+                    f.truncate(size - len(tail) + cut + 1 if cut >= 0 else max(0, size - len(tail)))
+            f.seek(0, os.SEEK_END)
+            f.write(text.encode())
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:  # full or read-only: one line naming the log and the fix; the log keeps whole lines
+        err = write_failed(path, e)
+        if err is e:
+            raise
+        raise err from e
 
 
 def _round(a, digits: int = 7):
@@ -264,7 +288,7 @@ def _round(a, digits: int = 7):
 
 
 def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grippers, actions, solve_ms,
-                 residual, batch: int) -> dict:
+                 residual, batch: int, perception: Optional[dict] = None) -> dict:
     """The log line of one finished trial.
 
     ``particles`` (S+1, n, 3) and ``grippers`` (S+1, 2, 4) are the simulator's, before each
@@ -272,6 +296,7 @@ def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grip
     batched solve (``batch`` scenes at once); ``residual`` (S+1,) the closing gap, m.
     Distances in cm; ``error_cm`` is what the tables average over successful trials: the
     final distance for servoing, the episode's mean shape error for preserving.
+    ``perception``: the trial's :func:`perception_record` (runs that perceive), added as is.
     """
     dist = np.array([hybrid_metric(p, trial.target_particles) for p in particles])
     rec = {
@@ -296,6 +321,8 @@ def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grip
         "final": _round(particles[-1], 5), "start_grippers": _round(trial.start_grippers, 6),
         "target_grippers": _round(trial.target_grippers, 6), "final_grippers": _round(grippers[-1], 6),
     })
+    if perception is not None:
+        rec.update(perception)
     return rec
 
 
@@ -327,7 +354,7 @@ def _scene(state, targets, keys, memory, i):
 
 
 def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_particles: int,
-              observers=None, on_step=None, solver: str = "batch"):
+              observers=None, on_step=None, solver: str = "batch", check=None, perception_log=None):
     """Run the trials of ``chunk`` at once, one batched solve per step.
 
     ``plants``: a :class:`~soijax.sim.batch.PlantBatch` of ``len(chunk)`` scenes.
@@ -337,23 +364,38 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
     step, as :func:`soijax.planning.run_closed_loop` splits its seed, so a trial run here
     takes the same actions as that trial run alone there.
 
+    Perception failures: each trial's observations go through its own
+    :class:`~soijax.perception.observe.ObservationGuard` (``check``: its
+    :class:`~soijax.perception.observe.ObservationCheck`, None for the defaults), with the
+    fallback of :func:`~soijax.planning.run_closed_loop`: a refused observation is replaced
+    by the model's prediction, and a trial with nothing safe to plan on executes the zero
+    action, its controller memory kept. ``perception_log``: a list that receives one dict a
+    trial (:func:`perception_record`'s fields); the simulator's particles are never refused.
+
     Returns (particles (B, S+1, n, 3), grippers (B, S+1, 2, 4), actions (B, S, 8),
     solve_ms (S,), residual (B, S+1)), all from the simulator.
     """
     from soijax.dynamics import model as model_lib
 
-    from soijax.planning.closed_loop import stack_memory
+    from soijax.planning.closed_loop import model_predictor, planner_frames, stack_memory
 
     b = len(chunk)
     h = controller.history
     plants.set_states(np.stack([t.start_state for t in chunk]))
+    guards = None
+    if observers is not None:
+        from soijax.perception.observe import ObservationCheck, ObservationGuard
+
+        predict = model_predictor(controller)
+        guards = [ObservationGuard(n_particles, check or ObservationCheck(), predict) for _ in range(b)]
+    nothing = np.full((n_particles, 3), np.nan, np.float32)
 
     def look():
         truth = plants.particles(n_particles)
         if observers is None:
             return truth, truth
-        seen = np.stack([obs(_SceneView(plants, i)) for i, obs in enumerate(observers)])
-        return seen, truth
+        seen = [g.look(obs, _SceneView(plants, i)) for i, (g, obs) in enumerate(zip(guards, observers))]
+        return np.stack([nothing if p is None else p for p in seen]), truth
 
     targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([t.key % (2**31) for t in chunk], jnp.int32))
@@ -361,22 +403,39 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
     seen, truth = look()
     hist = [seen] * h
     parts, grips, resid = [truth], [plants.gripper_pose()], [plants.closing_residual().max(axis=1)]
-    actions, solve_ms = [], []
+    actions, solve_ms, held = [], [], []
     for _ in range(steps):
         pair = _split(keys)
         keys, sub = pair[:, 0], pair[:, 1]
-        state = model_lib.DynState(jnp.asarray(np.stack(hist[-h:], axis=1), jnp.float32),
-                                   jnp.asarray(grips[-1], jnp.float32))
+        frames = np.stack([planner_frames([f[i] for f in hist], h) for i in range(b)])
+        state = model_lib.DynState(jnp.asarray(frames, jnp.float32), jnp.asarray(grips[-1], jnp.float32))
+        # never plan on garbage: a trial with no belief, or a state that is not finite, stands still
+        hold = np.zeros(b, bool)
+        if guards is not None:
+            hold = np.array([g.hold() or not np.all(np.isfinite(frames[i])) for i, g in enumerate(guards)])
         t0 = time.perf_counter()
         if solver == "batch":
-            res, memory = controller.act_batch(state, targets, sub, memory)
+            res, new_memory = controller.act_batch(state, targets, sub, memory)
             first = res.actions[:, 0]
         else:
-            outs = [controller.act(*_scene(state, targets, sub, memory, i)) for i in range(b)]
-            first = jnp.stack([r.actions[0] for r, _ in outs])
-            memory = jax.tree.map(lambda *m: jnp.stack(m), *[m for _, m in outs])
+            outs = []
+            for i in range(b):
+                scene = _scene(state, targets, sub, memory, i)
+                outs.append((None, scene[3]) if hold[i] else controller.act(*scene))
+            first = jnp.stack([jnp.zeros(8, jnp.float32) if r is None else r.actions[0] for r, _ in outs])
+            new_memory = jax.tree.map(lambda *m: jnp.stack(m), *[m for _, m in outs])
         a = np.asarray(first)
+        hold |= ~np.all(np.isfinite(a), axis=1)  # a planner that failed: stand still, not NaN to the arms
+        if hold.any():
+            a = np.where(hold[:, None], np.float32(0), a)
+            keep = jnp.asarray(hold)
+            new_memory = jax.tree.map(
+                lambda new, old: jnp.where(keep.reshape((b,) + (1,) * (new.ndim - 1)), old, new), new_memory, memory)
+        memory = new_memory
         solve_ms.append(1e3 * (time.perf_counter() - t0))
+        if guards is not None:
+            for i, g in enumerate(guards):
+                g.executed(model_lib.DynState(frames[i], np.asarray(grips[-1][i], np.float32)), a[i])
         plants.step(a)
         seen, truth = look()
         hist.append(seen)
@@ -384,10 +443,32 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
         grips.append(plants.gripper_pose())
         resid.append(plants.closing_residual().max(axis=1))
         actions.append(a)
+        held.append(hold)
         if on_step is not None:
             on_step()
+    if perception_log is not None:
+        held_steps = np.stack(held, 1) if held else np.zeros((b, 0), bool)
+        for i in range(b):
+            ok = guards[i].ok if guards is not None else [True] * (steps + 1)
+            reasons = guards[i].reasons if guards is not None else [""] * (steps + 1)
+            perception_log.append(perception_record(ok, reasons, held_steps[i]))
     return (np.stack(parts, 1), np.stack(grips, 1), np.stack(actions, 1), np.array(solve_ms),
             np.stack(resid, 1))
+
+
+def perception_record(ok, reasons, held) -> dict:
+    """A trial's perception fields: ``ok`` and ``reasons`` one per observation (S+1, the first
+    before step 0), ``held`` one per step.
+
+    ``perception_failures``: observations refused; ``perception_failed``: ``[observation,
+    reason]`` of each (observation ``t`` is the one after ``t`` steps); ``held_steps``: the
+    steps that executed the zero action without planning; ``perception_recovered``: false
+    when the trial's last observation was refused (it ended blind).
+    """
+    failed = [[t, r] for t, (good, r) in enumerate(zip(ok, reasons)) if not good]
+    return {"perception_failures": len(failed), "perception_failed": failed,
+            "held_steps": [int(t) for t in np.flatnonzero(np.asarray(held, bool))],
+            "perception_recovered": bool(ok[-1]) if len(ok) else True}
 
 
 class EvaluateResult(NamedTuple):
@@ -483,6 +564,8 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
     task = config.task_spec
 
     path = config.log_path()
+    # a trial's line: three particle sets and per-step numbers as text, about 10 bytes a number
+    check_writable(path.parent, config.trials * (100 * n + 200 * config.steps + 4096), "evaluation log")
     path.parent.mkdir(parents=True, exist_ok=True)
     header = _header(config, model_info, scene, planner, cost, batch, backend, solver)
     if fresh and path.exists():
@@ -532,9 +615,11 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
                 _append(path, [{"kind": "run", "device": jax.devices()[0].device_kind, "backend": backend,
                                 "compile_s": round(compile_s, 2), "jax": jax.__version__,
                                 "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}])
+            plog = None if observers is None else []
             parts, grips, acts, solve_ms, resid = run_chunk(plants, controller, chunk, config.steps, n, observers,
-                                                            solver=solver)
-            recs = [trial_record(chunk[j], task, parts[j], grips[j], acts[j], solve_ms, resid[j], batch)
+                                                            solver=solver, perception_log=plog)
+            recs = [trial_record(chunk[j], task, parts[j], grips[j], acts[j], solve_ms, resid[j], batch,
+                                 None if plog is None else plog[j])
                     for j in range(len(idx)) if idx[j] not in done]
             _append(path, recs)
             for r in recs:
@@ -620,4 +705,4 @@ def format_summary(s: dict) -> str:
 
 
 __all__ = ["CPU_PLANNER", "format_summary", "EvaluateConfig", "EvaluateResult", "check_scene", "default_model", "evaluate",
-           "read_log", "run_chunk", "summarize", "trial_record"]
+           "perception_record", "read_log", "run_chunk", "summarize", "trial_record"]
