@@ -260,11 +260,13 @@ def train(
     fp = fingerprint({"particles": particles, "grippers": np.asarray(grippers), "actions": np.asarray(actions)})
 
     key = jax.random.PRNGKey(config.seed)
-    params = model_lib.init_params(model_config, key, n_particles)
     if checkpoint is not None and jax.process_index() == 0:
-        # checkpoint + resume state: weights, best weights, Adam's two moments, and the history
-        nbytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(params))
+        # checkpoint + resume state: weights, best weights, Adam's two moments, and the history;
+        # the parameters' size from their shapes (eval_shape: nothing computed yet)
+        shapes = jax.eval_shape(lambda k: model_lib.init_params(model_config, k, n_particles), key)
+        nbytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes))
         check_writable(Path(checkpoint).parent, 5 * nbytes + (1 << 20) + 512 * config.epochs, "checkpoint")
+    params = model_lib.init_params(model_config, key, n_particles)
     optimizer = optax.adam(config.learning_rate)
     opt_state = optimizer.init(params)
     train_step, eval_loss = make_steps(model_config, config, optimizer)

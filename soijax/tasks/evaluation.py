@@ -296,7 +296,9 @@ def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grip
     batched solve (``batch`` scenes at once); ``residual`` (S+1,) the closing gap, m.
     Distances in cm; ``error_cm`` is what the tables average over successful trials: the
     final distance for servoing, the episode's mean shape error for preserving.
-    ``perception``: the trial's :func:`perception_record` (runs that perceive), added as is.
+    ``actions_sha256``: SHA-256 of the executed actions as float32 bytes (``actions`` itself is
+    rounded to 9 decimals). ``perception``: the trial's :func:`perception_record` (runs that
+    perceive), added as is.
     """
     dist = np.array([hybrid_metric(p, trial.target_particles) for p in particles])
     rec = {
@@ -315,7 +317,10 @@ def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grip
     else:
         rec["error_cm"] = rec["final_cm"]
     rec.update({
-        "actions": _round(actions, 9), "solve_ms": _round(solve_ms, 3), "batch": int(batch),
+        "actions": _round(actions, 9),
+        # the executed float32 actions bit for bit: two runs of one command compare on this
+        "actions_sha256": hashlib.sha256(np.ascontiguousarray(actions, np.float32).tobytes()).hexdigest(),
+        "solve_ms": _round(solve_ms, 3), "batch": int(batch),
         "closing_gap_mm": 1e3 * float(np.max(residual)),
         "start": _round(trial.start_particles, 5), "target": _round(trial.target_particles, 5),
         "final": _round(particles[-1], 5), "start_grippers": _round(trial.start_grippers, 6),
@@ -341,6 +346,9 @@ class _SceneView:
 
     def gripper_pose(self):
         return self._batch.gripper_pose()[self._i]
+
+    def particles(self, n: int):
+        return self._batch.particles(n)[self._i]
 
 
 # module level, so that every chunk of every run calls the same compiled functions
