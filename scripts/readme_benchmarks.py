@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-SECTIONS = ("MPC solve", "Training at the paper's scale", "GNN inference", "Data generation", "Perception")
+SECTIONS = ("MPC solve", "Soak", "Training at the paper's scale", "GNN inference", "Data generation", "Perception")
 INTRO = """## Benchmarks
 
 The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readme_benchmarks.py`
@@ -21,6 +21,10 @@ note on what bounds the MPC solve on a GPU, the scaling over devices and how eac
 made. A compile time marked * was measured while other programs compiled beside it (an
 upper bound; RESULTS.md says how). GPU machines were scarce on 2026-12-13; parts 2, 3 and 4
 are not run yet (`bash benchmarks/gpu_suite.sh RESULTS_DIR 2`, then `3`, `4`, on a GPU host).
+The solve's levers of 2026-12-16 (Sinkhorn as matrix scalings, a line search with one backward
+pass a step, one-hot gathers) have CPU ratios only, in RESULTS.md's "Levers on the solve"; no
+GPU host could be started that day, and `bash benchmarks/gpu_speed.sh RESULTS_DIR` times them
+before and after on one. The 20 ms budget is still missed on a GPU (74.1 ms, H100).
 
 ![MPC solve time against samples, particles, horizon and L-BFGS steps, one H100](benchmarks/planner_scaling.png)
 """
