@@ -36,7 +36,7 @@ from soijax.constraints import is_feasible
 from soijax.costs import CostConfig
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.data.writer import dataset_bytes
-from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train
+from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train, training
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
 from soijax.dynamics.training import read_resume, resume_path
@@ -313,10 +313,16 @@ def _train_epochs(out: Path):
     def epochs():
         try:
             return read_resume(state)["epoch"] + 1
-        except FileNotFoundError:  # none yet, or the run completed and removed it
-            return TRAIN.epochs if out.with_suffix(".history.json").exists() else 0
+        except FileNotFoundError:  # none yet
+            return 0
 
     return epochs
+
+
+def _train_done(out: Path) -> bool:
+    """Whether the run wrote everything: its state marked complete, then the command's history."""
+    state = resume_path(out)
+    return state.exists() and read_resume(state)["complete"] and out.with_suffix(".history.json").exists()
 
 
 @pytest.fixture(scope="module")
@@ -347,7 +353,7 @@ def kills(tmp_path_factory):
             p.unlink()
 
     train_args = ["train", str(gen / "ref"), "--out", str(ckpt), *TRAIN_ARGS]
-    train_killer = Killer(_cli(*train_args), tr, TRAIN.epochs, epochs, lambda: epochs() == TRAIN.epochs, reset)
+    train_killer = Killer(_cli(*train_args), tr, TRAIN.epochs, epochs, lambda: _train_done(ckpt), reset)
     return {"generate": (str(gen / "ref"), data, generate_killer), "train": (train_args, ckpt, train_killer),
             "evaluate": (model, log, evaluate_killer)}
 
@@ -392,7 +398,17 @@ def test_the_dataset_estimate_is_what_generate_writes(generated):
 # ----------------------------------------------------------------------------- kill: train
 
 
-def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_path):
+def _counting(steps_fns, calls):
+    train_step, eval_loss = steps_fns
+
+    def counted(*a):
+        calls.append(1)
+        return train_step(*a)
+
+    return counted, eval_loss
+
+
+def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_path, monkeypatch):
     from soijax import cli
 
     ref_dir = kills["generate"][0]
@@ -405,12 +421,20 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
     k, delay = killer.result()
     print(f"train killed {delay:.2f} s after epoch {k} of {TRAIN.epochs} was on disk")
     saved = read_resume(state)  # the kill left a readable state and a readable checkpoint
-    assert k <= saved["epoch"] + 1 < TRAIN.epochs, (k, delay)
+    assert k <= saved["epoch"] + 1, (k, delay)
     load_checkpoint(out)
     history_before = json.loads(saved["history"])
 
+    steps = []  # the epochs the second run trains: none of those already done
+    real_step = training.make_steps
+    monkeypatch.setattr(training, "make_steps", lambda *a: _counting(real_step(*a), steps))
     assert cli.main(["--quiet", *args]) == 0  # the same command again
-    assert not state.exists()
+    assert read_resume(state)["complete"]
+    from soijax.data import splits
+
+    tr = splits.split_episodes(DATA.n_episodes, TRAIN.split, TRAIN.seed)[0]
+    per_epoch = len(splits.windows(tr, DATA.n_frames, TRAIN.rollout_steps)) // TRAIN.batch_size
+    assert len(steps) == (TRAIN.epochs - saved["epoch"] - 1) * per_epoch
     got = load_checkpoint(out)
     assert got.extra["epoch"] == ref.extra["epoch"] == result.best_epoch
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(ref.params)):  # bit for bit
@@ -575,13 +599,22 @@ def test_a_camera_without_depth_makes_the_real_pipeline_raise(loop_setup):
         guard = ObservationGuard(N, ObservationCheck(), model_predictor(controller))
         assert guard.look(obs, plant) is None and guard.hold()
         assert not guard.ok[0] and "valid depth" in guard.reasons[0]
-    good = observer(cameras=CameraConfig(width=160, height=120), n_particles=N, seed=1)(plant)
-    assert check_observation(good, N, plant.particles(N), 1) == ""
+    # good frames pass: against the simulator's particles, and one step later against the last
+    eps = p.bounds.eps
+    obs = observer(cameras=CameraConfig(width=160, height=120), n_particles=N, seed=1)
+    assert check_observation(obs(plant), N, plant.particles(N), 2.5 * eps) == ""
+    guard = ObservationGuard(N, ObservationCheck(), None, eps)
+    a = np.array([0.6 * eps, 0, 0, 0, -0.6 * eps, 0, 0, 0], np.float32)  # the grippers apart, near the bound
+    for _ in range(2):
+        assert guard.look(obs, plant) is not None, guard.reasons
+        guard.executed(None, a)
+        plant.step(a)
+    assert guard.look(obs, plant) is not None and guard.ok == [True] * 3, guard.reasons
 
 
 def test_observation_check_validates():
-    with pytest.raises(ValueError, match="ObservationCheck.max_jump"):
-        ObservationCheck(max_jump=0)
+    with pytest.raises(ValueError, match="ObservationCheck.max_jump_eps"):
+        ObservationCheck(max_jump_eps=0)
     with pytest.raises(ValueError, match="ObservationCheck.hold_after"):
         ObservationCheck(hold_after=-1)
 

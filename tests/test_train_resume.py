@@ -83,7 +83,7 @@ def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_pa
     assert read_resume(state)["epoch"] == 0  # killed after epoch 0 of 4
 
     assert _run(dataset_dir, out, tmp_path).wait(timeout=300) == 0, (tmp_path / "stderr.log").read_text()
-    assert not state.exists()  # a completed run leaves no resumable state
+    assert read_resume(state)["complete"]  # a completed run's state is kept, marked complete
     resumed = load_checkpoint(out)
     assert [h["epoch"] for h in resumed.extra["history"]][0] == 0  # one history across the two processes
 

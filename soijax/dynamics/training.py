@@ -12,8 +12,13 @@ state, best weights, loss history and the shuffling generator's state, written
 atomically after every epoch in the container of :func:`soijax.fileio.write_msgpack`):
 started again after a kill with the same configuration and dataset, :func:`train`
 goes on from the last finished epoch and ends with the same weights as an
-uninterrupted run of the same seed (tested). The file is removed when the run
-completes. ``on_epoch`` is called after each epoch, once its state is on disk.
+uninterrupted run of the same seed (tested). When the run completes the file is kept,
+marked ``complete``: the same run started again returns its result without training
+(rewriting the checkpoint if it is gone), so that a kill after :func:`train` returned
+but before its caller wrote what it writes next (``soijax train``'s history and curve)
+costs nothing to resume; more ``epochs`` go on from it; another configuration or dataset
+starts from scratch over a complete state (and is refused over an unfinished one).
+``on_epoch`` is called after each epoch, once its state is on disk.
 
 Before the first epoch the checkpoint's directory is checked
 (:func:`soijax.fileio.check_writable`): writable, with room for the checkpoint and the
@@ -180,7 +185,8 @@ def _canonical_key(key) -> Any:
     return json.dumps(d, sort_keys=True, default=list)
 
 
-def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, history, rng) -> None:
+def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, history, rng,
+                 complete: bool = False) -> None:
     from flax import serialization
 
     to_np = lambda t: jax.tree.map(np.asarray, serialization.to_state_dict(t))  # noqa: E731
@@ -188,7 +194,7 @@ def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, hist
         "key": key, "epoch": epoch,
         "params": to_np(params), "opt_state": to_np(opt_state), "best_params": to_np(best[2]),
         "best_val": float(best[0]), "best_epoch": int(best[1]),
-        "history": json.dumps(history), "rng": json.dumps(rng.bit_generator.state),
+        "history": json.dumps(history), "rng": json.dumps(rng.bit_generator.state), "complete": bool(complete),
     }
     write_msgpack(path, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, state)  # a kill leaves the old state or the new one
 
@@ -202,13 +208,16 @@ def read_resume(path) -> dict:
 
 
 def _load_resume(path: Path, key: str, params, opt_state, rng):
-    """``(next epoch, params, opt_state, best, history)`` from ``path``, or None if there is none."""
+    """``(next epoch, params, opt_state, best, history)`` from ``path``, or None if there is none
+    (or a complete state of another run, which a new run replaces)."""
     from flax import serialization
 
     if not path.exists():
         return None
     state = read_resume(path)
     if _canonical_key(state.get("key")) != _canonical_key(key):
+        if state.get("complete", False):
+            return None
         raise ValueError(f"{path} belongs to another run (a different training or model configuration, or "
                          f"another dataset); delete it or choose another --out")
     rng.bit_generator.state = json.loads(state["rng"])
@@ -287,6 +296,24 @@ def train(
         data, params, opt_state = dist.replicate((data, params, opt_state), mesh)
     steps_per_epoch = max(1, len(w_train) // config.batch_size)
 
+    def save_best():
+        if checkpoint is not None and jax.process_index() == 0:  # one writer in a multi-host run
+            save_checkpoint(
+                checkpoint,
+                best[2],
+                model_config,
+                scene=scene,
+                cost=config.cost,
+                extra={
+                    "train_config": dataclasses.asdict(config),
+                    "dataset_fingerprint": fp,
+                    "epoch": best[1],
+                    "val_loss": best[0],
+                    "history": history[: best[1] + 1],
+                    **(extra or {}),
+                },
+            )
+
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -317,30 +344,18 @@ def train(
         history.append({"epoch": epoch, "train": float(np.mean(running)), "val": val, "seconds": time.time() - t0})
         if val < best[0]:
             best = (val, epoch, params)
-            if checkpoint is not None and jax.process_index() == 0:  # one writer in a multi-host run
-                save_checkpoint(
-                    checkpoint,
-                    params,
-                    model_config,
-                    scene=scene,
-                    cost=config.cost,
-                    extra={
-                        "train_config": dataclasses.asdict(config),
-                        "dataset_fingerprint": fp,
-                        "epoch": epoch,
-                        "val_loss": val,
-                        "history": history,
-                        **(extra or {}),
-                    },
-                )
+            save_best()
         if resume is not None and jax.process_index() == 0:
             _save_resume(resume, resume_key, epoch, params, opt_state, best, history, rng)
         if on_epoch is not None:
             on_epoch(epoch, dict(history[-1]))
     if bar is not None:
         bar.close()
-    if resume is not None and jax.process_index() == 0:
-        resume.unlink(missing_ok=True)  # complete: a new run starts from scratch
+    if checkpoint is not None and best[1] >= 0 and not Path(checkpoint).exists():
+        save_best()  # a complete run started again after its checkpoint was removed
+    if resume is not None and jax.process_index() == 0 and history:
+        # kept, marked complete: the same run again returns this result instead of training again
+        _save_resume(resume, resume_key, history[-1]["epoch"], params, opt_state, best, history, rng, complete=True)
     return TrainResult(best[2], best[1], float(best[0]), history)
 
 

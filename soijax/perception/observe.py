@@ -29,6 +29,11 @@ per scene:
    and does not call the controller, whose memory is kept;
 3. the first good observation ends it, and planning goes on from it.
 
+An observation is compared with where the loop is believed to be: the last good one, or
+the prediction made since. A model whose predictions drift farther than the jump limit
+from the real loop keeps refusing good observations; such a trial ends held still and is
+marked (``perception_recovered`` false in ``soijax evaluate``'s record).
+
 Each observation's verdict is recorded (``EpisodeLog.perception_ok`` and
 ``perception_reason``, the held steps in ``EpisodeLog.held``; ``soijax evaluate``'s trial
 records count them, see :func:`soijax.tasks.evaluation.trial_record`).
@@ -106,22 +111,26 @@ class ObservationCheck:
     """When the closed loop refuses a perceived particle set, and when it stops moving.
 
     Attributes:
-      max_jump: m; a perceived set is refused when its symmetric Hausdorff distance to
-        the last good observation, ``k`` control steps before, exceeds ``max_jump · k``: a
-        part of the loop missing (hidden) or points where no loop was. A step moves each
-        gripper by at most the step bound (3 cm by default) and good GPS particles sit
-        about 0.7 cm from the true ones (``experiments/results/sampling_table.md``); a
-        hidden half of a bag rim is 15–20 cm away from the seen half. 8 cm by default.
+      max_jump_eps: a perceived set is refused when its symmetric Hausdorff distance to
+        where the loop is believed to be (the last good observation, or the model's
+        prediction since) exceeds ``max_jump_eps · eps · k``: ``eps`` the step bound
+        (:class:`soijax.constraints.Bounds`, scaled with each object), ``k`` the moving
+        steps since that belief (1, unless the model could not predict). Measured with GPS
+        (64 particles, 12 steps each arm moving 0.65 ``eps``, 640×480 views with noise):
+        consecutive good observations were at most 1.4 ``eps`` apart (bag 4.1 cm, collar 2.1,
+        hem 4.6), a loop with a quarter of it hidden at least 3.3 ``eps`` from the last
+        observation (bag 9.9 cm, collar 5.2, hem 11.3; half hidden: 15.9, 7.8, 17.9 cm).
+        2.5 by default, between the two.
       hold_after: refused observations in a row from which the loop executes the zero
         action instead of planning on the model's prediction (0: hold at the first).
     """
 
-    max_jump: float = 0.08
+    max_jump_eps: float = 2.5
     hold_after: int = 3
 
     def __post_init__(self):
-        if not self.max_jump > 0:
-            raise ValueError(f"ObservationCheck.max_jump must be positive (m), got {self.max_jump}")
+        if not self.max_jump_eps > 0:
+            raise ValueError(f"ObservationCheck.max_jump_eps must be positive (step bounds), got {self.max_jump_eps}")
         if self.hold_after < 0:
             raise ValueError(f"ObservationCheck.hold_after must be >= 0, got {self.hold_after}")
 
@@ -131,13 +140,13 @@ def _hausdorff(a: np.ndarray, b: np.ndarray) -> float:
     return float(max(d.min(axis=1).max(), d.min(axis=0).max()))
 
 
-def check_observation(points, n_particles: int, last_good: Optional[np.ndarray] = None, steps_since: int = 1,
-                      check: ObservationCheck = ObservationCheck()) -> str:
+def check_observation(points, n_particles: int, reference: Optional[np.ndarray] = None,
+                      max_jump: float = np.inf) -> str:
     """Why ``points`` cannot be planned on, or ``""`` when it can.
 
     ``points``: what an observer returned; it must be ``(n_particles, 3)`` and finite, and
-    within ``check.max_jump · steps_since`` (symmetric Hausdorff) of ``last_good`` (the
-    last observation accepted, ``steps_since`` control steps before), when there is one.
+    within ``max_jump`` m (symmetric Hausdorff) of ``reference`` (where the loop is
+    believed to be), when there is one.
     """
     p = np.asarray(points)
     if p.ndim != 2 or p.shape[-1] != 3:
@@ -148,12 +157,11 @@ def check_observation(points, n_particles: int, last_good: Optional[np.ndarray] 
         return f"{len(p)} points perceived, {n_particles} needed (SOI partly hidden?)"
     if not np.all(np.isfinite(p)):
         return f"{int(np.sum(~np.isfinite(p).all(axis=1)))} of {len(p)} perceived points are NaN or infinite"
-    if last_good is not None:
-        jump = _hausdorff(p.astype(np.float64), np.asarray(last_good, np.float64))
-        limit = check.max_jump * max(1, steps_since)
-        if jump > limit:
-            return (f"perceived points {100 * jump:.1f} cm (Hausdorff) from the last good observation "
-                    f"{steps_since} step(s) before, more than {100 * limit:.1f} cm (SOI hidden?)")
+    if reference is not None:
+        jump = _hausdorff(p.astype(np.float64), np.asarray(reference, np.float64))
+        if jump > max_jump:
+            return (f"perceived points {100 * jump:.1f} cm (Hausdorff) from where the loop was believed to be, more "
+                    f"than {100 * max_jump:.1f} cm (SOI hidden?)")
     return ""
 
 
@@ -162,17 +170,19 @@ class ObservationGuard:
 
     ``predict(state, action) -> (n, 3)``: the controller's model's prediction of the
     particles after ``action`` from planner state ``state``, or None (a model-free
-    controller). Call :meth:`look` for each observation (the initial one, then one after
-    each executed action), :meth:`hold` before each control step, :meth:`executed` after
-    it. ``ok`` and ``reasons`` (one per observation) are the record.
+    controller). ``eps``: the step bound, m (the jump check's unit). Call :meth:`look` for
+    each observation (the initial one, then one after each executed action), :meth:`hold`
+    before each control step, :meth:`executed` after it. ``ok`` and ``reasons`` (one per
+    observation) are the record.
     """
 
     def __init__(self, n_particles: int, check: ObservationCheck = ObservationCheck(),
-                 predict: Optional[Callable] = None):
-        self.n, self.check, self.predict = n_particles, check, predict
+                 predict: Optional[Callable] = None, eps: float = 0.03):
+        self.n, self.check, self.predict, self.eps = n_particles, check, predict, float(eps)
         self.last_good: Optional[np.ndarray] = None
-        self.belief: Optional[np.ndarray] = None  # what the planner is given
-        self.since = 0  # control steps since the last good observation
+        self.belief: Optional[np.ndarray] = None  # what the planner is given: an observation or a prediction
+        self.moved_belief = 0  # moving steps since the belief was made
+        self.moved_good = 0  # moving steps since the last good observation
         self.in_a_row = 0  # refused observations in a row
         self._last = None  # (planner state, action) of the last executed step, for the prediction
         self.ok: List[bool] = []
@@ -181,10 +191,14 @@ class ObservationGuard:
     def look(self, observe, plant) -> Optional[np.ndarray]:
         """Observe ``plant`` with ``observe``; the particles to plan on (the observation, or the
         fallback belief), or None when there is nothing safe to plan on."""
-        self.since += 1
+        if self.belief is not None:
+            reference, moved = self.belief, self.moved_belief
+        else:
+            reference, moved = self.last_good, self.moved_good
+        limit = self.check.max_jump_eps * self.eps * max(1, moved)
         try:
             points = np.asarray(observe(plant))
-            reason = check_observation(points, self.n, self.last_good, self.since, self.check)
+            reason = check_observation(points, self.n, reference, limit)
         except PerceptionError as e:
             points, reason = None, f"perception failed: {e}"
         return self.accept(points, reason)
@@ -195,18 +209,17 @@ class ObservationGuard:
         self.reasons.append(reason)
         if not reason:
             self.last_good = self.belief = np.asarray(points, np.float32)
-            self.since, self.in_a_row = 0, 0
+            self.moved_belief = self.moved_good = self.in_a_row = 0
             return self.belief
         self.in_a_row += 1
-        if self._last is not None:
-            state, action = self._last
-            if not np.any(action):  # held still: the quasi-static loop stayed where it was believed
-                pass
-            elif self.predict is None:
+        if self._last is not None and np.any(self._last[1]):  # held still: the loop stayed where it was believed
+            if self.predict is None:
                 self.belief = None
             else:
+                state, action = self._last
                 pred = np.asarray(self.predict(state, action), np.float32)
-                self.belief = pred if pred.shape == (self.n, 3) and np.all(np.isfinite(pred)) else None
+                ok = pred.shape == (self.n, 3) and np.all(np.isfinite(pred))
+                self.belief, self.moved_belief = (pred, 0) if ok else (None, 0)
         return self.belief
 
     def hold(self) -> bool:
@@ -217,6 +230,9 @@ class ObservationGuard:
     def executed(self, state, action) -> None:
         """Record the step's planner ``state`` and executed ``action`` (zero when held)."""
         self._last = (state, np.asarray(action))
+        if np.any(self._last[1]):
+            self.moved_belief += 1
+            self.moved_good += 1
 
     @property
     def recovered(self) -> bool:

@@ -186,7 +186,8 @@ class EpisodeLog(NamedTuple):
         a refused observation, NaN where there was none).
       perception_ok: (S+1,) bool, whether each observation was accepted (always with the
         ground truth).
-      perception_reason: S+1 strings, why each refused observation was refused ("" if accepted).
+      perception_reason: S+1 strings, why each refused observation was refused ("" if
+        accepted); empty when the planner got the simulator's particles (nothing to check).
       held: (S,) bool, steps that executed the zero action without planning (perception
         fallback, or a planner state or action that was not finite); their ``plan_cost``
         is NaN.
@@ -286,7 +287,8 @@ def run_closed_loop(
     if observe is not None:  # the simulator's particles need no checking
         from soijax.perception.observe import ObservationCheck, ObservationGuard
 
-        guard = ObservationGuard(n_particles, check or ObservationCheck(), model_predictor(controller))
+        guard = ObservationGuard(n_particles, check or ObservationCheck(), model_predictor(controller),
+                                 getattr(controller, "bounds", cons.Bounds()).eps)
     nothing = np.full((n_particles, 3), np.nan, np.float32)
 
     def look():
@@ -341,7 +343,7 @@ def run_closed_loop(
         held.append(hold)
     distance = np.array([costs.hybrid_metric(p, target) for p in truth])
     ok = np.ones(steps + 1, bool) if guard is None else np.array(guard.ok)
-    reasons = ("",) * (steps + 1) if guard is None else tuple(guard.reasons)
+    reasons = () if guard is None else tuple(guard.reasons)  # nothing checked: the simulator's particles
     return EpisodeLog(
         np.stack(truth), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
         np.array(resid), np.stack(obs), ok, reasons, np.array(held, bool),

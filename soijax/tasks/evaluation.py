@@ -392,10 +392,12 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
     plants.set_states(np.stack([t.start_state for t in chunk]))
     guards = None
     if observers is not None:
+        from soijax.constraints import Bounds
         from soijax.perception.observe import ObservationCheck, ObservationGuard
 
         predict = model_predictor(controller)
-        guards = [ObservationGuard(n_particles, check or ObservationCheck(), predict) for _ in range(b)]
+        eps = getattr(controller, "bounds", Bounds()).eps  # the jump check's unit: the step bound
+        guards = [ObservationGuard(n_particles, check or ObservationCheck(), predict, eps) for _ in range(b)]
     nothing = np.full((n_particles, 3), np.nan, np.float32)
 
     def look():
