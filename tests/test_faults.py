@@ -274,7 +274,7 @@ def test_a_torn_last_line_is_dropped_even_when_it_parses(tmp_path):
         assert log.read_bytes() == whole + b'{"kind":"trial","index":2}\n'
         assert sorted(E.read_log(log)["trials"]) == [0, 2]
     log.write_bytes(whole + b'[1, 2]\n')
-    with pytest.raises(ValueError, match="line 3 is not a JSON object"):
+    with pytest.raises(ValueError, match="line 3 is not"):  # a JSON object, or a record of the log
         E.read_log(log)
 
 
