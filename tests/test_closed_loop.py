@@ -61,8 +61,10 @@ def test_log_shapes(episode):
     assert log.plan_cost.shape == (STEPS,)
     assert log.solve_ms.shape == (STEPS,)
     assert log.closing_residual.shape == (STEPS + 1,)
-    for field in log:
-        assert np.all(np.isfinite(field))
+    for name in ("particles", "grippers", "actions", "distance", "plan_cost", "solve_ms", "closing_residual",
+                 "observed"):
+        assert np.all(np.isfinite(getattr(log, name))), name
+    assert log.perception_failures == 0 and not np.any(log.held)  # the simulator's particles are never refused
 
 
 def test_log_is_consistent(episode):
