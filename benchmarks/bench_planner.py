@@ -137,7 +137,7 @@ def write_results(r: dict) -> None:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_config_args(ap)
-    ap.add_argument("--linesearch", default="backtracking", choices=["backtracking", "zoom", "none"])
+    ap.add_argument("--linesearch", default="backtracking", choices=["backtracking", "parallel", "zoom", "none"])
     ap.add_argument("--optimizer", default="optax", choices=["optax", "jaxopt"])
     ap.add_argument("--batch", type=int, default=0, help="solve this many independent scenes in one call")
     ap.add_argument("--repeats", type=int, default=20)

@@ -12,7 +12,7 @@ R=$(realpath -m "${1:?usage: gpu_speed.sh RESULTS_DIR [BASE]}"); BASE=${2:-.base
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/soijax_jc} PRECOMPILE=${PRECOMPILE:-8}
 mkdir -p "$R/warm/new" "$R/warm/base" "$R/new" "$R/base"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null
-GROUPS_NEW=${GROUPS_NEW:-paper_none paper_backtracking lbfgs_0}
+GROUPS_NEW=${GROUPS_NEW:-paper_none paper_backtracking paper_parallel lbfgs_0}
 GROUPS_BASE=${GROUPS_BASE:-paper_none paper_backtracking}
 NEW_PATH=$PWD${PYTHONPATH:+:$PYTHONPATH}; BASE_PATH=$(realpath "$BASE")${PYTHONPATH:+:$PYTHONPATH}
 t=$SECONDS

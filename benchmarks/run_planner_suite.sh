@@ -9,7 +9,7 @@
 #   python benchmarks/plot_scaling.py RESULTS_DIR/*.json
 # Usage: [PRESET=demo] [PYTHON=.venv/bin/python] bash benchmarks/run_planner_suite.sh RESULTS_DIR [REPEATS] [GROUP...]
 #   GROUP: paper variants shooting samples sweeps batch (default: all, in that order), or one run:
-#   paper_none paper_none_graphs paper_bf16 paper_none_notriton paper_backtracking paper_onehot lbfgs_0
+#   paper_none paper_none_graphs paper_bf16 paper_none_notriton paper_backtracking paper_parallel paper_onehot lbfgs_0
 # More than 1024 samples (or scenes) are evaluated in chunks (--shooting-batch / --scene-batch):
 # the paper's GNN holds about 1.8 MB of edge activations per sample and step in float32, and
 # 4096 samples at once failed on an H200.
@@ -53,6 +53,7 @@ paper_bf16) run paper_none_bf16 --linesearch none --compute-dtype bfloat16 ;;
 paper_none_notriton)  # XLA's Triton GEMM autotuning off: cuBLAS for every product (compile time and speed)
   XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_triton_gemm=false" run paper_none_notriton --linesearch none ;;
 paper_backtracking) run paper_backtracking --linesearch backtracking ;;
+paper_parallel) run paper_parallel --linesearch parallel ;;  # the line search's trials in one batched pass
 paper_onehot) run paper_none_onehot --linesearch none --gather onehot ;;  # no scatter in the backward pass
 lbfgs_0) run lbfgs_0 --linesearch none --lbfgs-steps 0 ;;
 variants)

@@ -64,7 +64,7 @@ def kernel_kind(name: str) -> str:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_config_args(ap)
-    ap.add_argument("--linesearch", default="none", choices=["backtracking", "zoom", "none"])
+    ap.add_argument("--linesearch", default="none", choices=["backtracking", "parallel", "zoom", "none"])
     ap.add_argument("--solves", type=int, default=3)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)

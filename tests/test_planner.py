@@ -35,7 +35,7 @@ T = 3  # horizon of the linear problem
 NX = 12  # state size of the linear problem (> 8: the optimum has a non-zero cost)
 LQ_STEPS = 30
 # optax.lbfgs with each line search, and jaxopt.LBFGS (the selectable backend)
-LINESEARCHES = ("backtracking", "zoom", "none", "jaxopt-backtracking", "jaxopt-zoom")
+LINESEARCHES = ("backtracking", "parallel", "zoom", "none", "jaxopt-backtracking", "jaxopt-zoom")
 GRIP_T = 5  # horizon of the gripper problem: enough to reach either distance bound
 GRIP_CONFIG = PlannerConfig(horizon=GRIP_T, samples=32, refine=3, lbfgs_steps=8)
 GRIPPERS = np.array([[0.13, 0.0, 0.5, 0.1], [-0.13, 0.0, 0.5, -0.2]], np.float32)  # 0.26 apart

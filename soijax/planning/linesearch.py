@@ -100,4 +100,70 @@ def scale_by_backtracking(
     return optax.GradientTransformationExtraArgs(init_fn, update_fn)
 
 
-__all__ = ["scale_by_backtracking"]
+def scale_by_parallel_backtracking(
+    trials: int = 4,
+    decrease_factor: float = 0.5,
+    slope_rtol: float = 1e-4,
+    increase_factor: float = 1.5,
+    max_learning_rate: float = 1.0,
+    atol: float = 0.0,
+    rtol: float = 0.0,
+) -> optax.GradientTransformationExtraArgs:
+    """Backtracking with a fixed amount of work: all ``trials`` steps at once, the largest that passes.
+
+    The trial steps are those of :func:`scale_by_backtracking`,
+    ``η_k = decrease_factor^k · min(increase_factor · η_prev, max_learning_rate)`` for
+    ``k < trials``, but evaluated together in one batched forward pass (``vmap``, each
+    trial's residuals kept) instead of one after another until one passes. The accepted
+    step is the first (largest) one that meets Armijo's sufficient decrease, which is the
+    step the sequential search stops at, so with ``trials = max_backtracking_steps + 1``
+    both give the same step, value and gradient (tested). When none passes, the smallest
+    trial is taken, as the sequential search does once its trials are spent; a non-finite
+    value there makes the step 0. The one backward pass runs for the accepted trial.
+
+    Why: a real-time solve is budgeted by its slowest step. The sequential search spends
+    one to ``max_backtracking_steps + 1`` forward passes, so the solve's time follows the
+    data (the closed-loop soak measured its CPU time at 1.5x the median at p99 on two
+    cores); this one always spends ``trials``, batched, which an accelerator runs in
+    about the time of one.
+    """
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    if not 0 < decrease_factor < 1:
+        raise ValueError(f"decrease_factor must lie in (0, 1), got {decrease_factor}")
+
+    init_fn = scale_by_backtracking(trials - 1, slope_rtol, decrease_factor, increase_factor,
+                                    max_learning_rate, atol, rtol).init
+
+    def update_fn(updates, state, params, *, value, grad, value_fn: Callable, **extra_args):
+        if extra_args:
+            raise TypeError(f"scale_by_parallel_backtracking: unexpected arguments {sorted(extra_args)}")
+        slope = optax.tree.real(optax.tree.vdot(updates, optax.tree.conj(grad)))
+        dtype = state.learning_rate.dtype
+        lr0 = jnp.minimum(increase_factor * state.learning_rate, max_learning_rate).astype(dtype)
+        # the sequential search's trials, each step the previous one times the factor
+        lrs = lr0 * jnp.cumprod(jnp.full((trials,), decrease_factor, dtype).at[0].set(1.0))
+        treedef = []
+
+        def trial(lr):
+            new_value, pullback = jax.vjp(value_fn, optax.tree.add_scale(params, lr, updates))
+            treedef.append(jax.tree.structure(pullback))  # the same for every trial: one function
+            return new_value, jax.tree.leaves(pullback)
+
+        values, residuals = jax.vmap(trial)(lrs)
+        errs = jax.vmap(lambda lr, v: _decrease_error(lr, slope, value, v, slope_rtol, rtol))(lrs, values)
+        passed = errs <= atol
+        k = jnp.where(jnp.any(passed), jnp.argmax(passed), trials - 1)
+        lr, new_value, err = lrs[k], values[k], errs[k]
+        (new_grad,) = jax.tree.unflatten(treedef[0], [r[k] for r in residuals])(jnp.ones_like(new_value))
+        new_lr = jnp.where(jnp.isinf(err), 0.0, lr).astype(dtype)
+        new_state = ScaleByBacktrackingLinesearchState(
+            learning_rate=new_lr, value=new_value, grad=new_grad,
+            info=BacktrackingLinesearchInfo(num_linesearch_steps=k + 1, decrease_error=err),
+        )
+        return optax.tree.scale(new_lr, updates), optax.tree.cast_like(new_state, other_tree=state)
+
+    return optax.GradientTransformationExtraArgs(init_fn, update_fn)
+
+
+__all__ = ["scale_by_backtracking", "scale_by_parallel_backtracking"]

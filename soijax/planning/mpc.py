@@ -28,10 +28,13 @@ import optax
 
 from soijax import constraints as cons
 from soijax.costs import resolve_unroll
-from soijax.planning.linesearch import scale_by_backtracking
+from soijax.planning.linesearch import scale_by_backtracking, scale_by_parallel_backtracking
 
 Dynamics = Callable[[Any, jax.Array], Any]
 StageCost = Callable[[Any, Any], jax.Array]
+
+
+LINESEARCHES = ("backtracking", "parallel", "zoom", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,8 +47,11 @@ class PlannerConfig:
       refine: how many of the best samples L-BFGS refines (``M``).
       lbfgs_steps: L-BFGS iterations per refined sample.
       memory: L-BFGS memory size.
-      linesearch: ``"backtracking"``, ``"zoom"`` (optax's default, costly under
-        ``vmap``) or ``"none"`` (a fixed ``learning_rate`` along the L-BFGS direction).
+      linesearch: ``"backtracking"`` (Armijo's, trials one after another until one
+        passes), ``"parallel"`` (the same rule on a fixed set of trials evaluated at once:
+        the same work every solve, for a bounded latency), ``"zoom"`` (optax's default,
+        costly under ``vmap``) or ``"none"`` (a fixed ``learning_rate`` along the L-BFGS
+        direction).
       learning_rate: step along the L-BFGS direction when ``linesearch="none"``.
       terminal_only: cost on the last predicted state alone.
       shoot_radius: random-shooting actions fill this fraction of the step ball.
@@ -83,9 +89,12 @@ class PlannerConfig:
     def __post_init__(self):
         if self.optimizer not in ("optax", "jaxopt"):
             raise ValueError(f"PlannerConfig.optimizer must be 'optax' or 'jaxopt', got {self.optimizer!r}")
-        if self.linesearch not in ("backtracking", "zoom", "none"):
-            raise ValueError(f"PlannerConfig.linesearch must be 'backtracking', 'zoom' or 'none', "
+        if self.linesearch not in LINESEARCHES:
+            raise ValueError(f"PlannerConfig.linesearch must be one of {', '.join(LINESEARCHES)}, "
                              f"got {self.linesearch!r}")
+        if self.optimizer == "jaxopt" and self.linesearch == "parallel":
+            raise ValueError("PlannerConfig.linesearch='parallel' is optax's only; with optimizer='jaxopt' "
+                             "use 'backtracking', 'zoom' or 'none'")
         for name in ("horizon", "samples", "memory"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -183,6 +192,8 @@ def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
 # the most function evaluations one line search may spend, the same for both backends
 # (under vmap a line search runs until its slowest lane stops, so the cap is paid often)
 MAX_LINESEARCH_STEPS = {"backtracking": 6, "zoom": 10}
+# "parallel": always these trials, each half the one before (down to 1/8 of the first guess)
+PARALLEL_TRIALS, PARALLEL_DECREASE = 4, 0.5
 
 
 def _linesearch(config: PlannerConfig):
@@ -190,6 +201,8 @@ def _linesearch(config: PlannerConfig):
         return optax.scale_by_zoom_linesearch(max_linesearch_steps=MAX_LINESEARCH_STEPS["zoom"])
     if config.linesearch == "backtracking":  # optax's trials, one backward pass a step (linesearch.py)
         return scale_by_backtracking(max_backtracking_steps=MAX_LINESEARCH_STEPS["backtracking"])
+    if config.linesearch == "parallel":
+        return scale_by_parallel_backtracking(PARALLEL_TRIALS, decrease_factor=PARALLEL_DECREASE)
     return None
 
 

@@ -34,7 +34,7 @@ def add_planner_args(ap: argparse.ArgumentParser, horizon: bool = True, lbfgs: b
     g.add_argument("--refine", type=int, default=None)
     if lbfgs:
         g.add_argument("--lbfgs-steps", type=int, default=None)
-    g.add_argument("--linesearch", choices=("backtracking", "zoom", "none"), default=None)
+    g.add_argument("--linesearch", choices=("backtracking", "parallel", "zoom", "none"), default=None)
     g.add_argument("--sinkhorn-iterations", type=int, default=None, help="of the planning cost")
 
 
