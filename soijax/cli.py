@@ -136,8 +136,8 @@ def _evaluate(args) -> int:
     from soijax.tasks.evaluation import EvaluateConfig, evaluate, format_summary
 
     cfg = from_options(args, "eval", EvaluateConfig())
-    if args.record and not Path(args.record).resolve().parent.is_dir():  # refused before the run, not after
-        raise FileNotFoundError(f"--record {args.record}: no directory {Path(args.record).parent}; make it first")
+    if args.record:  # refused before the run, not after
+        _check_output(args.record, "--record")
     viewer = _start_viewer(args, f"soijax evaluate {cfg.object} {cfg.task}")
     first = []  # the first trial run now, as the viewer sees it
 

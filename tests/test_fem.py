@@ -16,7 +16,7 @@ from soijax.baselines import FitConfig
 from soijax.baselines import fem
 from soijax.baselines.fem import ElasticRod, FEMConfig, fit_dataset
 from soijax.costs import CostConfig
-from soijax.data import GenerateConfig, generate, load_dataset
+from soijax.data import load_dataset
 from soijax.dynamics.interface import KINDS, PlanningModel, kind_class, load_model, save_model
 from soijax.dynamics.model import DynState
 from soijax.planning import PlannerConfig, plan
@@ -47,12 +47,9 @@ def energy(nodes, frames, rest):
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("fem") / "ds"
-    cfg = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=N, seed=5,
-                         loop=BAG.loop, sim=BAG.sim, bounds=BAG.bounds, object="bag")
-    generate(cfg, str(d), progress=False)
-    return d
+def data_dir(bag16_dir):
+    assert N == 16
+    return bag16_dir
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from soijax import costs
 from soijax.baselines import FitConfig
 from soijax.baselines.gdoom import GDOOMConfig, KeypointGraph, KeypointState, fit_dataset
 from soijax.costs import CostConfig
-from soijax.data import GenerateConfig, generate, load_dataset
+from soijax.data import load_dataset
 from soijax.dynamics.interface import PlanningModel, load_model
 from soijax.dynamics.model import DynState
 from soijax.planning import PlannerConfig, plan
@@ -26,13 +26,8 @@ FIT = FitConfig(epochs=4, batch_size=4, learning_rate=1e-2, eval_batch=8, cost=C
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("gdoom") / "ds"
-    p = preset("bag")
-    cfg = GenerateConfig(n_episodes=20, actions_per_episode=4, batch_size=20, backend="mujoco", n_particles=N, seed=5,
-                         loop=p.loop, sim=p.sim, bounds=p.bounds, object="bag")
-    generate(cfg, str(d), progress=False)
-    return d
+def data_dir(tmp_path_factory, make_bag_dataset):
+    return make_bag_dataset(tmp_path_factory.mktemp("gdoom") / "ds", 20, N)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import pytest
 from soijax import constraints as cons
 from soijax.baselines import FitConfig, fit, ring_nodes, ring_particles
 from soijax.costs import CostConfig
-from soijax.data import GenerateConfig, generate, load_dataset
+from soijax.data import load_dataset
 from soijax.dynamics import ModelConfig
 from soijax.dynamics.interface import GNN, PlanningModel, load_model, save_model
 from soijax.dynamics.model import DynState, apply_action, init_params
@@ -57,13 +57,9 @@ class Follow:
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    d = tmp_path_factory.mktemp("data") / "ds"
-    p = preset("bag")
-    cfg = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=N, seed=5,
-                         loop=p.loop, sim=p.sim, bounds=p.bounds, object="bag")
-    generate(cfg, str(d), progress=False)
-    return load_dataset(str(d))
+def dataset(bag16_dir):
+    assert N == 16
+    return load_dataset(str(bag16_dir))
 
 
 def test_models_satisfy_the_protocol():

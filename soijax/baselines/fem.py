@@ -99,10 +99,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import time
-from pathlib import Path
 from typing import NamedTuple, Optional
 
 import jax
@@ -791,37 +788,15 @@ def fit_dataset(path_to_dataset, out_path, config: Optional[FEMConfig] = None, f
     losses (m), the best epoch, the wall time, the dataset's path and fingerprint and the
     fitted rigidities; the full history goes beside it (``.history.json``).
     """
-    from soijax.data import load_dataset
-    from soijax.dynamics.interface import save_model
-    from soijax.dynamics.training import fingerprint
-    from soijax.fileio import atomic_write_bytes, check_writable
+    def make_model(ds, n):
+        return ElasticRod(FEMConfig.from_loop(ds.scene.loop) if config is None else config, n)
 
-    t0 = time.time()
-    check_writable(Path(out_path).parent, 0, "model file")  # before the fit, not after it
-    ds = load_dataset(str(path_to_dataset))
-    particles, grippers, actions = ds.action_frames()
-    if config is None:
-        config = FEMConfig.from_loop(ds.scene.loop)
-    model = ElasticRod(config, int(particles.shape[2]))
-    result = fitting.fit(model, particles, grippers, actions, fit, progress=progress)
-    out = Path(out_path)
-    k = rigidities(result.params)
-    extra = {
-        "fit_config": dataclasses.asdict(fit),
-        "initial_val": result.initial["val"],
-        "initial_test": result.initial["test"],
-        "best_val": result.best_val,
-        "test": result.test,
-        "best_epoch": result.best_epoch,
-        "seconds": time.time() - t0,
-        "dataset": str(path_to_dataset),
-        "dataset_fingerprint": fingerprint({"particles": particles, "grippers": grippers, "actions": actions}),
-        "rigidities": {"stretch": float(k.stretch), "bend": float(k.bend), "twist": float(k.twist),
-                       "weight": float(k.weight)},
-    }
-    save_model(out, model, result.params, scene=ds.scene, cost=fit.cost, extra=extra)
-    atomic_write_bytes(out.with_suffix(".history.json"), json.dumps(result.history, indent=1).encode())
-    return result
+    def extra_of(model, result, data):
+        k = rigidities(result.params)
+        return {"rigidities": {"stretch": float(k.stretch), "bend": float(k.bend), "twist": float(k.twist),
+                               "weight": float(k.weight)}}
+
+    return fitting.fit_and_save(make_model, path_to_dataset, out_path, fit, progress, extra_of)
 
 
 __all__ = ["FEMConfig", "FIT", "ElasticRod", "Rigidities", "RodState", "Stencils", "build_state", "carry_frames",

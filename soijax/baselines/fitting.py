@@ -200,4 +200,49 @@ def fit(model, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
     return FitResult(best[2], initial_params, best[1], best[0], initial, test, history, time.time() - t_start)
 
 
-__all__ = ["FitConfig", "FitResult", "fit", "window_loss"]
+def fit_and_save(make_model, path_to_dataset, out_path, fit_config: FitConfig, progress: bool = True,
+                 extra_of=None) -> FitResult:
+    """Fit the model ``make_model(dataset, n_particles)`` on a dataset and write its model file.
+
+    What every baseline's ``fit_dataset`` does: the output directory is checked writable
+    before the fit (not after it); the model file ``out_path``
+    (:func:`~soijax.dynamics.interface.save_model`) records the dataset's scene, the fit's
+    cost, and in ``extra`` the fit configuration, the initial, best validation and test
+    losses (m), the best epoch, the wall time, the dataset's path and fingerprint, and what
+    ``extra_of(model, result, (particles, grippers, actions))`` adds (e.g. fitted
+    coefficients); the full history goes beside it (``.history.json``).
+    """
+    import json
+    from pathlib import Path
+
+    from soijax.data import load_dataset
+    from soijax.dynamics.interface import save_model
+    from soijax.dynamics.training import fingerprint
+    from soijax.fileio import atomic_write_bytes, check_writable
+
+    check_writable(Path(out_path).parent, 0, "model file")
+    ds = load_dataset(str(path_to_dataset))
+    particles, grippers, actions = ds.action_frames()
+    model = make_model(ds, int(particles.shape[2]))
+    t0 = time.time()
+    result = fit(model, particles, grippers, actions, fit_config, progress=progress)
+    seconds = time.time() - t0
+    extra = {
+        "fit_config": dataclasses.asdict(fit_config),
+        "initial_val": result.initial["val"],
+        "initial_test": result.initial["test"],
+        "best_val": result.best_val,
+        "test": result.test,
+        "best_epoch": result.best_epoch,
+        "seconds": seconds,
+        "dataset": str(path_to_dataset),
+        "dataset_fingerprint": fingerprint({"particles": particles, "grippers": grippers, "actions": actions}),
+        **(extra_of(model, result, (particles, grippers, actions)) if extra_of else {}),
+    }
+    out = Path(out_path)
+    save_model(out, model, result.params, scene=ds.scene, cost=fit_config.cost, extra=extra)
+    atomic_write_bytes(out.with_suffix(".history.json"), json.dumps(result.history, indent=1).encode())
+    return result
+
+
+__all__ = ["FitConfig", "FitResult", "fit", "fit_and_save", "window_loss"]

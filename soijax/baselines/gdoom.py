@@ -65,9 +65,6 @@ is mostly the shape between its keypoints.
 from __future__ import annotations
 
 import dataclasses
-import json
-import time
-from pathlib import Path
 from typing import NamedTuple, Sequence
 
 import flax.linen as nn
@@ -365,34 +362,10 @@ def fit_dataset(path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), 
     dataset's path and fingerprint, and the test particle error of :func:`particle_error`;
     the full history goes beside it (``.history.json``).
     """
-    from soijax.data import load_dataset
-    from soijax.dynamics.interface import save_model
-    from soijax.dynamics.training import fingerprint
-    from soijax.fileio import atomic_write_bytes, check_writable
-
-    check_writable(Path(out_path).parent, 0, "model file")  # before the fit, not after it
-    ds = load_dataset(str(path_to_dataset))
-    particles, grippers, actions = ds.action_frames()
-    model = KeypointGraph(config, int(particles.shape[2]))
-    t0 = time.time()
-    result = fitting.fit(model, particles, grippers, actions, fit, progress=progress)
-    seconds = time.time() - t0
-    extra = {
-        "fit_config": dataclasses.asdict(fit),
-        "initial_val": result.initial["val"],
-        "initial_test": result.initial["test"],
-        "best_val": result.best_val,
-        "test": result.test,
-        "best_epoch": result.best_epoch,
-        "seconds": seconds,
-        "dataset": str(path_to_dataset),
-        "dataset_fingerprint": fingerprint({"particles": particles, "grippers": grippers, "actions": actions}),
-        "test_particles": particle_error(model, result.params, particles, grippers, actions, fit, "test"),
-    }
-    out = Path(out_path)
-    save_model(out, model, result.params, scene=ds.scene, cost=fit.cost, extra=extra)
-    atomic_write_bytes(out.with_suffix(".history.json"), json.dumps(result.history, indent=1).encode())
-    return result
+    return fitting.fit_and_save(
+        lambda ds, n: KeypointGraph(config, n), path_to_dataset, out_path, fit, progress,
+        extra_of=lambda model, result, data: {
+            "test_particles": particle_error(model, result.params, *data, fit, "test")})
 
 
 __all__ = ["FIT", "GDOOMConfig", "InteractionNetwork", "KeypointGraph", "KeypointState", "fit_dataset",

@@ -79,10 +79,7 @@ work (twice the substeps, twice the spring families, more nodes).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import time
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -365,33 +362,9 @@ def fit_dataset(path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit:
     best validation and test losses (m), the best epoch, the wall time, the dataset's
     path and fingerprint; the full history goes beside it (``.history.json``).
     """
-    from soijax.data import load_dataset
-    from soijax.dynamics.interface import save_model
-    from soijax.dynamics.training import fingerprint
-    from soijax.fileio import atomic_write_bytes, check_writable
-
-    check_writable(Path(out_path).parent, 0, "model file")  # before the fit, not after it
-    ds = load_dataset(str(path_to_dataset))
-    particles, grippers, actions = ds.action_frames()
-    model = MassSpring(config, int(particles.shape[2]))
-    t0 = time.time()
-    result = fitting.fit(model, particles, grippers, actions, fit, progress=progress)
-    out = Path(out_path)
-    extra = {
-        "fit_config": dataclasses.asdict(fit),
-        "initial_val": result.initial["val"],
-        "initial_test": result.initial["test"],
-        "best_val": result.best_val,
-        "test": result.test,
-        "best_epoch": result.best_epoch,
-        "seconds": time.time() - t0,
-        "dataset": str(path_to_dataset),
-        "dataset_fingerprint": fingerprint({"particles": particles, "grippers": grippers, "actions": actions}),
-        "params": {k: float(v) for k, v in result.params.items()},
-    }
-    save_model(out, model, result.params, scene=ds.scene, cost=fit.cost, extra=extra)
-    atomic_write_bytes(out.with_suffix(".history.json"), json.dumps(result.history, indent=1).encode())
-    return result
+    return fitting.fit_and_save(
+        lambda ds, n: MassSpring(config, n), path_to_dataset, out_path, fit, progress,
+        extra_of=lambda model, result, data: {"params": {k: float(v) for k, v in result.params.items()}})
 
 
 __all__ = ["Coefficients", "FIT", "MSMConfig", "MSMState", "MassSpring", "coefficients", "fit_dataset",
