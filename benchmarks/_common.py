@@ -6,6 +6,8 @@ The planner set-up (:data:`PRESETS`, :data:`VARIANTS`, :func:`scene`, :func:`mak
 ``bench_gnn.py`` measure, so one definition keeps their numbers about the same program.
 The bookkeeping (:func:`record_row`, :func:`finish`, :func:`add_output_args`,
 :func:`record_json`, :func:`device_name`) writes ``RESULTS.md`` the same way from every script.
+The closed-loop part (:func:`trial_episodes`, :func:`cpu_ticks`, :func:`pin_to_one_core`,
+:func:`versions`) is what ``bench_soak.py`` and ``bench_latency.py`` run and record alike.
 
 It imports jax: ``bench_scaling.py`` imports it only after setting ``XLA_FLAGS``.
 """
@@ -13,15 +15,19 @@ It imports jax: ``bench_scaling.py`` imports it only after setting ``XLA_FLAGS``
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from soijax.dynamics import DynState, ModelConfig, init_params
 from soijax.planning import Controller, CostConfig, PlannerConfig
+from soijax.tasks import trials as trials_lib
 
 
 def device_name() -> str:
@@ -153,3 +159,73 @@ def config_from_args(args) -> tuple[dict, dict]:
     cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
     variant = {k: getattr(args, k) for k in VARIANTS if getattr(args, k, None) is not None}
     return cfg, variant
+
+
+# ----------------------------------------------------------------------------- closed loops on a small machine
+
+# the soak's tasks: servoing and preserving, as `soijax evaluate` names them
+DEFAULT_TASKS = ("servo:LO-SO", "servo:SO-RO", "servo:LO-RO", "preserve:LO", "preserve:RO", "preserve:SO")
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """What an episode starts from and servoes to: ``start_state`` (S,) or None (the rest pose),
+    ``target`` (n, 3) particles, and a label."""
+
+    start_state: np.ndarray | None
+    target: np.ndarray
+    label: str
+
+
+def trial_episodes(obj: str, tasks, per_task: int, n: int, seed: int = 0) -> list["Episode"]:
+    """The first ``per_task`` trials of each task, drawn as ``soijax evaluate`` draws them."""
+    out = []
+    for name in tasks:
+        task = trials_lib.Task(name)
+        for i in range(per_task):
+            t = trials_lib.draw_trial(task, obj, i, seed, n)
+            out.append(Episode(t.start_state, np.asarray(t.target_particles), f"{name}#{i}"))
+    return out
+
+
+def cpu_ticks() -> tuple[float, float]:
+    """(busy, stolen) CPU time of the whole machine so far, ms: ``/proc/stat``'s first line.
+
+    busy is user + nice + system + irq + softirq of every process; stolen is the time a
+    hypervisor ran something else while this machine wanted its cores (a virtual
+    machine's neighbours, which no process here can see)."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:9]]
+    tick = 1e3 / os.sysconf("SC_CLK_TCK")
+    return tick * (v[0] + v[1] + v[2] + v[5] + v[6]), tick * v[7]
+
+
+ONE_CORE_ENV = "SOIJAX_SOAK_ONE_CORE"
+ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def pin_to_one_core(argv, script: str) -> None:
+    """Start ``script argv`` again on the last CPU this process may use, with XLA on one thread.
+
+    XLA reads its flags when its CPU client starts, which importing jax may already have
+    prepared, so the flags go into a fresh process (``exec``), which keeps the affinity."""
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD_FLAGS}".strip()
+    os.environ[ONE_CORE_ENV] = "1"
+    os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+    os.execv(sys.executable, [sys.executable, str(Path(script).resolve()), *argv])
+
+
+def one_thread(r: dict) -> bool:
+    """Whether a result was measured with XLA on one thread (its recorded ``xla_flags``)."""
+    return "intra_op_parallelism_threads=1" in r.get("xla_flags", "")
+
+
+def versions() -> str:
+    """jax, flax, optax, ott and mujoco's versions, as a RESULTS row gives them."""
+    import flax
+    import mujoco
+    import optax
+    import ott
+
+    return (f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}, "
+            f"mujoco {mujoco.__version__}")

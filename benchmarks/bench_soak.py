@@ -49,29 +49,28 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import add_output_args, device_name, record_json, record_row
+from _common import (DEFAULT_TASKS, ONE_CORE_ENV, Episode, add_output_args, cpu_ticks, device_name, one_thread,
+                     pin_to_one_core, record_json, record_row, trial_episodes, versions)
 
 from soijax import config as config_lib
 from soijax import constraints as cons
 from soijax import sim as sim_lib
 from soijax.planning import Controller, PlannerConfig, run_closed_loop
 from soijax.tasks import servoing
-from soijax.tasks import trials as trials_lib
 from soijax.tasks.experiment import enable_cache
 
 SECTION = "## Soak: a long closed loop (`benchmarks/bench_soak.py`)\n\n"
 HEADER = (
     "| configuration | device | steps (episodes) | median ms | p90 ms | p99 ms | max ms | p99/median "
     "| CPU time: median ms, p99/median "
-    "| compiles after first solve | RSS MB at baseline → end (growth) | criteria | load avg start → end "
-    "| wall s | jax | date |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    "| compiles after first solve | RSS MB at baseline → end (growth) | criteria "
+    "| steal s (corr. with solve) | load avg start → end | wall s | jax | date |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
 )
 FIGURE = Path(__file__).resolve().parent / "soak.png"
 BASELINE_STEP = 500  # the issue's: memory is judged from here on (warm-up, allocator pools)
 P99_LIMIT = 1.5
 RSS_LIMIT_PCT = 5.0
-DEFAULT_TASKS = ("servo:LO-SO", "servo:SO-RO", "servo:LO-RO", "preserve:LO", "preserve:RO", "preserve:SO")
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 
 
@@ -117,6 +116,9 @@ class Probe:
     Per control step ``i``: ``solve_ms[i]`` (the act, blocked until its result is ready),
     ``cpu_ms[i]`` (the CPU time all of the process's threads spent in it: what other
     processes on the same cores inflate far less than the wall time),
+    ``others_ms[i]`` (the machine's busy CPU time during the solve less this process's:
+    other processes on the same cores) and ``steal_ms[i]`` (the hypervisor's steal time
+    during the solve), both from ``/proc/stat`` in its clock ticks (10 ms),
     ``rss_mb[i]`` (after the solve), ``trace_counts[i]`` (``inner.traces``), and
     ``compiles_before[i]`` and ``compiles[i]`` (``counter.count`` as the solve starts and
     ends: what was built between two solves, by the loop's own bookkeeping, lies between
@@ -129,6 +131,8 @@ class Probe:
         self.planner, self.bounds = inner.planner, inner.bounds
         self.solve_ms = np.full(capacity, np.nan)
         self.cpu_ms = np.full(capacity, np.nan)
+        self.others_ms = np.full(capacity, np.nan)
+        self.steal_ms = np.full(capacity, np.nan)
         self.rss_mb = np.full(capacity, np.nan)
         self.trace_counts = np.zeros(capacity, np.int64)
         self.compiles = np.zeros(capacity, np.int64)
@@ -152,11 +156,15 @@ class Probe:
 
     def act(self, obs, target, key, memory):
         self.compiles_before[self.done] = self.counter.count
+        busy0, steal0 = cpu_ticks()
         t0, c0 = time.perf_counter(), time.process_time()
         res, memory = jax.block_until_ready(self.inner.act(obs, target, key, memory))
         i = self.done
         self.solve_ms[i] = 1e3 * (time.perf_counter() - t0)
         self.cpu_ms[i] = 1e3 * (time.process_time() - c0)
+        busy1, steal1 = cpu_ticks()
+        self.others_ms[i] = max(0.0, busy1 - busy0 - self.cpu_ms[i])
+        self.steal_ms[i] = steal1 - steal0
         self.rss_mb[i] = rss_bytes() / 2**20
         self.trace_counts[i] = self.inner.traces
         self.compiles[i] = self.counter.count
@@ -170,27 +178,6 @@ class Probe:
 
 
 # ----------------------------------------------------------------------------- targets
-
-
-@dataclasses.dataclass(frozen=True)
-class Episode:
-    """What an episode starts from and servoes to: ``start_state`` (S,) or None (the rest pose),
-    ``target`` (n, 3) particles, and a label."""
-
-    start_state: np.ndarray | None
-    target: np.ndarray
-    label: str
-
-
-def trial_episodes(obj: str, tasks, per_task: int, n: int, seed: int = 0) -> list[Episode]:
-    """The first ``per_task`` trials of each task, drawn as ``soijax evaluate`` draws them."""
-    out = []
-    for name in tasks:
-        task = trials_lib.Task(name)
-        for i in range(per_task):
-            t = trials_lib.draw_trial(task, obj, i, seed, n)
-            out.append(Episode(t.start_state, np.asarray(t.target_particles), f"{name}#{i}"))
-    return out
 
 
 def demo_episodes(plant, bounds, n: int, lengths=(4, 6, 8, 10, 12)) -> list[Episode]:
@@ -255,17 +242,21 @@ def criteria(r: dict) -> dict:
             "rss_flat_5pct": bool(r["rss_growth_pct"] <= RSS_LIMIT_PCT)}
 
 
+def machine_stats(r: dict) -> dict:
+    """What the machine did during the solves (the first excluded), from the per-step series:
+    ``steal_s`` (the hypervisor's steal, summed over cores), ``others_s`` (other processes' CPU
+    time) and ``steal_corr`` (correlation of a solve's wall time with the steal during it).
+    Empty for a run recorded before these were measured."""
+    s = r.get("series", {})
+    if "steal_ms" not in s or len(s["steal_ms"]) < 3:
+        return {}
+    steal, others = np.asarray(s["steal_ms"][1:], float), np.asarray(s["others_ms"][1:], float)
+    wall = np.asarray(s["solve_ms"][1:], float)
+    corr = float(np.corrcoef(wall, steal)[0, 1]) if steal.std() > 0 and wall.std() > 0 else float("nan")
+    return {"steal_s": float(steal.sum() / 1e3), "others_s": float(others.sum() / 1e3), "steal_corr": corr}
+
+
 # ----------------------------------------------------------------------------- the soak
-
-
-def versions() -> str:
-    import flax
-    import mujoco
-    import optax
-    import ott
-
-    return (f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}, "
-            f"mujoco {mujoco.__version__}")
 
 
 def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | None = None,
@@ -331,8 +322,11 @@ def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | 
             "targets": targets, "target_labels": [e.label for e in pool], "seed": seed,
             "device": device_name(), "platform": jax.default_backend(), "versions": versions(),
             "python": platform.python_version(), "date": datetime.date.today().isoformat(),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "cpus": sorted(os.sched_getaffinity(0)),
             "series": {"solve_ms": np.round(probe.solve_ms[:k], 3).tolist(),
                        "cpu_ms": np.round(probe.cpu_ms[:k], 3).tolist(),
+                       "others_ms": np.round(probe.others_ms[:k], 1).tolist(),
+                       "steal_ms": np.round(probe.steal_ms[:k], 1).tolist(),
                        "rss_mb": np.round(probe.rss_mb[:k], 3).tolist(),
                        "compiles": probe.compiles[:k].tolist(), "compiles_before": probe.compiles_before[:k].tolist(),
                        "traces": probe.trace_counts[:k].tolist()},
@@ -412,6 +406,8 @@ def describe(r: dict) -> str:
     text = (f"{Path(r['model']).name}, {p['samples']} samples, best {p['refine']} refined, T={p['horizon']}, "
             f"{p['lbfgs_steps']} L-BFGS steps ({p['linesearch']}), Sinkhorn {r['cost']['sinkhorn_iterations']} it.; "
             f"{r['targets']} targets, episodes of {r['episode_steps']}")
+    if one_thread(r):
+        text += f"; XLA on one thread, pinned to CPU {','.join(map(str, r.get('cpus', [])))}"
     return text
 
 
@@ -430,13 +426,15 @@ def write_results(r: dict) -> None:
     jax_version = r["versions"].split(",")[0].removeprefix("jax ")
     la0, la1 = r["load_avg_start"][0], r["load_avg_end"][0]
     cpu = f"{r['cpu_median_ms']:.1f}, {r['cpu_p99_over_median']:.2f}" if "cpu_median_ms" in r else "—"
+    m = machine_stats(r)
+    steal = f"{m['steal_s']:.1f} ({m['steal_corr']:.2f})" if m else "—"
     record_row(SECTION, HEADER, key,
                f" {r['steps_done']:,} ({r['episodes_done']}) | {r['median_ms']:.1f} | {r['p90_ms']:.1f} "
                f"| {r['p99_ms']:.1f} | {r['max_ms']:.1f} | {r['p99_over_median']:.2f} "
                f"| {cpu} "
                f"| {r['compiles_after_first_solve']} (traces {r['traces']}) "
                f"| {r['rss_baseline_mb']:.0f} at {r['rss_baseline_step']} → {r['rss_end_mb']:.0f} "
-               f"({r['rss_growth_pct']:+.1f} %) | {_verdict(r)} | {la0:.2f} → {la1:.2f} | {r['wall_s']:.0f} "
+               f"({r['rss_growth_pct']:+.1f} %) | {_verdict(r)} | {steal} | {la0:.2f} → {la1:.2f} | {r['wall_s']:.0f} "
                f"| {jax_version} | {r['date']} |\n")
 
 
@@ -455,6 +453,9 @@ def summary(r: dict) -> str:
         f"solve traced {r['traces']} time(s)",
         f"  RSS: {r['rss_baseline_mb']:.1f} MB at step {r['rss_baseline_step']} → {r['rss_end_mb']:.1f} MB at the end "
         f"({r['rss_growth_pct']:+.2f} %, limit {RSS_LIMIT_PCT:.0f} %); max {r['rss_max_mb']:.1f} MB",
+        *([f"  machine during the solves: {m['steal_s']:.1f} s stolen by the hypervisor (correlation with the "
+             f"solve's wall time {m['steal_corr']:.2f}), {m['others_s']:.1f} s of other processes' CPU time"]
+          if (m := machine_stats(r)) else []),
         f"  load average (1 min) {r['load_avg_start'][0]:.2f} → {r['load_avg_end'][0]:.2f}; servoing: median "
         f"{r['initial_cm_median']:.2f} → {r['final_cm_median']:.2f} cm, success {100 * r['success_rate']:.0f} %",
         f"  criteria: {_verdict(r)} -> {'PASS' if r.get('passed') else 'FAIL'}",
@@ -490,6 +491,9 @@ def main(argv=None) -> int:
                     "this script, unless --no-write); '' for none")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a criterion fails")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--one-core", action="store_true",
+                    help="run XLA on one thread pinned to one CPU (the last): on a small virtual machine, "
+                         "the solves then leave a core to the rest and the hypervisor steals far less")
     config_lib.add_options(ap, "planner", servoing.DemoConfig().planner, "; default: the demo's")
     add_output_args(ap)
     args = ap.parse_args(argv)
@@ -498,6 +502,8 @@ def main(argv=None) -> int:
         if args.figure:
             print(f"figure: {plot(json.loads(Path(args.from_json[-1]).read_text()), args.figure)}")
         return 0
+    if args.one_core and os.environ.get(ONE_CORE_ENV) != "1":
+        pin_to_one_core(sys.argv[1:] if argv is None else argv, __file__)  # does not return: the process starts again, pinned, with XLA's flags set
     signal.signal(signal.SIGTERM, _interrupt)  # a plain kill ends the run as Ctrl-C does: numbers kept
     planner = config_lib.from_options(args, "planner", servoing.DemoConfig().planner)
     enable_cache()

@@ -41,12 +41,18 @@ def bs():
 
 
 @pytest.fixture(scope="module")
-def run(bs, tmp_path_factory):
+def model_path(tmp_path_factory):
     p = preset("bag")
     mcfg = ModelConfig(hidden=16, propagation_steps=1)
     path = tmp_path_factory.mktemp("soak") / "bag.msgpack"
     scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object="bag")
     save_checkpoint(path, init_params(mcfg, jax.random.PRNGKey(0), N), mcfg, scene=scene, cost=COST)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run(bs, model_path):
+    path = model_path
     flushes = []
     r = bs.soak(STEPS, EPISODE, PLANNER, path, "trials", TASKS, 1, cost=COST, progress=False,
                 on_flush=flushes.append, flush_s=0.0, baseline_step=4)
@@ -145,3 +151,35 @@ def test_the_row_and_the_figure(bs, run, tmp_path, monkeypatch):
     assert "8 samples, best 1 refined, T=2, 1 L-BFGS steps" in rows[0]
     png = bs.plot(r, tmp_path / "soak.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_machine_is_measured_during_each_solve(run):
+    """Steal and other processes' CPU time come from /proc/stat's clock ticks: whole ticks, never negative."""
+    r, _ = run
+    tick = 1e3 / __import__("os").sysconf("SC_CLK_TCK")
+    for name in ("steal_ms", "others_ms"):
+        v = np.asarray(r["series"][name])
+        assert len(v) == STEPS and np.all(v >= 0), name
+    assert np.allclose(np.asarray(r["series"]["steal_ms"]) / tick, np.round(np.asarray(r["series"]["steal_ms"]) / tick))
+    assert r["xla_flags"] == __import__("os").environ.get("XLA_FLAGS", "") and r["cpus"]
+
+
+def test_latency_by_line_search(model_path, tmp_path, monkeypatch):
+    """bench_latency: every recorded state solved by each line search, the summary against numpy, a row each."""
+    bl = importlib.import_module("bench_latency")
+    r = bl.latency(PLANNER, ["backtracking", "parallel"], episodes=2, episode_steps=2, model=model_path, cost=COST,
+                   progress=False)
+    assert r["states"] == 4 and r["states_from"] == "backtracking"
+    for name in ("backtracking", "parallel"):
+        s, series = r["linesearches"][name], r["series"][name]
+        assert len(series["solve_ms"]) == len(series["cpu_ms"]) == len(series["steal_ms"]) == 4
+        assert s["median_ms"] == pytest.approx(np.median(series["solve_ms"]))
+        assert s["p99_over_median"] == pytest.approx(np.percentile(series["solve_ms"], 99) / np.median(series["solve_ms"]))
+    common = importlib.import_module("_common")
+    results = tmp_path / "RESULTS.md"
+    results.write_text("# Benchmark results\n")
+    monkeypatch.setattr(common, "RESULTS", str(results))
+    bl.write_results(json.loads(json.dumps(r)))
+    bl.write_results(r)  # a rerun replaces its rows
+    rows = [ln for ln in results.read_text().splitlines() if ln.startswith("| 8 samples")]
+    assert len(rows) == 2 and {ln.split(" | ")[1] for ln in rows} == {"backtracking", "parallel"}
