@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-SECTIONS = ("MPC solve", "Soak", "Training at the paper's scale", "GNN inference", "Data generation", "Perception")
+SECTIONS = ("MPC solve", "Soak", "Solve latency", "Training at the paper's scale", "GNN inference", "Data generation", "Perception")
 INTRO = """## Benchmarks
 
 The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readme_benchmarks.py`
