@@ -183,3 +183,17 @@ def test_latency_by_line_search(model_path, tmp_path, monkeypatch):
     bl.write_results(r)  # a rerun replaces its rows
     rows = [ln for ln in results.read_text().splitlines() if ln.startswith("| 8 samples")]
     assert len(rows) == 2 and {ln.split(" | ")[1] for ln in rows} == {"backtracking", "parallel"}
+
+
+def test_the_fixed_step_divides_the_drift_out():
+    """A machine twice as slow for the second half of the states: the ratio to the fixed step stays flat."""
+    bl = importlib.import_module("bench_latency")
+    drift = np.repeat([1.0, 2.0], 50)
+    trials = np.tile([1.0, 1.0, 1.0, 2.0], 25)  # a sequential search's one or two trials
+    series = {"none": {"cpu_ms": list(100 * drift)}, "parallel": {"cpu_ms": list(180 * drift)},
+              "backtracking": {"cpu_ms": list(100 * drift * (0.3 + 0.7 * trials))}}
+    par, back = bl.relative_to_fixed_step(series, "parallel"), bl.relative_to_fixed_step(series, "backtracking")
+    assert par["x_none_median"] == pytest.approx(1.8) and par["x_none_p99_over_median"] == pytest.approx(1.0)
+    assert back["x_none_median"] == pytest.approx(1.0) and back["x_none_p99"] == pytest.approx(1.7)
+    assert bl.relative_to_fixed_step(series, "none") == {}
+    assert bl.relative_to_fixed_step({"parallel": series["parallel"]}, "parallel") == {}
