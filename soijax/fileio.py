@@ -112,7 +112,8 @@ def write_failed(path, e: OSError) -> OSError:
     return OutputError(f"could not write {path}: {_WRITE_ERRNOS[e.errno]}; {fix}")
 
 
-def _reraise(path, e: OSError):
+def raise_write_error(path, e: OSError):
+    """Raise :func:`write_failed`'s error for ``e`` (chained to it), or ``e`` itself."""
     err = write_failed(path, e)
     if err is e:
         raise e
@@ -131,7 +132,7 @@ def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
     try:
         fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
     except OSError as e:
-        _reraise(path, e)
+        raise_write_error(path, e)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -145,7 +146,7 @@ def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         if isinstance(e, OSError):
-            _reraise(path, e)
+            raise_write_error(path, e)
         raise
 
 

@@ -234,9 +234,11 @@ class EpisodeLog(NamedTuple):
         return 0 if self.perception_ok is None else int(np.sum(~np.asarray(self.perception_ok)))
 
 
-@functools.lru_cache(maxsize=32)
-def _predict_fn(model):
+def _jit_predict(model):
     return jax.jit(lambda params, state, a: model.points(model.step(params, model.state(state), a)))
+
+
+_predict_fn = functools.lru_cache(maxsize=32)(_jit_predict)
 
 
 def model_predictor(controller) -> Optional[Callable]:
@@ -252,8 +254,20 @@ def model_predictor(controller) -> Optional[Callable]:
     try:
         fn = _predict_fn(model)
     except TypeError:  # an unhashable model: compiled per controller
-        fn = jax.jit(lambda params, state, a: model.points(model.step(params, model.state(state), a)))
+        fn = _jit_predict(model)
     return lambda state, a: np.asarray(fn(params, state, jnp.asarray(a, jnp.float32)))
+
+
+def observation_guard(controller, n_particles: int, check=None, predict=None):
+    """The :class:`~soijax.perception.observe.ObservationGuard` of one scene servoed by ``controller``:
+    ``check`` (None: :class:`~soijax.perception.observe.ObservationCheck`'s defaults), the
+    controller's model's prediction as the fallback (``predict``: one already made by
+    :func:`model_predictor`, for several scenes), the controller's step bound as the unit."""
+    from soijax.perception.observe import ObservationCheck, ObservationGuard
+
+    return ObservationGuard(n_particles, check or ObservationCheck(),
+                            model_predictor(controller) if predict is None else predict,
+                            getattr(controller, "bounds", cons.Bounds()).eps)
 
 
 def planner_frames(hist: list, h: int) -> np.ndarray:
@@ -344,12 +358,8 @@ def run_closed_loop(
         from soijax.perception import observer
 
         observe = observer(perception, n_particles=n_particles)
-    guard = None
-    if observe is not None:  # the simulator's particles need no checking
-        from soijax.perception.observe import ObservationCheck, ObservationGuard
-
-        guard = ObservationGuard(n_particles, check or ObservationCheck(), model_predictor(controller),
-                                 getattr(controller, "bounds", cons.Bounds()).eps)
+    # the simulator's particles need no checking
+    guard = None if observe is None else observation_guard(controller, n_particles, check)
     nothing = np.full((n_particles, 3), np.nan, np.float32)
 
     def look():

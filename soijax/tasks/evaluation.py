@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from soijax.costs import CostConfig, hybrid_metric
-from soijax.fileio import check_writable, write_failed
+from soijax.fileio import check_writable, raise_write_error
 from soijax.planning.mpc import PlannerConfig
 from soijax.tasks import trials as trials_lib
 
@@ -279,10 +279,7 @@ def _append(path: Path, records: List[dict]) -> None:
             f.flush()
             os.fsync(f.fileno())
     except OSError as e:  # full or read-only: one line naming the log and the fix; the log keeps whole lines
-        err = write_failed(path, e)
-        if err is e:
-            raise
-        raise err from e
+        raise_write_error(path, e)
 
 
 def _round(a, digits: int = 7):
@@ -392,19 +389,15 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
     """
     from soijax.dynamics import model as model_lib
 
-    from soijax.planning.closed_loop import model_predictor, planner_frames, stack_memory
+    from soijax.planning.closed_loop import model_predictor, observation_guard, planner_frames, stack_memory
 
     b = len(chunk)
     h = controller.history
     plants.set_states(np.stack([t.start_state for t in chunk]))
     guards = None
     if observers is not None:
-        from soijax.constraints import Bounds
-        from soijax.perception.observe import ObservationCheck, ObservationGuard
-
-        predict = model_predictor(controller)
-        eps = getattr(controller, "bounds", Bounds()).eps  # the jump check's unit: the step bound
-        guards = [ObservationGuard(n_particles, check or ObservationCheck(), predict, eps) for _ in range(b)]
+        predict = model_predictor(controller)  # one for all the chunk's trials
+        guards = [observation_guard(controller, n_particles, check, predict) for _ in range(b)]
     nothing = np.full((n_particles, 3), np.nan, np.float32)
 
     def look():
