@@ -6,8 +6,8 @@ The planner set-up (:data:`PRESETS`, :data:`VARIANTS`, :func:`scene`, :func:`mak
 ``bench_gnn.py`` measure, so one definition keeps their numbers about the same program.
 The bookkeeping (:func:`record_row`, :func:`finish`, :func:`add_output_args`,
 :func:`record_json`, :func:`device_name`) writes ``RESULTS.md`` the same way from every script.
-The closed-loop part (:func:`trial_episodes`, :func:`cpu_ticks`, :func:`pin_to_one_core`,
-:func:`versions`) is what ``bench_soak.py`` and ``bench_latency.py`` run and record alike.
+The closed-loop part (:func:`trial_episodes`, :func:`cpu_ticks`, :func:`timed_call`,
+:func:`solve_stats`, :func:`pin_to_one_core`, :func:`versions`) is what ``bench_soak.py`` and ``bench_latency.py`` run and record alike.
 
 It imports jax: ``bench_scaling.py`` imports it only after setting ``XLA_FLAGS``.
 """
@@ -19,6 +19,7 @@ import dataclasses
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -198,6 +199,31 @@ def cpu_ticks() -> tuple[float, float]:
         v = [int(x) for x in f.readline().split()[1:9]]
     tick = 1e3 / os.sysconf("SC_CLK_TCK")
     return tick * (v[0] + v[1] + v[2] + v[5] + v[6]), tick * v[7]
+
+
+def timed_call(fn, *args):
+    """``fn(*args)`` blocked until ready, and what it cost: ``(result, {"solve_ms", "cpu_ms",
+    "steal_ms", "others_ms"})``: wall and this process's CPU time, and from :func:`cpu_ticks`
+    the hypervisor's steal and other processes' CPU time meanwhile (clock ticks: 10 ms)."""
+    busy0, steal0 = cpu_ticks()
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = jax.block_until_ready(fn(*args))
+    wall, cpu = 1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)
+    busy1, steal1 = cpu_ticks()
+    return out, {"solve_ms": wall, "cpu_ms": cpu, "steal_ms": steal1 - steal0, "others_ms": max(0.0, busy1 - busy0 - cpu)}
+
+
+def solve_stats(solve_ms, skip: int = 1) -> dict:
+    """Median, p90, p99, max (ms) and p99/median of the solves after the first ``skip`` (by default
+    the first, which compiles)."""
+    t = np.asarray(solve_ms, np.float64)[skip:]
+    if t.size == 0:
+        return {"median_ms": float("nan"), "p90_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan"),
+                "p99_over_median": float("nan")}
+    med = float(np.median(t))
+    p99 = float(np.percentile(t, 99))
+    return {"median_ms": med, "p90_ms": float(np.percentile(t, 90)), "p99_ms": p99, "max_ms": float(t.max()),
+            "p99_over_median": p99 / med}
 
 
 ONE_CORE_ENV = "SOIJAX_SOAK_ONE_CORE"

@@ -26,13 +26,12 @@ import datetime
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
-from _common import (DEFAULT_TASKS, ONE_CORE_ENV, add_output_args, cpu_ticks, device_name, one_thread,
-                     pin_to_one_core, record_json, record_row, trial_episodes, versions)
+from _common import (DEFAULT_TASKS, ONE_CORE_ENV, add_output_args, device_name, one_thread, pin_to_one_core,
+                     record_json, record_row, solve_stats, timed_call, trial_episodes, versions)
 
 from soijax import config as config_lib
 from soijax import sim as sim_lib
@@ -77,24 +76,19 @@ def time_solves(controllers: dict, states, seed: int = 0, progress: bool = True)
         k = jax.random.fold_in(key, i)
         for name in names[i % len(names):] + names[: i % len(names)]:
             c = controllers[name]
-            memory = c.initial_memory()
-            _, steal0 = cpu_ticks()
-            t0, c0 = time.perf_counter(), time.process_time()
-            jax.block_until_ready(c.act(state, target, k, memory))
-            out[name]["solve_ms"].append(1e3 * (time.perf_counter() - t0))
-            out[name]["cpu_ms"].append(1e3 * (time.process_time() - c0))
-            out[name]["steal_ms"].append(cpu_ticks()[1] - steal0)
+            _, cost = timed_call(c.act, state, target, k, c.initial_memory())
+            for field, series in out[name].items():
+                series.append(cost[field])
     return out
 
 
 def summarise(series: dict) -> dict:
-    """Median, p90, p99, max and p99/median of the wall times; median and p99/median of the CPU times."""
-    wall, cpu = np.asarray(series["solve_ms"], float), np.asarray(series["cpu_ms"], float)
-    med, p99 = float(np.median(wall)), float(np.percentile(wall, 99))
-    return {"median_ms": med, "p90_ms": float(np.percentile(wall, 90)), "p99_ms": p99, "max_ms": float(wall.max()),
-            "p99_over_median": p99 / med, "cpu_median_ms": float(np.median(cpu)),
-            "cpu_p99_over_median": float(np.percentile(cpu, 99) / np.median(cpu)),
-            "steal_s": float(np.sum(series["steal_ms"]) / 1e3), "states": len(wall)}
+    """:func:`solve_stats` of the wall times (every solve: all are warm), the CPU times' median and
+    p99/median, the steal in all."""
+    cpu = solve_stats(series["cpu_ms"], skip=0)
+    return {**solve_stats(series["solve_ms"], skip=0), "cpu_median_ms": cpu["median_ms"],
+            "cpu_p99_over_median": cpu["p99_over_median"], "steal_s": float(np.sum(series["steal_ms"]) / 1e3),
+            "states": len(series["solve_ms"])}
 
 
 def latency(planner: PlannerConfig, linesearches, episodes: int = 5, episode_steps: int = 20, model=None,

@@ -49,8 +49,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import (DEFAULT_TASKS, ONE_CORE_ENV, Episode, add_output_args, cpu_ticks, device_name, one_thread,
-                     pin_to_one_core, record_json, record_row, trial_episodes, versions)
+from _common import (DEFAULT_TASKS, ONE_CORE_ENV, Episode, add_output_args, device_name, one_thread, pin_to_one_core,
+                     record_json, record_row, solve_stats, timed_call, trial_episodes, versions)
 
 from soijax import config as config_lib
 from soijax import constraints as cons
@@ -156,15 +156,10 @@ class Probe:
 
     def act(self, obs, target, key, memory):
         self.compiles_before[self.done] = self.counter.count
-        busy0, steal0 = cpu_ticks()
-        t0, c0 = time.perf_counter(), time.process_time()
-        res, memory = jax.block_until_ready(self.inner.act(obs, target, key, memory))
+        (res, memory), cost = timed_call(self.inner.act, obs, target, key, memory)
         i = self.done
-        self.solve_ms[i] = 1e3 * (time.perf_counter() - t0)
-        self.cpu_ms[i] = 1e3 * (time.process_time() - c0)
-        busy1, steal1 = cpu_ticks()
-        self.others_ms[i] = max(0.0, busy1 - busy0 - self.cpu_ms[i])
-        self.steal_ms[i] = steal1 - steal0
+        for name, value in cost.items():  # solve_ms, cpu_ms, steal_ms, others_ms
+            getattr(self, name)[i] = value
         self.rss_mb[i] = rss_bytes() / 2**20
         self.trace_counts[i] = self.inner.traces
         self.compiles[i] = self.counter.count
@@ -194,18 +189,6 @@ def demo_episodes(plant, bounds, n: int, lengths=(4, 6, 8, 10, 12)) -> list[Epis
 
 
 # ----------------------------------------------------------------------------- statistics
-
-
-def solve_stats(solve_ms) -> dict:
-    """Median, p90, p99, max (ms) and p99/median of the solves after the first (which compiles)."""
-    t = np.asarray(solve_ms, np.float64)[1:]
-    if t.size == 0:
-        return {"median_ms": float("nan"), "p90_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan"),
-                "p99_over_median": float("nan")}
-    med = float(np.median(t))
-    p99 = float(np.percentile(t, 99))
-    return {"median_ms": med, "p90_ms": float(np.percentile(t, 90)), "p99_ms": p99, "max_ms": float(t.max()),
-            "p99_over_median": p99 / med}
 
 
 def rss_stats(rss_mb, baseline_step: int = BASELINE_STEP) -> dict:

@@ -10,6 +10,7 @@ compile counter against a function made to recompile.
 
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -156,12 +157,12 @@ def test_the_row_and_the_figure(bs, run, tmp_path, monkeypatch):
 def test_the_machine_is_measured_during_each_solve(run):
     """Steal and other processes' CPU time come from /proc/stat's clock ticks: whole ticks, never negative."""
     r, _ = run
-    tick = 1e3 / __import__("os").sysconf("SC_CLK_TCK")
+    tick = 1e3 / os.sysconf("SC_CLK_TCK")
     for name in ("steal_ms", "others_ms"):
         v = np.asarray(r["series"][name])
         assert len(v) == STEPS and np.all(v >= 0), name
     assert np.allclose(np.asarray(r["series"]["steal_ms"]) / tick, np.round(np.asarray(r["series"]["steal_ms"]) / tick))
-    assert r["xla_flags"] == __import__("os").environ.get("XLA_FLAGS", "") and r["cpus"]
+    assert r["xla_flags"] == os.environ.get("XLA_FLAGS", "") and r["cpus"]
 
 
 def test_latency_by_line_search(model_path, tmp_path, monkeypatch):
