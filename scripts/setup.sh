@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# Set up soijax on a fresh Debian/Ubuntu machine with Python >= 3.11:
-# the system libraries Open3D needs, then a virtual environment in .venv with
-# soijax and its test extras installed in editable mode. Safe to run again.
+# Set up soijax on a fresh Debian/Ubuntu machine with Python 3.11 or 3.12 (Linux x86-64):
+# the system libraries Open3D needs, then a virtual environment in .venv holding exactly
+# the versions of requirements/lock-py3.X.txt (hash-checked; what the committed results
+# were made with), and soijax in editable mode. Safe to run again: a second run removes
+# whatever the lock does not hold. PYTHON=python3.12 picks the interpreter;
+# scripts/lock.sh refreshes the lock.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,7 +40,29 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $($PY --version)"
   $PY -m venv .venv
 fi
-.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
-echo "setup: installing soijax and its dependencies into .venv (first time: a few minutes)"
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
-echo "setup: done ($(.venv/bin/python -c 'import jax, mujoco, open3d; print("jax", jax.__version__, "| mujoco", mujoco.__version__, "| open3d", open3d.__version__)' 2>/dev/null))"
+PIP=(.venv/bin/python -m pip --disable-pip-version-check)
+PYV=$(.venv/bin/python -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
+LOCK=requirements/lock-py$PYV.txt
+if [ ! -f "$LOCK" ]; then
+  echo "setup: no lock for Python $PYV (requirements/ has $(ls requirements | grep -o 'py3[.0-9]*' | tr '\n' ' '));" \
+       "run with PYTHON=python3.11 or python3.12, or add one with scripts/lock.sh" >&2
+  exit 2
+fi
+echo "setup: installing the locked versions of $LOCK into .venv (first time: a few minutes)"
+"${PIP[@]}" install -q --require-hashes --no-deps -r "$LOCK"
+# what an earlier set-up or a hand install left beside the lock goes: the venv is the lock
+extra=$(.venv/bin/python - "$LOCK" <<'PY'
+import importlib.metadata as md, re, sys
+norm = lambda n: re.sub(r"[-_.]+", "-", n).lower()
+locked = {norm(m.group(1)) for m in re.finditer(r"(?m)^([A-Za-z0-9_.-]+)==", open(sys.argv[1]).read())}
+keep = locked | {"pip", "setuptools", "wheel", "soijax"}
+print(" ".join(sorted({norm(d.metadata["Name"]) for d in md.distributions()} - keep)))
+PY
+)
+if [ -n "$extra" ]; then
+  echo "setup: removing what the lock does not hold: $extra"
+  "${PIP[@]}" uninstall -q -y $extra
+fi
+# (the build backend's own chatter goes to the log unless the install fails)
+"${PIP[@]}" install -q --no-deps -e . > .venv/soijax-install.log 2>&1 || { cat .venv/soijax-install.log >&2; exit 1; }
+echo "setup: done ($(.venv/bin/python -c 'import jax, mujoco, open3d; print("jax", jax.__version__, "| mujoco", mujoco.__version__, "| open3d", open3d.__version__, "|", "'"$LOCK"'")' 2>/dev/null))"
