@@ -1,21 +1,33 @@
-"""Copy the latest benchmark tables from benchmarks/RESULTS.md into the README's last section.
+"""Rebuild the README's results tables from the committed results, so none goes stale.
 
-    python scripts/readme_benchmarks.py
+    python scripts/readme_tables.py           # rewrite README.md
+    python scripts/readme_tables.py --check   # exit 1, naming each table that differs
 
-The README's ``## Benchmarks`` section (its last) is rebuilt from an introduction and the
-tables of the RESULTS.md sections named in ``SECTIONS``, so the two never disagree.
+Two parts of the README are made here and nowhere else:
+
+- the table of ``## Manipulation results`` (between its ``<!-- manipulation table -->``
+  markers), from the tables' JSON files in ``experiments/results/manipulation/cpu_trials4/``
+  (``preserve-bag.json``, ``preserve-objects.json``, ``servo.json``, as
+  ``experiments/manipulation_tables.py`` writes them from the trial logs);
+- the ``## Benchmarks`` section (the README's last), an introduction and the first table of
+  each section of ``benchmarks/RESULTS.md`` named in ``SECTIONS``.
+
+``tests/test_readme.py`` checks that ``render(README) == README``.
 """
 
 from __future__ import annotations
 
+import json
 import re
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+MANIPULATION = ROOT / "experiments" / "results" / "manipulation" / "cpu_trials4"
 SECTIONS = ("MPC solve", "Soak", "Solve latency", "Training at the paper's scale", "GNN inference", "Data generation", "Perception")
 INTRO = """## Benchmarks
 
-The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readme_benchmarks.py`
+The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readme_tables.py`
 (device, versions and date with every row; compile time apart). RESULTS.md also holds the
 note on what bounds the MPC solve on a GPU, the scaling over devices and how each number was
 made. A compile time marked * was measured while other programs compiled beside it (an
@@ -28,6 +40,12 @@ before and after on one. The 20 ms budget is still missed on a GPU (74.1 ms, H10
 
 ![MPC solve time against samples, particles, horizon and L-BFGS steps, one H100](benchmarks/planner_scaling.png)
 """
+BEGIN, END = "<!-- manipulation table: made by scripts/readme_tables.py -->", "<!-- end of manipulation table -->"
+# the README's columns, in order; a method without results in a table file reads "not run"
+COLUMNS = (("vs", "VS"), ("msm", "MSM"), ("fem", "FEM"), ("gdoom", "G-DOOM"), ("gnn", "GNN (ours)"))
+CASE = {"preserve:LO": "bag LO", "preserve:RO": "bag RO", "preserve:SO": "bag SO", "servo:LO-SO": "bag LO→SO",
+        "servo:SO-RO": "SO→RO", "servo:LO-RO": "LO→RO"}
+PAPER_NAMES = {"Ours": "ours"}
 
 
 def tables(results: str) -> list[tuple[str, str]]:
@@ -43,19 +61,97 @@ def tables(results: str) -> list[tuple[str, str]]:
     return out
 
 
-def main() -> None:
-    results = (ROOT / "benchmarks" / "RESULTS.md").read_text()
+def benchmarks_section(results: str) -> str:
     found = dict(tables(results))
     parts = [INTRO]
     for name in SECTIONS:
         for heading, table in found.items():
             if heading.startswith(name):
                 parts.append(f"### {heading}\n\n{table}\n")
-    readme = (ROOT / "README.md").read_text()
-    i = readme.index("\n## Benchmarks\n")
-    (ROOT / "README.md").write_text(readme[: i + 1] + "\n".join(parts))
-    print(f"README.md: {len(parts) - 1} tables")
+    return "\n".join(parts)
+
+
+def _cell(summary: dict | None) -> str:
+    """``mean ± std (success %)`` over the successful trials, as the paper writes its tables."""
+    if not summary or not summary.get("trials"):
+        return "not run"
+    rate = f"{summary['success_rate']:.0f} %"
+    if not summary.get("successes"):
+        return f"— ({rate})"
+    return f"{summary['mean_cm']:.2f} ± {summary['std_cm']:.2f} ({rate})"
+
+
+def _paper(rows: dict, column: int, methods=None) -> str:
+    """The paper's means of one column: ``MSM 2.63, FEM 1.96, ours 1.69``."""
+    return ", ".join(f"{PAPER_NAMES.get(k, k)} {v[column].split(' ±')[0]}" for k, v in rows.items()
+                     if methods is None or k in methods)
+
+
+def manipulation_table(directory: Path = MANIPULATION) -> str:
+    """The README's one table of the three manipulation tables, from their JSON files."""
+    load = lambda name: json.loads((directory / f"{name}.json").read_text())  # noqa: E731
+    bag, objects, servo = load("preserve-bag"), load("preserve-objects"), load("servo")
+
+    def case(table: dict, method: str, obj: str, task: str):
+        for c in table["methods"].get(method, {}).get("cases", []):
+            if c["object"] == obj and c["task"] == task:
+                return c["summary"]
+        return None
+
+    def group(table: dict, method: str, name: str):
+        return table["methods"].get(method, {}).get("groups", {}).get(name)
+
+    rows = []
+    for k, task in enumerate(("preserve:LO", "preserve:RO", "preserve:SO")):
+        rows.append(("preserving", CASE[task], [case(bag, m, "bag", task) for m, _ in COLUMNS],
+                     _paper(bag["paper"]["rows"], k)))
+    paper = objects["paper"]["rows"]
+    rows.append(("preserving", "bag (LO, RO, SO)", [group(objects, m, "Bag") for m, _ in COLUMNS], _paper(paper, 0)))
+    rows.append(("preserving", "collar", [group(objects, m, "Collar") for m, _ in COLUMNS], _paper(paper, 2)))
+    rows.append(("preserving", "hem", [group(objects, m, "Hem") for m, _ in COLUMNS], _paper(paper, 4)))
+    for task in ("servo:LO-SO", "servo:SO-RO", "servo:LO-RO"):
+        rows.append(("servoing", "bag " + CASE[task].removeprefix("bag "),
+                     [case(servo, m, "bag", task) for m, _ in COLUMNS], "—"))
+    paper = servo["paper"]["rows"]
+    rows.append(("servoing", "bag (three cases)", [group(servo, m, "Bag") for m, _ in COLUMNS], _paper(paper, 0)))
+    rows.append(("servoing", "hem LO→RO", [case(servo, m, "hem", "servo:LO-RO") for m, _ in COLUMNS],
+                 _paper(paper, 4)))
+    rows.append(("servoing", "collar SO→RO", [case(servo, m, "collar", "servo:SO-RO") for m, _ in COLUMNS],
+                 _paper(paper, 2)))
+    header = ["table", "case"] + [label for _, label in COLUMNS] + ["the paper (real robot, mean cm)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join([t, c] + [_cell(s) for s in cells] + [p]) + " |" for t, c, cells, p in rows]
+    return "\n".join(lines)
+
+
+def render(readme: str, root: Path = ROOT) -> str:
+    """``readme`` with its results tables rebuilt from the committed results."""
+    i, j = readme.index(BEGIN) + len(BEGIN), readme.index(END)
+    readme = readme[:i] + "\n" + manipulation_table(root / MANIPULATION.relative_to(ROOT)) + "\n" + readme[j:]
+    k = readme.index("\n## Benchmarks\n")
+    return readme[: k + 1] + benchmarks_section((root / "benchmarks" / "RESULTS.md").read_text())
+
+
+def differences(old: str, new: str) -> list[str]:
+    """The README's ``###``/``##`` headings under which ``old`` and ``new`` differ."""
+    split = lambda text: dict(re.findall(r"(?ms)^(#{2,3} [^\n]*)\n(.*?)(?=^#{2,3} |\Z)", text))  # noqa: E731
+    a, b = split(old), split(new)
+    return [h for h in dict.fromkeys([*a, *b]) if a.get(h) != b.get(h)]
+
+
+def main(argv: list[str]) -> int:
+    path = ROOT / "README.md"
+    old = path.read_text()
+    new = render(old)
+    if "--check" in argv:
+        stale = differences(old, new)
+        for heading in stale:
+            print(f"README.md: {heading.lstrip('# ')!r} differs from the committed results")
+        return 1 if stale else 0
+    path.write_text(new)
+    print(f"README.md: the manipulation table and {new.count(chr(10) + '### ')} benchmark tables")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

@@ -1,8 +1,7 @@
-"""The benchmark scripts' bookkeeping: RESULTS.md rows, the README's copy of the tables.
+"""The benchmark scripts' bookkeeping: RESULTS.md rows.
 
 No timing here: these check that a rerun replaces its row, that an estimate is marked as
-one, that the README's benchmark section is what ``scripts/readme_benchmarks.py``
-makes from RESULTS.md (so the two cannot drift apart), that the planner's command-line
+one (the README's copy of the tables is checked in ``tests/test_readme.py``), that the planner's command-line
 configuration (``benchmarks/_common.py``) parses as the scripts expect, and that the
 benchmarks and experiments import only ``soijax`` and ``benchmarks/_common.py``.
 """
@@ -17,7 +16,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
-sys.path.insert(0, str(ROOT / "scripts"))
 
 
 @pytest.fixture
@@ -72,23 +70,6 @@ def test_train_summary_reads_the_cost_nested_or_flat(results):
     before = results.read_text()
     ts.write_results({**base, "train_config": nested})
     assert results.read_text() == before and "Sinkhorn 50 it." in before
-
-
-def test_readme_tables_are_results_tables():
-    rb = importlib.import_module("readme_benchmarks")
-    readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("\n## Benchmarks\n") + 1:]
-    found = dict(rb.tables((ROOT / "benchmarks" / "RESULTS.md").read_text()))
-    for name in rb.SECTIONS:
-        heading = next(h for h in found if h.startswith(name))
-        assert f"### {heading}\n\n{found[heading]}\n" in section, (
-            f"README's {name!r} table differs from RESULTS.md: run python scripts/readme_benchmarks.py")
-
-
-def test_a_sections_later_note_table_is_not_copied():
-    rb = importlib.import_module("readme_benchmarks")
-    text = "## A\n\n| a |\n|---|\n| 1 |\n\n### note\n\n| bound |\n|---|\n| 2 |\n## B\n\n| b |\n"
-    assert rb.tables(text) == [("A", "| a |\n|---|\n| 1 |"), ("B", "| b |")]
 
 
 def test_a_compile_time_measured_apart_is_taken_and_marked(results, tmp_path):

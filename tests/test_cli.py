@@ -1,4 +1,5 @@
-"""The `soijax` command end to end: generate → inspect → train, bad input, and the demo."""
+"""The `soijax` command end to end: generate → inspect → train, bad input, and the demo's refusals
+(the default demo itself runs in ``tests/test_readme.py``, against the README's numbers)."""
 
 import argparse
 import dataclasses
@@ -82,19 +83,6 @@ def test_config_overrides_reach_nested_dataclasses():
     assert on.planner.unroll_horizon is True and on.cost.sinkhorn_unroll is False and on.perception is True
     auto = from_options(parser.parse_args(["--demo.planner.unroll_horizon", "auto"]), "demo", DemoConfig())
     assert auto.planner.unroll_horizon is None
-
-
-def test_demo_succeeds_and_writes_its_figures(tmp_path, capsys):
-    png = tmp_path / "demo.png"
-    assert cli.main(["--quiet", "demo", "--demo.out", str(png), "--strict"]) == 0
-    out = capsys.readouterr().out
-    assert "SUCCESS" in out and "initial" in out and "final" in out
-    assert png.stat().st_size > 10_000
-    assert png.with_suffix(".gif").stat().st_size > 10_000
-    # the numbers it prints are the hybrid metric in cm, and the final one is below 5 cm
-    final = float(out.split("final ")[1].split(" cm")[0])
-    initial = float(out.split("initial ")[1].split(" cm")[0])
-    assert final < 5.0 < initial
 
 
 def test_demo_reports_a_missing_checkpoint(tmp_path, capsys):
