@@ -3,7 +3,8 @@
 A file is written to a temporary sibling ``.<name>.<random>.tmp`` in the same
 directory, flushed to disk, then renamed over ``path``: a reader sees the old file or
 the new one, never a part of it. A kill mid-write leaves only the temporary file,
-which :mod:`soijax.data` recognises and removes when it resumes.
+which :mod:`soijax.data` recognises and removes when it resumes (the kill tests kill
+there: :mod:`soijax.faults`' ``fileio.write``).
 
 Output locations are checked before a command starts its work
 (:func:`check_writable`): a directory it cannot write into, or a file system without
@@ -27,6 +28,8 @@ import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Sequence
+
+from soijax import faults
 
 
 class OutputError(OSError, ValueError):
@@ -138,6 +141,7 @@ def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        faults.checkpoint("fileio.write")  # the temporary file whole on disk, not yet renamed
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions

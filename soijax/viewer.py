@@ -332,7 +332,11 @@ class Viewer:
         import contextlib
         import io
 
-        import viser
+        try:
+            import viser
+        except ImportError as e:  # an optional dependency: a library install may leave it out
+            raise ImportError("the viewer needs viser: pip install 'soijax[viewer]' "
+                              "(scripts/setup.sh installs it)") from e
 
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: we print our own URL line
             self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
@@ -341,6 +345,7 @@ class Viewer:
         self.frame = 0
         self.playing = False
         self._lock = threading.RLock()
+        self._drawn = threading.Condition(self._lock)  # notified after every frame drawn
         self._stop = threading.Event()
         self._nodes = {}
         self.server.scene.set_up_direction("+z")
@@ -383,6 +388,12 @@ class Viewer:
         with self._lock:
             if self.episode is not None:
                 self._draw(int(np.clip(k, 0, self.episode.steps)))
+
+    def wait_for_frame(self, k: int, timeout: Optional[float] = None) -> bool:
+        """Block until frame ``k`` or a later one is shown (by playback, the GUI or a call);
+        False if ``timeout`` seconds pass first. For scripts and tests that follow playback."""
+        with self._drawn:
+            return self._drawn.wait_for(lambda: self.frame >= k, timeout)
 
     def play(self) -> None:
         with self._lock:
@@ -568,6 +579,8 @@ class Viewer:
         if int(g["step"].value) != k:
             g["step"].value = k
         self._readout(ep, k)
+        with self._drawn:
+            self._drawn.notify_all()
 
     def _readout(self, ep: Episode, k: int) -> None:
         g = self.gui

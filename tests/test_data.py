@@ -573,45 +573,41 @@ def test_wrong_format_or_version(copy):
 KILL_CFG = GenerateConfig(n_episodes=6, actions_per_episode=3, batch_size=2, backend="mujoco", n_particles=16,
                           seed=3, frames_per_action=2, camera_every=2, cameras=CameraConfig(width=32, height=24))
 
-# run in a subprocess, so that the test can SIGKILL it between chunks: generate() with a
-# callback that pauses after every chunk it writes
+# run in a subprocess, so that the test can SIGKILL it between chunks: the driver calls
+# generate(), and SOIJAX_KILL_AT (soijax.faults) kills it where the test says
 DRIVER = """
-import json, os, sys, time
+import json, os, sys
 
 import jax
 
 jax.config.update("jax_compilation_cache_dir", os.environ["SOIJAX_JAX_CACHE"])
 from soijax.data import config_from_dict, generate
 
-out, config, pause = sys.argv[1], config_from_dict(json.loads(sys.argv[2])), float(sys.argv[3])
-generate(config, out, progress=False, on_chunk=(lambda chunk, done: time.sleep(pause)) if pause > 0 else None)
+out, config = sys.argv[1], config_from_dict(json.loads(sys.argv[2]))
+generate(config, out, progress=False)
 """
 
 
-def _generate_in_subprocess(out, cwd, pause=0.0):
+def _generate_in_subprocess(out, cwd, kill_at=None):
     driver = os.path.join(cwd, "driver.py")
     with open(driver, "w") as f:
         f.write(DRIVER)
-    env = dict(os.environ)
+    env = {k: v for k, v in os.environ.items() if k != "SOIJAX_KILL_AT"}
     env.setdefault("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache")
+    if kill_at is not None:
+        env["SOIJAX_KILL_AT"] = kill_at
     log = open(os.path.join(cwd, "stderr.log"), "ab")
     config = json.dumps(config_to_dict(KILL_CFG))
-    return subprocess.Popen([sys.executable, driver, str(out), config, str(pause)],
+    return subprocess.Popen([sys.executable, driver, str(out), config],
                             cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=log)
 
 
 def test_killed_run_resumes_to_the_same_dataset(tmp_path):
     out = tmp_path / "killed"
-    proc = _generate_in_subprocess(out, tmp_path, pause=60)
+    proc = _generate_in_subprocess(out, tmp_path, kill_at="generate.chunk:1")  # killed once chunk 0 is on disk
+    proc.wait(timeout=300)  # a hang guard only
+    assert proc.returncode == -signal.SIGKILL, (tmp_path / "stderr.log").read_text()
     first = out / "episodes_00000.npz"
-    deadline = time.monotonic() + 120
-    while not first.exists():
-        assert proc.poll() is None, (tmp_path / "stderr.log").read_text()
-        assert time.monotonic() < deadline, "no chunk written in 120 s"
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
     meta = json.loads((out / "meta.json").read_text())
     assert meta["complete"] is False and meta["config"] == json.loads(json.dumps(config_to_dict(KILL_CFG)))
     assert sorted(p.name for p in out.glob("episodes_*.npz")) == ["episodes_00000.npz"]

@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -106,21 +105,17 @@ def test_resume_after_sigkill_gives_the_same_table(setup):
            "--eval.trials", "3", "--eval.steps", str(STEPS), "--eval.model", str(model), "--eval.out", str(out),
            "--eval.batch", "2", "--eval.backend", "mujoco", "--eval.solver", "batch", "--eval.planner.horizon", "2",
            "--eval.planner.samples", "8", "--eval.planner.refine", "1", "--eval.planner.lbfgs_steps", "1"]
-    env = dict(os.environ, SOIJAX_JAX_CACHE=os.environ.get("SOIJAX_TEST_CACHE", "/tmp/soijax_jax_cache"))
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if out.exists() and len(E.read_log(out)["trials"]) >= 2:
-            break
-        time.sleep(0.2)
-    if proc.poll() is not None:  # finished before the kill: the machine was fast; kill nothing, check anyway
-        pytest.skip(f"the run ended before it could be killed: {proc.stdout.read().decode()[-500:]}")
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    # killed halfway through the append of the second chunk (header, run record, chunk 0, chunk 1):
+    # trials 0 and 1 on disk, trial 2's line torn
+    env = dict(os.environ, SOIJAX_JAX_CACHE=os.environ.get("SOIJAX_TEST_CACHE", "/tmp/soijax_jax_cache"),
+               SOIJAX_KILL_AT="evaluate.append:4")
+    proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=600)  # hang guard
+    assert proc.returncode == -signal.SIGKILL, proc.stdout.decode()[-2000:]
     killed = E.read_log(out)
     assert sorted(killed["trials"]) == [0, 1], "killed after the first chunk"
-    with open(out, "ab") as f:  # a line torn by the kill is ignored and ended by the next append
-        f.write(b'{"kind": "trial", "ind')
+    torn = out.read_bytes()
+    assert not torn.endswith(b"\n") and torn[torn.rfind(b"\n") + 1 :].startswith(b'{"kind":"trial","index":2,')
+    # the line torn by the kill is ignored and ended by the next append
     resumed = E.evaluate(E.EvaluateConfig(**{**cfg.__dict__, "out": str(out)}), progress=False,
                          controller=controller, echo=lambda *a: None)
     assert resumed.ran == 1

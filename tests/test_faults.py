@@ -3,14 +3,15 @@ command again, ends where an uninterrupted run ends and loses nothing written be
 kill; output locations that cannot take the output are refused before the work; a
 perception failure mid-episode is recorded and never planned on.
 
-The kill tests run the real command line (``python -m soijax.cli``) as a subprocess and
-SIGKILL it at a point drawn from a seeded generator: after a random number ``k`` of its
-units of work (chunks, epochs, chunks of trials) is on disk, plus a random part of the
-time its ``k``-th unit took, so that the kill lands inside unit ``k + 1`` (writing
-included). Meanwhile this process makes the uninterrupted reference. The same command
-then runs again to completion in this process (``soijax.cli.main``; for evaluate,
-``evaluate()`` with the reference's compiled controller, the command's library call,
-to spare a third trace of the planner).
+The kill tests run the real command line (``python -m soijax.cli``) as a subprocess that
+SIGKILLs itself (``SOIJAX_KILL_AT``, :mod:`soijax.faults`) at a point drawn from a seeded
+generator: random, and the same every run. The point is one of those the command passes:
+after its ``k``-th unit of work (chunk, epoch, chunk of trials) is on disk, or in the
+middle of writing unit ``k + 1`` (an atomic write's temporary file written but not renamed,
+an append to the evaluation log half done). Meanwhile this process makes the uninterrupted
+reference. The same command then runs again to completion in this process
+(``soijax.cli.main``; for evaluate, ``evaluate()`` with the reference's compiled
+controller, the command's library call, to spare a third trace of the planner).
 """
 
 import dataclasses
@@ -22,8 +23,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -52,7 +51,9 @@ from soijax.tasks import evaluation as E
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = os.environ.get("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache")
-KILL_SEED = 18  # the kill points: random, and the same ones every run (one generator a command)
+# the kill points: random, and the same ones every run (one generator a command); SOIJAX_KILL_SEED
+# draws others, as reproducibly
+KILL_SEED = int(os.environ.get("SOIJAX_KILL_SEED", "18"))
 IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 
 # the smallest sizes the other tests use, so that the compile cache already holds them
@@ -76,8 +77,8 @@ def _cli(*args):
     return [sys.executable, "-m", "soijax.cli", "--quiet", *map(str, args)]
 
 
-def _start(cmd, cwd):
-    env = dict(os.environ, PYTHONPATH=str(ROOT), SOIJAX_JAX_CACHE=CACHE)
+def _start(cmd, cwd, kill_at):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), SOIJAX_JAX_CACHE=CACHE, SOIJAX_KILL_AT=kill_at)
     log = open(Path(cwd) / "stderr.log", "ab")
     return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT)
 
@@ -86,62 +87,36 @@ def _log(cwd) -> str:
     return (Path(cwd) / "stderr.log").read_text()[-3000:]
 
 
-class Killer(threading.Thread):
-    """Run ``cmd`` in a subprocess and SIGKILL it at a random point, in a thread (the test
-    makes its reference meanwhile); ``join()`` then read ``k`` and ``delay``.
+class Killer:
+    """Run ``cmd`` in a subprocess (the test makes its reference meanwhile) that kills itself at
+    a point drawn from this command's own generator; ``result()`` waits for it and returns
+    ``(point, n)``: killed the ``n``-th time it reached ``point``.
 
-    Each command draws from its own generator, so the points do not depend on which
-    thread draws first. ``progress()``: units of work on disk (of ``units``, at least 3). ``k`` is drawn in
-    ``[2, units - 1]`` and the delay in ``[0, 0.8 τ)``, ``τ`` the time unit ``k`` took in this
-    very run (from unit ``k - 1`` on disk to unit ``k``), so the machine's load calibrates it.
-    A run that got all its work on disk before the kill (``done()``, a fast moment of a
-    loaded machine) is started over (``reset()``) and killed as soon as its first unit is."""
+    ``points``: ``{point: (lo, hi)}``, the points this command passes and the range of ``n``
+    (inclusive) that leaves part of its work undone; the point is drawn first, then ``n``."""
 
-    def __init__(self, cmd, cwd, units: int, progress, done, reset):
-        super().__init__(daemon=True)
-        assert units >= 3
-        self.cmd, self.cwd, self.units, self.progress, self.done, self.reset = cmd, cwd, units, progress, done, reset
-        self.rng = np.random.default_rng([KILL_SEED, ["generate", "train", "evaluate"].index(cmd[4])])
-        self.k, self.delay, self.error = None, None, None
-        self.start()
-
-    def run(self):
-        try:
-            self._kill()
-        except BaseException as e:  # re-raised by result() in the test's thread
-            self.error = e
-
-    def _kill(self):
-        k = int(self.rng.integers(2, self.units))
-        for attempt in range(3):
-            proc = _start(self.cmd, self.cwd)
-            seen, deadline = {}, time.monotonic() + 500
-            while (c := self.progress()) < k:
-                seen.setdefault(c, time.monotonic())
-                assert proc.poll() is None, f"the run ended after {c} units:\n{_log(self.cwd)}"
-                assert time.monotonic() < deadline, f"{c} units in 500 s"
-                time.sleep(0.01)
-            now = time.monotonic()
-            tau = now - max((t for c, t in seen.items() if c < k), default=now)
-            delay = float(self.rng.uniform(0, 0.8 * tau)) if attempt == 0 else 0.0
-            time.sleep(delay)
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            if not self.done():
-                assert proc.returncode == -signal.SIGKILL, _log(self.cwd)
-                self.k, self.delay = k, delay
-                return
-            self.reset()
-            k = 1
-        raise AssertionError("the run always finished its work before it could be killed")
+    def __init__(self, cmd, cwd, points: dict):
+        rng = np.random.default_rng([KILL_SEED, ["generate", "train", "evaluate"].index(cmd[4])])
+        self.point = str(rng.choice(sorted(points)))
+        lo, hi = points[self.point]
+        self.n = int(rng.integers(lo, hi + 1))
+        self.cwd = cwd
+        self.proc = _start(cmd, cwd, f"{self.point}:{self.n}")
 
     def result(self):
-        self.join(timeout=900)
-        if self.error is not None:
-            raise self.error
-        assert self.k is not None, "the kill thread did not finish"
-        return self.k, self.delay
+        try:
+            self.proc.wait(timeout=900)  # a hang guard only: the kill point is the run's own
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise AssertionError(f"the run did not reach {self.point}:{self.n} in 900 s:\n{_log(self.cwd)}")
+        assert self.proc.returncode == -signal.SIGKILL, (self.point, self.n, self.proc.returncode, _log(self.cwd))
+        return self.point, self.n
+
+
+def _temps(d) -> list:
+    """The temporary files of killed atomic writes in ``d`` (:func:`soijax.fileio.atomic_write`'s names)."""
+    return sorted(p.name for p in Path(d).glob(".*.tmp"))
 
 
 def _digest(path) -> str:
@@ -307,53 +282,36 @@ def _eval_args(model, out):
             "--eval.planner.samples", "8", "--eval.planner.refine", "1", "--eval.planner.lbfgs_steps", "1"]
 
 
-def _train_epochs(out: Path):
-    state = resume_path(out)
-
-    def epochs():
-        try:
-            return read_resume(state)["epoch"] + 1
-        except FileNotFoundError:  # none yet
-            return 0
-
-    return epochs
-
-
-def _train_done(out: Path) -> bool:
-    """Whether the run wrote everything: its state marked complete, then the command's history."""
-    state = resume_path(out)
-    return state.exists() and read_resume(state)["complete"] and out.with_suffix(".history.json").exists()
+# where each command can be killed with work left to do: (lo, hi), the n of SOIJAX_KILL_AT=point:n
+EVAL_CHUNKS = EVAL_TRIALS // 2
+GENERATE_POINTS = {"generate.chunk": (1, N_CHUNKS - 1),  # after chunk n - 1
+                   "fileio.write": (3, N_CHUNKS + 1)}  # writes: meta.json, then chunk c as write c + 2
+TRAIN_POINTS = {"train.epoch": (1, TRAIN.epochs - 1),  # after epoch n - 1's state
+                # writes: each epoch its best checkpoint (if better, always at epoch 0), then its state;
+                # the first epochs + 1 writes are the epochs'
+                "fileio.write": (3, TRAIN.epochs + 1)}
+EVAL_POINTS = {"evaluate.chunk": (1, EVAL_CHUNKS - 1),  # after trial chunk n - 1
+               "evaluate.append": (4, EVAL_CHUNKS + 2)}  # appends: header, run, then chunk c as append c + 3
 
 
 @pytest.fixture(scope="module")
 def kills(tmp_path_factory):
-    """The three killed runs, under way at once in the background (subprocesses started from
-    threads, see :class:`Killer`), and the uninterrupted dataset made meanwhile here."""
+    """The three killed runs, under way at once in the background (subprocesses, see
+    :class:`Killer`), and the uninterrupted dataset made meanwhile here."""
     d = tmp_path_factory.mktemp("faults")
     gen, ev, tr = d / "generate", d / "evaluate", d / "train"
     for x in (gen, ev, tr):
         x.mkdir()
     model = _model(ev / "bag.msgpack")
     log = ev / "killed.jsonl"
-    chunks = EVAL_TRIALS // 2
-    progress = lambda: len(E.read_log(log)["trials"]) // 2  # noqa: E731  (chunks of 2 trials)
-    evaluate_killer = Killer(_cli(*_eval_args(model, log)), ev, chunks, progress, lambda: progress() == chunks,
-                             lambda: log.unlink())
+    evaluate_killer = Killer(_cli(*_eval_args(model, log)), ev, EVAL_POINTS)
     data = gen / "killed"
-    count = lambda: len(list(data.glob("episodes_*.npz")))  # noqa: E731
-    generate_killer = Killer(_cli("generate", data, *DATA_ARGS), gen, N_CHUNKS, count, lambda: count() == N_CHUNKS,
-                             lambda: shutil.rmtree(data))
+    generate_killer = Killer(_cli("generate", data, *DATA_ARGS), gen, GENERATE_POINTS)
     generate(DATA, str(gen / "ref"), progress=False)  # the reference; the train run learns from it
 
     ckpt = tr / "model.msgpack"
-    epochs = _train_epochs(ckpt)
-
-    def reset():
-        for p in tr.glob("model*"):
-            p.unlink()
-
     train_args = ["train", str(gen / "ref"), "--out", str(ckpt), *TRAIN_ARGS]
-    train_killer = Killer(_cli(*train_args), tr, TRAIN.epochs, epochs, lambda: _train_done(ckpt), reset)
+    train_killer = Killer(_cli(*train_args), tr, TRAIN_POINTS)
     return {"generate": (str(gen / "ref"), data, generate_killer), "train": (train_args, ckpt, train_killer),
             "evaluate": (model, log, evaluate_killer)}
 
@@ -367,11 +325,15 @@ def test_generate_killed_at_a_random_point_resumes_to_the_same_dataset(generated
     from soijax import cli
 
     ref_dir, out, killer = generated
-    k, delay = killer.result()
-    print(f"generate killed {delay:.2f} s after chunk {k} of {N_CHUNKS} was on disk")
+    point, n = killer.result()
+    k, torn = (n, False) if point == "generate.chunk" else (n - 2, True)  # torn: killed writing chunk k
+    print(f"generate killed at {point}:{n}: {k} of {N_CHUNKS} chunks on disk" + (", the next mid-write" * torn))
     before = {p.name: _digest(p) for p in out.glob("episodes_*.npz")}
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["complete"] is False and k <= len(before) < N_CHUNKS, (k, delay, sorted(before))
+    assert meta["complete"] is False and k == len(before) < N_CHUNKS, (point, n, sorted(before))
+    assert sorted(before) == [f"episodes_{c:05d}.npz" for c in range(k)]
+    temps = _temps(out)  # a kill inside chunk k's write leaves its temporary file, whole but not renamed
+    assert [t.rsplit(".", 2)[0] for t in temps] == ([f".episodes_{k:05d}.npz"] if torn else []), temps
     for name in before:  # what the kill left complete is a readable chunk, never a torn one
         np.load(out / name)
 
@@ -418,11 +380,23 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
     result = train(*ds.action_frames(), MODEL, TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False,
                    scene=ds.scene)
     ref = load_checkpoint(tmp_path / "ref.msgpack")
-    k, delay = killer.result()
-    print(f"train killed {delay:.2f} s after epoch {k} of {TRAIN.epochs} was on disk")
+    point, n = killer.result()
+    writes, best = [], np.inf  # the run's atomic writes in order: "checkpoint" when better, then the epoch's state
+    for h in result.history:
+        if h["val"] < best:
+            best = h["val"]
+            writes.append("checkpoint")
+        writes.append(h["epoch"])
+    # train.epoch:n: after epoch n - 1's state; fileio.write:n: inside write n, the writes before it done
+    k = n if point == "train.epoch" else sum(isinstance(w, int) for w in writes[: n - 1])
+    print(f"train killed at {point}:{n}: {k} of {TRAIN.epochs} epochs on disk"
+          + ("" if point == "train.epoch" else ", killed writing "
+             + ("the best checkpoint" if writes[n - 1] == "checkpoint" else f"epoch {writes[n - 1]}'s state")))
     saved = read_resume(state)  # the kill left a readable state and a readable checkpoint
-    assert k <= saved["epoch"] + 1, (k, delay)
+    assert k == saved["epoch"] + 1, (point, n, writes)
     load_checkpoint(out)
+    torn = [] if point == "train.epoch" else ["." + (out.name if writes[n - 1] == "checkpoint" else state.name)]
+    assert [t.rsplit(".", 2)[0] for t in _temps(out.parent)] == torn, (point, n, writes)
     history_before = json.loads(saved["history"])
 
     steps = []  # the epochs the second run trains: none of those already done
@@ -634,12 +608,15 @@ def test_evaluate_killed_at_a_random_point_resumes_to_the_same_records(kills, lo
     controller = loop_setup[1]  # the planner, cost and bounds of the run's configuration
     full = E.evaluate(_eval_config(model, tmp_path / "full.jsonl"), progress=False, echo=lambda *a: None,
                       controller=controller)
-    k, delay = killer.result()
-    print(f"evaluate killed {delay:.2f} s after trial chunk {k} of {EVAL_TRIALS // 2} was on disk")
+    point, n = killer.result()
+    k, torn = (n, False) if point == "evaluate.chunk" else (n - 3, True)  # torn: killed appending chunk k
+    print(f"evaluate killed at {point}:{n}: {k} of {EVAL_CHUNKS} trial chunks on disk"
+          + (", the next one's last line torn" * torn))
     killed = out.read_bytes()
+    assert killed.endswith(b"\n") != torn, (point, n, killed[-200:])
     kept = killed[: killed.rfind(b"\n") + 1]  # whole lines; a torn tail is the kill's
     n_before = len(E.read_log(out)["trials"])
-    assert 2 * k <= n_before < EVAL_TRIALS, (k, delay)
+    assert 2 * k + torn == n_before < EVAL_TRIALS, (point, n)  # torn: the chunk's first line whole, its last torn
 
     again = E.evaluate(_eval_config(model, out), progress=False, echo=lambda *a: None, controller=controller)
     assert again.ran == EVAL_TRIALS - n_before  # nothing redone, nothing skipped

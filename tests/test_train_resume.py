@@ -1,8 +1,8 @@
 """A killed training run resumes to the weights of an uninterrupted run (same seed).
 
 The run under test is a separate process (a small driver script written here) that
-calls :func:`soijax.dynamics.train` with an ``on_epoch`` callback sleeping after each
-epoch, so that the test can SIGKILL it between epochs, as a user's kill would land.
+calls :func:`soijax.dynamics.train`; ``SOIJAX_KILL_AT=train.epoch:N`` (:mod:`soijax.faults`)
+SIGKILLs it once epoch N - 1's state is on disk, between epochs, as a user's kill would land.
 """
 
 import dataclasses
@@ -11,7 +11,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import jax
 import numpy as np
@@ -28,8 +27,8 @@ TRAIN = TrainConfig(epochs=4, batch_size=4, eval_batch=8, seed=2,
                     cost=dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=10))
 
 DRIVER = '''
-"""Train MODEL with TRAIN on a dataset, sleeping SLEEP seconds after each epoch."""
-import json, os, sys, time
+"""Train MODEL with TRAIN on a dataset."""
+import json, os, sys
 
 import jax
 
@@ -40,10 +39,10 @@ from soijax.config import from_dict
 from soijax.data import load_dataset
 from soijax.dynamics import ModelConfig, TrainConfig, train
 
-data, out, sleep, model, config = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4], sys.argv[5]
+data, out, model, config = sys.argv[1:5]
 ds = load_dataset(data)
 train(*ds.action_frames(), from_dict(ModelConfig, json.loads(model)), from_dict(TrainConfig, json.loads(config)),
-      checkpoint=out, progress=False, scene=ds.scene, on_epoch=lambda epoch, entry: time.sleep(sleep))
+      checkpoint=out, progress=False, scene=ds.scene)
 '''
 
 
@@ -54,14 +53,17 @@ def dataset_dir(tmp_path_factory):
     return d
 
 
-def _run(data, out, cwd, sleep=0.0):
-    """The driver in a subprocess, training MODEL with TRAIN on ``data`` into ``out``."""
+def _run(data, out, cwd, kill_at=None):
+    """The driver in a subprocess, training MODEL with TRAIN on ``data`` into ``out``; killed at
+    ``kill_at`` (``SOIJAX_KILL_AT``) if given."""
     driver = cwd / "driver.py"
     driver.write_text(DRIVER)
-    env = dict(os.environ)
+    env = {k: v for k, v in os.environ.items() if k != "SOIJAX_KILL_AT"}
     env.setdefault("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache")
+    if kill_at is not None:
+        env["SOIJAX_KILL_AT"] = kill_at
     log = open(os.path.join(cwd, "stderr.log"), "ab")
-    args = [str(data), str(out), str(sleep), json.dumps(dataclasses.asdict(MODEL)), json.dumps(dataclasses.asdict(TRAIN))]
+    args = [str(data), str(out), json.dumps(dataclasses.asdict(MODEL)), json.dumps(dataclasses.asdict(TRAIN))]
     return subprocess.Popen([sys.executable, str(driver), *args], cwd=cwd, env=env, stdout=subprocess.DEVNULL,
                             stderr=log)
 
@@ -69,16 +71,9 @@ def _run(data, out, cwd, sleep=0.0):
 def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_path):
     out = tmp_path / "model.msgpack"
     state = resume_path(out)
-    proc = _run(dataset_dir, out, tmp_path, sleep=60)
-    deadline = time.monotonic() + 180
-    while not state.exists():  # the first epoch is done and saved
-        assert proc.poll() is None, (tmp_path / "stderr.log").read_text()
-        assert time.monotonic() < deadline, "no training state written in 180 s"
-        time.sleep(0.05)
-    time.sleep(0.2)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    proc = _run(dataset_dir, out, tmp_path, kill_at="train.epoch:1")  # killed once epoch 0 is saved
+    proc.wait(timeout=300)  # a hang guard only
+    assert proc.returncode == -signal.SIGKILL, (tmp_path / "stderr.log").read_text()
     assert state.exists()
     assert read_resume(state)["epoch"] == 0  # killed after epoch 0 of 4
 
@@ -100,13 +95,9 @@ def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_pa
 
 def test_resume_refuses_another_configuration(dataset_dir, tmp_path):
     out = tmp_path / "model.msgpack"
-    proc = _run(dataset_dir, out, tmp_path, sleep=60)
-    deadline = time.monotonic() + 180
-    while not resume_path(out).exists():
-        assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "stderr.log").read_text()
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc = _run(dataset_dir, out, tmp_path, kill_at="train.epoch:1")
+    proc.wait(timeout=300)  # a hang guard only
+    assert proc.returncode == -signal.SIGKILL and resume_path(out).exists(), (tmp_path / "stderr.log").read_text()
     ds = load_dataset(str(dataset_dir))
     other = dataclasses.replace(TRAIN, learning_rate=1e-3)
     with pytest.raises(ValueError, match="another run"):

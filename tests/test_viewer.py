@@ -12,6 +12,7 @@ import os
 import shutil
 import time
 import zipfile
+from types import SimpleNamespace
 from typing import NamedTuple
 
 import jax
@@ -166,11 +167,20 @@ def test_cli_view_reports_a_bad_file_in_one_line(tmp_path, capsys):
     assert err.startswith("soijax view: error: ") and "\n" not in err and "bad.npz" in err
 
 
-def test_cli_view_serves_for_the_given_seconds(tmp_path, capsys):
+def test_cli_view_serves_for_the_given_seconds(tmp_path, capsys, monkeypatch):
     path = V.save_episode(tmp_path / "e.npz", synthetic())
-    t0 = time.perf_counter()
+    slept, closed, real_close = [], [], V.Viewer.close
+
+    def sleep(seconds):  # the viewer module's sleep: recorded; serving on past the given seconds is Ctrl-C
+        slept.append(seconds)
+        if len(slept) > 1 or seconds > 1:
+            raise KeyboardInterrupt
+        time.sleep(seconds)
+
+    monkeypatch.setattr(V, "time", SimpleNamespace(**{**vars(time), "sleep": sleep}))
+    monkeypatch.setattr(V.Viewer, "close", lambda self: (closed.append(self), real_close(self))[-1])
     assert cli.main(["view", str(path), "--port", "0", "--no-browser", "--seconds", "0.5"]) == 0
-    assert time.perf_counter() - t0 < 30
+    assert slept == [0.5] and len(closed) == 1  # served the given seconds, once, then stopped
     out = capsys.readouterr().out
     assert f"{S} steps" in out and "viewer: http://127.0.0.1:" in out and "ssh -L" in out
 
@@ -361,11 +371,9 @@ def test_play_pause_and_the_slider_change_the_shown_frame(viewer):
         viewer.tick(10.0)  # runs to the end and stops there
         assert viewer.frame == S and not viewer.playing and viewer.gui["play"].label == "Play"
     viewer.play()  # at the end, play starts over, and the playback thread advances it
-    deadline = time.time() + 20
-    while viewer.frame < 2 and time.time() < deadline:
-        time.sleep(0.05)
+    reached = viewer.wait_for_frame(2, timeout=120)  # the timeout: a hang guard only
     viewer.pause()
-    assert viewer.frame >= 2
+    assert reached and viewer.frame >= 2
 
 
 def test_a_growing_episode_is_followed_live(viewer):

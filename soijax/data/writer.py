@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from soijax import distributed as dist
+from soijax import faults
 from soijax.data import format as fmt
 from soijax.data.config import GenerateConfig, resolve_backend
 from soijax.data.host import generate_batch_host
@@ -182,8 +183,8 @@ def generate(
     Args:
       on_chunk: ``on_chunk(c, episodes_done)``, called after chunk ``c`` is written (not
         for chunks kept from an earlier run), ``episodes_done`` the episodes of chunks
-        ``0 .. c``; e.g. progress reporting, or a test pausing between chunks to kill
-        the run there.
+        ``0 .. c``; e.g. progress reporting (a test kills the run between chunks with
+        :mod:`soijax.faults`' ``generate.chunk``).
 
     Raises:
       ValueError: ``out_dir`` holds a dataset with another config and not ``overwrite``;
@@ -244,6 +245,7 @@ def generate(
             idx[count:] = first + count - 1  # pad by repeating the last episode
             out = run(idx[:count] if backend == "mujoco" else idx)
             fmt.write_chunk(path, _chunk_arrays(config, out, first, count))
+            faults.checkpoint("generate.chunk")
             bar.update(count)
             if on_chunk is not None:
                 on_chunk(c, first + count)

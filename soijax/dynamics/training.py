@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from soijax import costs
+from soijax import costs, faults
 from soijax.data import splits  # module, not names: training re-exports neither split_episodes nor windows
 from soijax.dynamics import model as model_lib
 from soijax.dynamics.checkpoint import save_checkpoint
@@ -260,7 +260,8 @@ def train(
 
     ``on_epoch(epoch, entry)`` is called after every epoch, once the checkpoint and the
     resumable state are written, with the epoch's history entry (epoch, train, val,
-    seconds): for progress reports, or for a test to stop a run between epochs.
+    seconds): for progress reports (a test kills a run between epochs with
+    :mod:`soijax.faults`' ``train.epoch``).
     """
     particles = np.asarray(particles)
     n_ep, n_frames, n_particles = particles.shape[:3]
@@ -357,6 +358,7 @@ def train(
             save_best()
         if resume is not None and jax.process_index() == 0:
             _save_resume(resume, resume_key, epoch, params, opt_state, best, history, rng)
+        faults.checkpoint("train.epoch")
         if on_epoch is not None:
             on_epoch(epoch, dict(history[-1]))
     if bar is not None:

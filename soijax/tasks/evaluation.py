@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax import faults
 from soijax.costs import CostConfig, hybrid_metric
 from soijax.fileio import check_writable, raise_write_error
 from soijax.planning.mpc import PlannerConfig
@@ -275,7 +276,15 @@ def _append(path: Path, records: List[dict]) -> None:
                     cut = tail.rfind(b"\n")
                     f.truncate(size - len(tail) + cut + 1 if cut >= 0 else max(0, size - len(tail)))
             f.seek(0, os.SEEK_END)
-            f.write(text.encode())
+            data = text.encode()
+            if faults.armed("evaluate.append"):  # a kill test's torn line: all but half the last line, then the kill
+                last = data.rfind(b"\n", 0, len(data) - 1) + 1  # where the last line starts
+                cut = last + (len(data) - last) // 2
+                f.write(data[:cut])
+                f.flush()
+                faults.checkpoint("evaluate.append")
+                data = data[cut:]
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
     except OSError as e:  # full or read-only: one line naming the log and the fix; the log keeps whole lines
@@ -654,6 +663,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
                                  None if plog is None else plog[j])
                     for j in range(len(idx)) if idx[j] not in done]
             _append(path, recs)
+            faults.checkpoint("evaluate.chunk")
             for r in recs:
                 done[r["index"]] = r
             ran += len(recs)
