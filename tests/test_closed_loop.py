@@ -38,18 +38,28 @@ def episode():
     start_particles = np.asarray(plant.particles(N_PARTICLES))
     start_grippers = np.asarray(plant.gripper_pose())
     target = start_particles + SHIFT
+    compiles, steps = [], []
+
+    def listen(event, _secs, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(len(steps))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
     t0 = time.perf_counter()
-    log = run_closed_loop(plant, controller, target, STEPS, N_PARTICLES, seed=0)
+    try:
+        log = run_closed_loop(plant, controller, target, STEPS, N_PARTICLES, seed=0, on_step=lambda v: steps.append(1))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
     wall = time.perf_counter() - t0
     return dict(log=log, controller=controller, target=target, start_particles=start_particles,
-                start_grippers=start_grippers, wall=wall, plant=plant)
+                start_grippers=start_grippers, wall=wall, plant=plant,
+                compiles_after_first=sum(1 for c in compiles if c >= 1))
 
 
 def test_compiled_once(episode):
+    # one trace for the whole episode, and no executable compiled after the first solve
     assert episode["controller"].traces == 1
-    # later solves are far cheaper than the first one, which compiled
-    ms = episode["log"].solve_ms
-    assert np.median(ms[1:]) < ms[0]
+    assert episode["compiles_after_first"] == 0, f"{episode['compiles_after_first']} compiles after the first solve"
 
 
 def test_log_shapes(episode):
@@ -101,12 +111,55 @@ def test_episode_time(episode):
     print(f"closed loop: {STEPS} steps in {episode['wall']:.1f} s, first solve {episode['log'].solve_ms[0]:.0f} ms, "
           f"then median {np.median(episode['log'].solve_ms[1:]):.1f} ms; closing residual max "
           f"{episode['log'].closing_residual.max() * 1e3:.3f} mm; actions sum {np.abs(episode['log'].actions).sum():.6f}")
-    assert episode["wall"] < 120
+    # the wall time: recorded, not asserted (the machine's load decides it); what bounds it, checked:
+    # one compile, one solve a step
+    assert episode["controller"].traces == 1 and len(episode["log"].solve_ms) == STEPS
+
+
+# How far chunked and whole solves may land apart. The two programs fuse differently, so
+# float32 rounds differently in the last bits, and the L-BFGS refinement amplifies that;
+# measured by benchmarks/tolerance_chunked.py (jax 0.10.2, CPU, this module's controller;
+# 24 draws of keys and target offsets, draw 0 this test's case), alike bit for bit under
+# XLA's default threading and under one thread (XLA_FLAGS="--xla_cpu_multi_thread_eigen=false
+# intra_op_parallelism_threads=1" taskset -c 0):
+#   shooting_cost           rel 6.7e-7 max      (each sample's cost: 1.2e-6)
+#   refined_costs           rel 2.5e-5 max
+#   cost                    rel 1.5e-5 max
+#   actions, |Δa·w| / ε         3.0e-4 max      (this test's case: 1.0e-4; abs 1.9e-5 m)
+#   elites (top-`refine` sample indices): the same in every draw; the closest two of the
+#     top refine+1 sample costs lay 9.8e-5 apart (relative), 80x the rounding of a cost.
+# The float32 floor of the comparison, without any chunking: ulp-scale noise (x(1 + 1e-7 N))
+# on the whole path's targets moves its actions by up to 1.0e-3 ε (24 draws x 2); on this
+# test's case, on the targets or on the GNN's weights, by up to 7.1e-4 ε (100 draws each), so
+# other rounding (another XLA, another fusion) moves them about as far. Not everywhere: in one
+# other draw (seed 1), 11 of 40 weight perturbations flip a line-search decision and jump the
+# actions by 1.0e-2 ε (no other candidate wins); this case showed no such jump in 200. The
+# bounds below are 10x the largest chunking difference seen (the actions': 3x that floor).
+CHUNKED_SHOOTING_RTOL = 1e-5
+CHUNKED_REFINED_RTOL = 3e-4
+CHUNKED_COST_RTOL = 2e-4
+CHUNKED_ACTIONS_EPS = 3e-3  # of the step bound ε, in the action norm's weighted units
+
+
+def assert_chunked_matches(chunked, whole):
+    np.testing.assert_allclose(chunked.shooting_cost, whole.shooting_cost, rtol=CHUNKED_SHOOTING_RTOL)
+    # the same elites, in the same order: refined_costs[j] is L-BFGS from the j-th best sample,
+    # and the candidates' costs lie further apart than twice the bound, so two swapped elites
+    # could not both match
+    rc = np.sort(np.asarray(whole.refined_costs, np.float64), axis=-1)
+    assert np.all(np.diff(rc, axis=-1) > 2 * CHUNKED_REFINED_RTOL * rc[..., 1:])
+    np.testing.assert_allclose(chunked.refined_costs, whole.refined_costs, rtol=CHUNKED_REFINED_RTOL)
+    w = np.asarray(BOUNDS.weights)
+    np.testing.assert_allclose(np.asarray(chunked.actions, np.float64) * w / BOUNDS.eps,
+                               np.asarray(whole.actions, np.float64) * w / BOUNDS.eps,
+                               rtol=0, atol=CHUNKED_ACTIONS_EPS)
+    np.testing.assert_allclose(chunked.cost, whole.cost, rtol=CHUNKED_COST_RTOL)
 
 
 def test_chunked_solves_match_one_vmap(episode):
     """shooting_batch (lax.map over sample chunks) and scene_batch (over scene chunks, with a
-    remainder) compute what one vmap computes."""
+    remainder) compute what one vmap computes, within float32 rounding as amplified by L-BFGS
+    (bounds measured, see above)."""
     import dataclasses
 
     params = episode["controller"].params
@@ -117,11 +170,13 @@ def test_chunked_solves_match_one_vmap(episode):
     targets = p[None] + jnp.asarray([[0.02, 0, 0], [0, 0.02, 0], [-0.01, 0, 0.01]], jnp.float32)[:, None]
     keys = jax.random.split(jax.random.PRNGKey(5), b)
     whole = Controller(MODEL, params, PLANNER, BOUNDS, COST).solve_batch(states, targets, keys)
-    chunked = Controller(MODEL, params, dataclasses.replace(PLANNER, shooting_batch=6), BOUNDS, COST,
-                         scene_batch=2).solve_batch(states, targets, keys)
-    np.testing.assert_allclose(chunked.shooting_cost, whole.shooting_cost, rtol=1e-5)
-    np.testing.assert_allclose(chunked.actions, whole.actions, atol=1e-5)
-    np.testing.assert_allclose(chunked.cost, whole.cost, rtol=1e-4)
+    chunk = Controller(MODEL, params, dataclasses.replace(PLANNER, shooting_batch=6), BOUNDS, COST, scene_batch=2)
+    chunked = chunk.solve_batch(states, targets, keys)
+    assert_chunked_matches(chunked, whole)
+    # and it can fail: the chunked solve with another key for one scene (other samples there)
+    wrong = chunk.solve_batch(states, targets, keys.at[2].set(jax.random.fold_in(keys[2], 1)))
+    with pytest.raises(AssertionError):
+        assert_chunked_matches(wrong, whole)
     with pytest.raises(ValueError, match="scene_batch"):
         Controller(MODEL, params, PLANNER, BOUNDS, COST, scene_batch=0)
     with pytest.raises(ValueError, match="shooting_batch"):

@@ -52,6 +52,21 @@ def setup(tmp_path_factory):
     return d, model, ckpt, controller, cfg, full
 
 
+# A batched solve and an unbatched one fuse differently, so float32 rounds differently and
+# L-BFGS amplifies it: measured for the same kind of comparison (chunked against one vmap,
+# benchmarks/tolerance_chunked.py, 24 draws, one and two threads alike) at up to 3.0e-4 ε in
+# the action norm, with an f32 floor of about 1e-3 ε under ulp-sized noise. The bound is
+# tests/test_closed_loop.py's, 3e-3 ε; a distance moves by at most that per executed step.
+ACTIONS_EPS = 3e-3
+
+
+def _close_actions(got, want):
+    b = preset("bag").bounds
+    w = np.asarray(b.weights)
+    np.testing.assert_allclose(np.asarray(got, np.float64) * w / b.eps, np.asarray(want, np.float64) * w / b.eps,
+                               rtol=0, atol=ACTIONS_EPS)
+
+
 def _table(records):
     return [(r["index"], r["actions"], r["distance_cm"], r["success"]) for r in records]
 
@@ -81,8 +96,9 @@ def test_batched_equals_one_by_one(setup):
         plant = HostLoop(p.loop, p.sim)
         plant.set_state(trial.start_state)
         log = run_closed_loop(plant, controller, trial.target_particles, STEPS, N, seed=trial.key % 2**31)
-        np.testing.assert_allclose(np.asarray(rec["actions"]), log.actions, atol=2e-6)
-        np.testing.assert_allclose(np.asarray(rec["distance_cm"]), 100 * log.distance, atol=1e-3)
+        _close_actions(rec["actions"], log.actions)
+        np.testing.assert_allclose(np.asarray(rec["distance_cm"]), 100 * log.distance,
+                                   atol=100 * STEPS * ACTIONS_EPS * p.bounds.eps)
 
 
 def test_each_solver_takes_the_batch_actions(setup):
@@ -95,7 +111,7 @@ def test_each_solver_takes_the_batch_actions(setup):
     parts, grips, acts, solve_ms, resid = E.run_chunk(HostBatch(p.loop, p.sim, 2), controller, chunk, STEPS, N,
                                                       solver="each")
     for j in (0, 1):
-        np.testing.assert_allclose(acts[j], np.asarray(full.records[j]["actions"]), atol=2e-6)
+        _close_actions(acts[j], full.records[j]["actions"])
 
 
 def test_resume_after_sigkill_gives_the_same_table(setup):

@@ -369,10 +369,17 @@ def test_plan_is_deterministic_and_jit_matches_eager(grip_plan):
     r2 = grip_plan(g0, target, key, warm)
     for a, b in zip(r1, r2):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # the same plan, not jitted (op by op)
+    # the same plan, not jitted (op by op): float32 rounds otherwise, and L-BFGS amplifies it.
+    # Measured by benchmarks/tolerance_planner.py (jax 0.10.2, CPU; 20 draws of key and target,
+    # draw 0 this case; the same under XLA's default threading and under one thread):
+    # shooting_cost rel 2.5e-7, cost rel 2.8e-6, actions |Δa·w|/ε 4.2e-5 (this case 1.3e-6),
+    # and ulp noise (x(1 + 1e-7 N)) on the target alone moves the jitted actions by 2.1e-5 ε.
+    # The bounds: >= 10x the largest seen (the yaw's is the largest in radians: 4.5e-6 rad).
     r3 = plan(grip_dynamics, grip_cost, g0, g0, target, key, GRIP_CONFIG, BOUNDS, warm)
     np.testing.assert_allclose(float(r3.shooting_cost), float(r1.shooting_cost), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(r3.actions), np.asarray(r1.actions), atol=2e-5)
+    w = BOUNDS.weights
+    np.testing.assert_allclose(np.asarray(r3.actions, np.float64) * w / BOUNDS.eps,
+                               np.asarray(r1.actions, np.float64) * w / BOUNDS.eps, rtol=0, atol=5e-4)
     np.testing.assert_allclose(float(r3.cost), float(r1.cost), rtol=1e-4)
     # while another key gives another shooting set
     r4 = grip_plan(g0, target, jax.random.PRNGKey(4), warm)
