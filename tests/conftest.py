@@ -34,3 +34,24 @@ def bag16_dir(tmp_path_factory):
 def make_bag_dataset():
     """:func:`generate_bag`, for a test module that needs another size."""
     return generate_bag
+
+
+# The slow part of the suite (over about 10 s a test or a module's shared set-up on two CPU
+# cores, measured by .ci/run's --durations): `pytest -m "not slow"` leaves it out for a
+# quick check. One list, so the marker is set in one place.
+SLOW_MODULES = {
+    "test_batch_plant", "test_closed_loop", "test_determinism", "test_distributed", "test_evaluate", "test_faults",
+    "test_fem", "test_gdoom", "test_interface", "test_manipulation_tables", "test_msm", "test_sim",
+    "test_soak", "test_train_resume", "test_data", "test_linesearch", "test_planner", "test_viewer",
+}
+SLOW_TESTS = {
+    "test_demo_runs_an_objects_task_with_its_shipped_model", "test_step_ball_sampling_keeps_the_policy_and_planner_streams",
+    "test_train_writes_checkpoint_and_curve", "test_step_frames_ends_where_step_does",
+    "test_the_default_demo_prints_the_readmes_numbers",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rpartition(".")[2] in SLOW_MODULES or item.originalname in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
