@@ -31,6 +31,18 @@ from soijax.planning import Controller, CostConfig, PlannerConfig
 from soijax.tasks import trials as trials_lib
 
 
+def load_test_module(name: str):
+    """A test module of ``tests/`` loaded by its path: a tolerance benchmark measures the very
+    constants and fixtures its test compares."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "tests" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def device_name() -> str:
     """The accelerator's kind, or the CPU count (what a CPU number depends on)."""
     if jax.default_backend() == "cpu":

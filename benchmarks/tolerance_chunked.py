@@ -43,19 +43,10 @@ from soijax.dynamics import model as model_lib
 from soijax.planning import Controller
 from soijax.planning import mpc
 
-
-def _load_test_module(name):
-    """The test module itself (its constants are what the test compares), loaded by its path."""
-    import importlib.util
-
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", name + ".py")
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from _common import load_test_module
 
 
-t = _load_test_module("test_closed_loop")
+t = load_test_module("test_closed_loop")
 
 B = 3
 TEST_OFFSETS = np.array([[0.02, 0, 0], [0, 0.02, 0], [-0.01, 0, 0.01]], np.float32)

@@ -33,19 +33,10 @@ import jax.numpy as jnp
 
 from soijax.planning.mpc import feasible_actions, plan, trajectory_cost, unsquash
 
-
-def _load_test_module(name):
-    """The test module itself (its constants are what the test compares), loaded by its path."""
-    import importlib.util
-
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", name + ".py")
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from _common import load_test_module
 
 
-t = _load_test_module("test_planner")
+t = load_test_module("test_planner")
 
 
 def main():

@@ -44,7 +44,7 @@ BEGIN, END = "<!-- manipulation table: made by scripts/readme_tables.py -->", "<
 # the README's columns, in order; a method without results in a table file reads "not run"
 COLUMNS = (("vs", "VS"), ("msm", "MSM"), ("fem", "FEM"), ("gdoom", "G-DOOM"), ("gnn", "GNN (ours)"))
 CASE = {"preserve:LO": "bag LO", "preserve:RO": "bag RO", "preserve:SO": "bag SO", "servo:LO-SO": "bag LO→SO",
-        "servo:SO-RO": "SO→RO", "servo:LO-RO": "LO→RO"}
+        "servo:SO-RO": "bag SO→RO", "servo:LO-RO": "bag LO→RO"}
 PAPER_NAMES = {"Ours": "ours"}
 
 
@@ -81,10 +81,9 @@ def _cell(summary: dict | None) -> str:
     return f"{summary['mean_cm']:.2f} ± {summary['std_cm']:.2f} ({rate})"
 
 
-def _paper(rows: dict, column: int, methods=None) -> str:
+def _paper(rows: dict, column: int) -> str:
     """The paper's means of one column: ``MSM 2.63, FEM 1.96, ours 1.69``."""
-    return ", ".join(f"{PAPER_NAMES.get(k, k)} {v[column].split(' ±')[0]}" for k, v in rows.items()
-                     if methods is None or k in methods)
+    return ", ".join(f"{PAPER_NAMES.get(k, k)} {v[column].split(' ±')[0]}" for k, v in rows.items())
 
 
 def manipulation_table(directory: Path = MANIPULATION) -> str:
@@ -110,8 +109,7 @@ def manipulation_table(directory: Path = MANIPULATION) -> str:
     rows.append(("preserving", "collar", [group(objects, m, "Collar") for m, _ in COLUMNS], _paper(paper, 2)))
     rows.append(("preserving", "hem", [group(objects, m, "Hem") for m, _ in COLUMNS], _paper(paper, 4)))
     for task in ("servo:LO-SO", "servo:SO-RO", "servo:LO-RO"):
-        rows.append(("servoing", "bag " + CASE[task].removeprefix("bag "),
-                     [case(servo, m, "bag", task) for m, _ in COLUMNS], "—"))
+        rows.append(("servoing", CASE[task], [case(servo, m, "bag", task) for m, _ in COLUMNS], "—"))
     paper = servo["paper"]["rows"]
     rows.append(("servoing", "bag (three cases)", [group(servo, m, "Bag") for m, _ in COLUMNS], _paper(paper, 0)))
     rows.append(("servoing", "hem LO→RO", [case(servo, m, "hem", "servo:LO-RO") for m, _ in COLUMNS],
