@@ -7,7 +7,8 @@ The planner set-up (:data:`PRESETS`, :data:`VARIANTS`, :func:`scene`, :func:`mak
 The bookkeeping (:func:`record_row`, :func:`finish`, :func:`add_output_args`,
 :func:`record_json`, :func:`device_name`) writes ``RESULTS.md`` the same way from every script.
 The closed-loop part (:func:`trial_episodes`, :func:`cpu_ticks`, :func:`timed_call`,
-:func:`solve_stats`, :func:`pin_to_one_core`, :func:`versions`) is what ``bench_soak.py`` and ``bench_latency.py`` run and record alike.
+:func:`solve_stats`, :func:`pin_to_one_core`, :func:`versions`) is what ``bench_soak.py`` and
+``bench_latency.py`` run and record alike.
 
 It imports jax: ``bench_scaling.py`` imports it only after setting ``XLA_FLAGS``.
 """
@@ -78,8 +79,12 @@ def add_output_args(ap) -> None:
     """``--json``, ``--no-write`` and ``--from-json``, the same in every benchmark."""
     ap.add_argument("--json", default=None, help="also write the result(s) here")
     ap.add_argument("--no-write", action="store_true", help="do not touch benchmarks/RESULTS.md")
-    ap.add_argument("--from-json", nargs="+", default=None,
-                    help="only record results measured elsewhere (e.g. on a GPU machine) into RESULTS.md")
+    ap.add_argument(
+        "--from-json",
+        nargs="+",
+        default=None,
+        help="only record results measured elsewhere (e.g. on a GPU machine) into RESULTS.md",
+    )
 
 
 def record_json(files, write_results, key=None) -> None:
@@ -117,9 +122,17 @@ def scene(n: int, key):
 # (compute_dtype: ModelConfig.compute_dtype, the GNN's matrix products in bf16 with f32 sums)
 # (shooting_batch, scene_batch: lax.map over chunks of this many samples / scenes; 0: one vmap)
 # (gather: ModelConfig.gather, "onehot" differentiates the edges' gathers as dense products)
-VARIANTS = dict(unroll_horizon=None, unroll_lbfgs=False, sinkhorn_unroll=None, sinkhorn_solver="fused",
-                matmul_precision="default", compute_dtype="float32", shooting_batch=0, scene_batch=0,
-                gather="index")
+VARIANTS = dict(
+    unroll_horizon=None,
+    unroll_lbfgs=False,
+    sinkhorn_unroll=None,
+    sinkhorn_solver="fused",
+    matmul_precision="default",
+    compute_dtype="float32",
+    shooting_batch=0,
+    scene_batch=0,
+    gather="index",
+)
 
 
 def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None):
@@ -128,13 +141,21 @@ def make_solve(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "opt
     mcfg = ModelConfig(hidden=cfg["hidden"], compute_dtype=variant["compute_dtype"], gather=variant["gather"])
     params = init_params(mcfg, jax.random.PRNGKey(0), cfg["particles"])
     planner = PlannerConfig(
-        horizon=cfg["horizon"], samples=cfg["samples"], refine=cfg["refine"], lbfgs_steps=cfg["lbfgs_steps"],
-        linesearch=linesearch, optimizer=optimizer,
-        unroll_horizon=variant["unroll_horizon"], unroll_lbfgs=variant["unroll_lbfgs"],
+        horizon=cfg["horizon"],
+        samples=cfg["samples"],
+        refine=cfg["refine"],
+        lbfgs_steps=cfg["lbfgs_steps"],
+        linesearch=linesearch,
+        optimizer=optimizer,
+        unroll_horizon=variant["unroll_horizon"],
+        unroll_lbfgs=variant["unroll_lbfgs"],
         shooting_batch=variant["shooting_batch"] or None,
     )
-    cost = CostConfig(sinkhorn_iterations=cfg["sinkhorn"], sinkhorn_unroll=variant["sinkhorn_unroll"],
-                      sinkhorn_solver=variant["sinkhorn_solver"])
+    cost = CostConfig(
+        sinkhorn_iterations=cfg["sinkhorn"],
+        sinkhorn_unroll=variant["sinkhorn_unroll"],
+        sinkhorn_solver=variant["sinkhorn_solver"],
+    )
     controller = Controller(mcfg, params, planner, cost=cost, scene_batch=variant["scene_batch"] or None)
     p, target, grippers = scene(cfg["particles"], jax.random.PRNGKey(1))
     state = DynState(jnp.broadcast_to(p, (mcfg.history,) + p.shape), grippers)
@@ -160,10 +181,20 @@ def add_config_args(ap, variants: bool = True) -> None:
         ap.add_argument(f"--{k.replace('_', '-')}", dest=k, type=int, default=None)
     if variants:
         for k, v in VARIANTS.items():
-            parse = (str if isinstance(v, str) else int if isinstance(v, int) and not isinstance(v, bool)
-                     else (lambda x: x.lower() in ("1", "true", "yes")))
-            ap.add_argument(f"--{k.replace('_', '-')}", dest=k, default=None, type=parse,
-                            help=f"compiled-program variant (default {v})")
+            parse = (
+                str
+                if isinstance(v, str)
+                else int
+                if isinstance(v, int) and not isinstance(v, bool)
+                else (lambda x: x.lower() in ("1", "true", "yes"))
+            )
+            ap.add_argument(
+                f"--{k.replace('_', '-')}",
+                dest=k,
+                default=None,
+                type=parse,
+                help=f"compiled-program variant (default {v})",
+            )
 
 
 def config_from_args(args) -> tuple[dict, dict]:
@@ -222,7 +253,12 @@ def timed_call(fn, *args):
     out = jax.block_until_ready(fn(*args))
     wall, cpu = 1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)
     busy1, steal1 = cpu_ticks()
-    return out, {"solve_ms": wall, "cpu_ms": cpu, "steal_ms": steal1 - steal0, "others_ms": max(0.0, busy1 - busy0 - cpu)}
+    return out, {
+        "solve_ms": wall,
+        "cpu_ms": cpu,
+        "steal_ms": steal1 - steal0,
+        "others_ms": max(0.0, busy1 - busy0 - cpu),
+    }
 
 
 def solve_stats(solve_ms, skip: int = 1) -> dict:
@@ -230,12 +266,22 @@ def solve_stats(solve_ms, skip: int = 1) -> dict:
     the first, which compiles)."""
     t = np.asarray(solve_ms, np.float64)[skip:]
     if t.size == 0:
-        return {"median_ms": float("nan"), "p90_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan"),
-                "p99_over_median": float("nan")}
+        return {
+            "median_ms": float("nan"),
+            "p90_ms": float("nan"),
+            "p99_ms": float("nan"),
+            "max_ms": float("nan"),
+            "p99_over_median": float("nan"),
+        }
     med = float(np.median(t))
     p99 = float(np.percentile(t, 99))
-    return {"median_ms": med, "p90_ms": float(np.percentile(t, 90)), "p99_ms": p99, "max_ms": float(t.max()),
-            "p99_over_median": p99 / med}
+    return {
+        "median_ms": med,
+        "p90_ms": float(np.percentile(t, 90)),
+        "p99_ms": p99,
+        "max_ms": float(t.max()),
+        "p99_over_median": p99 / med,
+    }
 
 
 ONE_CORE_ENV = "SOIJAX_SOAK_ONE_CORE"
@@ -265,5 +311,7 @@ def versions() -> str:
     import optax
     import ott
 
-    return (f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}, "
-            f"mujoco {mujoco.__version__}")
+    return (
+        f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}, "
+        f"mujoco {mujoco.__version__}"
+    )

@@ -36,8 +36,13 @@ HEADER = (
     "| method | planner | device | median ms | p90 ms | compile s | fitting s (where) | jax | date |\n"
     "|---|---|---|---|---|---|---|---|---|\n"
 )
-METHODS = {"gnn": ("mpc", "gnn"), "msm": ("mpc", "msm"), "fem": ("mpc", "fem"), "gdoom": ("mpc", "gdoom"),
-           "vs": ("vs", "")}
+METHODS = {
+    "gnn": ("mpc", "gnn"),
+    "msm": ("mpc", "msm"),
+    "fem": ("mpc", "fem"),
+    "gdoom": ("mpc", "gdoom"),
+    "vs": ("vs", ""),
+}
 PLANNERS = {"paper": PlannerConfig(), "cpu": CPU_PLANNER}
 
 
@@ -58,12 +63,20 @@ def fitting_seconds(method: str, obj: str, size: str):
 def run(method: str, planner_name: str, obj: str, size: str, repeats: int) -> dict:
     controller_kind, model = METHODS[method]
     planner = PLANNERS[planner_name]
-    cfg = EvaluateConfig(task="servo:LO-SO", object=obj, trials=1, controller=controller_kind,
-                         model=str(default_model(obj, size, kind=model)) if model else "", planner=planner)
+    cfg = EvaluateConfig(
+        task="servo:LO-SO",
+        object=obj,
+        trials=1,
+        controller=controller_kind,
+        model=str(default_model(obj, size, kind=model)) if model else "",
+        planner=planner,
+    )
     controller, info, scene, n, planner, cost = build_controller(cfg)
     trial = trials_lib.draw_trial(cfg.task_spec, obj, 0, 0, n)
-    obs = DynState(jnp.asarray(np.repeat(trial.start_particles[None], controller.history, 0), jnp.float32),
-                   jnp.asarray(trial.start_grippers, jnp.float32))
+    obs = DynState(
+        jnp.asarray(np.repeat(trial.start_particles[None], controller.history, 0), jnp.float32),
+        jnp.asarray(trial.start_grippers, jnp.float32),
+    )
     target = jnp.asarray(trial.target_particles, jnp.float32)
     memory = controller.initial_memory()
     t0 = time.perf_counter()
@@ -75,25 +88,46 @@ def run(method: str, planner_name: str, obj: str, size: str, repeats: int) -> di
         jax.block_until_ready(controller.act(obs, target, jax.random.PRNGKey(k + 1), memory)[0].actions)
         times.append(1e3 * (time.perf_counter() - t0))
     fit_s, where = fitting_seconds(method, obj, size)
-    return {"method": method, "object": obj, "planner": planner_name, "planner_config": dataclasses.asdict(planner), "model": info.get("path"), "particles": n,
-            "median_ms": statistics.median(times), "p90_ms": float(np.percentile(times, 90)), "compile_s": compile_s,
-            "fit_s": fit_s, "fit_where": where, "traces": controller.traces, "device": device_name(),
-            "platform": jax.default_backend(), "jax": jax.__version__, "date": datetime.date.today().isoformat()}
+    return {
+        "method": method,
+        "object": obj,
+        "planner": planner_name,
+        "planner_config": dataclasses.asdict(planner),
+        "model": info.get("path"),
+        "particles": n,
+        "median_ms": statistics.median(times),
+        "p90_ms": float(np.percentile(times, 90)),
+        "compile_s": compile_s,
+        "fit_s": fit_s,
+        "fit_where": where,
+        "traces": controller.traces,
+        "device": device_name(),
+        "platform": jax.default_backend(),
+        "jax": jax.__version__,
+        "date": datetime.date.today().isoformat(),
+    }
 
 
 def describe(r: dict) -> str:
     p = r["planner_config"]
-    plan = ("control law" if r["method"] == "vs" else
-            f"{r['planner']} ({p.get('samples')} samples, horizon {p.get('horizon')}, {p.get('refine')} refined × "
-            f"{p.get('lbfgs_steps')} L-BFGS)")
+    plan = (
+        "control law"
+        if r["method"] == "vs"
+        else f"{r['planner']} ({p.get('samples')} samples, horizon {p.get('horizon')}, {p.get('refine')} refined × "
+        f"{p.get('lbfgs_steps')} L-BFGS)"
+    )
     return f"{r['method']} ({r['object']}, {r['particles']} particles)", plan
 
 
 def write_results(r: dict) -> None:
     name, plan = describe(r)
     fit = "—" if r["fit_s"] is None else f"{r['fit_s']:.0f} ({r['fit_where'] or '?'})"
-    record_row(SECTION, HEADER, f"| {name} | {plan} | {r['device']} ({r['platform']}) |",
-               f" {r['median_ms']:.1f} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {fit} | {r['jax']} | {r['date']} |\n")
+    record_row(
+        SECTION,
+        HEADER,
+        f"| {name} | {plan} | {r['device']} ({r['platform']}) |",
+        f" {r['median_ms']:.1f} | {r['p90_ms']:.1f} | {r['compile_s']:.1f} | {fit} | {r['jax']} | {r['date']} |\n",
+    )
 
 
 def main() -> None:
@@ -101,8 +135,12 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(METHODS))
     ap.add_argument("--planner", choices=sorted(PLANNERS), default="paper")
     ap.add_argument("--object", default="bag")
-    ap.add_argument("--gnn-size", choices=("paper", "small", "auto"), default="auto",
-                    help="which shipped GNN (auto: paper-sized on an accelerator)")
+    ap.add_argument(
+        "--gnn-size",
+        choices=("paper", "small", "auto"),
+        default="auto",
+        help="which shipped GNN (auto: paper-sized on an accelerator)",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     add_output_args(ap)
     args = ap.parse_args()
@@ -116,10 +154,14 @@ def main() -> None:
     for m in args.methods:
         r = run(m, args.planner, args.object, args.gnn_size, args.repeats)
         results.append(r)
-        print(f"{m:6s} median {r['median_ms']:8.1f} ms  p90 {r['p90_ms']:8.1f} ms  compile {r['compile_s']:6.1f} s  "
-              f"fit {r['fit_s']} s ({r['fit_where']})", flush=True)
-    finish(args, results, describe, lambda rs: [write_results(r) for r in rs],
-           f"{len(results)} methods on {device_name()}")
+        print(
+            f"{m:6s} median {r['median_ms']:8.1f} ms  p90 {r['p90_ms']:8.1f} ms  compile {r['compile_s']:6.1f} s  "
+            f"fit {r['fit_s']} s ({r['fit_where']})",
+            flush=True,
+        )
+    finish(
+        args, results, describe, lambda rs: [write_results(r) for r in rs], f"{len(results)} methods on {device_name()}"
+    )
 
 
 if __name__ == "__main__":

@@ -26,10 +26,7 @@ from _common import add_output_args, device_name, finish, record_json, record_ro
 from soijax.data import GenerateConfig, generate
 
 SECTION = "## Data generation (`benchmarks/bench_generate.py`)\n\n"
-HEADER = (
-    "| configuration | device | frames/s | run s | compile s | jax | date |\n"
-    "|---|---|---|---|---|---|---|\n"
-)
+HEADER = "| configuration | device | frames/s | run s | compile s | jax | date |\n|---|---|---|---|---|---|---|\n"
 
 
 def run(config: GenerateConfig) -> dict:
@@ -45,23 +42,37 @@ def run(config: GenerateConfig) -> dict:
             shutil.rmtree(d, ignore_errors=True)
     frames = config.n_episodes * meta["n_frames"]
     return {
-        "backend": meta.get("backend"), "episodes": config.n_episodes, "frames_per_episode": meta["n_frames"],
-        "batch": config.batch_size, "vmap_width": meta.get("vmap_width"), "links": config.loop.n_links,
-        "run_s": times[1], "compile_s": max(times[0] - times[1], 0.0), "frames_per_s": frames / times[1],
-        "device": device_name(), "platform": jax.default_backend(), "jax": jax.__version__,
+        "backend": meta.get("backend"),
+        "episodes": config.n_episodes,
+        "frames_per_episode": meta["n_frames"],
+        "batch": config.batch_size,
+        "vmap_width": meta.get("vmap_width"),
+        "links": config.loop.n_links,
+        "run_s": times[1],
+        "compile_s": max(times[0] - times[1], 0.0),
+        "frames_per_s": frames / times[1],
+        "device": device_name(),
+        "platform": jax.default_backend(),
+        "jax": jax.__version__,
         "date": datetime.date.today().isoformat(),
     }
 
 
 def describe(r: dict) -> str:
-    return (f"{r['backend']}, {r['episodes']} episodes × {r['frames_per_episode']} frames, batch {r['batch']}"
-            f" (vmap width {r['vmap_width']}), {r['links']} links")
+    return (
+        f"{r['backend']}, {r['episodes']} episodes × {r['frames_per_episode']} frames, batch {r['batch']}"
+        f" (vmap width {r['vmap_width']}), {r['links']} links"
+    )
 
 
 def write_results(r: dict) -> None:
     key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"
-    record_row(SECTION, HEADER, key,
-               f" {r['frames_per_s']:.0f} | {r['run_s']:.1f} | {r['compile_s']:.1f} | {r['jax']} | {r['date']} |\n")
+    record_row(
+        SECTION,
+        HEADER,
+        key,
+        f" {r['frames_per_s']:.0f} | {r['run_s']:.1f} | {r['compile_s']:.1f} | {r['jax']} | {r['date']} |\n",
+    )
 
 
 def main(argv=None) -> None:
@@ -76,14 +87,20 @@ def main(argv=None) -> None:
     if args.from_json:
         record_json(args.from_json, write_results)
         return
-    cfg = GenerateConfig(n_episodes=args.episodes, actions_per_episode=args.actions, batch_size=args.batch,
-                         backend=args.backend)
+    cfg = GenerateConfig(
+        n_episodes=args.episodes, actions_per_episode=args.actions, batch_size=args.batch, backend=args.backend
+    )
     if args.frames_per_action is not None:
         cfg = dataclasses.replace(cfg, frames_per_action=args.frames_per_action)
     r = run(cfg)
-    finish(args, r, describe, write_results,
-           f"{describe(r)} on {r['device']}: {r['frames_per_s']:.0f} frames/s "
-           f"(run {r['run_s']:.1f} s, compile {r['compile_s']:.1f} s; jax {r['jax']}, {r['date']})")
+    finish(
+        args,
+        r,
+        describe,
+        write_results,
+        f"{describe(r)} on {r['device']}: {r['frames_per_s']:.0f} frames/s "
+        f"(run {r['run_s']:.1f} s, compile {r['compile_s']:.1f} s; jax {r['jax']}, {r['date']})",
+    )
 
 
 if __name__ == "__main__":

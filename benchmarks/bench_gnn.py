@@ -48,10 +48,19 @@ def run(hidden: int, particles: int, batch: int, repeats: int) -> dict:
         jax.block_until_ready(f(states, actions).particles)
         times.append((time.perf_counter() - t0) * 1e3)
     med = statistics.median(times)
-    return {"hidden": hidden, "particles": particles, "batch": batch, "median_ms": med,
-            "p90_ms": float(np.percentile(times, 90)), "scenes_per_s": batch / (med / 1e3), "compile_s": compile_s,
-            "device": device_name(), "platform": jax.default_backend(), "jax": jax.__version__,
-            "date": datetime.date.today().isoformat()}
+    return {
+        "hidden": hidden,
+        "particles": particles,
+        "batch": batch,
+        "median_ms": med,
+        "p90_ms": float(np.percentile(times, 90)),
+        "scenes_per_s": batch / (med / 1e3),
+        "compile_s": compile_s,
+        "device": device_name(),
+        "platform": jax.default_backend(),
+        "jax": jax.__version__,
+        "date": datetime.date.today().isoformat(),
+    }
 
 
 def describe(r: dict) -> str:
@@ -59,9 +68,13 @@ def describe(r: dict) -> str:
 
 
 def write_results(r: dict) -> None:
-    record_row(SECTION, HEADER, f"| {describe(r)} | {r['device']} ({r['platform']}) |",
-               f" {r['median_ms']:.3f} | {r['p90_ms']:.3f} | {r['scenes_per_s']:.0f} | {r['compile_s']:.1f} |"
-               f" {r['jax']} | {r['date']} |\n")
+    record_row(
+        SECTION,
+        HEADER,
+        f"| {describe(r)} | {r['device']} ({r['platform']}) |",
+        f" {r['median_ms']:.3f} | {r['p90_ms']:.3f} | {r['scenes_per_s']:.0f} | {r['compile_s']:.1f} |"
+        f" {r['jax']} | {r['date']} |\n",
+    )
 
 
 def main(argv=None) -> None:
@@ -77,8 +90,10 @@ def main(argv=None) -> None:
         return
     results = [run(args.hidden, args.particles, b, args.repeats) for b in args.batch]
     for r in results:
-        print(f"{describe(r)} on {r['device']}: median {r['median_ms']:.3f} ms, {r['scenes_per_s']:.0f} scenes/s,"
-              f" compile {r['compile_s']:.1f} s")
+        print(
+            f"{describe(r)} on {r['device']}: median {r['median_ms']:.3f} ms, {r['scenes_per_s']:.0f} scenes/s,"
+            f" compile {r['compile_s']:.1f} s"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     if not args.no_write:

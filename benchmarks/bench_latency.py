@@ -30,8 +30,20 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import (DEFAULT_TASKS, ONE_CORE_ENV, add_output_args, device_name, one_thread, pin_to_one_core,
-                     record_json, record_row, solve_stats, timed_call, trial_episodes, versions)
+from _common import (
+    DEFAULT_TASKS,
+    ONE_CORE_ENV,
+    add_output_args,
+    device_name,
+    one_thread,
+    pin_to_one_core,
+    record_json,
+    record_row,
+    solve_stats,
+    timed_call,
+    trial_episodes,
+    versions,
+)
 
 from soijax import config as config_lib
 from soijax import sim as sim_lib
@@ -40,10 +52,12 @@ from soijax.tasks import servoing
 from soijax.tasks.experiment import enable_cache
 
 SECTION = "## Solve latency by line search (`benchmarks/bench_latency.py`)\n\n"
-HEADER = ("| planner | line search | device | states | wall median ms | p90 | p99 | max | p99/median "
-          "| CPU median ms | CPU p99/median | CPU time ÷ the fixed step's on the same state: median, p99, p99/median "
-          "| steal s | jax | date |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+HEADER = (
+    "| planner | line search | device | states | wall median ms | p90 | p99 | max | p99/median "
+    "| CPU median ms | CPU p99/median | CPU time ÷ the fixed step's on the same state: median, p99, p99/median "
+    "| steal s | jax | date |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+)
 LIGHT = PlannerConfig(horizon=3, samples=16, refine=1, lbfgs_steps=2)  # the soak's planner
 
 
@@ -54,8 +68,15 @@ def record_states(controller, plant, episodes, episode_steps: int, n: int, seed:
         plant.reset()
         if episode.start_state is not None:
             plant.set_state(episode.start_state)
-        run_closed_loop(plant, controller, episode.target, episode_steps, n, seed=seed + e,
-                        on_step=lambda v: states.append((v.state, v.target)))
+        run_closed_loop(
+            plant,
+            controller,
+            episode.target,
+            episode_steps,
+            n,
+            seed=seed + e,
+            on_step=lambda v: states.append((v.state, v.target)),
+        )
     return states
 
 
@@ -74,7 +95,7 @@ def time_solves(controllers: dict, states, seed: int = 0, progress: bool = True)
     for i in it:
         state, target = states[i]
         k = jax.random.fold_in(key, i)
-        for name in names[i % len(names):] + names[: i % len(names)]:
+        for name in names[i % len(names) :] + names[: i % len(names)]:
             c = controllers[name]
             _, cost = timed_call(c.act, state, target, k, c.initial_memory())
             for field, series in out[name].items():
@@ -86,13 +107,25 @@ def summarise(series: dict) -> dict:
     """:func:`solve_stats` of the wall times (every solve: all are warm), the CPU times' median and
     p99/median, the steal in all."""
     cpu = solve_stats(series["cpu_ms"], skip=0)
-    return {**solve_stats(series["solve_ms"], skip=0), "cpu_median_ms": cpu["median_ms"],
-            "cpu_p99_over_median": cpu["p99_over_median"], "steal_s": float(np.sum(series["steal_ms"]) / 1e3),
-            "states": len(series["solve_ms"])}
+    return {
+        **solve_stats(series["solve_ms"], skip=0),
+        "cpu_median_ms": cpu["median_ms"],
+        "cpu_p99_over_median": cpu["p99_over_median"],
+        "steal_s": float(np.sum(series["steal_ms"]) / 1e3),
+        "states": len(series["solve_ms"]),
+    }
 
 
-def latency(planner: PlannerConfig, linesearches, episodes: int = 5, episode_steps: int = 20, model=None,
-            cost=None, seed: int = 0, progress: bool = True) -> dict:
+def latency(
+    planner: PlannerConfig,
+    linesearches,
+    episodes: int = 5,
+    episode_steps: int = 20,
+    model=None,
+    cost=None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
     """Record closed-loop states with the first line search's controller, then time every one on them.
 
     ``model``: a model file (None: the demo's); ``cost``: the planning cost (None: the
@@ -105,18 +138,27 @@ def latency(planner: PlannerConfig, linesearches, episodes: int = 5, episode_ste
     ckpt = load_model(Path(model) if model else servoing.DEMO_CHECKPOINT)
     scene = ckpt.scene
     cost = cost or servoing.planning_cost(servoing.DemoConfig(), ckpt)
-    controllers = {name: Controller(ckpt.model, ckpt.params, dataclasses.replace(planner, linesearch=name),
-                                    scene.bounds, cost) for name in linesearches}
+    controllers = {
+        name: Controller(ckpt.model, ckpt.params, dataclasses.replace(planner, linesearch=name), scene.bounds, cost)
+        for name in linesearches
+    }
     plant = sim_lib.make_plant("mujoco", scene.loop, scene.sim)
     pool = trial_episodes(scene.object or "bag", DEFAULT_TASKS, 1, scene.n_particles, seed)
     chosen = [pool[e % len(pool)] for e in range(episodes)]
     states = record_states(controllers[linesearches[0]], plant, chosen, episode_steps, scene.n_particles, seed)
     series = time_solves(controllers, states, seed, progress=progress)
-    return {"planner": dataclasses.asdict(planner),
-            "linesearches": {k: {**summarise(v), **relative_to_fixed_step(series, k)} for k, v in series.items()},
-            "series": series, "states": len(states), "states_from": linesearches[0], "device": device_name(),
-            "cpus": sorted(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "versions": versions(), "date": datetime.date.today().isoformat()}
+    return {
+        "planner": dataclasses.asdict(planner),
+        "linesearches": {k: {**summarise(v), **relative_to_fixed_step(series, k)} for k, v in series.items()},
+        "series": series,
+        "states": len(states),
+        "states_from": linesearches[0],
+        "device": device_name(),
+        "cpus": sorted(os.sched_getaffinity(0)),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "versions": versions(),
+        "date": datetime.date.today().isoformat(),
+    }
 
 
 def relative_to_fixed_step(series: dict, name: str) -> dict:
@@ -135,8 +177,10 @@ def describe(p: dict) -> str:
 
 def with_relative(r: dict) -> dict:
     """``r`` with :func:`relative_to_fixed_step` in every line search's summary (a result from elsewhere)."""
-    return {**r, "linesearches": {k: {**v, **relative_to_fixed_step(r["series"], k)}
-                                  for k, v in r["linesearches"].items()}}
+    return {
+        **r,
+        "linesearches": {k: {**v, **relative_to_fixed_step(r["series"], k)} for k, v in r["linesearches"].items()},
+    }
 
 
 def write_results(r: dict) -> None:
@@ -144,12 +188,19 @@ def write_results(r: dict) -> None:
     where = r["device"] + (f", XLA on one thread, CPU {','.join(map(str, r['cpus']))}" if one_thread(r) else "")
     for name, s in r["linesearches"].items():
         key = f"| {describe(r['planner'])} | {name} | {where} |"
-        rel = (f"{s['x_none_median']:.2f}, {s['x_none_p99']:.2f}, {s['x_none_p99_over_median']:.2f}"
-               if "x_none_median" in s else "—")
-        record_row(SECTION, HEADER, key,
-                   f" {s['states']} | {s['median_ms']:.1f} | {s['p90_ms']:.1f} | {s['p99_ms']:.1f} | {s['max_ms']:.1f} "
-                   f"| {s['p99_over_median']:.2f} | {s['cpu_median_ms']:.1f} | {s['cpu_p99_over_median']:.2f} "
-                   f"| {rel} | {s['steal_s']:.1f} | {jax_version} | {r['date']} |\n")
+        rel = (
+            f"{s['x_none_median']:.2f}, {s['x_none_p99']:.2f}, {s['x_none_p99_over_median']:.2f}"
+            if "x_none_median" in s
+            else "—"
+        )
+        record_row(
+            SECTION,
+            HEADER,
+            key,
+            f" {s['states']} | {s['median_ms']:.1f} | {s['p90_ms']:.1f} | {s['p99_ms']:.1f} | {s['max_ms']:.1f} "
+            f"| {s['p99_over_median']:.2f} | {s['cpu_median_ms']:.1f} | {s['cpu_p99_over_median']:.2f} "
+            f"| {rel} | {s['steal_s']:.1f} | {jax_version} | {r['date']} |\n",
+        )
 
 
 def main(argv=None) -> int:
@@ -171,16 +222,31 @@ def main(argv=None) -> int:
         pin_to_one_core(sys.argv[1:] if argv is None else argv, __file__)
     planner = config_lib.from_options(args, "planner", LIGHT)
     enable_cache()
-    r = latency(planner, [x for x in args.linesearches.split(",") if x], args.episodes, args.episode_steps,
-                args.model, seed=args.seed, progress=not args.no_progress)
-    print(f"{r['states']} closed-loop states ({describe(r['planner'])}; states from the {r['states_from']} loop), "
-          f"{r['device']}{', XLA on one thread' if one_thread(r) else ''}")
+    r = latency(
+        planner,
+        [x for x in args.linesearches.split(",") if x],
+        args.episodes,
+        args.episode_steps,
+        args.model,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
+    print(
+        f"{r['states']} closed-loop states ({describe(r['planner'])}; states from the {r['states_from']} loop), "
+        f"{r['device']}{', XLA on one thread' if one_thread(r) else ''}"
+    )
     for name, s in r["linesearches"].items():
-        print(f"  {name:12s} wall median {s['median_ms']:7.1f} ms, p90 {s['p90_ms']:7.1f}, p99 {s['p99_ms']:7.1f}, "
-              f"p99/median {s['p99_over_median']:.2f}; CPU median {s['cpu_median_ms']:7.1f} ms, p99/median "
-              f"{s['cpu_p99_over_median']:.2f}; steal {s['steal_s']:.1f} s"
-              + (f"; ÷ fixed step: median {s['x_none_median']:.2f}, p99 {s['x_none_p99']:.2f}, p99/median "
-                 f"{s['x_none_p99_over_median']:.2f}" if "x_none_median" in s else ""))
+        print(
+            f"  {name:12s} wall median {s['median_ms']:7.1f} ms, p90 {s['p90_ms']:7.1f}, p99 {s['p99_ms']:7.1f}, "
+            f"p99/median {s['p99_over_median']:.2f}; CPU median {s['cpu_median_ms']:7.1f} ms, p99/median "
+            f"{s['cpu_p99_over_median']:.2f}; steal {s['steal_s']:.1f} s"
+            + (
+                f"; ÷ fixed step: median {s['x_none_median']:.2f}, p99 {s['x_none_p99']:.2f}, p99/median "
+                f"{s['x_none_p99_over_median']:.2f}"
+                if "x_none_median" in s
+                else ""
+            )
+        )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(r))

@@ -23,23 +23,27 @@ import datetime
 import os
 import time
 
+import jax
 import numpy as np
 from _common import add_output_args, device_name, finish, record_json, record_row
 
-from soijax.sim import cameras as C  # noqa: I001  (GL backend before mujoco renders)
-
-import jax
-
 from soijax.constraints import Bounds
 from soijax.data import random_action
-from soijax.perception import PAPER_MS, PAPER_ROWS, PerceptionConfig, global_particle_sampling, paper_rows
-from soijax.perception import local_particle_sampling
+from soijax.perception import (
+    PAPER_MS,
+    PAPER_ROWS,
+    PerceptionConfig,
+    global_particle_sampling,
+    local_particle_sampling,
+    paper_rows,
+)
 from soijax.sim import HostLoop
+from soijax.sim import cameras as C  # noqa: I001  (GL backend before mujoco renders)
 
 SECTION = (
     "## Perception, Global Particle Sampling (`benchmarks/bench_perception.py`)\n\n"
     "Stage times in ms, median ± std over the calls, in the rows of the paper's computation-time\n"
-    "table (its \"Ball Pivoting\" holds normals + ball pivoting + non-manifold cleanup here); total:\n"
+    'table (its "Ball Pivoting" holds normals + ball pivoting + non-manifold cleanup here); total:\n'
     "median of the per-call sums; paper: 24-core i9-14900K; whole call: median wall time of one\n"
     "`global_particle_sampling` call, which adds input checks and handle detection (no paper row).\n"
     "`load`: the machine's 1-minute load average when the run started (on 2 cores, above ~1 means\n"
@@ -47,7 +51,9 @@ SECTION = (
 )
 ROWS = list(PAPER_ROWS)
 HEADER = (
-    "| configuration | device | " + " | ".join(ROWS) + " | total ms | paper total | whole call ms | warm-up ms | load | open3d | date |\n"
+    "| configuration | device | "
+    + " | ".join(ROWS)
+    + " | total ms | paper total | whole call ms | warm-up ms | load | open3d | date |\n"
     "|---|---|" + "---|" * len(ROWS) + "---|---|---|---|---|---|---|\n"
 )
 
@@ -95,16 +101,28 @@ def bench(frames, config: PerceptionConfig, repeats: int, fn=global_particle_sam
 
 
 def describe(r: dict) -> str:
-    order = "HSV on images, then back-projection" if r["filter_in_image"] else "full clouds registered, then HSV (Algorithm 1 order)"
-    return f"GPS, bag, 4 × 640×480 noisy views, {order}, v_s {r['voxel_size'] * 1000:g} mm, N {r['n_particles']}, {r['calls']} calls"
+    order = (
+        "HSV on images, then back-projection"
+        if r["filter_in_image"]
+        else "full clouds registered, then HSV (Algorithm 1 order)"
+    )
+    return (
+        f"GPS, bag, 4 × 640×480 noisy views, {order}, "
+        f"v_s {r['voxel_size'] * 1000:g} mm, N {r['n_particles']}, {r['calls']} calls"
+    )
 
 
 def write_results(r: dict) -> None:
     for m in r["modes"]:
         key = f"| {describe(m)} | {m['device']} ({m['platform']}) |"
         cells = " " + " | ".join(f"{m['rows_median'][k]:.2f} ± {m['rows_std'][k]:.2f}" for k in ROWS)
-        record_row(SECTION, HEADER, key, cells + f" | {m['total_ms']:.1f} | {sum(PAPER_MS.values()):.1f} | {m['wall_ms']:.1f} | "
-                   f"{m['warmup_ms']:.0f} | {m['load']:.1f} | {m['open3d']} | {m['date']} |\n")
+        record_row(
+            SECTION,
+            HEADER,
+            key,
+            cells + f" | {m['total_ms']:.1f} | {sum(PAPER_MS.values()):.1f} | {m['wall_ms']:.1f} | "
+            f"{m['warmup_ms']:.0f} | {m['load']:.1f} | {m['open3d']} | {m['date']} |\n",
+        )
 
 
 def main(argv=None) -> None:
@@ -125,20 +143,35 @@ def main(argv=None) -> None:
     for in_image in (True, False):
         cfg = dataclasses.replace(PerceptionConfig(), filter_in_image=in_image)
         m = bench(frames, cfg, args.repeats)
-        m.update(filter_in_image=in_image, load=load, voxel_size=cfg.voxel_size, n_particles=cfg.n_particles,
-                 device=device_name(), platform=jax.default_backend(), open3d=open3d.__version__,
-                 date=datetime.date.today().isoformat())
+        m.update(
+            filter_in_image=in_image,
+            load=load,
+            voxel_size=cfg.voxel_size,
+            n_particles=cfg.n_particles,
+            device=device_name(),
+            platform=jax.default_backend(),
+            open3d=open3d.__version__,
+            date=datetime.date.today().isoformat(),
+        )
         modes.append(m)
     lps = bench(frames, PerceptionConfig(), args.repeats, local_particle_sampling)
     result = {"modes": modes, "lps": {"wall_ms": lps["wall_ms"], "stages_median": lps["stages_median"]}}
     lines = []
     for m in modes:
         lines.append(describe(m) + f" on {m['device']}:")
-        lines += [f"  {k:26s} {m['rows_median'][k]:7.2f} ± {m['rows_std'][k]:5.2f} ms   (paper {PAPER_MS[k]:6.2f})" for k in ROWS]
-        lines.append(f"  {'total (paper rows)':26s} {m['total_ms']:7.2f} ms   (paper {sum(PAPER_MS.values()):6.2f}); "
-                     f"input checks {m['checks_ms']:.2f} ms, handles {m['handles_ms']:.2f} ms; whole call {m['wall_ms']:.2f} ms; warm-up {m['warmup_ms']:.0f} ms")
-    lines.append(f"LPS: whole call {lps['wall_ms']:.2f} ms, stages " +
-                 ", ".join(f"{k} {v:.2f}" for k, v in lps["stages_median"].items()))
+        lines += [
+            f"  {k:26s} {m['rows_median'][k]:7.2f} ± {m['rows_std'][k]:5.2f} ms   (paper {PAPER_MS[k]:6.2f})"
+            for k in ROWS
+        ]
+        lines.append(
+            f"  {'total (paper rows)':26s} {m['total_ms']:7.2f} ms   (paper {sum(PAPER_MS.values()):6.2f}); "
+            f"input checks {m['checks_ms']:.2f} ms, handles {m['handles_ms']:.2f} ms; "
+            f"whole call {m['wall_ms']:.2f} ms; warm-up {m['warmup_ms']:.0f} ms"
+        )
+    lines.append(
+        f"LPS: whole call {lps['wall_ms']:.2f} ms, stages "
+        + ", ".join(f"{k} {v:.2f}" for k, v in lps["stages_median"].items())
+    )
     finish(args, result, describe, write_results, "\n".join(lines))
 
 

@@ -9,7 +9,8 @@ configuration and device, replaced when rerun) and as JSON to ``--json``.
     python benchmarks/bench_planner.py --samples 1024 --repeats 50
 
 At the paper's size one solve takes about 1.5 minutes to compile on a GPU machine (jax
-0.11, an H200), which makes a sweep of ten configurations mostly compile time. ``--compile-only`` compiles (and runs once) into JAX's persistent
+0.11, an H200), which makes a sweep of ten configurations mostly compile time. ``--compile-only`` compiles
+ (and runs once) into JAX's persistent
 compilation cache and writes only the compile time, so that several configurations can
 compile in parallel processes on a many-core host; the timed run then loads the
 executable from the cache and ``--compile-from`` carries the real compile time over
@@ -29,15 +30,20 @@ import time
 import jax
 import numpy as np
 from _common import (
-    VARIANTS, add_config_args, add_output_args, config_from_args, device_name, finish, make_solve, precision,
-    record_json, record_row,
+    VARIANTS,
+    add_config_args,
+    add_output_args,
+    config_from_args,
+    device_name,
+    finish,
+    make_solve,
+    precision,
+    record_json,
+    record_row,
 )
 
 SECTION = "## MPC solve (`benchmarks/bench_planner.py`)\n\n"
-HEADER = (
-    "| configuration | device | median ms | p90 ms | compile s | jax | date |\n"
-    "|---|---|---|---|---|---|---|\n"
-)
+HEADER = "| configuration | device | median ms | p90 ms | compile s | jax | date |\n|---|---|---|---|---|---|---|\n"
 
 
 def versions() -> str:
@@ -48,8 +54,9 @@ def versions() -> str:
     return f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}"
 
 
-def run(cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str = "optax",
-        variant: dict | None = None) -> dict:
+def run(
+    cfg: dict, repeats: int, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None
+) -> dict:
     solve, controller, variant = make_solve(cfg, linesearch, batch, optimizer, variant)
     with precision(variant):
         return _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant)
@@ -62,15 +69,24 @@ def first_call(solve) -> float:
     return time.perf_counter() - t0
 
 
-def compile_only(cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax",
-                 variant: dict | None = None) -> dict:
+def compile_only(
+    cfg: dict, linesearch: str, batch: int = 0, optimizer: str = "optax", variant: dict | None = None
+) -> dict:
     """Compile (into the persistent cache, if one is set) and run once: ``{"compile_s", ...}``."""
     solve, _, variant = make_solve(cfg, linesearch, batch, optimizer, variant)
     with precision(variant):
         compile_s = first_call(solve)
-    return {"config": cfg, "linesearch": linesearch, "batch": batch, "optimizer": optimizer, "variant": variant,
-            "compile_s": compile_s, "device": device_name(),
-            "cache_dir": jax.config.jax_compilation_cache_dir, "date": datetime.date.today().isoformat()}
+    return {
+        "config": cfg,
+        "linesearch": linesearch,
+        "batch": batch,
+        "optimizer": optimizer,
+        "variant": variant,
+        "compile_s": compile_s,
+        "device": device_name(),
+        "cache_dir": jax.config.jax_compilation_cache_dir,
+        "date": datetime.date.today().isoformat(),
+    }
 
 
 def take_compile_time(r: dict, path: str) -> dict:
@@ -96,13 +112,22 @@ def _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant
         jax.block_until_ready(solve(jax.random.PRNGKey(3 + i)).actions)
         times.append((time.perf_counter() - t0) * 1e3)
     return {
-        "batch": batch, "optimizer": optimizer, "variant": variant,
+        "batch": batch,
+        "optimizer": optimizer,
+        "variant": variant,
         "scenes_per_s": (batch or 1) / (statistics.median(times) / 1e3),
-        "config": cfg, "linesearch": linesearch, "median_ms": statistics.median(times),
-        "p90_ms": float(np.percentile(times, 90)), "compile_s": compile_s, "repeats": repeats,
-        "device": device_name(), "platform": jax.default_backend(),
-        "versions": versions(), "python": platform.python_version(),
-        "date": datetime.date.today().isoformat(), "traces": controller.traces,
+        "config": cfg,
+        "linesearch": linesearch,
+        "median_ms": statistics.median(times),
+        "p90_ms": float(np.percentile(times, 90)),
+        "compile_s": compile_s,
+        "repeats": repeats,
+        "device": device_name(),
+        "platform": jax.default_backend(),
+        "versions": versions(),
+        "python": platform.python_version(),
+        "date": datetime.date.today().isoformat(),
+        "traces": controller.traces,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
@@ -110,8 +135,10 @@ def _time(solve, controller, cfg, repeats, linesearch, batch, optimizer, variant
 def describe(r: dict) -> str:
     c = r["config"]
     opt = "jaxopt" if r.get("optimizer") == "jaxopt" else "optax"
-    text = (f"hidden {c['hidden']}, {c['particles']} particles, {c['samples']} samples, best {c['refine']} refined, "
-            f"T={c['horizon']}, {c['lbfgs_steps']} L-BFGS steps ({opt}, {r['linesearch']}), Sinkhorn {c['sinkhorn']} it.")
+    text = (
+        f"hidden {c['hidden']}, {c['particles']} particles, {c['samples']} samples, best {c['refine']} refined, "
+        f"T={c['horizon']}, {c['lbfgs_steps']} L-BFGS steps ({opt}, {r['linesearch']}), Sinkhorn {c['sinkhorn']} it."
+    )
     changed = {k: v for k, v in r.get("variant", VARIANTS).items() if VARIANTS[k] != v}
     if changed:
         text += "; " + ", ".join(f"{k}={v}" for k, v in changed.items())
@@ -130,8 +157,13 @@ def rate(r: dict) -> str:
 def write_results(r: dict) -> None:
     key = f"| {describe(r)} | {r['device']} ({r['platform']}) |"  # a rerun replaces the row
     jax_version = r["versions"].split(",")[0].removeprefix("jax ")
-    record_row(SECTION, HEADER, key,
-               f" {r['median_ms']:.1f}{rate(r)} | {r['p90_ms']:.1f} | {r['compile_s']:.1f}{'*' if r.get('compiled_apart') else ''} | {jax_version} | {r['date']} |\n")
+    record_row(
+        SECTION,
+        HEADER,
+        key,
+        f" {r['median_ms']:.1f}{rate(r)} | {r['p90_ms']:.1f} | "
+        f"{r['compile_s']:.1f}{'*' if r.get('compiled_apart') else ''} | {jax_version} | {r['date']} |\n",
+    )
 
 
 def main(argv=None) -> None:
@@ -141,10 +173,14 @@ def main(argv=None) -> None:
     ap.add_argument("--optimizer", default="optax", choices=["optax", "jaxopt"])
     ap.add_argument("--batch", type=int, default=0, help="solve this many independent scenes in one call")
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--compile-only", action="store_true",
-                    help="compile into the persistent cache and write only the compile time to --json")
-    ap.add_argument("--compile-from", default=None,
-                    help="a --compile-only JSON of this configuration: report its compile time")
+    ap.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="compile into the persistent cache and write only the compile time to --json",
+    )
+    ap.add_argument(
+        "--compile-from", default=None, help="a --compile-only JSON of this configuration: report its compile time"
+    )
     add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
@@ -160,11 +196,15 @@ def main(argv=None) -> None:
         return
     r = run(cfg, args.repeats, args.linesearch, args.batch, args.optimizer, variant)
     r = take_compile_time(r, args.compile_from)
-    finish(args, r, describe, write_results,
-           f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms{rate(r)}, p90 {r['p90_ms']:.1f} ms, "
-           f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})")
+    finish(
+        args,
+        r,
+        describe,
+        write_results,
+        f"{describe(r)} on {r['device']}: median {r['median_ms']:.1f} ms{rate(r)}, p90 {r['p90_ms']:.1f} ms, "
+        f"compile {r['compile_s']:.1f} s ({r['versions']}, {r['date']})",
+    )
 
 
 if __name__ == "__main__":
     main()
-

@@ -55,8 +55,9 @@ def _parse(argv=None):
 
 ARGS = _parse(sys.argv[1:] if __name__ == "__main__" else [])
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={max(ARGS.devices)}").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={max(ARGS.devices)}"
+    ).strip()
 
 import datetime  # noqa: E402
 import json  # noqa: E402
@@ -97,8 +98,13 @@ def bench_generate(n: int, a) -> dict:
     from soijax.data import GenerateConfig, generate
     from soijax.sim.scene import LoopParams
 
-    cfg = GenerateConfig(n_episodes=a.gen_episodes, actions_per_episode=a.gen_actions, batch_size=a.gen_batch,
-                         backend="mjx", loop=LoopParams(n_links=a.links))
+    cfg = GenerateConfig(
+        n_episodes=a.gen_episodes,
+        actions_per_episode=a.gen_actions,
+        batch_size=a.gen_batch,
+        backend="mjx",
+        loop=LoopParams(n_links=a.links),
+    )
     meta = {}
 
     def once(i):
@@ -111,9 +117,14 @@ def bench_generate(n: int, a) -> dict:
 
     run, compile_s = _timed(once, max(1, a.repeats - 2))
     frames = cfg.n_episodes * cfg.n_frames
-    return {"throughput": frames / run, "unit": "frames/s", "run_s": run, "compile_s": compile_s,
-            "config": f"MJX, {cfg.n_episodes} episodes × {cfg.n_frames} frames, batch {cfg.batch_size} "
-                      f"(vmap width {meta.get('vmap_width')} a device), {a.links} links"}
+    return {
+        "throughput": frames / run,
+        "unit": "frames/s",
+        "run_s": run,
+        "compile_s": compile_s,
+        "config": f"MJX, {cfg.n_episodes} episodes × {cfg.n_frames} frames, batch {cfg.batch_size} "
+        f"(vmap width {meta.get('vmap_width')} a device), {a.links} links",
+    }
 
 
 def bench_train(n: int, a) -> dict:
@@ -159,9 +170,14 @@ def bench_train(n: int, a) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(steps(1))  # train_steps steps
     run = (time.perf_counter() - t0) / a.train_steps
-    return {"throughput": 1.0 / run, "unit": "steps/s", "run_s": run, "compile_s": max(first - run, 0.0),
-            "config": f"global batch {a.train_batch} windows, hidden {a.hidden}, {N} particles, "
-                      f"Sinkhorn {tcfg.cost.sinkhorn_iterations} it."}
+    return {
+        "throughput": 1.0 / run,
+        "unit": "steps/s",
+        "run_s": run,
+        "compile_s": max(first - run, 0.0),
+        "config": f"global batch {a.train_batch} windows, hidden {a.hidden}, {N} particles, "
+        f"Sinkhorn {tcfg.cost.sinkhorn_iterations} it.",
+    }
 
 
 def bench_plan(n: int, a) -> dict:
@@ -181,9 +197,14 @@ def bench_plan(n: int, a) -> dict:
         return solver.solve_batch(states, targets, jax.random.split(jax.random.PRNGKey(i), B)).actions
 
     run, compile_s = _timed(solve, a.repeats)
-    return {"throughput": B / run, "unit": "scenes/s", "run_s": run, "compile_s": compile_s,
-            "config": f"batch of {B} scenes, hidden {a.hidden}, {N} particles, {a.samples} samples, best 4 refined, "
-                      f"T={planner.horizon}, {planner.lbfgs_steps} L-BFGS steps ({planner.linesearch})"}
+    return {
+        "throughput": B / run,
+        "unit": "scenes/s",
+        "run_s": run,
+        "compile_s": compile_s,
+        "config": f"batch of {B} scenes, hidden {a.hidden}, {N} particles, {a.samples} samples, best 4 refined, "
+        f"T={planner.horizon}, {planner.lbfgs_steps} L-BFGS steps ({planner.linesearch})",
+    }
 
 
 def describe(r: dict) -> str:
@@ -192,9 +213,12 @@ def describe(r: dict) -> str:
 
 def write_results(r: dict) -> None:
     key = f"| {r['workload']} | {r['config']} | {r['devices']} | {r['device']} ({r['platform']}) |"
-    record_row(SECTION, HEADER, key,
-               f" {r['throughput']:.1f} {r['unit']} | {r['run_s']:.2f} | {r['compile_s']:.1f} | {r['jax']} | "
-               f"{r['date']} |\n")
+    record_row(
+        SECTION,
+        HEADER,
+        key,
+        f" {r['throughput']:.1f} {r['unit']} | {r['run_s']:.2f} | {r['compile_s']:.1f} | {r['jax']} | {r['date']} |\n",
+    )
 
 
 def main(a) -> None:
@@ -203,8 +227,13 @@ def main(a) -> None:
         return
     avail = len(jax.devices())
     rows = []
-    common = {"device": device_name(), "platform": jax.default_backend(), "jax": jax.__version__,
-              "date": datetime.date.today().isoformat(), "available_devices": avail}
+    common = {
+        "device": device_name(),
+        "platform": jax.default_backend(),
+        "jax": jax.__version__,
+        "date": datetime.date.today().isoformat(),
+        "available_devices": avail,
+    }
     if jax.default_backend() == "cpu":
         common["device"] += f", {avail} forced devices sharing it"
     for part in a.parts:
@@ -214,12 +243,20 @@ def main(a) -> None:
                 continue
             r = {"workload": part, "devices": n, **common, **globals()[f"bench_{part}"](n, a)}
             rows.append(r)
-            print(f"{part:8s} {n} devices: {r['throughput']:9.1f} {r['unit']:9s} (run {r['run_s']:.2f} s, "
-                  f"compile {r['compile_s']:.1f} s) {r['config']}", flush=True)
+            print(
+                f"{part:8s} {n} devices: {r['throughput']:9.1f} {r['unit']:9s} (run {r['run_s']:.2f} s, "
+                f"compile {r['compile_s']:.1f} s) {r['config']}",
+                flush=True,
+            )
             if a.json:  # after every row: a run cut short keeps what it measured
                 Path(a.json).write_text(json.dumps({"rows": rows}, indent=2))
-    finish(a, {"rows": rows}, describe, lambda res: [write_results(r) for r in res["rows"]],
-           f"{len(rows)} rows on {common['device']}; jax {common['jax']}, {common['date']}")
+    finish(
+        a,
+        {"rows": rows},
+        describe,
+        lambda res: [write_results(r) for r in res["rows"]],
+        f"{len(rows)} rows on {common['device']}; jax {common['jax']}, {common['date']}",
+    )
 
 
 if __name__ == "__main__":

@@ -21,8 +21,8 @@ criteria are checked and printed:
 
     python benchmarks/bench_soak.py --json runs/soak.json --strict      # the issue's 10,000 steps, demo planner
     python benchmarks/bench_soak.py --steps 1000 --planner.samples 16 --planner.refine 1 \
-        --planner.lbfgs_steps 2 --planner.horizon 3                      # a lighter planner, a shorter run
-    python benchmarks/bench_soak.py --from-json runs/soak.json --figure benchmarks/soak.png   # record a run made elsewhere
+        --planner.lbfgs_steps 2 --planner.horizon 3   # a lighter planner, a shorter run
+    python benchmarks/bench_soak.py --from-json runs/soak.json --figure benchmarks/soak.png  # a run made elsewhere
 
 The default (the demo's model and planner, 10,000 steps) takes hours on two CPU cores
 (the solve's time and about 35 ms of simulation and bookkeeping a step). The JSON is
@@ -49,8 +49,21 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import (DEFAULT_TASKS, ONE_CORE_ENV, Episode, add_output_args, device_name, one_thread, pin_to_one_core,
-                     record_json, record_row, solve_stats, timed_call, trial_episodes, versions)
+from _common import (
+    DEFAULT_TASKS,
+    ONE_CORE_ENV,
+    Episode,
+    add_output_args,
+    device_name,
+    one_thread,
+    pin_to_one_core,
+    record_json,
+    record_row,
+    solve_stats,
+    timed_call,
+    trial_episodes,
+    versions,
+)
 
 from soijax import config as config_lib
 from soijax import constraints as cons
@@ -197,8 +210,13 @@ def rss_stats(rss_mb, baseline_step: int = BASELINE_STEP) -> dict:
     r = np.asarray(rss_mb, np.float64)
     step = baseline_step if r.size > baseline_step else max(1, r.size // 2)
     base, end = float(r[step - 1]), float(r[-1])
-    return {"rss_baseline_step": int(step), "rss_baseline_mb": base, "rss_end_mb": end,
-            "rss_max_mb": float(r.max()), "rss_growth_pct": 100.0 * (end - base) / base}
+    return {
+        "rss_baseline_step": int(step),
+        "rss_baseline_mb": base,
+        "rss_end_mb": end,
+        "rss_max_mb": float(r.max()),
+        "rss_growth_pct": 100.0 * (end - base) / base,
+    }
 
 
 def compile_stats(names, compiles, compiles_before) -> dict:
@@ -212,17 +230,22 @@ def compile_stats(names, compiles, compiles_before) -> dict:
     k = len(compiles)
     first = int(compiles[0]) if k else 0
     second = int(compiles_before[1]) if k > 1 else len(names)
-    return {"compiles_total": len(names), "compiles_by_first_solve": first,
-            "compiled_in_first_step_after_solve": dict(Counter(names[first:second])),
-            "compiles_after_first_solve": len(names) - second,
-            "compiled_after_first_solve": dict(Counter(names[second:]))}
+    return {
+        "compiles_total": len(names),
+        "compiles_by_first_solve": first,
+        "compiled_in_first_step_after_solve": dict(Counter(names[first:second])),
+        "compiles_after_first_solve": len(names) - second,
+        "compiled_after_first_solve": dict(Counter(names[second:])),
+    }
 
 
 def criteria(r: dict) -> dict:
     """Issue 18's three criteria, each True when met."""
-    return {"no_recompiles": r["compiles_after_first_solve"] == 0 and r["traces"] == 1,
-            "p99_within_1.5x_median": bool(r["p99_over_median"] <= P99_LIMIT),
-            "rss_flat_5pct": bool(r["rss_growth_pct"] <= RSS_LIMIT_PCT)}
+    return {
+        "no_recompiles": r["compiles_after_first_solve"] == 0 and r["traces"] == 1,
+        "p99_within_1.5x_median": bool(r["p99_over_median"] <= P99_LIMIT),
+        "rss_flat_5pct": bool(r["rss_growth_pct"] <= RSS_LIMIT_PCT),
+    }
 
 
 def machine_stats(r: dict) -> dict:
@@ -242,10 +265,21 @@ def machine_stats(r: dict) -> dict:
 # ----------------------------------------------------------------------------- the soak
 
 
-def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | None = None,
-         model: str | os.PathLike | None = None, targets: str = "trials", tasks=DEFAULT_TASKS,
-         trials_per_task: int = 2, seed: int = 0, cost=None, progress: bool = True, on_flush=None,
-         flush_s: float = 60.0, baseline_step: int = BASELINE_STEP) -> dict:
+def soak(
+    steps: int = 10_000,
+    episode_steps: int = 20,
+    planner: PlannerConfig | None = None,
+    model: str | os.PathLike | None = None,
+    targets: str = "trials",
+    tasks=DEFAULT_TASKS,
+    trials_per_task: int = 2,
+    seed: int = 0,
+    cost=None,
+    progress: bool = True,
+    on_flush=None,
+    flush_s: float = 60.0,
+    baseline_step: int = BASELINE_STEP,
+) -> dict:
     """Run the soak; return its result (summary, criteria, per-step series; see the module docstring).
 
     ``planner``: None means the demo's. ``model``: a model file; None means the demo's.
@@ -289,30 +323,49 @@ def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | 
         cpu = {f"cpu_{key}": v for key, v in solve_stats(probe.cpu_ms[:k] if k else []).items()}
         compiles = compile_stats(counter.names, probe.compiles[:k], probe.compiles_before[:k])
         r = {
-            "steps": steps, "steps_done": int(k), "episode_steps": episode_steps,
-            "episodes": episodes, "episodes_done": len(finals), "complete": complete,
-            "first_solve_s": float(probe.solve_ms[0] / 1e3) if k else float("nan"), **stats, **cpu,
+            "steps": steps,
+            "steps_done": int(k),
+            "episode_steps": episode_steps,
+            "episodes": episodes,
+            "episodes_done": len(finals),
+            "complete": complete,
+            "first_solve_s": float(probe.solve_ms[0] / 1e3) if k else float("nan"),
+            **stats,
+            **cpu,
             "traces": int(controller.traces),
             **compiles,
             **(rss_stats(probe.rss_mb[:k], baseline_step) if k else {}),
             "wall_s": time.perf_counter() - t_start,
-            "load_avg_start": list(load_start), "load_avg_end": list(os.getloadavg()),
+            "load_avg_start": list(load_start),
+            "load_avg_end": list(os.getloadavg()),
             "success_rate": float(np.mean(np.array(finals) < 0.05)) if finals else float("nan"),
             "final_cm_median": 100 * float(np.median(finals)) if finals else float("nan"),
             "initial_cm_median": 100 * float(np.median(initials)) if initials else float("nan"),
-            "model": str(path), "model_kind": ckpt.model.kind, "object": scene.object,
-            "planner": dataclasses.asdict(planner), "cost": dataclasses.asdict(cost),
-            "targets": targets, "target_labels": [e.label for e in pool], "seed": seed,
-            "device": device_name(), "platform": jax.default_backend(), "versions": versions(),
-            "python": platform.python_version(), "date": datetime.date.today().isoformat(),
-            "xla_flags": os.environ.get("XLA_FLAGS", ""), "cpus": sorted(os.sched_getaffinity(0)),
-            "series": {"solve_ms": np.round(probe.solve_ms[:k], 3).tolist(),
-                       "cpu_ms": np.round(probe.cpu_ms[:k], 3).tolist(),
-                       "others_ms": np.round(probe.others_ms[:k], 1).tolist(),
-                       "steal_ms": np.round(probe.steal_ms[:k], 1).tolist(),
-                       "rss_mb": np.round(probe.rss_mb[:k], 3).tolist(),
-                       "compiles": probe.compiles[:k].tolist(), "compiles_before": probe.compiles_before[:k].tolist(),
-                       "traces": probe.trace_counts[:k].tolist()},
+            "model": str(path),
+            "model_kind": ckpt.model.kind,
+            "object": scene.object,
+            "planner": dataclasses.asdict(planner),
+            "cost": dataclasses.asdict(cost),
+            "targets": targets,
+            "target_labels": [e.label for e in pool],
+            "seed": seed,
+            "device": device_name(),
+            "platform": jax.default_backend(),
+            "versions": versions(),
+            "python": platform.python_version(),
+            "date": datetime.date.today().isoformat(),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "cpus": sorted(os.sched_getaffinity(0)),
+            "series": {
+                "solve_ms": np.round(probe.solve_ms[:k], 3).tolist(),
+                "cpu_ms": np.round(probe.cpu_ms[:k], 3).tolist(),
+                "others_ms": np.round(probe.others_ms[:k], 1).tolist(),
+                "steal_ms": np.round(probe.steal_ms[:k], 1).tolist(),
+                "rss_mb": np.round(probe.rss_mb[:k], 3).tolist(),
+                "compiles": probe.compiles[:k].tolist(),
+                "compiles_before": probe.compiles_before[:k].tolist(),
+                "traces": probe.trace_counts[:k].tolist(),
+            },
         }
         r["s_per_step"] = r["wall_s"] / max(k, 1)
         if k > 1:
@@ -330,8 +383,9 @@ def soak(steps: int = 10_000, episode_steps: int = 20, planner: PlannerConfig | 
                 plant.reset()  # re-reset as an evaluation does, then the trial's start
                 if episode.start_state is not None:
                     plant.set_state(episode.start_state)
-                log = run_closed_loop(plant, probe, episode.target, min(episode_steps, steps - probe.done), n,
-                                      seed=seed + e)
+                log = run_closed_loop(
+                    plant, probe, episode.target, min(episode_steps, steps - probe.done), n, seed=seed + e
+                )
                 initials.append(float(log.distance[0]))
                 finals.append(float(log.distance[-1]))
                 del log  # the episode's arrays go: the soak keeps only its preallocated series
@@ -364,8 +418,13 @@ def plot(r: dict, path) -> Path:
     ax0.plot(steps, s["rss_mb"], lw=1)
     base = r["rss_baseline_mb"]
     ax0.axvline(r["rss_baseline_step"], color="0.5", ls=":", lw=1)
-    ax0.axhline(base * (1 + RSS_LIMIT_PCT / 100), color="C3", ls="--", lw=1, label=f"+{RSS_LIMIT_PCT:.0f} % of step "
-                f"{r['rss_baseline_step']}")
+    ax0.axhline(
+        base * (1 + RSS_LIMIT_PCT / 100),
+        color="C3",
+        ls="--",
+        lw=1,
+        label=f"+{RSS_LIMIT_PCT:.0f} % of step {r['rss_baseline_step']}",
+    )
     ax0.set_ylabel("resident memory, MB")
     ax0.legend(loc="lower right", fontsize=8)
     ax1.plot(steps[1:], s["solve_ms"][1:], lw=0.6)
@@ -376,8 +435,11 @@ def plot(r: dict, path) -> Path:
     ax1.set_ylabel("solve, ms")
     ax1.set_xlabel("control step")
     ax1.legend(loc="upper right", fontsize=8)
-    fig.suptitle(f"soak: {describe(r)}\n{r['device']}, load avg {r['load_avg_start'][0]:.1f} → "
-                 f"{r['load_avg_end'][0]:.1f}, {r['date']}", fontsize=8)
+    fig.suptitle(
+        f"soak: {describe(r)}\n{r['device']}, load avg {r['load_avg_start'][0]:.1f} → "
+        f"{r['load_avg_end'][0]:.1f}, {r['date']}",
+        fontsize=8,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -386,9 +448,11 @@ def plot(r: dict, path) -> Path:
 
 def describe(r: dict) -> str:
     p = r["planner"]
-    text = (f"{Path(r['model']).name}, {p['samples']} samples, best {p['refine']} refined, T={p['horizon']}, "
-            f"{p['lbfgs_steps']} L-BFGS steps ({p['linesearch']}), Sinkhorn {r['cost']['sinkhorn_iterations']} it.; "
-            f"{r['targets']} targets, episodes of {r['episode_steps']}")
+    text = (
+        f"{Path(r['model']).name}, {p['samples']} samples, best {p['refine']} refined, T={p['horizon']}, "
+        f"{p['lbfgs_steps']} L-BFGS steps ({p['linesearch']}), Sinkhorn {r['cost']['sinkhorn_iterations']} it.; "
+        f"{r['targets']} targets, episodes of {r['episode_steps']}"
+    )
     if one_thread(r):
         text += f"; XLA on one thread, pinned to CPU {','.join(map(str, r.get('cpus', [])))}"
     return text
@@ -411,14 +475,18 @@ def write_results(r: dict) -> None:
     cpu = f"{r['cpu_median_ms']:.1f}, {r['cpu_p99_over_median']:.2f}" if "cpu_median_ms" in r else "—"
     m = machine_stats(r)
     steal = f"{m['steal_s']:.1f} ({m['steal_corr']:.2f})" if m else "—"
-    record_row(SECTION, HEADER, key,
-               f" {r['steps_done']:,} ({r['episodes_done']}) | {r['median_ms']:.1f} | {r['p90_ms']:.1f} "
-               f"| {r['p99_ms']:.1f} | {r['max_ms']:.1f} | {r['p99_over_median']:.2f} "
-               f"| {cpu} "
-               f"| {r['compiles_after_first_solve']} (traces {r['traces']}) "
-               f"| {r['rss_baseline_mb']:.0f} at {r['rss_baseline_step']} → {r['rss_end_mb']:.0f} "
-               f"({r['rss_growth_pct']:+.1f} %) | {_verdict(r)} | {steal} | {la0:.2f} → {la1:.2f} | {r['wall_s']:.0f} "
-               f"| {jax_version} | {r['date']} |\n")
+    record_row(
+        SECTION,
+        HEADER,
+        key,
+        f" {r['steps_done']:,} ({r['episodes_done']}) | {r['median_ms']:.1f} | {r['p90_ms']:.1f} "
+        f"| {r['p99_ms']:.1f} | {r['max_ms']:.1f} | {r['p99_over_median']:.2f} "
+        f"| {cpu} "
+        f"| {r['compiles_after_first_solve']} (traces {r['traces']}) "
+        f"| {r['rss_baseline_mb']:.0f} at {r['rss_baseline_step']} → {r['rss_end_mb']:.0f} "
+        f"({r['rss_growth_pct']:+.1f} %) | {_verdict(r)} | {steal} | {la0:.2f} → {la1:.2f} | {r['wall_s']:.0f} "
+        f"| {jax_version} | {r['date']} |\n",
+    )
 
 
 def summary(r: dict) -> str:
@@ -427,7 +495,8 @@ def summary(r: dict) -> str:
         f"  {r['steps_done']} steps in {r['episodes_done']} episodes, {r['wall_s']:.0f} s wall "
         f"({r['s_per_step']:.2f} s a step; 10,000 steps ≈ {r['s_per_step'] * 10_000 / 3600:.1f} h); "
         f"first solve {r['first_solve_s']:.1f} s (compile)",
-        f"  solve ms: median {r['median_ms']:.1f}, p90 {r['p90_ms']:.1f}, p99 {r['p99_ms']:.1f}, max {r['max_ms']:.1f}; "
+        f"  solve ms: median {r['median_ms']:.1f}, p90 {r['p90_ms']:.1f}, "
+        f"p99 {r['p99_ms']:.1f}, max {r['max_ms']:.1f}; "
         f"p99/median {r['p99_over_median']:.2f} (limit {P99_LIMIT}); CPU time a solve: median "
         f"{r['cpu_median_ms']:.1f}, p99 {r['cpu_p99_ms']:.1f}, p99/median {r['cpu_p99_over_median']:.2f}",
         f"  compiles after the first solve: {r['compiles_after_first_solve']} {r['compiled_after_first_solve'] or ''}"
@@ -436,9 +505,14 @@ def summary(r: dict) -> str:
         f"solve traced {r['traces']} time(s)",
         f"  RSS: {r['rss_baseline_mb']:.1f} MB at step {r['rss_baseline_step']} → {r['rss_end_mb']:.1f} MB at the end "
         f"({r['rss_growth_pct']:+.2f} %, limit {RSS_LIMIT_PCT:.0f} %); max {r['rss_max_mb']:.1f} MB",
-        *([f"  machine during the solves: {m['steal_s']:.1f} s stolen by the hypervisor (correlation with the "
-             f"solve's wall time {m['steal_corr']:.2f}), {m['others_s']:.1f} s of other processes' CPU time"]
-          if (m := machine_stats(r)) else []),
+        *(
+            [
+                f"  machine during the solves: {m['steal_s']:.1f} s stolen by the hypervisor (correlation with the "
+                f"solve's wall time {m['steal_corr']:.2f}), {m['others_s']:.1f} s of other processes' CPU time"
+            ]
+            if (m := machine_stats(r))
+            else []
+        ),
         f"  load average (1 min) {r['load_avg_start'][0]:.2f} → {r['load_avg_end'][0]:.2f}; servoing: median "
         f"{r['initial_cm_median']:.2f} → {r['final_cm_median']:.2f} cm, success {100 * r['success_rate']:.0f} %",
         f"  criteria: {_verdict(r)} -> {'PASS' if r.get('passed') else 'FAIL'}",
@@ -464,19 +538,30 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=10_000, help="control steps in all (the issue's 10,000)")
     ap.add_argument("--episode-steps", type=int, default=20, help="control steps an episode (a demo's, a trial's)")
     ap.add_argument("--model", default=None, help="model file (default: the demo's, bag-small)")
-    ap.add_argument("--targets", choices=("trials", "demo"), default="trials",
-                    help="trials: the object's task trials, as evaluate draws them; demo: the demo's scripted targets")
+    ap.add_argument(
+        "--targets",
+        choices=("trials", "demo"),
+        default="trials",
+        help="trials: the object's task trials, as evaluate draws them; demo: the demo's scripted targets",
+    )
     ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="trials' tasks, comma-separated")
     ap.add_argument("--trials-per-task", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--flush-s", type=float, default=60.0, help="rewrite --json this often, seconds")
-    ap.add_argument("--figure", default=None, help=f"RSS and solve time against step (default {FIGURE.name} beside "
-                    "this script, unless --no-write); '' for none")
+    ap.add_argument(
+        "--figure",
+        default=None,
+        help=f"RSS and solve time against step (default {FIGURE.name} beside "
+        "this script, unless --no-write); '' for none",
+    )
     ap.add_argument("--strict", action="store_true", help="exit 1 when a criterion fails")
     ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--one-core", action="store_true",
-                    help="run XLA on one thread pinned to one CPU (the last): on a small virtual machine, "
-                         "the solves then leave a core to the rest and the hypervisor steals far less")
+    ap.add_argument(
+        "--one-core",
+        action="store_true",
+        help="run XLA on one thread pinned to one CPU (the last): on a small virtual machine, "
+        "the solves then leave a core to the rest and the hypervisor steals far less",
+    )
     config_lib.add_options(ap, "planner", servoing.DemoConfig().planner, "; default: the demo's")
     add_output_args(ap)
     args = ap.parse_args(argv)
@@ -486,14 +571,25 @@ def main(argv=None) -> int:
             print(f"figure: {plot(json.loads(Path(args.from_json[-1]).read_text()), args.figure)}")
         return 0
     if args.one_core and os.environ.get(ONE_CORE_ENV) != "1":
-        pin_to_one_core(sys.argv[1:] if argv is None else argv, __file__)  # does not return: the process starts again, pinned, with XLA's flags set
+        pin_to_one_core(
+            sys.argv[1:] if argv is None else argv, __file__
+        )  # does not return: the process starts again, pinned, with XLA's flags set
     signal.signal(signal.SIGTERM, _interrupt)  # a plain kill ends the run as Ctrl-C does: numbers kept
     planner = config_lib.from_options(args, "planner", servoing.DemoConfig().planner)
     enable_cache()
-    r = soak(args.steps, args.episode_steps, planner, args.model, args.targets,
-             tuple(t for t in args.tasks.split(",") if t), args.trials_per_task, args.seed,
-             progress=not args.no_progress, flush_s=args.flush_s,
-             on_flush=(lambda res: write_json(args.json, res)) if args.json else None)
+    r = soak(
+        args.steps,
+        args.episode_steps,
+        planner,
+        args.model,
+        args.targets,
+        tuple(t for t in args.tasks.split(",") if t),
+        args.trials_per_task,
+        args.seed,
+        progress=not args.no_progress,
+        flush_s=args.flush_s,
+        on_flush=(lambda res: write_json(args.json, res)) if args.json else None,
+    )
     if r["steps_done"] < 2:
         print(f"soak stopped after {r['steps_done']} step(s): nothing to report")
         return 1

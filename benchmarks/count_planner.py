@@ -25,7 +25,9 @@ from soijax.planning import CostConfig, mpc
 from soijax.planning.closed_loop import particle_cost
 
 PEAKS = {  # dense tensor-core peaks, TFLOP/s (vendor figures: H100 SXM / H200)
-    "tf32": 494.7, "bf16": 989.4, "fp32 (no tensor cores)": 66.9,
+    "tf32": 494.7,
+    "bf16": 989.4,
+    "fp32 (no tensor cores)": 66.9,
 }
 
 
@@ -51,8 +53,7 @@ def main(argv=None) -> None:
     bounds = cons.Bounds()
 
     def objective(u):
-        return mpc.trajectory_cost(dyn, cost, state, target, mpc.feasible_actions(bounds, grippers, u)[0],
-                                   False, True)
+        return mpc.trajectory_cost(dyn, cost, state, target, mpc.feasible_actions(bounds, grippers, u)[0], False, True)
 
     u = jnp.zeros((T, 8))
     f_step, f_cost = flops(dyn, state, jnp.zeros(8)), flops(cost, state, target)
@@ -61,10 +62,17 @@ def main(argv=None) -> None:
     shooting, refine = S * f_obj, M * (K + 1) * f_vg
     total = shooting + refine + f_obj
     out = {
-        "config": cfg, "gnn_step_flops": f_step, "stage_cost_flops": f_cost, "objective_flops": f_obj,
-        "value_and_grad_flops": f_vg, "solve_flops": total, "shooting_flops": shooting, "refine_flops": refine,
+        "config": cfg,
+        "gnn_step_flops": f_step,
+        "stage_cost_flops": f_cost,
+        "objective_flops": f_obj,
+        "value_and_grad_flops": f_vg,
+        "solve_flops": total,
+        "shooting_flops": shooting,
+        "refine_flops": refine,
         # the critical path with a fixed-step L-BFGS: one shooting rollout, then K+1 gradient evaluations
-        "chain_gnn_passes": T + (K + 1) * 2 * T, "chain_sinkhorn_iterations": (K + 2) * cfg["sinkhorn"],
+        "chain_gnn_passes": T + (K + 1) * 2 * T,
+        "chain_sinkhorn_iterations": (K + 2) * cfg["sinkhorn"],
         "bound_ms": {k: total / (v * 1e12) * 1e3 for k, v in PEAKS.items()},
     }
     print(json.dumps(out, indent=1))

@@ -31,20 +31,15 @@ import dataclasses
 import json
 import os
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
-
+import numpy as np
+from _common import load_test_module
 
 from soijax import costs
 from soijax import sim as sim_lib
 from soijax.dynamics import model as model_lib
-from soijax.planning import Controller
-from soijax.planning import mpc
-
-from _common import load_test_module
-
+from soijax.planning import Controller, mpc
 
 t = load_test_module("test_closed_loop")
 
@@ -75,8 +70,9 @@ def elite_fn(controller: Controller, shooting_batch, scene_batch):
         unroll = mpc.resolve_unroll(planner.unroll_horizon)
 
         def objective(u):
-            return mpc.trajectory_cost(dyn, stage, state, tp, mpc.feasible_actions(bounds, grippers, u)[0],
-                                       planner.terminal_only, unroll)
+            return mpc.trajectory_cost(
+                dyn, stage, state, tp, mpc.feasible_actions(bounds, grippers, u)[0], planner.terminal_only, unroll
+            )
 
         u = mpc._sample_u(key, bounds, planner, grippers.dtype)
         u = u.at[0].set(mpc.unsquash(bounds, jnp.zeros((planner.horizon, 8), grippers.dtype)))  # the warm start
@@ -90,8 +86,10 @@ def elite_fn(controller: Controller, shooting_batch, scene_batch):
     if scene_batch is None:
         f = jax.vmap(one, in_axes=(None, 0, 0, 0, 0))
     else:
+
         def f(params, *scenes):
             return jax.lax.map(lambda s: one(params, *s), scenes, batch_size=scene_batch)
+
     return jax.jit(f)
 
 
@@ -110,8 +108,14 @@ def main():
     state = model_lib.initial_state(p, jnp.asarray(g_np, jnp.float32), t.MODEL.history)
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), state)
     whole_c = Controller(t.MODEL, params, t.PLANNER, t.BOUNDS, t.COST)
-    chunk_c = Controller(t.MODEL, params, dataclasses.replace(t.PLANNER, shooting_batch=SHOOTING_BATCH), t.BOUNDS,
-                         t.COST, scene_batch=SCENE_BATCH)
+    chunk_c = Controller(
+        t.MODEL,
+        params,
+        dataclasses.replace(t.PLANNER, shooting_batch=SHOOTING_BATCH),
+        t.BOUNDS,
+        t.COST,
+        scene_batch=SCENE_BATCH,
+    )
     el_whole = elite_fn(whole_c, None, None)
     el_chunk = elite_fn(whole_c, SHOOTING_BATCH, SCENE_BATCH)
     w = np.asarray(t.BOUNDS.weights, np.float64)
@@ -176,23 +180,39 @@ def main():
         pfloor_eps, pfloor_all, pswitch = 0.0, [], False
         for _ in range(args.perturbations):
             whole_c.params = jax.tree.map(
-                lambda x: x * (1 + 1e-7 * jnp.asarray(rng.normal(size=x.shape), x.dtype)), params)
+                lambda x: x * (1 + 1e-7 * jnp.asarray(rng.normal(size=x.shape), x.dtype)), params
+            )
             pert = whole_c.solve_batch(states, targets, keys)
             pfloor_all.append(act(pert.actions, whole.actions)[1])
             # a jump rather than a drift: another refined candidate won
-            pswitch = pswitch or bool(np.any(np.argmin(np.asarray(pert.refined_costs), -1)
-                                             != np.argmin(np.asarray(whole.refined_costs), -1)))
+            pswitch = pswitch or bool(
+                np.any(np.argmin(np.asarray(pert.refined_costs), -1) != np.argmin(np.asarray(whole.refined_costs), -1))
+            )
             pfloor_eps = max(pfloor_eps, pfloor_all[-1])
         whole_c.params = params
-        row.update(floor_actions_abs=floor_abs, floor_actions_eps=floor_eps, floor_cost_rel=floor_cost,
-                   floor_params_actions_eps=pfloor_eps, floor_params_actions_eps_each=pfloor_all,
-                   floor_params_candidate_switch=pswitch)
+        row.update(
+            floor_actions_abs=floor_abs,
+            floor_actions_eps=floor_eps,
+            floor_cost_rel=floor_cost,
+            floor_params_actions_eps=pfloor_eps,
+            floor_params_actions_eps_each=pfloor_all,
+            floor_params_candidate_switch=pswitch,
+        )
         rows.append(row)
         print(json.dumps(row), flush=True)
 
-    keys_max = ["shooting_cost_rel", "cost_rel", "refined_costs_rel", "actions_abs", "actions_eps",
-                "sample_costs_rel", "floor_actions_abs", "floor_actions_eps", "floor_cost_rel",
-                "floor_params_actions_eps"]
+    keys_max = [
+        "shooting_cost_rel",
+        "cost_rel",
+        "refined_costs_rel",
+        "actions_abs",
+        "actions_eps",
+        "sample_costs_rel",
+        "floor_actions_abs",
+        "floor_actions_eps",
+        "floor_cost_rel",
+        "floor_params_actions_eps",
+    ]
     summary = {k: max(r[k] for r in rows) for k in keys_max}
     summary.update(
         elites_equal_all=all(r["elites_equal"] for r in rows),

@@ -25,16 +25,12 @@ import argparse
 import json
 import os
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
-
-
-from soijax.planning.mpc import feasible_actions, plan, trajectory_cost, unsquash
-
+import numpy as np
 from _common import load_test_module
 
+from soijax.planning.mpc import feasible_actions, plan, trajectory_cost, unsquash
 
 t = load_test_module("test_planner")
 
@@ -49,8 +45,11 @@ def main():
     w, eps = np.asarray(t.BOUNDS.weights, np.float64), t.BOUNDS.eps
     g0 = jnp.asarray(t.GRIPPERS)
     warm = jnp.zeros((t.GRIP_T, 8))
-    jitted = jax.jit(lambda g, target, key, warm: plan(t.grip_dynamics, t.grip_cost, g, g, target, key, t.GRIP_CONFIG,
-                                                       t.BOUNDS, warm))
+    jitted = jax.jit(
+        lambda g, target, key, warm: plan(
+            t.grip_dynamics, t.grip_cost, g, g, target, key, t.GRIP_CONFIG, t.BOUNDS, warm
+        )
+    )
 
     def rel(a, b):
         a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -67,8 +66,12 @@ def main():
             target, key = t.ADVERSARIAL["far_apart"][0], jax.random.PRNGKey(3)
         else:
             d = rng.choice([rng.uniform(0.5, 1.5), rng.uniform(-0.1, 0.08)])
-            target = t._target_at_distance(d, direction=rng.normal(size=3), centre=rng.normal(size=3) * 0.05 + [0, 0, 0.5],
-                                           yaw=rng.uniform(-1, 1, size=2))
+            target = t._target_at_distance(
+                d,
+                direction=rng.normal(size=3),
+                centre=rng.normal(size=3) * 0.05 + [0, 0, 0.5],
+                yaw=rng.uniform(-1, 1, size=2),
+            )
             key = jax.random.PRNGKey(100 + seed)
         target = jnp.asarray(target)
         r1 = jitted(g0, target, key, warm)
@@ -78,9 +81,15 @@ def main():
         for _ in range(args.perturbations):
             noisy = target * (1 + 1e-7 * jnp.asarray(rng.normal(size=target.shape), jnp.float32))
             floor = max(floor, act(jitted(g0, noisy, key, warm).actions, r1.actions)[1])
-        row = dict(seed=seed, shooting_cost_rel=rel(r3.shooting_cost, r1.shooting_cost), cost_rel=rel(r3.cost, r1.cost),
-                   actions_abs=a_abs, actions_eps=a_eps, floor_actions_eps=floor,
-                   actions_bitwise=np.asarray(r3.actions).tobytes() == np.asarray(r1.actions).tobytes())
+        row = dict(
+            seed=seed,
+            shooting_cost_rel=rel(r3.shooting_cost, r1.shooting_cost),
+            cost_rel=rel(r3.cost, r1.cost),
+            actions_abs=a_abs,
+            actions_eps=a_eps,
+            floor_actions_eps=floor,
+            actions_bitwise=np.asarray(r3.actions).tobytes() == np.asarray(r1.actions).tobytes(),
+        )
         rows.append(row)
         print(json.dumps(row), flush=True)
 
@@ -99,8 +108,12 @@ def main():
             g64 = g64 + a.reshape(2, 4)
             poses.append(g64)
             c64 += np.sum(np.array([1.0, 1.0, 1.0, 0.01]) * (g64 - target) ** 2)
-        cost_rows[name] = dict(vs_trajectory_cost=rel(res.cost, j), vs_loop=rel(res.cost, c), vs_f64=rel(res.cost, c64),
-                               grippers_abs=float(np.abs(np.asarray(res.grippers, np.float64) - np.stack(poses)).max()))
+        cost_rows[name] = dict(
+            vs_trajectory_cost=rel(res.cost, j),
+            vs_loop=rel(res.cost, c),
+            vs_f64=rel(res.cost, c64),
+            grippers_abs=float(np.abs(np.asarray(res.grippers, np.float64) - np.stack(poses)).max()),
+        )
         print(name, json.dumps(cost_rows[name]), flush=True)
 
     # the warm start's round trip on the linear problems
@@ -109,17 +122,26 @@ def main():
         lq = t.LQ(seed)
         if not np.all(np.linalg.norm(lq.a_star * w, axis=1) < 0.5 * eps):  # the test's premise
             continue
-        back = feasible_actions(t.BOUNDS, jnp.asarray(lq.grippers), unsquash(t.BOUNDS, jnp.asarray(lq.a_star, jnp.float32)))
+        back = feasible_actions(
+            t.BOUNDS, jnp.asarray(lq.grippers), unsquash(t.BOUNDS, jnp.asarray(lq.a_star, jnp.float32))
+        )
         trip.append(float(np.abs(np.asarray(back[0], np.float64) - lq.a_star).max()))
     print("round trip abs", trip, flush=True)
 
-    summary = {k: max(r[k] for r in rows) for k in ("shooting_cost_rel", "cost_rel", "actions_abs", "actions_eps",
-                                                   "floor_actions_eps")}
-    summary.update(actions_bitwise_seeds=sum(r["actions_bitwise"] for r in rows), seeds=len(rows),
-                   cost_max={k: max(v[k] for v in cost_rows.values()) for k in next(iter(cost_rows.values()))},
-                   round_trip_abs_max=max(trip), round_trip_abs_test=trip[0],
-                   xla_flags=os.environ.get("XLA_FLAGS", ""), affinity=len(os.sched_getaffinity(0)),
-                   jax=jax.__version__)
+    summary = {
+        k: max(r[k] for r in rows)
+        for k in ("shooting_cost_rel", "cost_rel", "actions_abs", "actions_eps", "floor_actions_eps")
+    }
+    summary.update(
+        actions_bitwise_seeds=sum(r["actions_bitwise"] for r in rows),
+        seeds=len(rows),
+        cost_max={k: max(v[k] for v in cost_rows.values()) for k in next(iter(cost_rows.values()))},
+        round_trip_abs_max=max(trip),
+        round_trip_abs_test=trip[0],
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        affinity=len(os.sched_getaffinity(0)),
+        jax=jax.__version__,
+    )
     print("SUMMARY", json.dumps(summary, indent=1))
     if args.json:
         with open(args.json, "w") as f:

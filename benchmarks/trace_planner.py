@@ -52,10 +52,15 @@ def kernel_events(trace: dict):
 def kernel_kind(name: str) -> str:
     """A coarse class of a GPU kernel from its name (XLA's fusion names, cuBLAS/CUTLASS names)."""
     n = name.lower()
-    for kind, keys in (("matmul", ("gemm", "xmma", "cutlass", "cublas", "dot")), ("scatter", ("scatter",)),
-                       ("sort/top-k", ("sort", "topk", "top_k")), ("reduce", ("reduce", "reduction")),
-                       ("copy/memset", ("memcpy", "memset", "copy")), ("concatenate/pad", ("concatenate", "pad")),
-                       ("elementwise", ("loop_", "input_", "fusion"))):
+    for kind, keys in (
+        ("matmul", ("gemm", "xmma", "cutlass", "cublas", "dot")),
+        ("scatter", ("scatter",)),
+        ("sort/top-k", ("sort", "topk", "top_k")),
+        ("reduce", ("reduce", "reduction")),
+        ("copy/memset", ("memcpy", "memset", "copy")),
+        ("concatenate/pad", ("concatenate", "pad")),
+        ("elementwise", ("loop_", "input_", "fusion")),
+    ):
         if any(k in n for k in keys):
             return kind
     return "other"
@@ -81,8 +86,15 @@ def main(argv=None) -> None:
             jax.block_until_ready(solve(jax.random.PRNGKey(1 + i)).actions)
             walls.append((time.perf_counter() - t0) * 1e3)
     files = glob.glob(os.path.join(d, "**", "*perfetto_trace.json.gz"), recursive=True)
-    out = {"config": cfg, "linesearch": args.linesearch, "variant": variant, "wall_ms": walls, "device": jax.devices()[0].device_kind,
-           "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    out = {
+        "config": cfg,
+        "linesearch": args.linesearch,
+        "variant": variant,
+        "wall_ms": walls,
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
     if files:
         with gzip.open(files[0], "rt") as f:
             trace = json.load(f)
@@ -96,14 +108,19 @@ def main(argv=None) -> None:
         for name, (count, dur) in by_name.items():
             kinds[kernel_kind(name)][0] += count / args.solves
             kinds[kernel_kind(name)][1] += dur / 1e3 / args.solves
-        out.update({
-            "trace_lines": lines,
-            "kernels_per_solve": len(evs) / args.solves,
-            "gpu_busy_ms_per_solve": busy_ms / args.solves,
-            "by_kind": {k: {"kernels": v[0], "ms": v[1]} for k, v in sorted(kinds.items(), key=lambda kv: -kv[1][1])},
-            "top_kernels": sorted(([k, v[0] / args.solves, v[1] / 1e3 / args.solves] for k, v in by_name.items()),
-                                  key=lambda r: -r[2])[:25],
-        })
+        out.update(
+            {
+                "trace_lines": lines,
+                "kernels_per_solve": len(evs) / args.solves,
+                "gpu_busy_ms_per_solve": busy_ms / args.solves,
+                "by_kind": {
+                    k: {"kernels": v[0], "ms": v[1]} for k, v in sorted(kinds.items(), key=lambda kv: -kv[1][1])
+                },
+                "top_kernels": sorted(
+                    ([k, v[0] / args.solves, v[1] / 1e3 / args.solves] for k, v in by_name.items()), key=lambda r: -r[2]
+                )[:25],
+            }
+        )
     else:
         out["error"] = f"no perfetto trace under {d}"
     print(json.dumps({k: v for k, v in out.items() if k != "top_kernels"}, indent=1))

@@ -41,36 +41,49 @@ def summary(ckpt: str) -> dict:
     seconds = [h["seconds"] for h in history]
     epochs = extra["train_config"]["epochs"]
     return {
-        "epochs_done": len(history), "epochs": epochs, "complete": complete and len(history) == epochs,
-        "best_epoch": extra["epoch"], "best_val": extra["val_loss"], "seconds": sum(seconds),
+        "epochs_done": len(history),
+        "epochs": epochs,
+        "complete": complete and len(history) == epochs,
+        "best_epoch": extra["epoch"],
+        "best_val": extra["val_loss"],
+        "seconds": sum(seconds),
         # the first epoch holds the compile; the others give the steady rate
         "first_epoch_s": seconds[0] if seconds else None,
         "epoch_s_median": sorted(seconds[1:])[len(seconds[1:]) // 2] if len(seconds) > 1 else None,
-        "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
         "date": datetime.date.today().isoformat(),
-        "train_config": extra["train_config"], "dataset_fingerprint": extra["dataset_fingerprint"],
+        "train_config": extra["train_config"],
+        "dataset_fingerprint": extra["dataset_fingerprint"],
     }
 
 
 def sinkhorn_iterations(train_config: dict) -> int:
     """The loss's Sinkhorn iterations: under ``cost`` now, a top-level field in summaries written
     before the cost was its own configuration (``gpu_runs/train_summary.json``)."""
-    return train_config["cost"]["sinkhorn_iterations"] if "cost" in train_config \
-        else train_config["sinkhorn_iterations"]
+    return (
+        train_config["cost"]["sinkhorn_iterations"] if "cost" in train_config else train_config["sinkhorn_iterations"]
+    )
 
 
 def write_results(r: dict) -> None:
     t = r["train_config"]
-    text = (f"{r.get('dataset_note', 'dataset')}; Adam {t['learning_rate']:g}, batch {t['batch_size']}, "
-            f"{t['epochs']} epochs, Sinkhorn {sinkhorn_iterations(t)} it., K={t['rollout_steps']}")
+    text = (
+        f"{r.get('dataset_note', 'dataset')}; Adam {t['learning_rate']:g}, batch {t['batch_size']}, "
+        f"{t['epochs']} epochs, Sinkhorn {sinkhorn_iterations(t)} it., K={t['rollout_steps']}"
+    )
     if r["complete"]:
         total = f"{r['seconds']:.1f}"
     else:  # the epochs not timed at the rate of the timed ones after the first
         total = f"≈ {r['first_epoch_s'] + (r['epochs'] - 1) * r['epoch_s_median']:.0f} (est.)"
-    record_row(SECTION, HEADER, f"| {text} | {r['device']} |",
-               f" {r['epochs_done']} of {r['epochs']} | {r['seconds']:.1f} | {r['first_epoch_s']:.1f} | "
-               f"{r['epoch_s_median']:.2f} | {total} | {r['best_val']:.3e} ({r['best_epoch']}) | {r['jax']} | "
-               f"{r.get('date', '')} |\n")
+    record_row(
+        SECTION,
+        HEADER,
+        f"| {text} | {r['device']} |",
+        f" {r['epochs_done']} of {r['epochs']} | {r['seconds']:.1f} | {r['first_epoch_s']:.1f} | "
+        f"{r['epoch_s_median']:.2f} | {total} | {r['best_val']:.3e} ({r['best_epoch']}) | {r['jax']} | "
+        f"{r.get('date', '')} |\n",
+    )
 
 
 def main(argv=None) -> None:

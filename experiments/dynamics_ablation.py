@@ -35,10 +35,13 @@ from soijax.sim.objects import preset
 
 STUDIES = {
     # name -> (label, CostConfig overrides of the training loss, ModelConfig overrides)
-    "loss": [("CD", {"alpha": 1.0, "beta": 0.0}, {}), ("EMD", {"alpha": 0.0, "beta": 1.0}, {}),
-             ("0.2 CD + 0.8 EMD", {"alpha": 0.2, "beta": 0.8}, {}),
-             ("0.1 CD + 0.9 EMD", {"alpha": 0.1, "beta": 0.9}, {}),
-             ("0.15 CD + 0.85 EMD", {"alpha": 0.15, "beta": 0.85}, {})],
+    "loss": [
+        ("CD", {"alpha": 1.0, "beta": 0.0}, {}),
+        ("EMD", {"alpha": 0.0, "beta": 1.0}, {}),
+        ("0.2 CD + 0.8 EMD", {"alpha": 0.2, "beta": 0.8}, {}),
+        ("0.1 CD + 0.9 EMD", {"alpha": 0.1, "beta": 0.9}, {}),
+        ("0.15 CD + 0.85 EMD", {"alpha": 0.15, "beta": 0.85}, {}),
+    ],
     "history": [(f"h = {h}", {}, {"history": h}) for h in (1, 2, 3)],
 }
 
@@ -68,8 +71,16 @@ def main(argv=None) -> int:
     if args.data is None:
         obj = preset(args.object)
         data_dir = out / f"data_{args.object}_{args.episodes}x{args.actions}"
-        gcfg = GenerateConfig(n_episodes=args.episodes, actions_per_episode=args.actions, n_particles=args.particles,
-                              seed=args.seed, loop=obj.loop, sim=obj.sim, bounds=obj.bounds, object=obj.name)
+        gcfg = GenerateConfig(
+            n_episodes=args.episodes,
+            actions_per_episode=args.actions,
+            n_particles=args.particles,
+            seed=args.seed,
+            loop=obj.loop,
+            sim=obj.sim,
+            bounds=obj.bounds,
+            object=obj.name,
+        )
         generate(gcfg, str(data_dir), progress=not args.quiet)  # resumes / reuses a finished directory
     else:
         data_dir = Path(args.data)
@@ -77,8 +88,9 @@ def main(argv=None) -> int:
     particles, grippers, actions = (np.asarray(a) for a in ds.action_frames())
     rng = np.random.default_rng(args.seed)
     base_t = TrainConfig(epochs=args.epochs, seed=args.seed)
-    pairs = ev.sample_test_windows(particles.shape[0], particles.shape[1], args.horizon, base_t.split, args.seed,
-                                   args.windows, rng)
+    pairs = ev.sample_test_windows(
+        particles.shape[0], particles.shape[1], args.horizon, base_t.split, args.seed, args.windows, rng
+    )
     results = {}
     for label, cost_over, m_over in STUDIES[args.study]:
         mcfg, tcfg = variant_configs(base_t, args.hidden, cost_over, m_over)
@@ -87,29 +99,51 @@ def main(argv=None) -> int:
         done = ckpt.exists() and not resume_path(ckpt).exists()
         if done:  # a finished run of the same settings is reused, not retrained
             ck = load_checkpoint(ckpt)
-            same = ck.extra.get("train_config") == json.loads(json.dumps(dataclasses.asdict(tcfg))) \
+            same = (
+                ck.extra.get("train_config") == json.loads(json.dumps(dataclasses.asdict(tcfg)))
                 and ck.model_config == mcfg
+            )
             done = same and ck.extra.get("dataset") == str(data_dir)
         if not done:
             print(f"[{args.study}] training {label}", file=sys.stderr)
             # the dataset's scene goes into the checkpoint, so that a variant can run the demo
-            train(particles, grippers, actions, mcfg, tcfg, checkpoint=ckpt, progress=not args.quiet,
-                  extra={"dataset": str(data_dir)}, scene=ds.scene)
+            train(
+                particles,
+                grippers,
+                actions,
+                mcfg,
+                tcfg,
+                checkpoint=ckpt,
+                progress=not args.quiet,
+                extra={"dataset": str(data_dir)},
+                scene=ds.scene,
+            )
         ck = load_checkpoint(ckpt)
         m = ev.evaluate_model(mcfg, ck.params, particles, grippers, actions, pairs, args.horizon)
-        results[label] = {"metrics": m.tolist(), "best_epoch": ck.extra["epoch"], "val_loss": ck.extra["val_loss"],
-                          "train_config": dataclasses.asdict(tcfg), "model_config": dataclasses.asdict(mcfg)}
-        print(f"[{args.study}] {label}: one-step CD {m[:, 0, 0].mean():.3f} EMD {m[:, 0, 1].mean():.3f} "
-              f"GD {m[:, 0, 2].mean():.3f} cm", file=sys.stderr)
+        results[label] = {
+            "metrics": m.tolist(),
+            "best_epoch": ck.extra["epoch"],
+            "val_loss": ck.extra["val_loss"],
+            "train_config": dataclasses.asdict(tcfg),
+            "model_config": dataclasses.asdict(mcfg),
+        }
+        print(
+            f"[{args.study}] {label}: one-step CD {m[:, 0, 0].mean():.3f} EMD {m[:, 0, 1].mean():.3f} "
+            f"GD {m[:, 0, 2].mean():.3f} cm",
+            file=sys.stderr,
+        )
     m = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
     results["no motion (reference)"] = {"metrics": m.tolist(), "best_epoch": "-", "val_loss": None}
-    md = (f"# Dynamics study: {args.study}\n\n{args.episodes} episodes × {args.actions} actions ({args.object}), "
-          f"{args.particles} particles, hidden {args.hidden}, {args.epochs} epochs, seed {args.seed}, "
-          f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, {datetime.date.today().isoformat()}; "
-          f"horizon {args.horizon}.\n\n" + ev.metrics_table(args.study, results, len(pairs)))
+    md = (
+        f"# Dynamics study: {args.study}\n\n{args.episodes} episodes × {args.actions} actions ({args.object}), "
+        f"{args.particles} particles, hidden {args.hidden}, {args.epochs} epochs, seed {args.seed}, "
+        f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, {datetime.date.today().isoformat()}; "
+        f"horizon {args.horizon}.\n\n" + ev.metrics_table(args.study, results, len(pairs))
+    )
     (out / f"{args.study}.md").write_text(md)
-    (out / f"{args.study}.json").write_text(json.dumps({"args": vars(args), "dataset": str(data_dir),
-                                                        "windows": pairs.tolist(), "results": results}))
+    (out / f"{args.study}.json").write_text(
+        json.dumps({"args": vars(args), "dataset": str(data_dir), "windows": pairs.tolist(), "results": results})
+    )
     ev.horizon_png(results, out / f"{args.study}_horizon.png")
     print(md)
     return 0

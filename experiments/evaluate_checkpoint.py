@@ -39,25 +39,36 @@ def main(argv=None) -> int:
     particles, grippers, actions = (np.asarray(a) for a in ds.action_frames())
     split = tuple(ck.extra.get("train_config", {}).get("split", (0.7, 0.15, 0.15)))
     seed = ck.extra.get("train_config", {}).get("seed", args.seed)
-    pairs = ev.sample_test_windows(particles.shape[0], particles.shape[1], args.horizon, split, seed, args.windows,
-                                   np.random.default_rng(args.seed))
+    pairs = ev.sample_test_windows(
+        particles.shape[0],
+        particles.shape[1],
+        args.horizon,
+        split,
+        seed,
+        args.windows,
+        np.random.default_rng(args.seed),
+    )
     results = {}
     m = ev.evaluate_model(ck.model_config, ck.params, particles, grippers, actions, pairs, args.horizon)
-    results[args.label] = {"metrics": m.tolist(), "best_epoch": ck.extra.get("epoch", "-"),
-                           "val_loss": ck.extra.get("val_loss")}
+    results[args.label] = {
+        "metrics": m.tolist(),
+        "best_epoch": ck.extra.get("epoch", "-"),
+        "val_loss": ck.extra.get("val_loss"),
+    }
     ref = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
     results["no motion (reference)"] = {"metrics": ref.tolist(), "best_epoch": "-", "val_loss": None}
     c = ck.model_config
-    md = (f"# {args.label}\n\nCheckpoint `{args.checkpoint}` (hidden {c.hidden}, {c.propagation_steps} "
-          f"message-passing steps, h={c.history}; trained on `{ck.extra.get('dataset', '?')}`), evaluated on the "
-          f"test split of `{args.dataset}` ({particles.shape[0]} episodes, {particles.shape[2]} particles); "
-          f"horizon {args.horizon}; device {jax.devices()[0].device_kind}, jax {jax.__version__}, "
-          f"{datetime.date.today().isoformat()}.\n\n" + ev.metrics_table("model", results, len(pairs)))
+    md = (
+        f"# {args.label}\n\nCheckpoint `{args.checkpoint}` (hidden {c.hidden}, {c.propagation_steps} "
+        f"message-passing steps, h={c.history}; trained on `{ck.extra.get('dataset', '?')}`), evaluated on the "
+        f"test split of `{args.dataset}` ({particles.shape[0]} episodes, {particles.shape[2]} particles); "
+        f"horizon {args.horizon}; device {jax.devices()[0].device_kind}, jax {jax.__version__}, "
+        f"{datetime.date.today().isoformat()}.\n\n" + ev.metrics_table("model", results, len(pairs))
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".md").write_text(md)
-    out.with_suffix(".json").write_text(json.dumps({"args": vars(args), "windows": pairs.tolist(),
-                                                    "results": results}))
+    out.with_suffix(".json").write_text(json.dumps({"args": vars(args), "windows": pairs.tolist(), "results": results}))
     ev.horizon_png(results, out.with_name(out.name + "_horizon.png"))
     print(md)
     return 0

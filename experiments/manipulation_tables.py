@@ -60,16 +60,31 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Dict, List, NamedTuple
+from typing import Dict, List, NamedTuple
 
 import jax
 import numpy as np
 
 from soijax.tasks import trials as trials_lib
-from soijax.tasks.evaluation import (EvaluateConfig, build_controller, default_model, evaluate, format_summary,
-                                     read_log, summarize)
-from soijax.tasks.experiment import (add_planner_args, base_planner, clean, device_kind, enable_cache, model_path,
-                                     parse_models, planning_cost)
+from soijax.tasks.evaluation import (
+    EvaluateConfig,
+    build_controller,
+    default_model,
+    evaluate,
+    format_summary,
+    read_log,
+    summarize,
+)
+from soijax.tasks.experiment import (
+    add_planner_args,
+    base_planner,
+    clean,
+    device_kind,
+    enable_cache,
+    model_path,
+    parse_models,
+    planning_cost,
+)
 
 OBJECT_LABELS = {"bag": "Bag", "collar": "Collar", "hem": "Hem"}
 CATEGORY_LABELS = {"LO": "Long Oval (LO)", "RO": "Round Oval (RO)", "SO": "Short Oval (SO)"}
@@ -104,8 +119,11 @@ METHODS: Dict[str, Method] = {
     "vs": Method("VS", controller="vs"),
 }
 # the paper's rows, in its order, for each table ("--method paper")
-PAPER_METHODS = {"preserve-bag": ["msm", "fem", "gnn"], "preserve-objects": ["vs", "msm", "fem", "gdoom", "gnn"],
-                 "servo": ["vs", "msm", "fem", "gdoom", "gnn"]}
+PAPER_METHODS = {
+    "preserve-bag": ["msm", "fem", "gnn"],
+    "preserve-objects": ["vs", "msm", "fem", "gdoom", "gnn"],
+    "servo": ["vs", "msm", "fem", "gdoom", "gnn"],
+}
 
 
 # ----------------------------------------------------------------------------- the paper's numbers
@@ -115,36 +133,54 @@ PAPER_METHODS = {"preserve-bag": ["msm", "fem", "gnn"], "preserve-objects": ["vs
 PAPER = {
     "preserve-bag": {
         "caption": "the paper's Table (tab_soi_perserve): mean hybrid distance error (cm) for shape preserving "
-                   "on the real fabric bag, 60 trials a shape; no success rates given",
+        "on the real fabric bag, 60 trials a shape; no success rates given",
         "columns": ["LO", "RO", "SO"],
-        "rows": {"MSM": ["2.63 ± 0.31", "2.82 ± 0.38", "2.94 ± 0.41"],
-                 "FEM": ["1.96 ± 0.27", "2.13 ± 0.36", "2.42 ± 0.38"],
-                 "Ours": ["1.69 ± 0.18", "1.84 ± 0.22", "2.08 ± 0.21"]},
+        "rows": {
+            "MSM": ["2.63 ± 0.31", "2.82 ± 0.38", "2.94 ± 0.41"],
+            "FEM": ["1.96 ± 0.27", "2.13 ± 0.36", "2.42 ± 0.38"],
+            "Ours": ["1.69 ± 0.18", "1.84 ± 0.22", "2.08 ± 0.21"],
+        },
     },
     "preserve-objects": {
         "caption": "the paper's Table (tab_soi_preserve): shape preserving on the real objects: bag opening rim "
-                   "(180 trials), soft T-shirt collar (60), stiff T-shirt bottom hem (60)",
-        "columns": ["Bag HD error", "Bag success", "Collar HD error", "Collar success", "Hem HD error",
-                    "Hem success", "Total success"],
-        "rows": {"VS": ["3.20 ± 0.20", "71.11 %", "3.41 ± 0.21", "76.67 %", "3.28 ± 0.29", "68.33 %", "71.67 %"],
-                 "MSM": ["2.80 ± 0.37", "73.89 %", "2.48 ± 0.40", "71.67 %", "3.06 ± 0.48", "65.00 %", "71.67 %"],
-                 "FEM": ["2.17 ± 0.34", "83.33 %", "2.23 ± 0.33", "80.00 %", "2.64 ± 0.38", "86.67 %", "83.33 %"],
-                 "G-DOOM": ["3.07 ± 0.32", "79.44 %", "2.64 ± 0.34", "75.00 %", "3.31 ± 0.43", "71.67 %",
-                            "77.00 %"],
-                 "Ours": ["1.86 ± 0.23", "98.33 %", "1.65 ± 0.27", "95.00 %", "2.43 ± 0.26", "86.67 %", "95.33 %"]},
+        "(180 trials), soft T-shirt collar (60), stiff T-shirt bottom hem (60)",
+        "columns": [
+            "Bag HD error",
+            "Bag success",
+            "Collar HD error",
+            "Collar success",
+            "Hem HD error",
+            "Hem success",
+            "Total success",
+        ],
+        "rows": {
+            "VS": ["3.20 ± 0.20", "71.11 %", "3.41 ± 0.21", "76.67 %", "3.28 ± 0.29", "68.33 %", "71.67 %"],
+            "MSM": ["2.80 ± 0.37", "73.89 %", "2.48 ± 0.40", "71.67 %", "3.06 ± 0.48", "65.00 %", "71.67 %"],
+            "FEM": ["2.17 ± 0.34", "83.33 %", "2.23 ± 0.33", "80.00 %", "2.64 ± 0.38", "86.67 %", "83.33 %"],
+            "G-DOOM": ["3.07 ± 0.32", "79.44 %", "2.64 ± 0.34", "75.00 %", "3.31 ± 0.43", "71.67 %", "77.00 %"],
+            "Ours": ["1.86 ± 0.23", "98.33 %", "1.65 ± 0.27", "95.00 %", "2.43 ± 0.26", "86.67 %", "95.33 %"],
+        },
     },
     "servo": {
         "caption": "the paper's Table (tab_soi_servo): shape servoing on the real objects: bag opening rim (its "
-                   "three cases, 180 trials), soft T-shirt collar (60), stiff T-shirt bottom hem (60); no "
-                   "per-case numbers given",
-        "columns": ["Bag HD error", "Bag success", "Collar HD error", "Collar success", "Hem HD error",
-                    "Hem success", "Total success"],
-        "rows": {"VS": ["3.76 ± 0.21", "68.89 %", "3.75 ± 0.19", "71.67 %", "3.84 ± 0.27", "70.00 %", "69.67 %"],
-                 "MSM": ["3.29 ± 0.45", "70.00 %", "2.94 ± 0.42", "66.67 %", "3.57 ± 0.47", "63.33 %", "68.00 %"],
-                 "FEM": ["2.70 ± 0.35", "78.89 %", "2.62 ± 0.37", "76.67 %", "2.88 ± 0.39", "80.00 %", "78.67 %"],
-                 "G-DOOM": ["3.48 ± 0.33", "75.56 %", "3.11 ± 0.37", "68.33 %", "3.87 ± 0.41", "66.67 %",
-                            "72.33 %"],
-                 "Ours": ["2.27 ± 0.24", "96.67 %", "1.87 ± 0.26", "91.67 %", "2.68 ± 0.29", "90.00 %", "94.33 %"]},
+        "three cases, 180 trials), soft T-shirt collar (60), stiff T-shirt bottom hem (60); no "
+        "per-case numbers given",
+        "columns": [
+            "Bag HD error",
+            "Bag success",
+            "Collar HD error",
+            "Collar success",
+            "Hem HD error",
+            "Hem success",
+            "Total success",
+        ],
+        "rows": {
+            "VS": ["3.76 ± 0.21", "68.89 %", "3.75 ± 0.19", "71.67 %", "3.84 ± 0.27", "70.00 %", "69.67 %"],
+            "MSM": ["3.29 ± 0.45", "70.00 %", "2.94 ± 0.42", "66.67 %", "3.57 ± 0.47", "63.33 %", "68.00 %"],
+            "FEM": ["2.70 ± 0.35", "78.89 %", "2.62 ± 0.37", "76.67 %", "2.88 ± 0.39", "80.00 %", "78.67 %"],
+            "G-DOOM": ["3.48 ± 0.33", "75.56 %", "3.11 ± 0.37", "68.33 %", "3.87 ± 0.41", "66.67 %", "72.33 %"],
+            "Ours": ["2.27 ± 0.24", "96.67 %", "1.87 ± 0.26", "91.67 %", "2.68 ± 0.29", "90.00 %", "94.33 %"],
+        },
     },
 }
 
@@ -192,14 +228,30 @@ class Runner:
         if m.controller == "vs":
             path, cost = "", planning_cost(a, None)
         else:
-            path = (model_path(obj, self.explicit, a.models, a.model_size) if m.model == "gnn"
-                    else default_model(obj, kind=m.model))
+            path = (
+                model_path(obj, self.explicit, a.models, a.model_size)
+                if m.model == "gnn"
+                else default_model(obj, kind=m.model)
+            )
             cost = planning_cost(a, load_model(path))
         planner = base_planner(a)
-        cfg = EvaluateConfig(task=task, object=obj, trials=a.trials, steps=a.steps, threshold=a.threshold,
-                             seed=a.seed, model=str(path), out=str(log), batch=a.batch, backend=a.backend,
-                             solver=a.solver, perception=a.perception, planner=planner, cost=cost,
-                             controller=m.controller)
+        cfg = EvaluateConfig(
+            task=task,
+            object=obj,
+            trials=a.trials,
+            steps=a.steps,
+            threshold=a.threshold,
+            seed=a.seed,
+            model=str(path),
+            out=str(log),
+            batch=a.batch,
+            backend=a.backend,
+            solver=a.solver,
+            perception=a.perception,
+            planner=planner,
+            cost=cost,
+            controller=m.controller,
+        )
         key = (method, obj, str(path), planner, cost)
         if key not in self.controllers:
             self.controllers[key] = build_controller(cfg)[0]
@@ -213,18 +265,38 @@ class Runner:
         # the wall time of every call that ran trials into this log (a log made anew drops the old ones)
         calls = [c for c in _read_calls(log) if c.get("log_created") == header["created"]]
         if res.ran:
-            calls.append({"wall_s": round(wall, 2), "ran": res.ran, "device": device_kind(),
-                          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                          "log_created": header["created"]})
+            calls.append(
+                {
+                    "wall_s": round(wall, 2),
+                    "ran": res.ran,
+                    "device": device_kind(),
+                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                    "log_created": header["created"],
+                }
+            )
             _calls_path(log).write_text(json.dumps(calls, indent=1))
         print(f"[{METHODS[method].label}] {format_summary(res.summary)}")
-        out = {"method": method, "object": obj, "task": task, "log": str(log), "records": res.records,
-               "summary": res.summary, "config": dataclasses.asdict(cfg), "run_config": header["config"],
-               "model": {"path": header["model"]["path"], "sha256": header["model"]["sha256"],
-                         "config": header["model"]["config"]},
-               "log_runs": full["runs"], "calls": calls, "wall_s": round(sum(c["wall_s"] for c in calls), 2),
-               "ran_this_call": res.ran, "wall_s_this_call": round(wall, 2),
-               "device": full["runs"][-1]["device"] if full["runs"] else device_kind()}
+        out = {
+            "method": method,
+            "object": obj,
+            "task": task,
+            "log": str(log),
+            "records": res.records,
+            "summary": res.summary,
+            "config": dataclasses.asdict(cfg),
+            "run_config": header["config"],
+            "model": {
+                "path": header["model"]["path"],
+                "sha256": header["model"]["sha256"],
+                "config": header["model"]["config"],
+            },
+            "log_runs": full["runs"],
+            "calls": calls,
+            "wall_s": round(sum(c["wall_s"] for c in calls), 2),
+            "ran_this_call": res.ran,
+            "wall_s_this_call": round(wall, 2),
+            "device": full["runs"][-1]["device"] if full["runs"] else device_kind(),
+        }
         self.done[log] = out
         return out
 
@@ -236,16 +308,32 @@ class Runner:
             raise SystemExit(f"--from-logs: {log} is missing or has no header")
         records = [full["trials"][i] for i in sorted(full["trials"]) if i < self.args.trials]
         if len(records) < self.args.trials:
-            raise SystemExit(f"--from-logs: {log} holds {len(records)} of the {self.args.trials} trials; "
-                             f"run the table without --from-logs (where the log was made) to finish it")
+            raise SystemExit(
+                f"--from-logs: {log} holds {len(records)} of the {self.args.trials} trials; "
+                f"run the table without --from-logs (where the log was made) to finish it"
+            )
         calls = [c for c in _read_calls(log) if c.get("log_created") == header["created"]]
-        out = {"method": method, "object": obj, "task": task, "log": str(log), "records": records,
-               "summary": summarize(records), "config": header["config"], "run_config": header["config"],
-               "model": {"path": header["model"]["path"], "sha256": header["model"]["sha256"],
-                         "config": header["model"]["config"]},
-               "log_runs": full["runs"], "calls": calls, "wall_s": round(sum(c["wall_s"] for c in calls), 2),
-               "ran_this_call": 0, "wall_s_this_call": 0.0,
-               "device": full["runs"][-1]["device"] if full["runs"] else "?"}
+        out = {
+            "method": method,
+            "object": obj,
+            "task": task,
+            "log": str(log),
+            "records": records,
+            "summary": summarize(records),
+            "config": header["config"],
+            "run_config": header["config"],
+            "model": {
+                "path": header["model"]["path"],
+                "sha256": header["model"]["sha256"],
+                "config": header["model"]["config"],
+            },
+            "log_runs": full["runs"],
+            "calls": calls,
+            "wall_s": round(sum(c["wall_s"] for c in calls), 2),
+            "ran_this_call": 0,
+            "wall_s_this_call": 0.0,
+            "device": full["runs"][-1]["device"] if full["runs"] else "?",
+        }
         self.done[log] = out
         return out
 
@@ -278,27 +366,72 @@ def md_table(header: List[str], rows: List[List[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-DETAIL_HEADER = ["Method", "Case", "Trials", "Success", "Mean HD error (successful), cm", "Median initial, cm",
-                 "Median final, cm", "Median final/initial", "Median shape error, cm", "Solve a step, ms (trials)"]
+DETAIL_HEADER = [
+    "Method",
+    "Case",
+    "Trials",
+    "Success",
+    "Mean HD error (successful), cm",
+    "Median initial, cm",
+    "Median final, cm",
+    "Median final/initial",
+    "Median shape error, cm",
+    "Solve a step, ms (trials)",
+]
 
 
 def detail_row(label: str, name: str, s: dict) -> List[str]:
     if not s.get("trials"):
         return [label, name, "0"] + ["—"] * (len(DETAIL_HEADER) - 3)
     shape = f"{s['median_shape_error_cm']:.2f}" if "median_shape_error_cm" in s else "—"
-    return [label, name, str(s["trials"]), f"{s['successes']}/{s['trials']} ({s['success_rate']:.1f} %)",
-            fmt_err(s), f"{s['median_initial_cm']:.2f}", f"{s['median_final_cm']:.2f}", f"{s['median_ratio']:.3f}",
-            shape, f"{s['solve_ms']:.0f} ({s['batch']})"]
+    return [
+        label,
+        name,
+        str(s["trials"]),
+        f"{s['successes']}/{s['trials']} ({s['success_rate']:.1f} %)",
+        fmt_err(s),
+        f"{s['median_initial_cm']:.2f}",
+        f"{s['median_final_cm']:.2f}",
+        f"{s['median_ratio']:.3f}",
+        shape,
+        f"{s['solve_ms']:.0f} ({s['batch']})",
+    ]
 
 
-CSV_COLUMNS = ["table", "method", "row", "kind", "object", "task", "perception", "trials", "successes",
-               "success_rate", "mean_cm", "std_cm", "median_initial_cm", "min_initial_cm", "median_final_cm",
-               "median_ratio", "median_shape_error_cm", "solve_ms", "batch", "scenes_per_s"]
+CSV_COLUMNS = [
+    "table",
+    "method",
+    "row",
+    "kind",
+    "object",
+    "task",
+    "perception",
+    "trials",
+    "successes",
+    "success_rate",
+    "mean_cm",
+    "std_cm",
+    "median_initial_cm",
+    "min_initial_cm",
+    "median_final_cm",
+    "median_ratio",
+    "median_shape_error_cm",
+    "solve_ms",
+    "batch",
+    "scenes_per_s",
+]
 
 
 def csv_row(table: str, method: str, row: str, kind: str, obj: str, task: str, perception: str, s: dict) -> dict:
-    out = {"table": table, "method": method, "row": row, "kind": kind, "object": obj, "task": task,
-           "perception": perception}
+    out = {
+        "table": table,
+        "method": method,
+        "row": row,
+        "kind": kind,
+        "object": obj,
+        "task": task,
+        "perception": perception,
+    }
     for k in CSV_COLUMNS[7:]:
         v = s.get(k, "")
         out[k] = "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else v
@@ -330,8 +463,10 @@ def build_tables(table: str, results: Dict[str, List[dict]], perception: str):
                 s = c["summary"]
                 cells.append(f"{fmt_err(s)} ({s['success_rate']:.1f} %)" if s.get("trials") else "—")
             body.append([METHODS[m].label] + cells)
-        md.append("Mean HD error (the episode-mean shape error over the successful trials, cm) ± std "
-                  "(success rate):\n\n" + md_table(header, body))
+        md.append(
+            "Mean HD error (the episode-mean shape error over the successful trials, cm) ± std "
+            "(success rate):\n\n" + md_table(header, body)
+        )
     else:
         for m in methods:
             groups = groups_of(table, results[m])
@@ -358,21 +493,37 @@ def build_tables(table: str, results: Dict[str, List[dict]], perception: str):
                 row += [fmt_err(g[name]), fmt_rate(g[name])]
             body.append(row + [fmt_rate(g["Total"])])
         what = "final hybrid distance to the target" if table == "servo" else "episode-mean shape error"
-        md.append(f"The paper's layout: mean HD error (the {what} over the successful trials, cm) ± std, and "
-                  f"success rate (final distance under the threshold); the bag's cases pooled, Total over all "
-                  f"trials:\n\n" + md_table(header, body))
+        md.append(
+            f"The paper's layout: mean HD error (the {what} over the successful trials, cm) ± std, and "
+            f"success rate (final distance under the threshold); the bag's cases pooled, Total over all "
+            f"trials:\n\n" + md_table(header, body)
+        )
     detail = []
     for m in methods:
         for c in results[m]:
             detail.append(detail_row(METHODS[m].label, case_name(c["object"], c["task"]), c["summary"]))
-            rows.append(csv_row(table, m, case_name(c["object"], c["task"]), "case", c["object"], c["task"],
-                                perception, c["summary"]))
-    md.append("Every case (medians over all trials; the error over the successful ones):\n\n"
-              + md_table(DETAIL_HEADER, detail))
+            rows.append(
+                csv_row(
+                    table,
+                    m,
+                    case_name(c["object"], c["task"]),
+                    "case",
+                    c["object"],
+                    c["task"],
+                    perception,
+                    c["summary"],
+                )
+            )
+    md.append(
+        "Every case (medians over all trials; the error over the successful ones):\n\n"
+        + md_table(DETAIL_HEADER, detail)
+    )
     paper = PAPER[table]
-    md.append(f"For comparison, {paper['caption']} (not comparable trial for trial: a real robot, real "
-              f"perception and the paper's own trial draws):\n\n"
-              + md_table(["Method (paper)"] + paper["columns"], [[k] + v for k, v in paper["rows"].items()]))
+    md.append(
+        f"For comparison, {paper['caption']} (not comparable trial for trial: a real robot, real "
+        f"perception and the paper's own trial draws):\n\n"
+        + md_table(["Method (paper)"] + paper["columns"], [[k] + v for k, v in paper["rows"].items()])
+    )
     # cases first, then groups, in the CSV
     rows.sort(key=lambda r: r["kind"] != "case")
     return "\n".join(md), rows, groups_json
@@ -398,19 +549,30 @@ def figure(path: Path, cases: List[dict], title: str) -> List[dict]:
     chosen = []
     ncol = max(1, len(cases))
     fig, axes = plt.subplots(2, ncol, figsize=(3.3 * ncol, 6.6), squeeze=False)
-    styles = [("start", "start_grippers", "o", "tab:gray"), ("target", "target_grippers", "s", "tab:green"),
-              ("final", "final_grippers", "^", "tab:red")]
+    styles = [
+        ("start", "start_grippers", "o", "tab:gray"),
+        ("target", "target_grippers", "s", "tab:green"),
+        ("final", "final_grippers", "^", "tab:red"),
+    ]
     for k, c in enumerate(cases):
         rec, why = representative(c["records"])
-        chosen.append({"object": c["object"], "task": c["task"], "index": rec["index"], "why": why,
-                       "initial_cm": rec["initial_cm"], "final_cm": rec["final_cm"], "error_cm": rec["error_cm"]})
+        chosen.append(
+            {
+                "object": c["object"],
+                "task": c["task"],
+                "index": rec["index"],
+                "why": why,
+                "initial_cm": rec["initial_cm"],
+                "final_cm": rec["final_cm"],
+                "error_cm": rec["error_cm"],
+            }
+        )
         for row, (i, j), view in ((0, (0, 1), "top"), (1, (0, 2), "side")):
             ax = axes[row, k]
             for name, gname, marker, color in styles:
                 p, g = np.asarray(rec[name]), np.asarray(rec[gname])
                 label = {"final": "achieved"}.get(name, name)
-                ax.plot(np.append(p[:, i], p[0, i]), np.append(p[:, j], p[0, j]), "-", lw=0.8, color=color,
-                        alpha=0.6)
+                ax.plot(np.append(p[:, i], p[0, i]), np.append(p[:, j], p[0, j]), "-", lw=0.8, color=color, alpha=0.6)
                 ax.plot(p[:, i], p[:, j], marker, ms=3, color=color, label=label, alpha=0.85)
                 ax.plot(g[:, i], g[:, j], "x", ms=8, mew=2, color=color)
             ax.set_aspect("equal", adjustable="datalim")
@@ -421,8 +583,11 @@ def figure(path: Path, cases: List[dict], title: str) -> List[dict]:
             ax.xaxis.set_major_locator(plt.MaxNLocator(5))
             if row == 0:
                 err = "" if c["task"].startswith("servo") else f", shape error {rec['error_cm']:.2f} cm"
-                ax.set_title(f"{c['object']} {c['task']}\ntrial {rec['index']} ({why})\n"
-                             f"{rec['initial_cm']:.2f} → {rec['final_cm']:.2f} cm{err}", fontsize=8)
+                ax.set_title(
+                    f"{c['object']} {c['task']}\ntrial {rec['index']} ({why})\n"
+                    f"{rec['initial_cm']:.2f} → {rec['final_cm']:.2f} cm{err}",
+                    fontsize=8,
+                )
             else:
                 ax.set_title("side view", fontsize=8)
     axes[0, 0].legend(loc="upper left", fontsize=7)
@@ -435,8 +600,10 @@ def figure(path: Path, cases: List[dict], title: str) -> List[dict]:
 
 
 def describe_planner(p: dict) -> str:
-    return (f"horizon {p['horizon']}, {p['samples']} samples, {p['refine']} refined by {p['lbfgs_steps']} "
-            f"L-BFGS steps ({p['linesearch']} line search)")
+    return (
+        f"horizon {p['horizon']}, {p['samples']} samples, {p['refine']} refined by {p['lbfgs_steps']} "
+        f"L-BFGS steps ({p['linesearch']} line search)"
+    )
 
 
 def _shown(path: str) -> str:
@@ -463,24 +630,32 @@ def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
             models.setdefault(f"{m}/{c['object']}", c["model"])
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     cfg0 = first[0]["run_config"]  # as the log's header resolved it (backend, solver, batch)
-    model_line = "; ".join(f"{k}: `{_shown(v['path'])}` (sha256 {v['sha256'][:12]}…)" if v.get("path")
-                           else f"{k}: none (model-free)" for k, v in models.items())
+    model_line = "; ".join(
+        f"{k}: `{_shown(v['path'])}` (sha256 {v['sha256'][:12]}…)" if v.get("path") else f"{k}: none (model-free)"
+        for k, v in models.items()
+    )
     png = out / f"{table}{suffix}.png"
     device = first[0]["device"]  # where the trials ran (the log's), not where the table is written
-    title = (f"{TITLES[table]} ({METHODS[methods[0]].label}, perception {a.perception}, {a.trials} trials a case, "
-             f"{device})")
+    title = (
+        f"{TITLES[table]} ({METHODS[methods[0]].label}, perception {a.perception}, {a.trials} trials a case, {device})"
+    )
     chosen = figure(png, first, title)
-    md = (f"# {TITLES[table]}{'' if a.perception == 'none' else f' (perception: {a.perception})'}\n\n"
-          f"Simulation: {a.trials} trials a case, {a.steps} control step{'' if a.steps == 1 else 's'}, "
-          f"success threshold {100 * a.threshold:.1f} cm, seed {a.seed}, perception {a.perception}, simulator "
-          f"{cfg0['backend']}, {cfg0['batch']} trials at once, solver {cfg0.get('solver', 'batch')}; planner "
-          f"{describe_planner(cfg0['planner'])}, Sinkhorn iterations {cfg0['cost']['sinkhorn_iterations']}; "
-          f"models {model_line}; device {device}, jax "
-          f"{first[0]['log_runs'][-1]['jax'] if first[0]['log_runs'] else jax.__version__}, {date}. Made by `python experiments/manipulation_tables.py "
-          f"{' '.join(a.argv)}`; the per-case logs are in `{a.logs}`.\n\n" + body
-          + f"\nThe figure `{png.name}`: for each case, the " + "median-error successful trial (else the "
-          "median-final-distance one): start (grey), target (green) and achieved (red) loops, grippers as "
-          "crosses, from above and from the side.\n")
+    md = (
+        f"# {TITLES[table]}{'' if a.perception == 'none' else f' (perception: {a.perception})'}\n\n"
+        f"Simulation: {a.trials} trials a case, {a.steps} control step{'' if a.steps == 1 else 's'}, "
+        f"success threshold {100 * a.threshold:.1f} cm, seed {a.seed}, perception {a.perception}, simulator "
+        f"{cfg0['backend']}, {cfg0['batch']} trials at once, solver {cfg0.get('solver', 'batch')}; planner "
+        f"{describe_planner(cfg0['planner'])}, Sinkhorn iterations {cfg0['cost']['sinkhorn_iterations']}; "
+        f"models {model_line}; device {device}, jax "
+        f"{first[0]['log_runs'][-1]['jax'] if first[0]['log_runs'] else jax.__version__}, {date}. "
+        f"Made by `python experiments/manipulation_tables.py "
+        f"{' '.join(a.argv)}`; the per-case logs are in `{a.logs}`.\n\n"
+        + body
+        + f"\nThe figure `{png.name}`: for each case, the "
+        + "median-error successful trial (else the "
+        "median-final-distance one): start (grey), target (green) and achieved (red) loops, grippers as "
+        "crosses, from above and from the side.\n"
+    )
     (out / f"{table}{suffix}.md").write_text(md)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, lineterminator="\n")
@@ -488,12 +663,25 @@ def write_table(table: str, runner: Runner, methods: List[str]) -> dict:
     w.writerows(rows)
     (out / f"{table}{suffix}.csv").write_text(buf.getvalue())
     info = {
-        "table": table, "argv": a.argv, "args": {k: v for k, v in vars(a).items() if k != "argv"},
-        "seed": a.seed, "perception": a.perception, "device": device, "written_on": device_kind(),
-        "jax": jax.__version__, "date": date, "wall_s": round(time.time() - t0, 2), "models": models,
-        "methods": {m: {"label": METHODS[m].label,
-                        "cases": [{k: v for k, v in c.items() if k != "records"} for c in results[m]],
-                        "groups": groups.get(m, {})} for m in methods},
+        "table": table,
+        "argv": a.argv,
+        "args": {k: v for k, v in vars(a).items() if k != "argv"},
+        "seed": a.seed,
+        "perception": a.perception,
+        "device": device,
+        "written_on": device_kind(),
+        "jax": jax.__version__,
+        "date": date,
+        "wall_s": round(time.time() - t0, 2),
+        "models": models,
+        "methods": {
+            m: {
+                "label": METHODS[m].label,
+                "cases": [{k: v for k, v in c.items() if k != "records"} for c in results[m]],
+                "groups": groups.get(m, {}),
+            }
+            for m in methods
+        },
         "figure": {"path": png.name, "method": methods[0], "trials": chosen},
         "paper": PAPER[table],
     }
@@ -506,7 +694,7 @@ def table_methods(table: str, asked) -> List[str]:
     """The rows of ``table``: ``--method`` in the order given, ``paper`` expanded to the paper's rows."""
     out = []
     for m in asked or ["gnn"]:
-        for k in (PAPER_METHODS[table] if m == "paper" else [m]):
+        for k in PAPER_METHODS[table] if m == "paper" else [m]:
             if k not in out:
                 out.append(k)
     return out
@@ -516,9 +704,14 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--table", choices=sorted(TABLES) + ["all"], required=True)
-    ap.add_argument("--method", action="append", choices=sorted(METHODS) + ["paper"], default=None,
-                    help="a row of the tables (repeatable); paper: each table's rows in the paper (MSM, FEM and "
-                         "GNN; VS, MSM, FEM, G-DOOM and GNN); default: gnn")
+    ap.add_argument(
+        "--method",
+        action="append",
+        choices=sorted(METHODS) + ["paper"],
+        default=None,
+        help="a row of the tables (repeatable); paper: each table's rows in the paper (MSM, FEM and "
+        "GNN; VS, MSM, FEM, G-DOOM and GNN); default: gnn",
+    )
     ap.add_argument("--trials", type=int, default=60, help="trials a case (the paper: 60)")
     ap.add_argument("--steps", type=int, default=20, help="control steps a trial")
     ap.add_argument("--threshold", type=float, default=0.05, help="success threshold, m")
@@ -531,11 +724,18 @@ def main(argv=None) -> int:
     ap.add_argument("--logs", default=None, help="the per-case JSONL logs (default OUT/logs)")
     ap.add_argument("--batch", type=int, default=0, help="trials at once (0: all on an accelerator, 4 on a CPU)")
     ap.add_argument("--backend", choices=("auto", "mujoco", "mjx"), default="auto")
-    ap.add_argument("--solver", choices=("auto", "batch", "each"), default="auto",
-                    help="one batched solve a step, or a solve per trial (auto: batch on an accelerator)")
+    ap.add_argument(
+        "--solver",
+        choices=("auto", "batch", "each"),
+        default="auto",
+        help="one batched solve a step, or a solve per trial (auto: batch on an accelerator)",
+    )
     ap.add_argument("--fresh", action="store_true", help="start the cases' logs over")
-    ap.add_argument("--from-logs", action="store_true",
-                    help="run nothing: table the complete logs already in --logs (e.g. made on a GPU host)")
+    ap.add_argument(
+        "--from-logs",
+        action="store_true",
+        help="run nothing: table the complete logs already in --logs (e.g. made on a GPU host)",
+    )
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     add_planner_args(ap)
     args = ap.parse_args(argv)
@@ -543,7 +743,7 @@ def main(argv=None) -> int:
     args.logs = args.logs or str(Path(args.out) / "logs")
     enable_cache()
     runner = Runner(args)
-    for table in (sorted(TABLES, key=list(TABLES).index) if args.table == "all" else [args.table]):
+    for table in sorted(TABLES, key=list(TABLES).index) if args.table == "all" else [args.table]:
         write_table(table, runner, table_methods(table, args.method))
     return 0
 

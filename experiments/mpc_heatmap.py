@@ -51,8 +51,15 @@ import numpy as np
 
 from soijax.tasks import trials as trials_lib
 from soijax.tasks.evaluation import EvaluateConfig, check_scene, evaluate, file_digest, read_log
-from soijax.tasks.experiment import (add_planner_args, base_planner, clean, device_kind, enable_cache, model_path,
-                                     planning_cost)
+from soijax.tasks.experiment import (
+    add_planner_args,
+    base_planner,
+    clean,
+    device_kind,
+    enable_cache,
+    model_path,
+    planning_cost,
+)
 
 BUDGET_MS = 20.0
 PAPER_CHOICE = (6, 11)  # the paper's horizon and gradient steps
@@ -70,21 +77,36 @@ def settings_of(args, path: Path, planner, cost) -> dict:
     """What every cell shares; a json made with other settings is not resumed (the model by its
     sha256 alone: its path differs between machines)."""
     base = {k: v for k, v in dataclasses.asdict(planner).items() if k not in ("horizon", "lbfgs_steps")}
-    return {"object": args.object, "task": args.task, "trials": args.trials, "steps": args.steps,
-            "threshold": args.threshold, "seed": args.seed, "perception": args.perception,
-            "model_sha256": file_digest(path), "planner": base, "cost": cost.to_dict()}
+    return {
+        "object": args.object,
+        "task": args.task,
+        "trials": args.trials,
+        "steps": args.steps,
+        "threshold": args.threshold,
+        "seed": args.seed,
+        "perception": args.perception,
+        "model_sha256": file_digest(path),
+        "planner": base,
+        "cost": cost.to_dict(),
+    }
 
 
 def error_cell(records) -> dict:
     final = np.array([r["final_cm"] for r in records])
     ok = np.array([r["success"] for r in records], bool)
-    return {"trials": len(records), "successes": int(ok.sum()), "success_rate": 100.0 * ok.mean(),
-            "mean_final_cm": float(final.mean()), "std_final_cm": float(final.std()),
-            "mean_final_success_cm": float(final[ok].mean()) if ok.any() else float("nan"),
-            "std_final_success_cm": float(final[ok].std()) if ok.any() else float("nan"),
-            "median_final_cm": float(np.median(final)),
-            "mean_error_success_cm": float(np.mean([r["error_cm"] for r in records if r["success"]]))
-            if ok.any() else float("nan")}
+    return {
+        "trials": len(records),
+        "successes": int(ok.sum()),
+        "success_rate": 100.0 * ok.mean(),
+        "mean_final_cm": float(final.mean()),
+        "std_final_cm": float(final.std()),
+        "mean_final_success_cm": float(final[ok].mean()) if ok.any() else float("nan"),
+        "std_final_success_cm": float(final[ok].std()) if ok.any() else float("nan"),
+        "median_final_cm": float(np.median(final)),
+        "mean_error_success_cm": float(np.mean([r["error_cm"] for r in records if r["success"]]))
+        if ok.any()
+        else float("nan"),
+    }
 
 
 def time_solve(controller, trial, history: int, repeats: int) -> dict:
@@ -103,9 +125,16 @@ def time_solve(controller, trial, history: int, repeats: int) -> dict:
         t0 = time.perf_counter()
         jax.block_until_ready(controller.solve(state, target, key).actions)
         times.append(1e3 * (time.perf_counter() - t0))
-    return {"median_ms": statistics.median(times), "min_ms": min(times), "times_ms": [round(t, 3) for t in times],
-            "repeats": repeats, "compile_s": round(compile_s, 2), "device": device_kind(), "jax": jax.__version__,
-            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    return {
+        "median_ms": statistics.median(times),
+        "min_ms": min(times),
+        "times_ms": [round(t, 3) for t in times],
+        "repeats": repeats,
+        "compile_s": round(compile_s, 2),
+        "device": device_kind(),
+        "jax": jax.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
 
 
 def grid(cells: dict, horizons, steps, part: str, field: str) -> np.ndarray:
@@ -129,8 +158,12 @@ def outline(ax, inside: np.ndarray, color="white") -> None:
         for j in range(m):
             if not inside[i, j]:
                 continue
-            sides = ((-1, 0, ([j - .5, j + .5], [i - .5, i - .5])), (1, 0, ([j - .5, j + .5], [i + .5, i + .5])),
-                     (0, -1, ([j - .5, j - .5], [i - .5, i + .5])), (0, 1, ([j + .5, j + .5], [i - .5, i + .5])))
+            sides = (
+                (-1, 0, ([j - 0.5, j + 0.5], [i - 0.5, i - 0.5])),
+                (1, 0, ([j - 0.5, j + 0.5], [i + 0.5, i + 0.5])),
+                (0, -1, ([j - 0.5, j - 0.5], [i - 0.5, i + 0.5])),
+                (0, 1, ([j + 0.5, j + 0.5], [i - 0.5, i + 0.5])),
+            )
             for di, dj, seg in sides:
                 a, b = i + di, j + dj
                 if not (0 <= a < n and 0 <= b < m) or not inside[a, b]:
@@ -148,8 +181,10 @@ def figure(path: Path, cells: dict, horizons, steps, title: str) -> None:
     ms = grid(cells, horizons, steps, "timing", "median_ms")
     fast = np.nan_to_num(ms, nan=np.inf) < BUDGET_MS
     fig, axes = plt.subplots(1, 2, figsize=(5.2 + 0.8 * len(steps), 1.0 + 0.55 * len(horizons) + 1.2))
-    panels = ((axes[0], err, "mean final hybrid distance, all trials [cm]", "viridis"),
-              (axes[1], ms, "solve time, one scene [ms]", "magma"))
+    panels = (
+        (axes[0], err, "mean final hybrid distance, all trials [cm]", "viridis"),
+        (axes[1], ms, "solve time, one scene [ms]", "magma"),
+    )
     for ax, data, label, cmap in panels:
         masked = np.ma.masked_invalid(data)
         im = ax.imshow(masked, origin="lower", cmap=plt.get_cmap(cmap).with_extremes(bad="lightgrey"), aspect="auto")
@@ -169,15 +204,19 @@ def figure(path: Path, cells: dict, horizons, steps, title: str) -> None:
                     text += f"\n{rate[i, j]:.0f}%"
                 finite = masked.compressed()
                 mid = 0.5 * (finite.min() + finite.max()) if finite.size else 0
-                ax.text(j, i, text, ha="center", va="center", fontsize=7,
-                        color="black" if data[i, j] > mid else "white")
+                ax.text(
+                    j, i, text, ha="center", va="center", fontsize=7, color="black" if data[i, j] > mid else "white"
+                )
         outline(ax, fast)
         if PAPER_CHOICE[0] in horizons and PAPER_CHOICE[1] in steps:  # the paper's setting, dashed
             i, j = horizons.index(PAPER_CHOICE[0]), steps.index(PAPER_CHOICE[1])
-            ax.add_patch(plt.Rectangle((j - .45, i - .45), .9, .9, fill=False, ls="--", lw=1.2, ec="tab:cyan"))
+            ax.add_patch(plt.Rectangle((j - 0.45, i - 0.45), 0.9, 0.9, fill=False, ls="--", lw=1.2, ec="tab:cyan"))
     axes[0].set_title("error (cell: mean final distance, success rate)", fontsize=9)
-    axes[1].set_title(f"solve time (white outline: under {BUDGET_MS:.0f} ms; dashed: the paper's "
-                      f"{PAPER_CHOICE[0]}, {PAPER_CHOICE[1]})", fontsize=9)
+    axes[1].set_title(
+        f"solve time (white outline: under {BUDGET_MS:.0f} ms; dashed: the paper's "
+        f"{PAPER_CHOICE[0]}, {PAPER_CHOICE[1]})",
+        fontsize=9,
+    )
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -223,8 +262,12 @@ def main(argv=None) -> int:
     ap.add_argument("--logs", default=None, help="the cells' JSONL logs (default OUT/logs/heatmap)")
     ap.add_argument("--batch", type=int, default=0)
     ap.add_argument("--backend", choices=("auto", "mujoco", "mjx"), default="auto")
-    ap.add_argument("--solver", choices=("auto", "batch", "each"), default="auto",
-                    help="one batched solve a step, or a solve per trial (auto: batch on an accelerator)")
+    ap.add_argument(
+        "--solver",
+        choices=("auto", "batch", "each"),
+        default="auto",
+        help="one batched solve a step, or a solve per trial (auto: batch on an accelerator)",
+    )
     part = ap.add_mutually_exclusive_group()
     part.add_argument("--time-only", action="store_true")
     part.add_argument("--error-only", action="store_true")
@@ -250,8 +293,10 @@ def main(argv=None) -> int:
     if json_path.exists() and not args.fresh:
         old = json.loads(json_path.read_text())
         if old.get("settings") != json.loads(json.dumps(clean(settings))):
-            raise SystemExit(f"{json_path} was made with other settings (model, case, planner or cost); pass "
-                             f"--fresh to start it over, or another --out")
+            raise SystemExit(
+                f"{json_path} was made with other settings (model, case, planner or cost); pass "
+                f"--fresh to start it over, or another --out"
+            )
         state = old
     bounds = preset(args.object).bounds
     n = ckpt.scene.n_particles if ckpt.scene else 64
@@ -278,27 +323,55 @@ def main(argv=None) -> int:
                 trial = trials_lib.draw_trial(cfg_task(args), args.object, 0, args.seed, n)
                 cell["timing"] = time_solve(controller, trial, ckpt.model_config.history, args.repeats)
                 t = cell["timing"]
-                print(f"[h {h}, L-BFGS {s}] solve {t['median_ms']:.1f} ms (median of {t['repeats']}), "
-                      f"compile {t['compile_s']:.1f} s on {t['device']}")
+                print(
+                    f"[h {h}, L-BFGS {s}] solve {t['median_ms']:.1f} ms (median of {t['repeats']}), "
+                    f"compile {t['compile_s']:.1f} s on {t['device']}"
+                )
                 save()
             if need_err:
                 log = logs / f"{args.object}_{args.task.replace(':', '_')}_h{h}_l{s}.jsonl"
-                cfg = EvaluateConfig(task=args.task, object=args.object, trials=args.trials, steps=args.steps,
-                                     threshold=args.threshold, seed=args.seed, model=str(path), out=str(log),
-                                     batch=args.batch, backend=args.backend, solver=args.solver,
-                                     perception=args.perception, planner=planner, cost=cost)
+                cfg = EvaluateConfig(
+                    task=args.task,
+                    object=args.object,
+                    trials=args.trials,
+                    steps=args.steps,
+                    threshold=args.threshold,
+                    seed=args.seed,
+                    model=str(path),
+                    out=str(log),
+                    batch=args.batch,
+                    backend=args.backend,
+                    solver=args.solver,
+                    perception=args.perception,
+                    planner=planner,
+                    cost=cost,
+                )
                 t0 = time.time()
                 res = evaluate(cfg, progress=not args.quiet, fresh=args.fresh, echo=print, controller=controller)
-                cell["error"] = {**error_cell(res.records), "log": str(log), "device": device_kind(),
-                                 "wall_s": round(time.time() - t0, 2), "summary": res.summary,
-                                 "log_runs": read_log(log)["runs"]}
+                cell["error"] = {
+                    **error_cell(res.records),
+                    "log": str(log),
+                    "device": device_kind(),
+                    "wall_s": round(time.time() - t0, 2),
+                    "summary": res.summary,
+                    "log_runs": read_log(log)["runs"],
+                }
                 e = cell["error"]
-                print(f"[h {h}, L-BFGS {s}] final distance {e['mean_final_cm']:.2f} cm (all), "
-                      f"{e['mean_final_success_cm']:.2f} cm (successful), success {e['success_rate']:.0f} %")
+                print(
+                    f"[h {h}, L-BFGS {s}] final distance {e['mean_final_cm']:.2f} cm (all), "
+                    f"{e['mean_final_success_cm']:.2f} cm (successful), success {e['success_rate']:.0f} %"
+                )
                 save()
-    state["calls"].append({"argv": argv, "model": str(path), "device": device_kind(), "jax": jax.__version__,
-                           "wall_s": round(time.time() - t_all, 2),
-                           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")})
+    state["calls"].append(
+        {
+            "argv": argv,
+            "model": str(path),
+            "device": device_kind(),
+            "jax": jax.__version__,
+            "wall_s": round(time.time() - t_all, 2),
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        }
+    )
     save()
     # every cell of the json, this call's and earlier ones'
     horizons = sorted({c["horizon"] for c in state["cells"].values()})
@@ -316,34 +389,52 @@ def write_outputs(state: dict, out: Path, horizons, steps) -> None:
     timing_devices = sorted({c["timing"]["device"] for c in cells.values() if "timing" in c})
     error_devices = sorted({c["error"]["device"] for c in cells.values() if "error" in c})
     tdev = " / ".join(timing_devices) or "not timed"
-    title = (f"MPC horizon × L-BFGS steps: {st['object']} {st['task']}, {st['trials']} trials a cell; "
-             f"solve times on {tdev}")
+    title = (
+        f"MPC horizon × L-BFGS steps: {st['object']} {st['task']}, {st['trials']} trials a cell; solve times on {tdev}"
+    )
     figure(out / "mpc_heatmap.png", cells, horizons, steps, title)
     p = st["planner"]
-    md = (f"# MPC horizon × L-BFGS steps ({st['object']} {st['task']})\n\n"
-          f"{st['trials']} trials a cell, {st['steps']} control step{'' if st['steps'] == 1 else 's'}, "
-          f"seed {st['seed']}, threshold "
-          f"{100 * st['threshold']:.1f} cm, perception {st['perception']}; planner: {p['samples']} samples, "
-          f"{p['refine']} refined, {p['linesearch']} line search; Sinkhorn iterations "
-          f"{st['cost']['sinkhorn_iterations']}; model `{state['calls'][-1]['model']}` (sha256 "
-          f"{st['model_sha256'][:12]}…). "
-          f"Trials run on {' / '.join(error_devices) or '—'}; solves timed on {tdev} (one scene, "
-          f"`Controller.solve`, median after a separate compiling call). The grid is coarser than the "
-          f"paper's 1–10 × 1–20: each cell is a compile of its own.\n\n"
-          f"Mean final hybrid distance over all trials, cm (success rate):\n\n"
-          + md_grid(cells, horizons, steps, "error", "mean_final_cm", 2,
-                    lambda c: f" ({c['success_rate']:.0f} %)")
-          + "\nMean final hybrid distance over the successful trials, cm:\n\n"
-          + md_grid(cells, horizons, steps, "error", "mean_final_success_cm", 2)
-          + f"\nSolve time, ms (median; **bold**: under the paper's {BUDGET_MS:.0f} ms budget):\n\n"
-          + md_grid(cells, horizons, steps, "timing", "median_ms", 1, bold=lambda c: c["median_ms"] < BUDGET_MS)
-          + "\nCompile time of the solve, s:\n\n" + md_grid(cells, horizons, steps, "timing", "compile_s", 1)
-          + "\nThe paper (its figure, real robot): horizon 6 with 11 gradient steps, inside the 20 ms boundary, "
-            "was the setting it chose.\n")
+    md = (
+        f"# MPC horizon × L-BFGS steps ({st['object']} {st['task']})\n\n"
+        f"{st['trials']} trials a cell, {st['steps']} control step{'' if st['steps'] == 1 else 's'}, "
+        f"seed {st['seed']}, threshold "
+        f"{100 * st['threshold']:.1f} cm, perception {st['perception']}; planner: {p['samples']} samples, "
+        f"{p['refine']} refined, {p['linesearch']} line search; Sinkhorn iterations "
+        f"{st['cost']['sinkhorn_iterations']}; model `{state['calls'][-1]['model']}` (sha256 "
+        f"{st['model_sha256'][:12]}…). "
+        f"Trials run on {' / '.join(error_devices) or '—'}; solves timed on {tdev} (one scene, "
+        f"`Controller.solve`, median after a separate compiling call). The grid is coarser than the "
+        f"paper's 1–10 × 1–20: each cell is a compile of its own.\n\n"
+        f"Mean final hybrid distance over all trials, cm (success rate):\n\n"
+        + md_grid(cells, horizons, steps, "error", "mean_final_cm", 2, lambda c: f" ({c['success_rate']:.0f} %)")
+        + "\nMean final hybrid distance over the successful trials, cm:\n\n"
+        + md_grid(cells, horizons, steps, "error", "mean_final_success_cm", 2)
+        + f"\nSolve time, ms (median; **bold**: under the paper's {BUDGET_MS:.0f} ms budget):\n\n"
+        + md_grid(cells, horizons, steps, "timing", "median_ms", 1, bold=lambda c: c["median_ms"] < BUDGET_MS)
+        + "\nCompile time of the solve, s:\n\n"
+        + md_grid(cells, horizons, steps, "timing", "compile_s", 1)
+        + "\nThe paper (its figure, real robot): horizon 6 with 11 gradient steps, inside the 20 ms boundary, "
+        "was the setting it chose.\n"
+    )
     (out / "mpc_heatmap.md").write_text(md)
-    cols = ["horizon", "lbfgs_steps", "trials", "successes", "success_rate", "mean_final_cm", "std_final_cm",
-            "mean_final_success_cm", "std_final_success_cm", "median_final_cm", "error_device", "solve_median_ms",
-            "solve_min_ms", "repeats", "compile_s", "timing_device"]
+    cols = [
+        "horizon",
+        "lbfgs_steps",
+        "trials",
+        "successes",
+        "success_rate",
+        "mean_final_cm",
+        "std_final_cm",
+        "mean_final_success_cm",
+        "std_final_success_cm",
+        "median_final_cm",
+        "error_device",
+        "solve_median_ms",
+        "solve_min_ms",
+        "repeats",
+        "compile_s",
+        "timing_device",
+    ]
     lines = [",".join(cols)]
     for h in horizons:
         for s in steps:
@@ -351,12 +442,23 @@ def write_outputs(state: dict, out: Path, horizons, steps) -> None:
             if not c:
                 continue
             e, t = c.get("error", {}), c.get("timing", {})
-            row = {"horizon": h, "lbfgs_steps": s, **{k: e.get(k) for k in cols[2:10]},
-                   "error_device": e.get("device"), "solve_median_ms": t.get("median_ms"),
-                   "solve_min_ms": t.get("min_ms"), "repeats": t.get("repeats"), "compile_s": t.get("compile_s"),
-                   "timing_device": t.get("device")}
-            lines.append(",".join("" if row[k] is None or (isinstance(row[k], float) and math.isnan(row[k]))
-                                  else str(row[k]) for k in cols))
+            row = {
+                "horizon": h,
+                "lbfgs_steps": s,
+                **{k: e.get(k) for k in cols[2:10]},
+                "error_device": e.get("device"),
+                "solve_median_ms": t.get("median_ms"),
+                "solve_min_ms": t.get("min_ms"),
+                "repeats": t.get("repeats"),
+                "compile_s": t.get("compile_s"),
+                "timing_device": t.get("device"),
+            }
+            lines.append(
+                ",".join(
+                    "" if row[k] is None or (isinstance(row[k], float) and math.isnan(row[k])) else str(row[k])
+                    for k in cols
+                )
+            )
     (out / "mpc_heatmap.csv").write_text("\n".join(lines) + "\n")
     print(md)
 

@@ -38,16 +38,14 @@ import platform
 import sys
 import time
 
-import numpy as np
-
-from soijax.sim import cameras as C  # noqa: I001  (picks the GL backend before mujoco renders)
-
 import jax
+import numpy as np
 
 from soijax import costs
 from soijax.data import PolicyConfig, random_action
 from soijax.perception import PerceptionConfig, PerceptionError, perceive
 from soijax.sim import HostLoop
+from soijax.sim import cameras as C  # noqa: I001  (picks the GL backend before mujoco renders)
 from soijax.sim.objects import preset
 
 GOLDEN = np.pi * (3.0 - np.sqrt(5.0))
@@ -121,9 +119,13 @@ def run_object(name: str, args, config: PerceptionConfig) -> dict:
                 failures[m].append((j, str(e)))
                 continue
             ms = (time.perf_counter() - t0) * 1e3
-            row = {"frame": j, "ms": ms, "notes": list(r.notes),
-                   "handle_err": 100 * float(np.mean(np.linalg.norm(r.handles - fr["handles"], axis=1))),
-                   "handle_particles": int(r.handle_mask.sum())}
+            row = {
+                "frame": j,
+                "ms": ms,
+                "notes": list(r.notes),
+                "handle_err": 100 * float(np.mean(np.linalg.norm(r.handles - fr["handles"], axis=1))),
+                "handle_particles": int(r.handle_mask.sum()),
+            }
             row.update({k: v for k, v in metrics(r.particles, gt_surface).items()})
             row.update({f"{k}_centre": v for k, v in metrics(r.particles, gt_centre).items()})
             rows[m].append(row)
@@ -150,12 +152,18 @@ def stats(rows, key):
 
 
 def table(results, suffix: str, title: str) -> str:
-    lines = [title, "", "| object | method | frames | CD (cm) ↓ | EMD (cm) ↓ | GD (cm) ↓ | paper CD, Σ sq. (cm²) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        title,
+        "",
+        "| object | method | frames | CD (cm) ↓ | EMD (cm) ↓ | GD (cm) ↓ | paper CD, Σ sq. (cm²) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for res in results:
         for m in ("gps", "lps"):
             rows = res["rows"][m]
-            cells = [f"{a:.2f} ± {b:.2f}" for a, b in (stats(rows, k + suffix) for k in ("cd", "emd", "gd", "cd_sq_sum"))]
+            cells = [
+                f"{a:.2f} ± {b:.2f}" for a, b in (stats(rows, k + suffix) for k in ("cd", "emd", "gd", "cd_sq_sum"))
+            ]
             lines.append(f"| {res['object']} | {m.upper()} | {len(rows)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -216,20 +224,29 @@ def main(argv=None) -> None:
     results = []
     for name in [s.strip() for s in args.objects.split(",") if s.strip()]:
         results.append(run_object(name, args, config))
-        print(f"{name}: {len(results[-1]['rows']['gps'])} GPS / {len(results[-1]['rows']['lps'])} LPS frames "
-              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+        print(
+            f"{name}: {len(results[-1]['rows']['gps'])} GPS / {len(results[-1]['rows']['lps'])} LPS frames "
+            f"({time.perf_counter() - t0:.0f} s)",
+            file=sys.stderr,
+        )
     wall = time.perf_counter() - t0
-    surface = table(results, "", f"### Against the ground-truth surface (N = {config.n_particles} points on the capsule tube)")
+    surface = table(
+        results, "", f"### Against the ground-truth surface (N = {config.n_particles} points on the capsule tube)"
+    )
     centre = table(results, "_centre", "### Against the centre-line particles (the datasets' ground truth)")
-    extra = ["| object | method | median ms (one call) | handle error (cm) | handle particles | failures |",
-             "|---|---|---|---|---|---|"]
+    extra = [
+        "| object | method | median ms (one call) | handle error (cm) | handle particles | failures |",
+        "|---|---|---|---|---|---|",
+    ]
     for res in results:
         for m in ("gps", "lps"):
             rows = res["rows"][m]
             ms = float(np.median([r["ms"] for r in rows])) if rows else float("nan")
             he, hp = stats(rows, "handle_err"), stats(rows, "handle_particles")
-            extra.append(f"| {res['object']} | {m.upper()} | {ms:.1f} | {he[0]:.2f} ± {he[1]:.2f} | "
-                         f"{hp[0]:.1f} | {len(res['failures'][m])} |")
+            extra.append(
+                f"| {res['object']} | {m.upper()} | {ms:.1f} | {he[0]:.2f} ± {he[1]:.2f} | "
+                f"{hp[0]:.1f} | {len(res['failures'][m])} |"
+            )
     header = (
         f"## SOI particle sampling, GPS vs LPS, averaged over {args.frames} frames\n\n"
         "`python experiments/sampling_table.py " + " ".join(argv if argv is not None else sys.argv[1:]) + "`\n\n"
@@ -249,9 +266,19 @@ def main(argv=None) -> None:
     with open(os.path.join(args.out, "sampling_table.md"), "w") as f:
         f.write(md + "\n")
     with open(os.path.join(args.out, "sampling_table.json"), "w") as f:
-        json.dump(_rounded({"config": dataclasses.asdict(config), "seed": args.seed, "frames": args.frames,
-                            "episodes": args.episodes, "wall_s": wall,
-                            "results": [{k: v for k, v in r.items() if k != "shown"} for r in results]}), f)
+        json.dump(
+            _rounded(
+                {
+                    "config": dataclasses.asdict(config),
+                    "seed": args.seed,
+                    "frames": args.frames,
+                    "episodes": args.episodes,
+                    "wall_s": wall,
+                    "results": [{k: v for k, v in r.items() if k != "shown"} for r in results],
+                }
+            ),
+            f,
+        )
     figure(results, os.path.join(args.out, "sampling_frames.png"))
     print(md)
 

@@ -21,6 +21,8 @@ common=(pyproject.toml --extra test -c requirements/constraints.txt --excludes r
 pins=$(mktemp --suffix .txt); trap 'rm -f "$pins"' EXIT
 grep -oE '^[A-Za-z0-9_.-]+==[^ ]+' requirements/lock-py3.11.txt > "$pins"
 "$UV" pip compile "${common[@]}" --python-version 3.12 -c "$pins" -o requirements/lock-py3.12.txt
+# name the 3.11 lock where uv wrote the temporary pin file, so a refresh diffs only what changed
+sed -i "s|-c $pins|-c requirements/lock-py3.11.txt|" requirements/lock-py3.12.txt
 for v in 3.11 3.12; do
   echo "requirements/lock-py$v.txt: $(grep -c '==' requirements/lock-py$v.txt) packages;" \
     "$(grep -oE '^(jax|mujoco|flax|optax|ott-jax)==[^ ]+' requirements/lock-py$v.txt | tr '\n' ' ')"

@@ -24,7 +24,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 MANIPULATION = ROOT / "experiments" / "results" / "manipulation" / "cpu_trials4"
-SECTIONS = ("MPC solve", "Soak", "Solve latency", "Training at the paper's scale", "GNN inference", "Data generation", "Perception")
+SECTIONS = (
+    "MPC solve",
+    "Soak",
+    "Solve latency",
+    "Training at the paper's scale",
+    "GNN inference",
+    "Data generation",
+    "Perception",
+)
 INTRO = """## Benchmarks
 
 The latest numbers, copied from `benchmarks/RESULTS.md` by `python scripts/readme_tables.py`
@@ -43,8 +51,14 @@ before and after on one. The 20 ms budget is still missed on a GPU (74.1 ms, H10
 BEGIN, END = "<!-- manipulation table: made by scripts/readme_tables.py -->", "<!-- end of manipulation table -->"
 # the README's columns, in order; a method without results in a table file reads "not run"
 COLUMNS = (("vs", "VS"), ("msm", "MSM"), ("fem", "FEM"), ("gdoom", "G-DOOM"), ("gnn", "GNN (ours)"))
-CASE = {"preserve:LO": "bag LO", "preserve:RO": "bag RO", "preserve:SO": "bag SO", "servo:LO-SO": "bag LO→SO",
-        "servo:SO-RO": "bag SO→RO", "servo:LO-RO": "bag LO→RO"}
+CASE = {
+    "preserve:LO": "bag LO",
+    "preserve:RO": "bag RO",
+    "preserve:SO": "bag SO",
+    "servo:LO-SO": "bag LO→SO",
+    "servo:SO-RO": "bag SO→RO",
+    "servo:LO-RO": "bag LO→RO",
+}
 PAPER_NAMES = {"Ours": "ours"}
 
 
@@ -102,8 +116,9 @@ def manipulation_table(directory: Path = MANIPULATION) -> str:
 
     rows = []
     for k, task in enumerate(("preserve:LO", "preserve:RO", "preserve:SO")):
-        rows.append(("preserving", CASE[task], [case(bag, m, "bag", task) for m, _ in COLUMNS],
-                     _paper(bag["paper"]["rows"], k)))
+        rows.append(
+            ("preserving", CASE[task], [case(bag, m, "bag", task) for m, _ in COLUMNS], _paper(bag["paper"]["rows"], k))
+        )
     paper = objects["paper"]["rows"]
     rows.append(("preserving", "bag (LO, RO, SO)", [group(objects, m, "Bag") for m, _ in COLUMNS], _paper(paper, 0)))
     rows.append(("preserving", "collar", [group(objects, m, "Collar") for m, _ in COLUMNS], _paper(paper, 2)))
@@ -112,10 +127,10 @@ def manipulation_table(directory: Path = MANIPULATION) -> str:
         rows.append(("servoing", CASE[task], [case(servo, m, "bag", task) for m, _ in COLUMNS], "—"))
     paper = servo["paper"]["rows"]
     rows.append(("servoing", "bag (three cases)", [group(servo, m, "Bag") for m, _ in COLUMNS], _paper(paper, 0)))
-    rows.append(("servoing", "hem LO→RO", [case(servo, m, "hem", "servo:LO-RO") for m, _ in COLUMNS],
-                 _paper(paper, 4)))
-    rows.append(("servoing", "collar SO→RO", [case(servo, m, "collar", "servo:SO-RO") for m, _ in COLUMNS],
-                 _paper(paper, 2)))
+    rows.append(("servoing", "hem LO→RO", [case(servo, m, "hem", "servo:LO-RO") for m, _ in COLUMNS], _paper(paper, 4)))
+    rows.append(
+        ("servoing", "collar SO→RO", [case(servo, m, "collar", "servo:SO-RO") for m, _ in COLUMNS], _paper(paper, 2))
+    )
     header = ["table", "case"] + [label for _, label in COLUMNS] + ["the paper (real robot, mean cm)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join([t, c] + [_cell(s) for s in cells] + [p]) + " |" for t, c, cells, p in rows]

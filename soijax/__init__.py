@@ -11,10 +11,17 @@ __version__ = "0.1.0"
 from soijax import config, constraints, costs, distributed, graph  # noqa: E402
 from soijax.constraints import Bounds  # noqa: E402
 from soijax.costs import (  # noqa: E402
-    CostConfig, chamfer, chamfer_mean, exact_emd, geodesic_distance, hybrid, hybrid_metric, sinkhorn_emd,
+    CostConfig,
+    chamfer,
+    chamfer_mean,
+    exact_emd,
+    geodesic_distance,
+    hybrid,
+    hybrid_metric,
+    sinkhorn_emd,
 )
-from soijax.dynamics import DynState, ModelConfig, TrainConfig, load_checkpoint, save_checkpoint  # noqa: E402
 from soijax.distributed import initialize, make_mesh, replicate, shard_batch  # noqa: E402
+from soijax.dynamics import DynState, ModelConfig, TrainConfig, load_checkpoint, save_checkpoint  # noqa: E402
 from soijax.planning import Controller, PlannerConfig, PlanResult, ShardedController, plan  # noqa: E402
 
 _LAZY = {"perception": None, "PerceptionConfig": "PerceptionConfig", "perceive": "perceive"}
@@ -30,9 +37,35 @@ def __getattr__(name):
 
 
 __all__ = [
-    "Bounds", "Controller", "CostConfig", "DynState", "ModelConfig", "PlanResult", "PlannerConfig",
-    "ShardedController", "TrainConfig", "chamfer", "chamfer_mean", "config", "constraints", "costs",
-    "distributed", "exact_emd", "geodesic_distance", "graph", "hybrid", "hybrid_metric", "initialize",
-    "load_checkpoint", "make_mesh", "perceive", "perception", "PerceptionConfig", "plan", "replicate",
-    "save_checkpoint", "shard_batch", "sinkhorn_emd",
+    "Bounds",
+    "Controller",
+    "CostConfig",
+    "DynState",
+    "ModelConfig",
+    "PlanResult",
+    "PlannerConfig",
+    "ShardedController",
+    "TrainConfig",
+    "chamfer",
+    "chamfer_mean",
+    "config",
+    "constraints",
+    "costs",
+    "distributed",
+    "exact_emd",
+    "geodesic_distance",
+    "graph",
+    "hybrid",
+    "hybrid_metric",
+    "initialize",
+    "load_checkpoint",
+    "make_mesh",
+    "perceive",
+    "perception",
+    "PerceptionConfig",
+    "plan",
+    "replicate",
+    "save_checkpoint",
+    "shard_batch",
+    "sinkhorn_emd",
 ]

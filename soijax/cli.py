@@ -34,8 +34,10 @@ def _start_viewer(args, label: str):
     from soijax.viewer import Viewer, has_display
 
     viewer = Viewer(args.view_host, args.view_port, label=label)
-    print(f"viewer: {viewer.url} (the episode appears there step by step; from another machine: "
-          f"ssh -L {viewer.port}:localhost:{viewer.port} THIS_HOST)")
+    print(
+        f"viewer: {viewer.url} (the episode appears there step by step; from another machine: "
+        f"ssh -L {viewer.port}:localhost:{viewer.port} THIS_HOST)"
+    )
     if not args.no_browser and has_display():
         import webbrowser
 
@@ -93,16 +95,25 @@ def _train(args) -> int:
     out = Path(args.out)
     particles, grippers, actions = ds.action_frames()  # the action boundaries, whatever frames_per_action
     result = train(
-        particles, grippers, actions, mcfg, tcfg, checkpoint=out, progress=not args.quiet,
-        scene=ds.scene, extra={"dataset": str(args.dataset)},
+        particles,
+        grippers,
+        actions,
+        mcfg,
+        tcfg,
+        checkpoint=out,
+        progress=not args.quiet,
+        scene=ds.scene,
+        extra={"dataset": str(args.dataset)},
     )
     curve = out.with_suffix(".png")
     loss_curve_png(result.history, curve)
     # every epoch (the checkpoint holds the history up to its best epoch only)
     atomic_write_bytes(out.with_suffix(".history.json"), json.dumps(result.history, indent=1).encode())
     seconds = sum(h["seconds"] for h in result.history)
-    print(f"best validation loss {result.best_val:.4e} at epoch {result.best_epoch}; {len(result.history)} epochs "
-          f"in {seconds:.1f} s; checkpoint {out}; curve {curve}")
+    print(
+        f"best validation loss {result.best_val:.4e} at epoch {result.best_epoch}; {len(result.history)} epochs "
+        f"in {seconds:.1f} s; checkpoint {out}; curve {curve}"
+    )
     return 0
 
 
@@ -115,8 +126,10 @@ def _fit(args) -> int:
     from soijax.fileio import atomic_write_bytes
 
     if args.kind == "gnn":
-        raise ValueError("the GNN is trained with `soijax train DATASET --out PATH`; `soijax fit` fits the "
-                         "baselines (--kind msm, fem or gdoom)")
+        raise ValueError(
+            "the GNN is trained with `soijax train DATASET --out PATH`; `soijax fit` fits the "
+            "baselines (--kind msm, fem or gdoom)"
+        )
     module = importlib.import_module(KINDS[args.kind].split(":")[0])
     fit_default = inspect.signature(module.fit_dataset).parameters["fit"].default  # the kind's own budget
     fcfg = from_options(args, "fit", fit_default)
@@ -125,9 +138,11 @@ def _fit(args) -> int:
     history = out.with_suffix(".history.json")
     if not history.exists():
         atomic_write_bytes(history, json.dumps(result.history, indent=1).encode())
-    print(f"{args.kind}: held-out loss {100 * result.initial['test']:.3f} cm before fitting, {100 * result.test:.3f} cm "
-          f"after (validation {100 * result.best_val:.3f} cm at epoch {result.best_epoch}); {result.seconds:.0f} s; "
-          f"model {out}")
+    print(
+        f"{args.kind}: held-out loss {100 * result.initial['test']:.3f} cm before fitting, {100 * result.test:.3f} cm "
+        f"after (validation {100 * result.best_val:.3f} cm at epoch {result.best_epoch}); {result.seconds:.0f} s; "
+        f"model {out}"
+    )
     return 0
 
 
@@ -153,11 +168,12 @@ def _evaluate(args) -> int:
     if args.record and first:
         from soijax.viewer import save_episode
 
-        print(f"episode of the first trial run now: {save_episode(args.record, first[0])} "
-              f"(soijax view {args.record})")
+        print(f"episode of the first trial run now: {save_episode(args.record, first[0])} (soijax view {args.record})")
     elif watch is not None and not first:
-        print("no trial ran now (the log holds them all), so there is no episode to show or record; --fresh runs "
-              "them again")
+        print(
+            "no trial ran now (the log holds them all), so there is no episode to show or record; --fresh runs "
+            "them again"
+        )
     _keep_viewing(args, viewer)
     return 0
 
@@ -177,8 +193,9 @@ def _load_array_file(path: str, what: str):
         with open(p, "rb") as f:
             kind = looks_like(f.read(4096))
         told = f"it is {kind}" if kind else f"truncated or foreign: {type(e).__name__}"
-        raise ValueError(f"{p} is not a readable .npy or .npz array file ({told}); save the {what} with "
-                         f"numpy.save or numpy.savez") from None
+        raise ValueError(
+            f"{p} is not a readable .npy or .npz array file ({told}); save the {what} with numpy.save or numpy.savez"
+        ) from None
 
 
 def _array(data, path, name: str):
@@ -200,7 +217,9 @@ def _checked_points(a, path, what: str, n: int):
         raise ValueError(f"{path}: the {what} must be numbers, got an array of dtype {np.asarray(a).dtype}")
     a = np.asarray(a, np.float64)
     if a.shape != (n, 3):
-        raise ValueError(f"{path}: the {what} must be ({n}, 3) points (the model's particle count), got shape {a.shape}")
+        raise ValueError(
+            f"{path}: the {what} must be ({n}, 3) points (the model's particle count), got shape {a.shape}"
+        )
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{path}: the {what} holds NaN or infinite values")
     return a.astype(np.float32)
@@ -217,19 +236,25 @@ def _read_observation(path: str, n: int, bounds):
 
     data = _load_array_file(path, "observation")
     if not isinstance(data, np.lib.npyio.NpzFile):
-        raise ValueError(f"{path} is one array; an observation is an .npz with particles (n, 3) and grippers "
-                         f"(2, 4): numpy.savez(path, particles=..., grippers=...)")
+        raise ValueError(
+            f"{path} is one array; an observation is an .npz with particles (n, 3) and grippers "
+            f"(2, 4): numpy.savez(path, particles=..., grippers=...)"
+        )
     particles = _checked_points(_array(data, path, "particles"), path, "particles", n)
     grip = np.asarray(_array(data, path, "grippers"))
     if grip.shape != (2, 4) or grip.dtype.kind not in "fiu":
-        raise ValueError(f"{path}: the grippers must be (2, 4) poses (x, y, z, yaw per gripper), got shape "
-                         f"{grip.shape} of {grip.dtype}")
+        raise ValueError(
+            f"{path}: the grippers must be (2, 4) poses (x, y, z, yaw per gripper), got shape "
+            f"{grip.shape} of {grip.dtype}"
+        )
     if not np.all(np.isfinite(grip)):
         raise ValueError(f"{path}: the grippers hold NaN or infinite values")
     d = float(np.linalg.norm(grip[0, :3] - grip[1, :3]))
     if not bounds.d_lb <= d <= bounds.d_ub:
-        raise ValueError(f"{path}: the grippers are {d:.3f} m apart, outside the model's bounds "
-                         f"[{bounds.d_lb}, {bounds.d_ub}] m (Bounds.d_lb, Bounds.d_ub)")
+        raise ValueError(
+            f"{path}: the grippers are {d:.3f} m apart, outside the model's bounds "
+            f"[{bounds.d_lb}, {bounds.d_ub}] m (Bounds.d_lb, Bounds.d_ub)"
+        )
     return particles, grip.astype(np.float32)
 
 
@@ -264,8 +289,10 @@ def _plan(args) -> int:
         _check_output(args.out, "--out")
     fitted = load_model(args.model)
     if fitted.scene is None:
-        raise ValueError(f"{args.model} records no scene, so its bounds and particle count are unknown; retrain it "
-                         f"with `soijax train` (which records the dataset's scene)")
+        raise ValueError(
+            f"{args.model} records no scene, so its bounds and particle count are unknown; retrain it "
+            f"with `soijax train` (which records the dataset's scene)"
+        )
     scene, n = fitted.scene, fitted.scene.n_particles
     target = _read_points(args.target, "target", n)
     if args.observation:
@@ -285,20 +312,36 @@ def _plan(args) -> int:
         jax.block_until_ready(controller.solve(state, jnp.asarray(target), jax.random.fold_in(key, k)).actions)
         times.append(1e3 * (time.perf_counter() - t0))
     actions = np.asarray(res.actions)
-    print(f"{fitted.model.kind} model {args.model}: {planner.samples} samples, horizon {planner.horizon}, "
-          f"{planner.refine} refined by {planner.lbfgs_steps} L-BFGS steps")
-    print(f"planned cost {float(res.cost):.5f} (best sample {float(res.shooting_cost):.5f}), gradient norm "
-          f"{float(res.grad_norm):.2e}, converged {bool(res.converged)}")
+    print(
+        f"{fitted.model.kind} model {args.model}: {planner.samples} samples, horizon {planner.horizon}, "
+        f"{planner.refine} refined by {planner.lbfgs_steps} L-BFGS steps"
+    )
+    print(
+        f"planned cost {float(res.cost):.5f} (best sample {float(res.shooting_cost):.5f}), gradient norm "
+        f"{float(res.grad_norm):.2e}, converged {bool(res.converged)}"
+    )
     print("first action (dx dy dz dyaw per gripper): " + " ".join(f"{v:+.4f}" for v in actions[0]))
     timing = f"median {np.median(times):.1f} ms over {len(times)} solves" if times else "no timed repeats"
     print(f"solve: first {compile_s:.1f} s (compile), then {timing} on {jax.devices()[0].device_kind}")
     if args.out:
         from soijax.fileio import atomic_write_bytes
 
-        atomic_write_bytes(args.out, json.dumps({
-            "actions": actions.tolist(), "cost": float(res.cost), "shooting_cost": float(res.shooting_cost),
-            "converged": bool(res.converged), "grippers": np.asarray(res.grippers).tolist(),
-            "compile_s": compile_s, "solve_ms": times, "device": jax.devices()[0].device_kind}, indent=1).encode())
+        atomic_write_bytes(
+            args.out,
+            json.dumps(
+                {
+                    "actions": actions.tolist(),
+                    "cost": float(res.cost),
+                    "shooting_cost": float(res.shooting_cost),
+                    "converged": bool(res.converged),
+                    "grippers": np.asarray(res.grippers).tolist(),
+                    "compile_s": compile_s,
+                    "solve_ms": times,
+                    "device": jax.devices()[0].device_kind,
+                },
+                indent=1,
+            ).encode(),
+        )
         print(f"result: {args.out}")
     return 0
 
@@ -352,11 +395,18 @@ def _perceive(args) -> int:
             _check_output(path, option)
     if args.scene:
         t0 = time.perf_counter()
-        frames, grippers, reference = _scene_frames(args.scene, args.actions, cameras, not args.no_noise, args.seed,
-                                                    config.n_particles)
-        views, source = frames, (f"the {args.scene}'s scene" + (f" after {args.actions} scripted actions"
-                                 if args.actions else " at rest") + f", {len(frames)} rendered views "
-                                 f"({cameras.width}×{cameras.height}) in {time.perf_counter() - t0:.2f} s")
+        frames, grippers, reference = _scene_frames(
+            args.scene, args.actions, cameras, not args.no_noise, args.seed, config.n_particles
+        )
+        views, source = (
+            frames,
+            (
+                f"the {args.scene}'s scene"
+                + (f" after {args.actions} scripted actions" if args.actions else " at rest")
+                + f", {len(frames)} rendered views "
+                f"({cameras.width}×{cameras.height}) in {time.perf_counter() - t0:.2f} s"
+            ),
+        )
         if args.save_frames:
             save_frames(args.save_frames, frames, grippers, reference)
             print(f"frames: {args.save_frames}")
@@ -365,8 +415,10 @@ def _perceive(args) -> int:
         grippers, reference = extras.get("grippers"), extras.get("particles")
         source = f"{args.frames}, {len(views)} views"
         if args.out.endswith(".npz") and grippers is None:
-            raise ValueError(f"--out {args.out}: an .npz is an observation for `soijax plan` (particles and grippers), "
-                             f"and {args.frames} holds no grippers; write the particles alone (--out NAME.npy)")
+            raise ValueError(
+                f"--out {args.out}: an .npz is an observation for `soijax plan` (particles and grippers), "
+                f"and {args.frames} holds no grippers; write the particles alone (--out NAME.npy)"
+            )
     t0 = time.perf_counter()
     perceive(views, config, args.method, grippers=grippers)
     first_ms = 1e3 * (time.perf_counter() - t0)
@@ -374,9 +426,11 @@ def _perceive(args) -> int:
     result = perceive(views, config, args.method, grippers=grippers)
     wall_ms = 1e3 * (time.perf_counter() - t0)
     particles = np.asarray(result.particles, np.float32)
-    print(f"{args.method.upper()} on {source}: {len(particles)} particles from {len(result.cloud)} SOI points in "
-          f"{wall_ms:.1f} ms ({sum(result.timings.values()):.1f} ms in its stages; the first call, which loads "
-          f"Open3D, {first_ms:.0f} ms)")
+    print(
+        f"{args.method.upper()} on {source}: {len(particles)} particles from {len(result.cloud)} SOI points in "
+        f"{wall_ms:.1f} ms ({sum(result.timings.values()):.1f} ms in its stages; the first call, which loads "
+        f"Open3D, {first_ms:.0f} ms)"
+    )
     for note in result.notes:
         print(f"  note: {note}")
     title = f"{args.method.upper()}: {len(particles)} particles, {wall_ms:.0f} ms"
@@ -386,8 +440,10 @@ def _perceive(args) -> int:
         if len(reference) == len(particles):
             emd = 100 * costs.exact_emd(particles, reference, "mean")
             hybrid = 100 * costs.hybrid_metric(particles, reference)
-            print(f"error against the simulator's {len(reference)} particles: hybrid {hybrid:.2f} cm (CD {cd:.2f} cm, "
-                  f"EMD {emd:.2f} cm; the perceived ones lie on the loop's surface, the simulator's on its centre line)")
+            print(
+                f"error against the simulator's {len(reference)} particles: hybrid {hybrid:.2f} cm (CD {cd:.2f} cm, "
+                f"EMD {emd:.2f} cm; the perceived ones lie on the loop's surface, the simulator's on its centre line)"
+            )
             title += f"; hybrid {hybrid:.2f} cm from the simulator's"
         else:
             print(f"error against the {len(reference)} reference particles: CD {cd:.2f} cm")
@@ -405,7 +461,8 @@ def _perceive(args) -> int:
     if args.figure:
         loops = [result.cloud, particles] + ([reference] if reference is not None else [])
         labels = [f"SOI cloud ({len(result.cloud)})", f"{args.method.upper()} particles"] + (
-            ["simulator"] if reference is not None else [])
+            ["simulator"] if reference is not None else []
+        )
         handles = [None, result.handles] + ([grippers] if reference is not None else [])
         print(f"figure: {loops_png(args.figure, loops, labels, handles, title=title)}")
     return 0
@@ -419,23 +476,31 @@ def _inspect(args) -> int:
 
     ds = load_dataset(args.dataset)
     meta, cfg = ds.meta, ds.meta["config"]
-    print(f"{args.dataset}: {ds.n_episodes} episodes × {ds.n_frames} frames × {ds.n_particles} particles "
-          f"({ds.n_episodes * ds.n_frames} frames; backend {meta.get('backend', '?')}, "
-          f"created {meta.get('created', '?')}, soijax {meta.get('soijax_version', '?')})")
+    print(
+        f"{args.dataset}: {ds.n_episodes} episodes × {ds.n_frames} frames × {ds.n_particles} particles "
+        f"({ds.n_episodes * ds.n_frames} frames; backend {meta.get('backend', '?')}, "
+        f"created {meta.get('created', '?')}, soijax {meta.get('soijax_version', '?')})"
+    )
     print(f"object: {cfg.get('object') or 'custom'}; loop {json.dumps(cfg['loop'])}")
     print(f"bounds: {json.dumps(cfg['bounds'])}; seed {cfg['seed']}")
     for name, arr in ds.arrays().items():
         if arr.dtype.kind == "f":
-            print(f"  {name:10s} {str(arr.shape):22s} min {arr.min():+.4f}  max {arr.max():+.4f}  "
-                  f"mean {arr.mean():+.4f}")
+            print(
+                f"  {name:10s} {str(arr.shape):22s} min {arr.min():+.4f}  max {arr.max():+.4f}  mean {arr.mean():+.4f}"
+            )
     g = ds.grippers
     d = np.linalg.norm(g[..., 0, :3] - g[..., 1, :3], axis=-1)
-    print(f"  gripper distance  min {d.min():.4f}  max {d.max():.4f} m; "
-          f"worst closing gap {1e3 * ds.residual.max():.3f} mm")
+    print(
+        f"  gripper distance  min {d.min():.4f}  max {d.max():.4f} m; "
+        f"worst closing gap {1e3 * ds.residual.max():.3f} mm"
+    )
     frames = sorted({0, ds.n_frames // 2, ds.n_frames - 1})
     fig = loops_png(
-        args.figure, [ds.particles[0, t] for t in frames], [f"episode 0, frame {t}" for t in frames],
-        [ds.grippers[0, t] for t in frames], title=f"{args.dataset}: episode 0",
+        args.figure,
+        [ds.particles[0, t] for t in frames],
+        [f"episode 0, frame {t}" for t in frames],
+        [ds.grippers[0, t] for t in frames],
+        title=f"{args.dataset}: episode 0",
     )
     print(f"figure: {fig}")
     return 0
@@ -454,8 +519,12 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
         # SUPPRESS: a subcommand's parser leaves the flag as the top-level parser set it
         self.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
-        self.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                          help="show the traceback of a failure (or set SOIJAX_DEBUG=1)")
+        self.add_argument(
+            "--debug",
+            action="store_true",
+            default=argparse.SUPPRESS,
+            help="show the traceback of a failure (or set SOIJAX_DEBUG=1)",
+        )
 
     def error(self, message):
         unknown = [a for a in message.split(": ", 1)[-1].split() if a.startswith("--")]
@@ -481,15 +550,29 @@ def _view(args) -> int:
 
 
 def _add_view_options(p, what: str) -> None:
-    p.add_argument("--view", action="store_true", help=f"stream {what} into a browser viewer (soijax.viewer) and "
-                                                       "keep serving it afterwards")
-    p.add_argument("--view-host", default="127.0.0.1", help="address the viewer listens on (0.0.0.0: every "
-                                                            "interface); default only this machine")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help=f"stream {what} into a browser viewer (soijax.viewer) and keep serving it afterwards",
+    )
+    p.add_argument(
+        "--view-host",
+        default="127.0.0.1",
+        help="address the viewer listens on (0.0.0.0: every interface); default only this machine",
+    )
     p.add_argument("--view-port", type=int, default=8080, help="the viewer's port (the next free one if taken)")
-    p.add_argument("--view-seconds", type=float, default=None, metavar="S",
-                   help="after the run, serve the viewer S more seconds (default: until Ctrl-C)")
-    p.add_argument("--no-browser", action="store_true", help="print the viewer's URL, open no browser (a machine "
-                                                             "without a display never opens one)")
+    p.add_argument(
+        "--view-seconds",
+        type=float,
+        default=None,
+        metavar="S",
+        help="after the run, serve the viewer S more seconds (default: until Ctrl-C)",
+    )
+    p.add_argument(
+        "--no-browser",
+        action="store_true",
+        help="print the viewer's URL, open no browser (a machine without a display never opens one)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -507,11 +590,21 @@ def build_parser() -> argparse.ArgumentParser:
     from soijax.sim.objects import PRESETS
 
     # the short spellings write the same destinations as --demo.object and --demo.task
-    p.add_argument("--object", dest="demo.object", default=None, metavar="NAME",
-                   help=f"{' | '.join(PRESETS)}: the object and its shipped model (same as --demo.object)")
-    p.add_argument("--task", dest="demo.task", default=None, metavar="TASK",
-                   help="a task of `soijax evaluate`, e.g. servo:LO-RO, preserve:any: its trial 0's start and target "
-                        "instead of the scripted squeeze (same as --demo.task)")
+    p.add_argument(
+        "--object",
+        dest="demo.object",
+        default=None,
+        metavar="NAME",
+        help=f"{' | '.join(PRESETS)}: the object and its shipped model (same as --demo.object)",
+    )
+    p.add_argument(
+        "--task",
+        dest="demo.task",
+        default=None,
+        metavar="TASK",
+        help="a task of `soijax evaluate`, e.g. servo:LO-RO, preserve:any: its trial 0's start and target "
+        "instead of the scripted squeeze (same as --demo.task)",
+    )
     _add_view_options(p, "the episode")
     add_options(p, "demo", DemoConfig())
     p.set_defaults(func=_demo)
@@ -519,11 +612,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("generate", help="collect random-policy episodes in MJX and write a dataset")
     p.add_argument("out", help="dataset directory")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset with another configuration")
-    p.add_argument("--object", default="", metavar="NAME",
-                   help=f"object preset ({', '.join(PRESETS)}; see soijax.sim.objects): sets data.loop, data.sim "
-                        "and data.bounds before the --data.* options apply")
-    p.add_argument("--devices", type=int, default=0, metavar="N",
-                   help="MJX backend: local devices to shard the episodes over (0: all; the data do not depend on it)")
+    p.add_argument(
+        "--object",
+        default="",
+        metavar="NAME",
+        help=f"object preset ({', '.join(PRESETS)}; see soijax.sim.objects): sets data.loop, data.sim "
+        "and data.bounds before the --data.* options apply",
+    )
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=0,
+        metavar="N",
+        help="MJX backend: local devices to shard the episodes over (0: all; the data do not depend on it)",
+    )
     add_options(p, "data", GenerateConfig())
     p.set_defaults(func=_generate)
 
@@ -536,11 +638,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     from soijax.baselines.fitting import FitConfig
 
-    p = sub.add_parser("fit", help="fit a baseline dynamics model (mass-spring, FEM, keypoint graph) to a dataset",
-                       description="Fit a baseline model of soijax.baselines to a dataset's training split, on the "
-                                   "GNN's split and loss; writes a model file `soijax evaluate --eval.model PATH` "
-                                   "plans with. The --fit.* defaults shown are the generic ones; each kind starts "
-                                   "from its own budget (its fit_dataset's), and options given replace its fields.")
+    p = sub.add_parser(
+        "fit",
+        help="fit a baseline dynamics model (mass-spring, FEM, keypoint graph) to a dataset",
+        description="Fit a baseline model of soijax.baselines to a dataset's training split, on the "
+        "GNN's split and loss; writes a model file `soijax evaluate --eval.model PATH` "
+        "plans with. The --fit.* defaults shown are the generic ones; each kind starts "
+        "from its own budget (its fit_dataset's), and options given replace its fields.",
+    )
     p.add_argument("dataset", help="dataset directory (from `soijax generate`)")
     p.add_argument("--kind", required=True, choices=("msm", "fem", "gdoom"), help="which baseline")
     p.add_argument("--out", default="", help="model file (default KIND.msgpack); its history goes beside it")
@@ -551,27 +656,39 @@ def build_parser() -> argparse.ArgumentParser:
     from soijax.tasks.trials import task_names
 
     p = sub.add_parser(
-        "evaluate", help="batched closed-loop trials of a task; one JSONL line per trial, resumable",
+        "evaluate",
+        help="batched closed-loop trials of a task; one JSONL line per trial, resumable",
         description="Run the trials of a manipulation task with a model, as a batch, logging each trial to a "
-                    "JSONL file; a killed run resumes. Tasks: " + ", ".join(task_names()) + ". Objects: "
-                    + ", ".join(PRESETS) + ". Example: soijax evaluate --eval.task servo:LO-SO --eval.object bag "
-                    "--eval.trials 60 --eval.model PATH. Methods: --eval.model gnn|msm|fem|gdoom (the model "
-                    "shipped for the object, or a model file's path) with the MPC, or --eval.controller vs "
-                    "(model-free visual servoing).")
+        "JSONL file; a killed run resumes. Tasks: "
+        + ", ".join(task_names())
+        + ". Objects: "
+        + ", ".join(PRESETS)
+        + ". Example: soijax evaluate --eval.task servo:LO-SO --eval.object bag "
+        "--eval.trials 60 --eval.model PATH. Methods: --eval.model gnn|msm|fem|gdoom (the model "
+        "shipped for the object, or a model file's path) with the MPC, or --eval.controller vs "
+        "(model-free visual servoing).",
+    )
     p.add_argument("--fresh", action="store_true", help="start the log over instead of resuming it")
     _add_view_options(p, "the first trial run")
-    p.add_argument("--record", default="", metavar="FILE",
-                   help="write the first trial run as an episode file (.npz) for `soijax view FILE`")
+    p.add_argument(
+        "--record",
+        default="",
+        metavar="FILE",
+        help="write the first trial run as an episode file (.npz) for `soijax view FILE`",
+    )
     add_options(p, "eval", EvaluateConfig())
     p.set_defaults(func=_evaluate)
 
     from soijax.planning import PlannerConfig
 
-    p = sub.add_parser("plan", help="one MPC solve from a model file and a target file; prints the plan and its timing",
-                       description="One solve of the planner: the model file's model (any kind), a target of "
-                                   "(n, 3) particles (.npy, or the 'target' array of an .npz), from an observation "
-                                   "(.npz with 'particles' (n, 3) and 'grippers' (2, 4)) or the scene at rest. "
-                                   "Planner defaults: the paper's on an accelerator, evaluate's light one on a CPU.")
+    p = sub.add_parser(
+        "plan",
+        help="one MPC solve from a model file and a target file; prints the plan and its timing",
+        description="One solve of the planner: the model file's model (any kind), a target of "
+        "(n, 3) particles (.npy, or the 'target' array of an .npz), from an observation "
+        "(.npz with 'particles' (n, 3) and 'grippers' (2, 4)) or the scene at rest. "
+        "Planner defaults: the paper's on an accelerator, evaluate's light one on a CPU.",
+    )
     p.add_argument("model", help="model file (a GNN checkpoint or a baseline's, see `soijax fit`)")
     p.add_argument("--target", required=True, help="target particles, .npy or .npz")
     p.add_argument("--observation", default="", help=".npz with particles and grippers (default: the scene at rest)")
@@ -585,40 +702,66 @@ def build_parser() -> argparse.ArgumentParser:
     from soijax.sim.cameras import CameraConfig
 
     p = sub.add_parser(
-        "perceive", help="SOI particles from RGB-D frames or a rendered scene (GPS or LPS); writes them and a figure",
+        "perceive",
+        help="SOI particles from RGB-D frames or a rendered scene (GPS or LPS); writes them and a figure",
         description="Perception on its own: Global Particle Sampling (the paper's) or Local Particle Sampling on "
-                    "saved RGB-D frames (an .npz with rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3) "
-                    "and T_world_cam (V, 4, 4) camera-to-world, optional grippers (2, 4) and reference particles "
-                    "(n, 3)), or on an object's simulated scene rendered by the four cameras (--scene). Prints "
-                    "the particle count, the time and, with a reference, the error; writes the particles (.npy, "
-                    "n × 3, m) and a figure.")
+        "saved RGB-D frames (an .npz with rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3) "
+        "and T_world_cam (V, 4, 4) camera-to-world, optional grippers (2, 4) and reference particles "
+        "(n, 3)), or on an object's simulated scene rendered by the four cameras (--scene). Prints "
+        "the particle count, the time and, with a reference, the error; writes the particles (.npy, "
+        "n × 3, m) and a figure.",
+    )
     p.add_argument("frames", nargs="?", default="", help="frames .npz (see above); or --scene")
-    p.add_argument("--scene", default="", metavar="OBJECT", help="render this object's simulated scene instead "
-                   f"({', '.join(PRESETS)})")
-    p.add_argument("--actions", type=int, default=0, metavar="N",
-                   help="--scene: steps of the demo's scripted squeeze before rendering (default 0: at rest)")
+    p.add_argument(
+        "--scene",
+        default="",
+        metavar="OBJECT",
+        help=f"render this object's simulated scene instead ({', '.join(PRESETS)})",
+    )
+    p.add_argument(
+        "--actions",
+        type=int,
+        default=0,
+        metavar="N",
+        help="--scene: steps of the demo's scripted squeeze before rendering (default 0: at rest)",
+    )
     p.add_argument("--no-noise", action="store_true", help="--scene: no depth noise (default: the D435-like model)")
     p.add_argument("--seed", type=int, default=0, help="--scene: depth-noise seed")
     p.add_argument("--method", choices=("gps", "lps"), default="gps", help="default: gps")
-    p.add_argument("--out", default="perceived.npy", help="particles (.npy, n × 3), or an observation for `soijax "
-                   "plan` (.npz: particles and grippers); empty: not written")
+    p.add_argument(
+        "--out",
+        default="perceived.npy",
+        help="particles (.npy, n × 3), or an observation for `soijax "
+        "plan` (.npz: particles and grippers); empty: not written",
+    )
     p.add_argument("--figure", default="perceived.png", help="figure (PNG); empty: none")
-    p.add_argument("--save-frames", default="", metavar="PATH", help="--scene: also write the rendered frames "
-                   "(with the grippers and the simulator's particles) as a frames .npz")
+    p.add_argument(
+        "--save-frames",
+        default="",
+        metavar="PATH",
+        help="--scene: also write the rendered frames "
+        "(with the grippers and the simulator's particles) as a frames .npz",
+    )
     add_options(p, "perception", PerceptionConfig())
     add_options(p, "cameras", CameraConfig(), "; --scene only")
     p.set_defaults(func=_perceive)
-    p = sub.add_parser("view", help="open a recorded episode in a browser viewer (play, pause, step slider, layers)",
-                       description="Serve a recorded episode (from `soijax demo`, or `soijax evaluate --record`) "
-                                   "as a 3-D page: the loop's particles, the target, the grippers and their bounds, "
-                                   "the planner's predicted rollout and the distance over time. Prints the URL; on "
-                                   "a remote machine forward the port: ssh -L PORT:localhost:PORT HOST.")
+    p = sub.add_parser(
+        "view",
+        help="open a recorded episode in a browser viewer (play, pause, step slider, layers)",
+        description="Serve a recorded episode (from `soijax demo`, or `soijax evaluate --record`) "
+        "as a 3-D page: the loop's particles, the target, the grippers and their bounds, "
+        "the planner's predicted rollout and the distance over time. Prints the URL; on "
+        "a remote machine forward the port: ssh -L PORT:localhost:PORT HOST.",
+    )
     p.add_argument("episode", help="episode file (.npz), e.g. soijax_demo.episode.npz")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
     p.add_argument("--seconds", type=float, default=None, metavar="S", help="stop after S seconds (default: Ctrl-C)")
-    p.add_argument("--no-browser", action="store_true", help="print the URL, open no browser (a machine without a "
-                                                             "display never opens one)")
+    p.add_argument(
+        "--no-browser",
+        action="store_true",
+        help="print the URL, open no browser (a machine without a display never opens one)",
+    )
     p.set_defaults(func=_view)
 
     p = sub.add_parser("inspect", help="summarise a dataset, write a figure of a few frames; refuses damaged files")
@@ -676,10 +819,11 @@ def describe_error(e: BaseException) -> tuple[int, str]:
     text = "; ".join(line.strip() for line in str(e).splitlines() if line.strip()) or type(e).__name__
     if isinstance(e, (ValueError, FileNotFoundError)):
         return 2, f"error: {text}"
-    return 1, (f"internal error: {type(e).__name__}: {text} (a bug in soijax; rerun with --debug or "
-               f"SOIJAX_DEBUG=1 to see the traceback)")
+    return 1, (
+        f"internal error: {type(e).__name__}: {text} (a bug in soijax; rerun with --debug or "
+        f"SOIJAX_DEBUG=1 to see the traceback)"
+    )
 
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -117,13 +117,21 @@ def add_options(parser: argparse.ArgumentParser, name: str, instance, _note: str
             add_options(parser, dotted, value)
             continue
         if value is None and _optional_dataclass(ann) is not None:  # None: the options of its default instance
-            add_options(parser, dotted, _optional_dataclass(ann)(),
-                        "; unset by default: setting any of these starts from the defaults below")
+            add_options(
+                parser,
+                dotted,
+                _optional_dataclass(ann)(),
+                "; unset by default: setting any of these starts from the defaults below",
+            )
             continue
         shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
         shown = "empty" if shown == "" else shown
         group.add_argument(
-            f"--{dotted}", dest=dotted, type=_converter(value, ann), default=None, metavar=_metavar(value, ann),
+            f"--{dotted}",
+            dest=dotted,
+            type=_converter(value, ann),
+            default=None,
+            metavar=_metavar(value, ann),
             help=_help(docs.get(f.name, ""), "unset (none or auto unsets it)" if value is None else shown),
         )
 
@@ -164,8 +172,10 @@ def field_docs(cls) -> dict:
                 docs[n] += " " + line.strip()
     out = {}
     for n, text in docs.items():
-        text = _ROLE.sub(lambda m: m.group(1).split(".")[-1] if m.group(0).startswith(":") and "~" in m.group(0)
-                         else m.group(1), text).replace("``", "")
+        text = _ROLE.sub(
+            lambda m: m.group(1).split(".")[-1] if m.group(0).startswith(":") and "~" in m.group(0) else m.group(1),
+            text,
+        ).replace("``", "")
         first = re.match(r"(.+?)\.(\s+[A-Z]|$)", text)  # the first sentence: what the option is
         out[n] = first.group(1) if first else text
     return out
@@ -196,8 +206,9 @@ def from_options(args: argparse.Namespace, name: str, instance):
     try:
         return dataclasses.replace(instance, **changes)  # the dataclass validates its new values
     except ValueError as e:  # say which options made the bad value
-        given = " ".join(f"--{k} {_shown(v)}" for k, v in sorted(vars(args).items())
-                         if k.startswith(name + ".") and v is not None)
+        given = " ".join(
+            f"--{k} {_shown(v)}" for k, v in sorted(vars(args).items()) if k.startswith(name + ".") and v is not None
+        )
         raise ValueError(f"{e} (from {given})") from None
 
 

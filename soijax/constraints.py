@@ -39,8 +39,9 @@ class Bounds:
         if not (self.eps > 0):
             raise ValueError(f"Bounds.eps must be positive, got {self.eps}")
         if not (0 <= self.d_lb < self.d_ub):
-            raise ValueError(f"Bounds.d_lb and Bounds.d_ub need 0 <= d_lb < d_ub, got d_lb={self.d_lb}, "
-                             f"d_ub={self.d_ub}")
+            raise ValueError(
+                f"Bounds.d_lb and Bounds.d_ub need 0 <= d_lb < d_ub, got d_lb={self.d_lb}, d_ub={self.d_ub}"
+            )
         if not (self.rot_radius > 0):
             raise ValueError(f"Bounds.rot_radius must be positive, got {self.rot_radius}")
 

@@ -76,17 +76,16 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 import scipy.optimize
 import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.spatial
 import scipy.spatial.distance
 from ott.geometry import costs as ott_costs
-from ott.geometry import epsilon_scheduler
-from ott.geometry import pointcloud
+from ott.geometry import epsilon_scheduler, pointcloud
 from ott.problems.linear import linear_problem
 from ott.solvers.linear import acceleration
 from ott.solvers.linear import sinkhorn as ott_sinkhorn
@@ -609,8 +608,15 @@ def hybrid(x, y, config: CostConfig = CostConfig()):
     c = config
     squared = c.chamfer == "squared"  # a Python bool, fixed at trace time
     cd = chamfer(x, y, squared) if c.reduction == "sum" else chamfer_mean(x, y, squared)
-    emd = sinkhorn_emd(x, y, epsilon=c.sinkhorn_epsilon, iterations=c.sinkhorn_iterations, reduction=c.reduction,
-                       solver=c.sinkhorn_solver, unroll=resolve_unroll(c.sinkhorn_unroll))
+    emd = sinkhorn_emd(
+        x,
+        y,
+        epsilon=c.sinkhorn_epsilon,
+        iterations=c.sinkhorn_iterations,
+        reduction=c.reduction,
+        solver=c.sinkhorn_solver,
+        unroll=resolve_unroll(c.sinkhorn_unroll),
+    )
     return c.alpha * cd + c.beta * emd
 
 

@@ -54,7 +54,8 @@ from typing import Any, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 AXIS = "data"
 
@@ -138,8 +139,7 @@ def resolve_devices(n_devices: Optional[int] = 0, local: bool = False) -> list:
         raise ValueError(f"devices={n} must be a multiple of the {jax.process_count()} processes")
     if not local and jax.process_count() > 1 and n < len(avail):
         per = n // jax.process_count()  # the same number from every process
-        return [d for p in range(jax.process_count()) for d in
-                [d for d in avail if d.process_index == p][:per]]
+        return [d for p in range(jax.process_count()) for d in [d for d in avail if d.process_index == p][:per]]
     return list(avail[:n])
 
 
@@ -251,7 +251,22 @@ def barrier(name: str) -> None:
 
 
 __all__ = [
-    "AXIS", "ENV_COORDINATOR", "ENV_NUM_PROCESSES", "ENV_PROCESS_ID", "barrier", "batch_sharding",
-    "device_count", "initialize", "is_main_process", "make_mesh", "pad_batch", "padded_size", "replicate",
-    "replicated_sharding", "resolve_devices", "shard_batch", "to_host", "unpad",
+    "AXIS",
+    "ENV_COORDINATOR",
+    "ENV_NUM_PROCESSES",
+    "ENV_PROCESS_ID",
+    "barrier",
+    "batch_sharding",
+    "device_count",
+    "initialize",
+    "is_main_process",
+    "make_mesh",
+    "pad_batch",
+    "padded_size",
+    "replicate",
+    "replicated_sharding",
+    "resolve_devices",
+    "shard_batch",
+    "to_host",
+    "unpad",
 ]

@@ -30,8 +30,9 @@ def parse(value: str) -> tuple[str, int]:
     point, _, n = value.strip().rpartition(":")
     if point in POINTS and n.isdigit() and int(n) >= 1:
         return point, int(n)
-    raise ValueError(f"{ENV}={value!r} is not POINT:N (N >= 1, the N-th time POINT is reached; POINT one of "
-                     f"{', '.join(POINTS)})")
+    raise ValueError(
+        f"{ENV}={value!r} is not POINT:N (N >= 1, the N-th time POINT is reached; POINT one of {', '.join(POINTS)})"
+    )
 
 
 _VALUE = os.environ.get(ENV) or None

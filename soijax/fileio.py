@@ -86,21 +86,27 @@ def check_writable(path, need_bytes: int = 0, what: str = "output") -> Path:
     if not base.is_dir():
         raise OutputError(f"cannot write the {what} to {path}: {base} is not a directory; choose another output path")
     if not os.access(base, os.W_OK | os.X_OK):
-        raise OutputError(f"cannot write the {what} to {path}: {base} is not writable; choose a writable output "
-                          f"directory or fix its permissions")
+        raise OutputError(
+            f"cannot write the {what} to {path}: {base} is not writable; choose a writable output "
+            f"directory or fix its permissions"
+        )
     try:
         fd, probe = tempfile.mkstemp(prefix=".soijax-write-check.", suffix=".tmp", dir=base)
         os.close(fd)
         os.remove(probe)
     except OSError as e:
         reason = _WRITE_ERRNOS.get(e.errno, e.strerror or type(e).__name__)
-        raise OutputError(f"cannot write the {what} to {path}: {reason} ({base}); choose a writable output "
-                          f"directory or fix its permissions") from e
+        raise OutputError(
+            f"cannot write the {what} to {path}: {reason} ({base}); choose a writable output "
+            f"directory or fix its permissions"
+        ) from e
     free = shutil.disk_usage(base).free
     if free < need_bytes + MARGIN_BYTES:
-        raise OutputError(f"not enough free disk space for the {what} at {path}: about {_mb(need_bytes)} to write "
-                          f"(+ {_mb(MARGIN_BYTES)} margin), {_mb(free)} free on {base}'s file system; free some "
-                          f"space or choose another output directory")
+        raise OutputError(
+            f"not enough free disk space for the {what} at {path}: about {_mb(need_bytes)} to write "
+            f"(+ {_mb(MARGIN_BYTES)} margin), {_mb(free)} free on {base}'s file system; free some "
+            f"space or choose another output directory"
+        )
     return base
 
 
@@ -110,8 +116,11 @@ def write_failed(path, e: OSError) -> OSError:
     else ``e`` itself."""
     if isinstance(e, OutputError) or e.errno not in _WRITE_ERRNOS:
         return e
-    fix = ("free some space and run the same command again (it resumes)" if e.errno in (errno.ENOSPC, errno.EDQUOT)
-           else "choose a writable output location and run the command again")
+    fix = (
+        "free some space and run the same command again (it resumes)"
+        if e.errno in (errno.ENOSPC, errno.EDQUOT)
+        else "choose a writable output location and run the command again"
+    )
     return OutputError(f"could not write {path}: {_WRITE_ERRNOS[e.errno]}; {fix}")
 
 
@@ -171,15 +180,26 @@ class UnsupportedVersion(ValueError):
     def __init__(self, path, kind: str, found, supported: Sequence[int], what: str):
         self.path, self.kind, self.found, self.supported = Path(path), kind, found, tuple(supported)
         newer = isinstance(found, int) and found > max(self.supported)
-        fix = ("it was written by a newer soijax: upgrade soijax to read it" if newer else
-               "it was written by an older soijax: make it again with this one")
-        super().__init__(f"{path}: {what} version {found} is not supported (this soijax reads version "
-                         f"{', '.join(map(str, self.supported))}); {fix}")
+        fix = (
+            "it was written by a newer soijax: upgrade soijax to read it"
+            if newer
+            else "it was written by an older soijax: make it again with this one"
+        )
+        super().__init__(
+            f"{path}: {what} version {found} is not supported (this soijax reads version "
+            f"{', '.join(map(str, self.supported))}); {fix}"
+        )
 
 
-_MAGIC = ((b"\x89PNG", "a PNG image"), (b"GIF8", "a GIF image"), (b"\xff\xd8\xff", "a JPEG image"),
-          (b"\x93NUMPY", "a NumPy .npy array"), (b"PK\x03\x04", "a zip archive (a NumPy .npz?)"),
-          (b"\x1f\x8b", "gzip-compressed"), (b"%PDF", "a PDF document"))
+_MAGIC = (
+    (b"\x89PNG", "a PNG image"),
+    (b"GIF8", "a GIF image"),
+    (b"\xff\xd8\xff", "a JPEG image"),
+    (b"\x93NUMPY", "a NumPy .npy array"),
+    (b"PK\x03\x04", "a zip archive (a NumPy .npz?)"),
+    (b"\x1f\x8b", "gzip-compressed"),
+    (b"%PDF", "a PDF document"),
+)
 
 
 def looks_like(data: bytes) -> str:

@@ -62,11 +62,36 @@ from soijax.constraints import Bounds
 
 FORMAT = "soijax-episode"
 VERSION = 1
-ARRAYS = ("particles", "observed", "grippers", "target", "target_grippers", "actions", "plan", "plan_grippers",
-          "distance", "solve_ms", "plan_cost")
-NODES = ("/loop/particles", "/loop/observed", "/target", "/target_grippers/0", "/target_grippers/1",
-         "/grippers/0", "/grippers/1", "/grippers/0/body", "/grippers/1/body", "/bounds/step/0", "/bounds/step/1",
-         "/bounds/distance", "/plan/rollout", "/plan/grippers", "/grid")
+ARRAYS = (
+    "particles",
+    "observed",
+    "grippers",
+    "target",
+    "target_grippers",
+    "actions",
+    "plan",
+    "plan_grippers",
+    "distance",
+    "solve_ms",
+    "plan_cost",
+)
+NODES = (
+    "/loop/particles",
+    "/loop/observed",
+    "/target",
+    "/target_grippers/0",
+    "/target_grippers/1",
+    "/grippers/0",
+    "/grippers/1",
+    "/grippers/0/body",
+    "/grippers/1/body",
+    "/bounds/step/0",
+    "/bounds/step/1",
+    "/bounds/distance",
+    "/plan/rollout",
+    "/plan/grippers",
+    "/grid",
+)
 LAYERS = {  # GUI switch -> the nodes it shows
     "simulator particles": ("/loop/particles",),
     "observed particles": ("/loop/observed",),
@@ -113,13 +138,25 @@ def check_episode(ep: Episode, where: str = "episode") -> Episode:
     n = arrays["target"].shape[0] if arrays["target"].ndim == 2 else -1
     plan = arrays["plan"]
     t, m = (plan.shape[1], plan.shape[2]) if plan.ndim == 4 else (-1, -1)
-    want = {"actions": (s, 8), "particles": (s + 1, n, 3), "observed": (s + 1, n, 3), "grippers": (s + 1, 2, 4),
-            "target": (n, 3), "target_grippers": (2, 4), "plan": (s, t, m, 3), "plan_grippers": (s, t, 2, 4),
-            "distance": (s + 1,), "solve_ms": (s,), "plan_cost": (s,)}
+    want = {
+        "actions": (s, 8),
+        "particles": (s + 1, n, 3),
+        "observed": (s + 1, n, 3),
+        "grippers": (s + 1, 2, 4),
+        "target": (n, 3),
+        "target_grippers": (2, 4),
+        "plan": (s, t, m, 3),
+        "plan_grippers": (s, t, 2, 4),
+        "distance": (s + 1,),
+        "solve_ms": (s,),
+        "plan_cost": (s,),
+    }
     for k, shape in want.items():
         if min(shape) < 0 or arrays[k].shape != shape:
-            raise ValueError(f"{where}: {k} has shape {arrays[k].shape}, want {shape} for {max(s, 0)} steps of "
-                             f"{max(n, 0)} particles (see soijax.viewer's episode file)")
+            raise ValueError(
+                f"{where}: {k} has shape {arrays[k].shape}, want {shape} for {max(s, 0)} steps of "
+                f"{max(n, 0)} particles (see soijax.viewer's episode file)"
+            )
     for k in ("particles", "observed", "grippers", "target", "actions", "distance"):
         if not np.all(np.isfinite(arrays[k])):
             raise ValueError(f"{where}: {k} holds NaN or infinite values")
@@ -132,8 +169,13 @@ def save_episode(path, ep: Episode) -> Path:
 
     ep = check_episode(ep)
     b = ep.bounds
-    meta = {"format": FORMAT, "version": VERSION, "threshold": ep.threshold, "label": ep.label,
-            "bounds": {"eps": b.eps, "d_lb": b.d_lb, "d_ub": b.d_ub, "rot_radius": b.rot_radius}}
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "threshold": ep.threshold,
+        "label": ep.label,
+        "bounds": {"eps": b.eps, "d_lb": b.d_lb, "d_ub": b.d_ub, "rot_radius": b.rot_radius},
+    }
     arrays = {k: getattr(ep, k) for k in ARRAYS}
     path = Path(path)
     atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays))
@@ -153,9 +195,12 @@ def load_episode(path) -> Episode:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no episode file at {path}; `soijax demo` writes one beside its figure")
+
     def unreadable(e: Exception) -> ValueError:
-        return ValueError(f"{path} is not a readable episode file (truncated or corrupted?): {type(e).__name__}; "
-                          f"record it again with `soijax demo`")
+        return ValueError(
+            f"{path} is not a readable episode file (truncated or corrupted?): {type(e).__name__}; "
+            f"record it again with `soijax demo`"
+        )
 
     # zipfile, zlib and numpy raise several types on a truncated or foreign file
     try:
@@ -175,8 +220,10 @@ def load_episode(path) -> Episode:
     except Exception:
         meta, fmt = {}, None
     if fmt != FORMAT:
-        raise ValueError(f"{path} is not a soijax episode (its meta names no {FORMAT!r} format); "
-                         f"record one with `soijax demo` or soijax.viewer.save_episode")
+        raise ValueError(
+            f"{path} is not a soijax episode (its meta names no {FORMAT!r} format); "
+            f"record one with `soijax demo` or soijax.viewer.save_episode"
+        )
     if meta.get("version") != VERSION:
         raise UnsupportedVersion(path, FORMAT, meta.get("version"), (VERSION,), "episode")
     missing = [k for k in ARRAYS if k not in data]
@@ -187,8 +234,10 @@ def load_episode(path) -> Episode:
         threshold = float(meta["threshold"])
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: damaged episode, its meta's bounds or threshold are unreadable ({e})") from None
-    return check_episode(Episode(**{k: data[k] for k in ARRAYS}, bounds=bounds, threshold=threshold,
-                                 label=str(meta.get("label", ""))), where=str(path))
+    return check_episode(
+        Episode(**{k: data[k] for k in ARRAYS}, bounds=bounds, threshold=threshold, label=str(meta.get("label", ""))),
+        where=str(path),
+    )
 
 
 # ----------------------------------------------------------------------------- recording
@@ -225,12 +274,21 @@ class Recorder:
       target_grippers: (2, 4) the target's gripper poses, if known.
     """
 
-    def __init__(self, target, bounds: Bounds = Bounds(), threshold: float = 0.05, predict=None,
-                 target_grippers=None, label: str = "", on_update: Optional[Callable] = None):
+    def __init__(
+        self,
+        target,
+        bounds: Bounds = Bounds(),
+        threshold: float = 0.05,
+        predict=None,
+        target_grippers=None,
+        label: str = "",
+        on_update: Optional[Callable] = None,
+    ):
         self.target = np.asarray(target, np.float32)
         self.bounds, self.threshold, self.predict, self.label = bounds, float(threshold), predict, label
-        self.target_grippers = (np.full((2, 4), np.nan, np.float32) if target_grippers is None
-                                else np.asarray(target_grippers, np.float32))
+        self.target_grippers = (
+            np.full((2, 4), np.nan, np.float32) if target_grippers is None else np.asarray(target_grippers, np.float32)
+        )
         self.on_update = on_update
         self._frames, self._steps = [], []
 
@@ -238,8 +296,9 @@ class Recorder:
         from soijax.costs import hybrid_metric
 
         p = np.asarray(particles, np.float32)
-        self._frames.append((p, np.asarray(observed, np.float32), np.asarray(grippers, np.float32),
-                             hybrid_metric(p, self.target)))
+        self._frames.append(
+            (p, np.asarray(observed, np.float32), np.asarray(grippers, np.float32), hybrid_metric(p, self.target))
+        )
 
     def begin(self, particles, grippers, observed=None) -> None:
         """The start, before the first step (so that a viewer shows it while the solve compiles)."""
@@ -256,10 +315,14 @@ class Recorder:
             raise ValueError(f"Recorder: step {view.index} after {len(self._steps)} steps; one recorder per episode")
         res = view.result
         actions = np.asarray(res.actions, np.float32)
-        plan = (np.zeros((actions.shape[0], 0, 3), np.float32) if self.predict is None
-                else self.predict(view.state, res.actions))
-        self._steps.append((actions[0], plan, np.asarray(res.grippers, np.float32), float(view.solve_ms),
-                            float(res.cost)))
+        plan = (
+            np.zeros((actions.shape[0], 0, 3), np.float32)
+            if self.predict is None
+            else self.predict(view.state, res.actions)
+        )
+        self._steps.append(
+            (actions[0], plan, np.asarray(res.grippers, np.float32), float(view.solve_ms), float(res.cost))
+        )
         self._frame(view.next_particles, view.next_observed, view.next_grippers)
         if self.on_update is not None:
             self.on_update(self.episode())
@@ -274,8 +337,24 @@ class Recorder:
         else:
             a, plan, pg = np.zeros((0, 8)), np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 2, 4))
             ms = cost = np.zeros(0)
-        return check_episode(Episode(p, o, g, self.target, self.target_grippers, a, plan, pg, d, ms, cost,
-                                     self.bounds, self.threshold, self.label))
+        return check_episode(
+            Episode(
+                p,
+                o,
+                g,
+                self.target,
+                self.target_grippers,
+                a,
+                plan,
+                pg,
+                d,
+                ms,
+                cost,
+                self.bounds,
+                self.threshold,
+                self.label,
+            )
+        )
 
 
 # ----------------------------------------------------------------------------- the viewer
@@ -335,8 +414,9 @@ class Viewer:
         try:
             import viser
         except ImportError as e:  # an optional dependency: a library install may leave it out
-            raise ImportError("the viewer needs viser: pip install 'soijax[viewer]' "
-                              "(scripts/setup.sh installs it)") from e
+            raise ImportError(
+                "the viewer needs viser: pip install 'soijax[viewer]' (scripts/setup.sh installs it)"
+            ) from e
 
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: we print our own URL line
             self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
@@ -452,20 +532,35 @@ class Viewer:
         with gui.add_folder("Playback"):
             g["play"] = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             g["step"] = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0, disabled=True)
-            g["speed"] = gui.add_slider("Steps per second", min=0.5, max=30.0, step=0.5, initial_value=5.0,
-                                        hint=f"the simulation runs {STEPS_PER_SECOND} steps per second")
+            g["speed"] = gui.add_slider(
+                "Steps per second",
+                min=0.5,
+                max=30.0,
+                step=0.5,
+                initial_value=5.0,
+                hint=f"the simulation runs {STEPS_PER_SECOND} steps per second",
+            )
             g["loop"] = gui.add_checkbox("Loop", initial_value=False)
-            g["follow"] = gui.add_checkbox("Follow live", initial_value=True,
-                                           hint="show each new step of a running episode as it arrives")
+            g["follow"] = gui.add_checkbox(
+                "Follow live", initial_value=True, hint="show each new step of a running episode as it arrives"
+            )
         g["status"] = gui.add_markdown("waiting for an episode")
         g["plot"] = gui.add_uplot(
             (np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1)),
-            ({"label": "step"}, {"label": "distance (cm)", "stroke": "rgb(230,38,25)", "width": 2},
-             {"label": "threshold (cm)", "stroke": "rgb(120,120,120)", "dash": [5, 5], "width": 1},
-             {"label": "shown", "stroke": "rgba(0,0,0,0)", "points": {"show": True, "size": 8,
-                                                                     "fill": "rgb(40,80,240)"}}),
-            title="distance to target", aspect=1.6,
-            scales={"x": {"time": False, "auto": True}, "y": {"range": [0.0, 1.0]}})
+            (
+                {"label": "step"},
+                {"label": "distance (cm)", "stroke": "rgb(230,38,25)", "width": 2},
+                {"label": "threshold (cm)", "stroke": "rgb(120,120,120)", "dash": [5, 5], "width": 1},
+                {
+                    "label": "shown",
+                    "stroke": "rgba(0,0,0,0)",
+                    "points": {"show": True, "size": 8, "fill": "rgb(40,80,240)"},
+                },
+            ),
+            title="distance to target",
+            aspect=1.6,
+            scales={"x": {"time": False, "auto": True}, "y": {"range": [0.0, 1.0]}},
+        )
         with gui.add_folder("Layers"):
             for name in LAYERS:
                 g[name] = gui.add_checkbox(name, initial_value=True)
@@ -487,17 +582,24 @@ class Viewer:
         """Nodes whose data do not change from frame to frame; the others are created once."""
         sc, nd = self.server.scene, self._nodes
         if first:
-            nd["/grid"] = sc.add_grid("/grid", width=1.0, height=1.0, cell_size=0.05, section_size=0.25,
-                                      position=(0.0, 0.0, 0.0))
+            nd["/grid"] = sc.add_grid(
+                "/grid", width=1.0, height=1.0, cell_size=0.05, section_size=0.25, position=(0.0, 0.0, 0.0)
+            )
             nd["/loop/particles"] = self._points("/loop/particles", ep.particles[0], RED, 0.006)
             nd["/loop/observed"] = self._points("/loop/observed", ep.observed[0], ORANGE, 0.004)
             for i in range(2):
                 nd[f"/grippers/{i}"] = sc.add_frame(f"/grippers/{i}", axes_length=0.04, axes_radius=0.0015)
                 nd[f"/grippers/{i}/body"] = sc.add_box(f"/grippers/{i}/body", color=GREY, dimensions=(0.02,) * 3)
-                nd[f"/bounds/step/{i}"] = sc.add_icosphere(f"/bounds/step/{i}", radius=ep.bounds.eps,
-                                                           color=BLUE, opacity=0.12, subdivisions=2)
-            nd["/bounds/distance"] = sc.add_line_segments("/bounds/distance", np.zeros((2, 2, 3), np.float32),
-                                                          colors=GREEN, thickness=4.0, thickness_units="screen")
+                nd[f"/bounds/step/{i}"] = sc.add_icosphere(
+                    f"/bounds/step/{i}", radius=ep.bounds.eps, color=BLUE, opacity=0.12, subdivisions=2
+                )
+            nd["/bounds/distance"] = sc.add_line_segments(
+                "/bounds/distance",
+                np.zeros((2, 2, 3), np.float32),
+                colors=GREEN,
+                thickness=4.0,
+                thickness_units="screen",
+            )
             centre = ep.particles[0].mean(axis=0).astype(np.float64)
             self.server.initial_camera.look_at = tuple(centre)
             self.server.initial_camera.position = tuple(centre + np.array([0.3, -0.42, 0.3]))
@@ -508,24 +610,36 @@ class Viewer:
         tg = np.nan_to_num(ep.target_grippers)
         for i in range(2):
             nd[f"/target_grippers/{i}"] = sc.add_frame(
-                f"/target_grippers/{i}", axes_length=0.03, axes_radius=0.001, position=tuple(tg[i, :3]),
-                wxyz=tuple(_wxyz(tg[i, 3])), origin_color=GREEN)
+                f"/target_grippers/{i}",
+                axes_length=0.03,
+                axes_radius=0.001,
+                position=tuple(tg[i, :3]),
+                wxyz=tuple(_wxyz(tg[i, 3])),
+                origin_color=GREEN,
+            )
         t, m = ep.plan.shape[1:3] if ep.steps else (0, 0)
         if self._plan_shape != (t, m):
             self._plan_shape = (t, m)
             colors = np.repeat(_shade(BLUE, t), m, axis=0) if m else np.zeros((1, 3), np.uint8)
-            nd["/plan/rollout"] = self._points("/plan/rollout", np.zeros((max(t * m, 1), 3), np.float32), colors,
-                                               0.005)
+            nd["/plan/rollout"] = self._points("/plan/rollout", np.zeros((max(t * m, 1), 3), np.float32), colors, 0.005)
             segs = np.zeros((2 * max(t, 1), 2, 3), np.float32)
-            nd["/plan/grippers"] = sc.add_line_segments("/plan/grippers", segs, colors=BLUE, thickness=3.0,
-                                                        thickness_units="screen")
+            nd["/plan/grippers"] = sc.add_line_segments(
+                "/plan/grippers", segs, colors=BLUE, thickness=3.0, thickness_units="screen"
+            )
         for name in LAYERS:
             self._layer(name)
 
     def _points(self, name: str, points, colors, size: float):
         # float32: the shown points are the episode's to the bit (float16 is viser's default)
-        return self.server.scene.add_point_cloud(name, np.asarray(points, np.float32), colors=colors, point_size=size,
-                                                 point_shape="circle", point_shading="flat", precision="float32")
+        return self.server.scene.add_point_cloud(
+            name,
+            np.asarray(points, np.float32),
+            colors=colors,
+            point_size=size,
+            point_shape="circle",
+            point_shading="flat",
+            precision="float32",
+        )
 
     _plan_shape = None
     _yrange = None
@@ -539,7 +653,7 @@ class Viewer:
 
     def _available(self, node: str) -> bool:
         """Whether ``node`` has something to show at the current frame."""
-        ep, k = self.episode, self.frame
+        ep = self.episode
         if ep is None:
             return False
         if node.startswith("/plan/"):
@@ -572,8 +686,9 @@ class Viewer:
             if m:
                 nd["/plan/rollout"].points = ep.plan[j].reshape(t * m, 3)
             path = np.concatenate([ep.grippers[j][None, :, :3], ep.plan_grippers[j][:, :, :3]])  # (T+1, 2, 3)
-            nd["/plan/grippers"].points = np.concatenate([np.stack([path[:-1, i], path[1:, i]], axis=1)
-                                                          for i in range(2)]).astype(np.float32)
+            nd["/plan/grippers"].points = np.concatenate(
+                [np.stack([path[:-1, i], path[1:, i]], axis=1) for i in range(2)]
+            ).astype(np.float32)
         for name in ("grippers", "planned rollout", "target"):
             self._layer(name)
         if int(g["step"].value) != k:
@@ -587,14 +702,17 @@ class Viewer:
         d = 100 * ep.distance
         head = f"**step {k} / {ep.steps}** (t = {k / STEPS_PER_SECOND:.1f} s)"
         head += f" — {ep.label}" if ep.label else ""
-        lines = [head,
-                 f"distance to target: **{d[k]:.2f} cm** (start {d[0]:.2f} cm, threshold "
-                 f"{100 * ep.threshold:.0f} cm)"]
+        lines = [
+            head,
+            f"distance to target: **{d[k]:.2f} cm** (start {d[0]:.2f} cm, threshold {100 * ep.threshold:.0f} cm)",
+        ]
         if k < ep.steps:
             lines.append(f"solve {ep.solve_ms[k]:.0f} ms, plan cost {ep.plan_cost[k]:.4g}")
         gap = float(np.linalg.norm(ep.grippers[k, 0, :3] - ep.grippers[k, 1, :3]))
-        lines.append(f"gripper distance {100 * gap:.1f} cm (bounds {100 * ep.bounds.d_lb:.0f}–"
-                     f"{100 * ep.bounds.d_ub:.0f} cm), step bound ε {100 * ep.bounds.eps:.1f} cm")
+        lines.append(
+            f"gripper distance {100 * gap:.1f} cm (bounds {100 * ep.bounds.d_lb:.0f}–"
+            f"{100 * ep.bounds.d_ub:.0f} cm), step bound ε {100 * ep.bounds.eps:.1f} cm"
+        )
         g["status"].content = "  \n".join(lines)
         x = np.arange(ep.steps + 1, dtype=np.float64)
         shown = np.full(ep.steps + 1, np.nan)
@@ -617,8 +735,10 @@ def serve(viewer: Viewer, seconds: Optional[float] = None, open_browser: bool = 
 
     The URL is printed; a browser is opened only where one can show a window.
     """
-    echo(f"viewer: {viewer.url}  (from another machine: ssh -L {viewer.port}:localhost:{viewer.port} THIS_HOST, "
-         f"then open http://localhost:{viewer.port})")
+    echo(
+        f"viewer: {viewer.url}  (from another machine: ssh -L {viewer.port}:localhost:{viewer.port} THIS_HOST, "
+        f"then open http://localhost:{viewer.port})"
+    )
     if open_browser and has_display():
         import webbrowser
 
@@ -636,18 +756,42 @@ def serve(viewer: Viewer, seconds: Optional[float] = None, open_browser: bool = 
         viewer.close()
 
 
-def view(path, host: str = "127.0.0.1", port: int = 8080, seconds: Optional[float] = None,
-         open_browser: bool = True, echo=print) -> None:
+def view(
+    path,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    seconds: Optional[float] = None,
+    open_browser: bool = True,
+    echo=print,
+) -> None:
     """``soijax view FILE``: serve a recorded episode (checked before the server starts)."""
     ep = load_episode(path)
     viewer = Viewer(host, port, label=f"soijax: {Path(path).name}")
     viewer.gui["follow"].value = False
     viewer.show(ep)
     viewer.set_frame(0)
-    echo(f"{path}: {ep.steps} steps, {ep.target.shape[0]} particles, distance {100 * ep.distance[0]:.2f} cm → "
-         f"{100 * ep.distance[-1]:.2f} cm")
+    echo(
+        f"{path}: {ep.steps} steps, {ep.target.shape[0]} particles, distance {100 * ep.distance[0]:.2f} cm → "
+        f"{100 * ep.distance[-1]:.2f} cm"
+    )
     serve(viewer, seconds, open_browser, echo)
 
 
-__all__ = ["ARRAYS", "Episode", "FORMAT", "LAYERS", "NODES", "Recorder", "VERSION", "Viewer", "check_episode",
-           "has_display", "load_episode", "plan_index", "plan_predictor", "save_episode", "serve", "view"]
+__all__ = [
+    "ARRAYS",
+    "Episode",
+    "FORMAT",
+    "LAYERS",
+    "NODES",
+    "Recorder",
+    "VERSION",
+    "Viewer",
+    "check_episode",
+    "has_display",
+    "load_episode",
+    "plan_index",
+    "plan_predictor",
+    "save_episode",
+    "serve",
+    "view",
+]

@@ -2,9 +2,8 @@
 
 import os
 
-import pytest
-
 import jax  # noqa: E402
+import pytest
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -17,9 +16,18 @@ def generate_bag(directory, n_episodes: int, n_particles: int = 16, seed: int = 
     from soijax.sim.objects import preset
 
     p = preset("bag")
-    cfg = GenerateConfig(n_episodes=n_episodes, actions_per_episode=actions, batch_size=n_episodes,
-                         backend="mujoco", n_particles=n_particles, seed=seed, loop=p.loop, sim=p.sim,
-                         bounds=p.bounds, object="bag")
+    cfg = GenerateConfig(
+        n_episodes=n_episodes,
+        actions_per_episode=actions,
+        batch_size=n_episodes,
+        backend="mujoco",
+        n_particles=n_particles,
+        seed=seed,
+        loop=p.loop,
+        sim=p.sim,
+        bounds=p.bounds,
+        object="bag",
+    )
     generate(cfg, str(directory), progress=False)
     return directory
 
@@ -40,13 +48,30 @@ def make_bag_dataset():
 # cores, measured by .ci/run's --durations): `pytest -m "not slow"` leaves it out for a
 # quick check. One list, so the marker is set in one place.
 SLOW_MODULES = {
-    "test_batch_plant", "test_closed_loop", "test_determinism", "test_distributed", "test_evaluate", "test_faults",
-    "test_fem", "test_gdoom", "test_interface", "test_manipulation_tables", "test_msm", "test_sim",
-    "test_soak", "test_train_resume", "test_data", "test_linesearch", "test_planner", "test_viewer",
+    "test_batch_plant",
+    "test_closed_loop",
+    "test_determinism",
+    "test_distributed",
+    "test_evaluate",
+    "test_faults",
+    "test_fem",
+    "test_gdoom",
+    "test_interface",
+    "test_manipulation_tables",
+    "test_msm",
+    "test_sim",
+    "test_soak",
+    "test_train_resume",
+    "test_data",
+    "test_linesearch",
+    "test_planner",
+    "test_viewer",
 }
 SLOW_TESTS = {
-    "test_demo_runs_an_objects_task_with_its_shipped_model", "test_step_ball_sampling_keeps_the_policy_and_planner_streams",
-    "test_train_writes_checkpoint_and_curve", "test_step_frames_ends_where_step_does",
+    "test_demo_runs_an_objects_task_with_its_shipped_model",
+    "test_step_ball_sampling_keeps_the_policy_and_planner_streams",
+    "test_train_writes_checkpoint_and_curve",
+    "test_step_frames_ends_where_step_does",
     "test_the_default_demo_prints_the_readmes_numbers",
 }
 

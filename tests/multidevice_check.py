@@ -28,8 +28,10 @@ import numpy as np  # noqa: E402
 def _maxdiff(a, b) -> float:
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
     assert len(la) == len(lb)
-    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)), initial=0.0))
-               for x, y in zip(la, lb))
+    return max(
+        float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)), initial=0.0))
+        for x, y in zip(la, lb)
+    )
 
 
 def synthetic_episodes(E: int = 6, F: int = 5, N: int = 16, seed: int = 0):
@@ -49,17 +51,27 @@ def check_generate() -> dict:
     from soijax.sim.scene import LoopParams
 
     # 5 episodes in chunks of 4: the sharded call pads 4 -> 4 and 1 -> 4 (vmap width 1, 4 devices)
-    cfg = GenerateConfig(n_episodes=5, actions_per_episode=2, n_particles=8, seed=3, batch_size=4, backend="mjx",
-                         loop=LoopParams(n_links=8), vmap_width=1)
+    cfg = GenerateConfig(
+        n_episodes=5,
+        actions_per_episode=2,
+        n_particles=8,
+        seed=3,
+        batch_size=4,
+        backend="mjx",
+        loop=LoopParams(n_links=8),
+        vmap_width=1,
+    )
     d = tempfile.mkdtemp(prefix="soijax_md_")
     generate(cfg, os.path.join(d, "one"), progress=False, devices=1)
     generate(cfg, os.path.join(d, "all"), progress=False, devices=0)
     a, b = load_dataset(os.path.join(d, "one")), load_dataset(os.path.join(d, "all"))
     meta = json.load(open(os.path.join(d, "all", "meta.json")))
-    return {"max_abs": {k: _maxdiff(v, getattr(b, k)) for k, v in a.arrays().items()},
-            "equal": all(np.array_equal(v, getattr(b, k)) for k, v in a.arrays().items()),
-            "devices": meta.get("devices"), "one_devices": json.load(open(os.path.join(d, "one", "meta.json"))).get(
-                "devices")}
+    return {
+        "max_abs": {k: _maxdiff(v, getattr(b, k)) for k, v in a.arrays().items()},
+        "equal": all(np.array_equal(v, getattr(b, k)) for k, v in a.arrays().items()),
+        "devices": meta.get("devices"),
+        "one_devices": json.load(open(os.path.join(d, "one", "meta.json"))).get("devices"),
+    }
 
 
 def check_train() -> dict:
@@ -72,8 +84,14 @@ def check_train() -> dict:
     E, F, N = particles.shape[:3]
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)
     # batch 6 over 4 devices: two zero-weight windows pad it; eval batch 5 likewise
-    tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, eval_batch=5, devices=1,
-                         cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=5))
+    tcfg = T.TrainConfig(
+        epochs=2,
+        batch_size=6,
+        learning_rate=1e-3,
+        eval_batch=5,
+        devices=1,
+        cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=5),
+    )
     r1 = T.train(particles, grippers, actions, mcfg, tcfg, progress=False)
     r4 = T.train(particles, grippers, actions, mcfg, dataclasses.replace(tcfg, devices=0), progress=False)
 
@@ -97,7 +115,8 @@ def check_train() -> dict:
         "train_loss": [[h["train"] for h in r1.history], [h["train"] for h in r4.history]],
         "val_loss": [[h["val"] for h in r1.history], [h["val"] for h in r4.history]],
         "params_max_abs": _maxdiff(r1.params, jax.device_get(r4.params)),
-        "eval_loss": [l1, l4], "n_devices": mesh.size,
+        "eval_loss": [l1, l4],
+        "n_devices": mesh.size,
     }
 
 
@@ -108,8 +127,12 @@ def check_plan() -> dict:
 
     N, B = 16, 6  # 6 scenes over 4 devices: padded to 8, stripped back to 6
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)
-    ctrl = Controller(mcfg, M.init_params(mcfg, jax.random.PRNGKey(0), N),
-                      PlannerConfig(samples=8, refine=2, lbfgs_steps=2, horizon=2, linesearch="none"), cost=CostConfig(sinkhorn_iterations=5))
+    ctrl = Controller(
+        mcfg,
+        M.init_params(mcfg, jax.random.PRNGKey(0), N),
+        PlannerConfig(samples=8, refine=2, lbfgs_steps=2, horizon=2, linesearch="none"),
+        cost=CostConfig(sinkhorn_iterations=5),
+    )
     t = jnp.linspace(0, 2 * jnp.pi, N, endpoint=False)
     p = jnp.stack([0.15 * jnp.cos(t), 0.15 * jnp.sin(t), 0.5 + 0 * t], -1)
     grip = jnp.array([[0.147, 0.0, 0.5, 1.5708], [-0.147, 0.0, 0.5, -1.5708]])
@@ -121,11 +144,15 @@ def check_plan() -> dict:
     r1 = jax.device_get(ctrl.solve_batch(states, targets, keys))
     # the same per-device share on one device: 2 scenes a call (and the padded last pair)
     per = sharded.n_devices and -(-B // sharded.n_devices)
-    pieces = [jax.device_get(ctrl.solve_batch(*jax.tree_util.tree_map(lambda x: x[s:s + per], (states, targets, keys))))
-              for s in range(0, B, per)]
+    pieces = [
+        jax.device_get(ctrl.solve_batch(*jax.tree_util.tree_map(lambda x: x[s : s + per], (states, targets, keys))))
+        for s in range(0, B, per)
+    ]
     r1s = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *pieces)
     return {
-        "shape": list(np.shape(r4.actions)), "n_devices": sharded.n_devices, "traces": sharded.traces,
+        "shape": list(np.shape(r4.actions)),
+        "n_devices": sharded.n_devices,
+        "traces": sharded.traces,
         "vs_full_batch": {f: _maxdiff(getattr(r1, f), getattr(r4, f)) for f in r1._fields},
         "vs_same_share": {f: _maxdiff(getattr(r1s, f), getattr(r4, f)) for f in r1._fields},
         "rel_cost_vs_full_batch": float(np.max(np.abs(r1.cost - r4.cost) / np.abs(r1.cost))),

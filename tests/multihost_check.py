@@ -23,21 +23,27 @@ def _problem():
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from multidevice_check import synthetic_episodes  # the same data as the single-host checks
 
     from soijax.dynamics import model as M
     from soijax.dynamics import training as T
     from soijax.planning import Controller, CostConfig, PlannerConfig
 
-    from multidevice_check import synthetic_episodes  # the same data as the single-host checks
-
     particles, grippers, actions, ring = synthetic_episodes()
     N = particles.shape[2]
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)
-    tcfg = T.TrainConfig(epochs=2, batch_size=6, learning_rate=1e-3, eval_batch=5,
-                         cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=5))
-    ctrl = lambda params: Controller(mcfg, params, PlannerConfig(samples=8, refine=2, lbfgs_steps=2, horizon=2,  # noqa
-                                                                 linesearch="none"),
-                                     cost=CostConfig(sinkhorn_iterations=5))
+    tcfg = T.TrainConfig(
+        epochs=2,
+        batch_size=6,
+        learning_rate=1e-3,
+        eval_batch=5,
+        cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=5),
+    )
+
+    def ctrl(params):
+        planner = PlannerConfig(samples=8, refine=2, lbfgs_steps=2, horizon=2, linesearch="none")
+        return Controller(mcfg, params, planner, cost=CostConfig(sinkhorn_iterations=5))
+
     B = 6
     p = jnp.asarray(ring + np.array([0, 0, 0.5]), jnp.float32)
     grip = jnp.array([[0.1, 0.0, 0.5, 1.5708], [-0.1, 0.0, 0.5, -1.5708]])
@@ -62,11 +68,17 @@ def worker(out_dir):
     plan = dist.to_host(ShardedController(ctrl(r.params)).solve_batch(*scenes))
     if jax.process_index() == 0:
         with open(os.path.join(out_dir, "multihost.json"), "w") as f:
-            json.dump({"processes": jax.process_count(), "devices": len(jax.devices()),
-                       "local_devices": len(jax.local_devices()),
-                       "val": [h["val"] for h in r.history], "actions": np.asarray(plan.actions).tolist(),
-                       "params": [np.asarray(x).ravel()[:50].tolist() for x in jax.tree_util.tree_leaves(r.params)]},
-                      f)
+            json.dump(
+                {
+                    "processes": jax.process_count(),
+                    "devices": len(jax.devices()),
+                    "local_devices": len(jax.local_devices()),
+                    "val": [h["val"] for h in r.history],
+                    "actions": np.asarray(plan.actions).tolist(),
+                    "params": [np.asarray(x).ravel()[:50].tolist() for x in jax.tree_util.tree_leaves(r.params)],
+                },
+                f,
+            )
 
 
 def reference():
@@ -80,18 +92,28 @@ def reference():
     (particles, grippers, actions, mcfg, tcfg), ctrl, scenes = _problem()
     r = T.train(particles, grippers, actions, mcfg, dataclasses.replace(tcfg, devices=1), progress=False)
     plan = jax.device_get(ctrl(r.params).solve_batch(*scenes))
-    return {"val": [h["val"] for h in r.history], "actions": np.asarray(plan.actions).tolist(),
-            "params": [np.asarray(x).ravel()[:50].tolist() for x in jax.tree_util.tree_leaves(r.params)]}
+    return {
+        "val": [h["val"] for h in r.history],
+        "actions": np.asarray(plan.actions).tolist(),
+        "params": [np.asarray(x).ravel()[:50].tolist() for x in jax.tree_util.tree_leaves(r.params)],
+    }
 
 
 def main(out_dir):
     with socket.socket() as s:
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
-               SOIJAX_COORDINATOR=f"localhost:{port}", SOIJAX_NUM_PROCESSES="2")
-    procs = [subprocess.Popen([sys.executable, __file__, "--worker", out_dir], env=dict(env, SOIJAX_PROCESS_ID=str(i)))
-             for i in range(2)]
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        JAX_PLATFORMS="cpu",
+        SOIJAX_COORDINATOR=f"localhost:{port}",
+        SOIJAX_NUM_PROCESSES="2",
+    )
+    procs = [
+        subprocess.Popen([sys.executable, __file__, "--worker", out_dir], env=dict(env, SOIJAX_PROCESS_ID=str(i)))
+        for i in range(2)
+    ]
     ref = reference()  # one process, one device, while the workers start
     codes = [p.wait(timeout=900) for p in procs]
     assert codes == [0, 0], codes

@@ -44,20 +44,26 @@ def files(tmp_path_factory):
     f["notrial_log"] = d / "notrial.jsonl"
     f["notrial_log"].write_text('{"kind": "trial", "index": "three"}\n')
     rest = np.zeros((64, 3), np.float32)
-    for name, arr in (("target", rest), ("nan", np.full((64, 3), np.nan, np.float32)),
-                      ("inf", np.where(np.eye(64, 3) > 0, np.inf, 0).astype(np.float32)),
-                      ("short", np.zeros((10, 3), np.float32)), ("flat", np.zeros((64, 2), np.float32)),
-                      ("text", np.array(["a"] * 3))):
+    for name, arr in (
+        ("target", rest),
+        ("nan", np.full((64, 3), np.nan, np.float32)),
+        ("inf", np.where(np.eye(64, 3) > 0, np.inf, 0).astype(np.float32)),
+        ("short", np.zeros((10, 3), np.float32)),
+        ("flat", np.zeros((64, 2), np.float32)),
+        ("text", np.array(["a"] * 3)),
+    ):
         f[name] = d / f"{name}.npy"
         np.save(f[name], arr)
     f["wrongkey"] = d / "wrongkey.npz"
     np.savez(f["wrongkey"], points=rest)
     grip = np.array([[0.15, 0.0, 0.5, 0.0], [-0.15, 0.0, 0.5, 0.0]])
-    for name, kw in (("obs_nogrip", dict(particles=rest)),
-                     ("obs_nangrip", dict(particles=rest, grippers=np.full((2, 4), np.nan))),
-                     ("obs_shape", dict(particles=rest[:32], grippers=grip)),
-                     ("obs_far", dict(particles=rest, grippers=grip * [[4, 1, 1, 1], [4, 1, 1, 1]])),
-                     ("obs_gripshape", dict(particles=rest, grippers=grip[:, :3]))):
+    for name, kw in (
+        ("obs_nogrip", dict(particles=rest)),
+        ("obs_nangrip", dict(particles=rest, grippers=np.full((2, 4), np.nan))),
+        ("obs_shape", dict(particles=rest[:32], grippers=grip)),
+        ("obs_far", dict(particles=rest, grippers=grip * [[4, 1, 1, 1], [4, 1, 1, 1]])),
+        ("obs_gripshape", dict(particles=rest, grippers=grip[:, :3])),
+    ):
         f[name] = d / f"{name}.npz"
         np.savez(f[name], **kw)
     # frames files: one lacking depth, one with broken intrinsics
@@ -70,8 +76,9 @@ def files(tmp_path_factory):
     f["frames_rgbfloat"] = d / "rgbfloat.npz"
     np.savez(f["frames_rgbfloat"], rgb=rgb.astype(np.float32), depth=depth, K=K, T_world_cam=T)
     shipped = load_checkpoint(DEMO_CHECKPOINT)
-    f["sceneless"] = save_checkpoint(d / "sceneless.msgpack", shipped.params, shipped.model_config, scene=None,
-                                     cost=shipped.cost)
+    f["sceneless"] = save_checkpoint(
+        d / "sceneless.msgpack", shipped.params, shipped.model_config, scene=None, cost=shipped.cost
+    )
     return f
 
 
@@ -88,13 +95,22 @@ CASES = [
     (["demo", "--demo.perception", "maybe"], "expected true or false, got 'maybe'"),
     (["train", "{emptydir}", "--model.action_scale", "1,x"], "expected comma-separated numbers, got '1,x'"),
     (["fit", "{emptydir}", "--kind", "spring"], "argument --kind: invalid choice: 'spring'"),
-    (["demo", "--demo.planner.samples", "-5"], "PlannerConfig.samples must be >= 1, got -5 (from --demo.planner.samples -5)"),
+    (
+        ["demo", "--demo.planner.samples", "-5"],
+        "PlannerConfig.samples must be >= 1, got -5 (from --demo.planner.samples -5)",
+    ),
     (["demo", "--demo.planner.horizon", "0"], "PlannerConfig.horizon must be >= 1, got 0"),
-    (["plan", MODEL, "--target", "{target}", "--planner.refine", "99"], "PlannerConfig.refine must lie in [1, samples]"),
+    (
+        ["plan", MODEL, "--target", "{target}", "--planner.refine", "99"],
+        "PlannerConfig.refine must lie in [1, samples]",
+    ),
     (["plan", MODEL, "--target", "{target}", "--planner.linesearch", "wolfe"], "PlannerConfig.linesearch must be"),
     (["evaluate", "--eval.cost.sinkhorn_epsilon", "0"], "CostConfig.sinkhorn_epsilon must be positive"),
     (["demo", "--demo.cost.sinkhorn_epsilon", "-1"], "CostConfig.sinkhorn_epsilon must be positive"),
-    (["generate", "{dir}/g", "--data.bounds.eps", "0"], "Bounds.eps must be positive, got 0.0 (from --data.bounds.eps 0.0)"),
+    (
+        ["generate", "{dir}/g", "--data.bounds.eps", "0"],
+        "Bounds.eps must be positive, got 0.0 (from --data.bounds.eps 0.0)",
+    ),
     (["generate", "{dir}/g", "--data.bounds.d_lb", "0.5"], "need 0 <= d_lb < d_ub, got d_lb=0.5, d_ub=0.36"),
     (["generate", "{dir}/g", "--data.sim.timestep", "0"], "SimParams.timestep must be positive"),
     (["generate", "{dir}/g", "--data.loop.n_links", "10"], "LoopParams.n_links must be a multiple of 4"),
@@ -151,7 +167,10 @@ CASES = [
     (["plan", MODEL, "--target", "{empty}"], "(it is empty (0 bytes))"),
     (["plan", MODEL, "--target", "{nan}"], "the target holds NaN or infinite values"),
     (["plan", MODEL, "--target", "{inf}"], "the target holds NaN or infinite values"),
-    (["plan", MODEL, "--target", "{short}"], "the target must be (64, 3) points (the model's particle count), got shape (10, 3)"),
+    (
+        ["plan", MODEL, "--target", "{short}"],
+        "the target must be (64, 3) points (the model's particle count), got shape (10, 3)",
+    ),
     (["plan", MODEL, "--target", "{flat}"], "got shape (64, 2)"),
     (["plan", MODEL, "--target", "{text}"], "the target must be numbers"),
     (["plan", MODEL, "--target", "{wrongkey}"], "holds ['points'], no array named 'target'"),
@@ -210,16 +229,26 @@ def test_debug_shows_the_traceback(files, monkeypatch, capsys):
     capsys.readouterr()
 
 
-@pytest.mark.parametrize("error, status, fragment", [
-    (RuntimeError("boom"), 1, "internal error: RuntimeError: boom (a bug in soijax; rerun with --debug or "
-                              "SOIJAX_DEBUG=1 to see the traceback)"),
-    (OSError(errno.ENOSPC, "No space left on device", "/data/model.msgpack"), 1,
-     "error: No space left on device: /data/model.msgpack; check the path"),
-    (PermissionError(errno.EACCES, "Permission denied", "/ro/out.png"), 1, "error: Permission denied: /ro/out.png"),
-    (KeyError("x"), 1, "internal error: KeyError: 'x' (a bug in soijax"),
-    (ValueError("first\n  second"), 2, "error: first; second"),  # a message of several lines stays one
-    (KeyboardInterrupt(), 130, "interrupted"),
-])
+@pytest.mark.parametrize(
+    "error, status, fragment",
+    [
+        (
+            RuntimeError("boom"),
+            1,
+            "internal error: RuntimeError: boom (a bug in soijax; rerun with --debug or "
+            "SOIJAX_DEBUG=1 to see the traceback)",
+        ),
+        (
+            OSError(errno.ENOSPC, "No space left on device", "/data/model.msgpack"),
+            1,
+            "error: No space left on device: /data/model.msgpack; check the path",
+        ),
+        (PermissionError(errno.EACCES, "Permission denied", "/ro/out.png"), 1, "error: Permission denied: /ro/out.png"),
+        (KeyError("x"), 1, "internal error: KeyError: 'x' (a bug in soijax"),
+        (ValueError("first\n  second"), 2, "error: first; second"),  # a message of several lines stays one
+        (KeyboardInterrupt(), 130, "interrupted"),
+    ],
+)
 def test_other_failures_are_one_line_too(error, status, fragment, files, monkeypatch, capsys):
     def fail(args):
         raise error
@@ -243,13 +272,26 @@ def test_help_has_no_internal_artefacts(capsys):
     for command in [None] + commands:
         assert cli.main(([command] if command else []) + ["--help"]) == 0
         out = capsys.readouterr().out
-        for artefact in ("NONETYPE", "NoneType", "<class", "typing.", "Optional[", "``", ":class:", ":func:",
-                         "TUPLE", "Config(", "default: \n", "<function"):
+        for artefact in (
+            "NONETYPE",
+            "NoneType",
+            "<class",
+            "typing.",
+            "Optional[",
+            "``",
+            ":class:",
+            ":func:",
+            "TUPLE",
+            "Config(",
+            "default: \n",
+            "<function",
+        ):
             assert artefact not in out, (command, artefact)
     capsys.readouterr()
 
 
 # ----------------------------------------------------------------------------- the public API
+
 
 def _configs():
     from soijax.baselines.fem import FEMConfig
@@ -325,8 +367,12 @@ def test_every_configuration_dataclass_validates():
     for info in pkgutil.walk_packages(soijax.__path__, "soijax."):
         module = importlib.import_module(info.name)
         for name, obj in vars(module).items():
-            if (isinstance(obj, type) and dataclasses.is_dataclass(obj) and obj.__module__ == info.name
-                    and (name.endswith(("Config", "Params")) or name == "Bounds")):
+            if (
+                isinstance(obj, type)
+                and dataclasses.is_dataclass(obj)
+                and obj.__module__ == info.name
+                and (name.endswith(("Config", "Params")) or name == "Bounds")
+            ):
                 if "__post_init__" not in vars(obj):
                     missing.append(f"{info.name}.{name}")
     assert not missing, missing

@@ -8,15 +8,22 @@ compile covers the grouped path that wide batches take on a CPU (padding include
 """
 
 import jax
+import mujoco
 import numpy as np
 import pytest
 
-import mujoco
-
 from soijax.sim import (
-    HostBatch, HostLoop, LoopParams, MjxBatch, MjxLoop, Plant, PlantBatch, SimParams, make_batch,
+    HostBatch,
+    HostLoop,
+    LoopParams,
+    MjxBatch,
+    MjxLoop,
+    Plant,
+    PlantBatch,
+    SimParams,
+    cphysics,
+    make_batch,
 )
-from soijax.sim import cphysics
 from soijax.sim.scene import compile_model, state_size
 
 LOOP = LoopParams(n_links=8)
@@ -25,14 +32,20 @@ B = 3
 S = state_size(LOOP)
 LAYOUT = compile_model(LOOP, SIM)[1]
 # two rounds of one action per scene, every scene its own (test_plant.py's sizes)
-ACTIONS = np.array([
-    [[0.010, 0.005, 0.000, 0.10, -0.010, 0.000, 0.005, -0.05],
-     [0.000, -0.010, 0.010, -0.05, 0.005, 0.010, 0.000, 0.10],
-     [-0.005, 0.000, -0.005, 0.00, 0.000, -0.005, 0.010, 0.05]],
-    [[0.010, 0.010, 0.005, 0.05, -0.010, -0.010, 0.000, 0.00],
-     [-0.005, 0.005, 0.000, 0.05, 0.005, -0.005, 0.005, -0.10],
-     [0.000, 0.000, 0.010, -0.10, 0.000, 0.010, -0.005, 0.00]],
-])
+ACTIONS = np.array(
+    [
+        [
+            [0.010, 0.005, 0.000, 0.10, -0.010, 0.000, 0.005, -0.05],
+            [0.000, -0.010, 0.010, -0.05, 0.005, 0.010, 0.000, 0.10],
+            [-0.005, 0.000, -0.005, 0.00, 0.000, -0.005, 0.010, 0.05],
+        ],
+        [
+            [0.010, 0.010, 0.005, 0.05, -0.010, -0.010, 0.000, 0.00],
+            [-0.005, 0.005, 0.000, 0.05, 0.005, -0.005, 0.005, -0.10],
+            [0.000, 0.000, 0.010, -0.10, 0.000, 0.010, -0.005, 0.00],
+        ],
+    ]
+)
 MJX_TOL = 1e-5  # test_plant.py's float32 rounding of the positions (~0.5 m)
 
 
@@ -79,13 +92,23 @@ def _alone(plant, start, actions):
 
 
 def _read(p):
-    return dict(state=p.state(), particles=p.particles(), gripper_pose=p.gripper_pose(),
-                handle_positions=p.handle_positions(), closing_residual=p.closing_residual())
+    return dict(
+        state=p.state(),
+        particles=p.particles(),
+        gripper_pose=p.gripper_pose(),
+        handle_positions=p.handle_positions(),
+        closing_residual=p.closing_residual(),
+    )
 
 
 def _read_batch(b):
-    return dict(state=b.states(), particles=b.particles(), gripper_pose=b.gripper_pose(),
-                handle_positions=b.handle_positions(), closing_residual=b.closing_residual())
+    return dict(
+        state=b.states(),
+        particles=b.particles(),
+        gripper_pose=b.gripper_pose(),
+        handle_positions=b.handle_positions(),
+        closing_residual=b.closing_residual(),
+    )
 
 
 def test_host_batch_scenes_are_host_loops(batches, host_loop, starts):
@@ -128,8 +151,12 @@ def test_mjx_batch_matches_mjx_loops_and_c_mujoco(batches, mjx_loop, starts):
 
 
 def test_read_outs(batch):
-    for name, shape in [("gripper_pose", (B, 2, 4)), ("handle_positions", (B, 2, 3)),
-                        ("closing_residual", (B, 2)), ("states", (B, S))]:
+    for name, shape in [
+        ("gripper_pose", (B, 2, 4)),
+        ("handle_positions", (B, 2, 3)),
+        ("closing_residual", (B, 2)),
+        ("states", (B, S)),
+    ]:
         out = getattr(batch, name)()
         assert isinstance(out, np.ndarray) and out.shape == shape and out.dtype == np.float64, name
         assert np.all(np.isfinite(out)), name
@@ -171,8 +198,9 @@ def test_states_round_trip_and_rows_are_plant_states(batch, host_loop, starts):
     np.testing.assert_allclose(batch.particles()[1], host_loop.particles(), atol=tol)
     # reset: back to rest, every scene
     batch.reset()
-    np.testing.assert_allclose(batch.states(), np.broadcast_to(cphysics.rest_state(batch.mj_model, SIM), (B, S)),
-                               atol=MJX_TOL * 0.1)
+    np.testing.assert_allclose(
+        batch.states(), np.broadcast_to(cphysics.rest_state(batch.mj_model, SIM), (B, S)), atol=MJX_TOL * 0.1
+    )
 
 
 def test_protocol_and_shape_errors(batch, host_loop):

@@ -28,11 +28,29 @@ def results(tmp_path, monkeypatch):
 
 
 def _plan_result(median, rate):
-    return {"config": {"hidden": 64, "particles": 64, "samples": 128, "refine": 4, "horizon": 6, "lbfgs_steps": 11,
-                       "sinkhorn": 30},
-            "linesearch": "none", "optimizer": "optax", "variant": {"scene_batch": 16}, "batch": 64,
-            "scenes_per_s": rate, "median_ms": median, "p90_ms": median, "compile_s": 1.0,
-            "versions": "jax 0.10.2, flax x", "date": "2026-12-13", "device": "2-core CPU", "platform": "cpu"}
+    return {
+        "config": {
+            "hidden": 64,
+            "particles": 64,
+            "samples": 128,
+            "refine": 4,
+            "horizon": 6,
+            "lbfgs_steps": 11,
+            "sinkhorn": 30,
+        },
+        "linesearch": "none",
+        "optimizer": "optax",
+        "variant": {"scene_batch": 16},
+        "batch": 64,
+        "scenes_per_s": rate,
+        "median_ms": median,
+        "p90_ms": median,
+        "compile_s": 1.0,
+        "versions": "jax 0.10.2, flax x",
+        "date": "2026-12-13",
+        "device": "2-core CPU",
+        "platform": "cpu",
+    }
 
 
 def test_a_rerun_replaces_its_planner_row(results):
@@ -45,10 +63,22 @@ def test_a_rerun_replaces_its_planner_row(results):
 
 def test_train_summary_marks_an_estimate(results):
     ts = importlib.import_module("train_summary")
-    base = {"train_config": {"learning_rate": 5e-4, "batch_size": 32, "epochs": 120, "sinkhorn_iterations": 50,
-                             "rollout_steps": 1},
-            "device": "NVIDIA H200", "jax": "0.11.2", "date": "2026-12-13", "best_val": 2e-3, "best_epoch": 30,
-            "first_epoch_s": 18.7, "epoch_s_median": 0.57}
+    base = {
+        "train_config": {
+            "learning_rate": 5e-4,
+            "batch_size": 32,
+            "epochs": 120,
+            "sinkhorn_iterations": 50,
+            "rollout_steps": 1,
+        },
+        "device": "NVIDIA H200",
+        "jax": "0.11.2",
+        "date": "2026-12-13",
+        "best_val": 2e-3,
+        "best_epoch": 30,
+        "first_epoch_s": 18.7,
+        "epoch_s_median": 0.57,
+    }
     ts.write_results({**base, "complete": False, "epochs_done": 31, "epochs": 120, "seconds": 35.2})
     row = [ln for ln in results.read_text().splitlines() if "NVIDIA H200" in ln][0]
     assert "31 of 120" in row and "≈ 87 (est.)" in row
@@ -63,9 +93,19 @@ def test_train_summary_reads_the_cost_nested_or_flat(results):
     ts = importlib.import_module("train_summary")
     flat = {"learning_rate": 5e-4, "batch_size": 32, "epochs": 120, "sinkhorn_iterations": 50, "rollout_steps": 1}
     nested = {**{k: v for k, v in flat.items() if k != "sinkhorn_iterations"}, "cost": {"sinkhorn_iterations": 50}}
-    base = {"device": "NVIDIA H200", "jax": "0.11.2", "date": "2026-12-13", "best_val": 2e-3, "best_epoch": 30,
-            "first_epoch_s": 18.7, "epoch_s_median": 0.57, "complete": True, "epochs_done": 120, "epochs": 120,
-            "seconds": 86.4}
+    base = {
+        "device": "NVIDIA H200",
+        "jax": "0.11.2",
+        "date": "2026-12-13",
+        "best_val": 2e-3,
+        "best_epoch": 30,
+        "first_epoch_s": 18.7,
+        "epoch_s_median": 0.57,
+        "complete": True,
+        "epochs_done": 120,
+        "epochs": 120,
+        "seconds": 86.4,
+    }
     ts.write_results({**base, "train_config": flat})
     before = results.read_text()
     ts.write_results({**base, "train_config": nested})
@@ -95,7 +135,8 @@ def test_the_planner_configuration_parses_from_the_command_line():
     ap = argparse.ArgumentParser()
     common.add_config_args(ap)
     cfg, variant = common.config_from_args(
-        ap.parse_args(["--preset", "demo", "--samples", "64", "--sinkhorn-solver", "ott", "--unroll-lbfgs", "1"]))
+        ap.parse_args(["--preset", "demo", "--samples", "64", "--sinkhorn-solver", "ott", "--unroll-lbfgs", "1"])
+    )
     assert cfg == {**common.PRESETS["demo"], "samples": 64}
     assert variant == {"sinkhorn_solver": "ott", "unroll_lbfgs": True}
     ap = argparse.ArgumentParser()

@@ -19,15 +19,13 @@ import subprocess
 import sys
 import time
 
+import jax
+import mujoco
 import numpy as np
 import pytest
 
-from soijax.sim import cameras as C  # noqa: I001  (sets MUJOCO_GL before mujoco renders)
-
-import jax
-import mujoco
-
 from soijax.sim import HostLoop
+from soijax.sim import cameras as C  # noqa: I001  (sets MUJOCO_GL before mujoco renders)
 from soijax.sim.scene import build_mjcf
 
 SMALL = C.CameraConfig(width=160, height=120)

@@ -19,8 +19,21 @@ from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig, planning_cost
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("cli") / "data"
-    rc = cli.main(["--quiet", "generate", str(out), "--data.n_episodes", "4", "--data.actions_per_episode", "3",
-                   "--data.batch_size", "3", "--data.seed", "7"])
+    rc = cli.main(
+        [
+            "--quiet",
+            "generate",
+            str(out),
+            "--data.n_episodes",
+            "4",
+            "--data.actions_per_episode",
+            "3",
+            "--data.batch_size",
+            "3",
+            "--data.seed",
+            "7",
+        ]
+    )
     assert rc == 0
     return out
 
@@ -36,9 +49,27 @@ def test_generate_writes_a_loadable_dataset(dataset, capsys):
 
 def test_train_writes_checkpoint_and_curve(dataset, tmp_path):
     ckpt = tmp_path / "m.msgpack"
-    rc = cli.main(["--quiet", "train", str(dataset), "--out", str(ckpt), "--model.hidden", "16",
-                   "--model.propagation_steps", "1", "--train.epochs", "2", "--train.batch_size", "4",
-                   "--train.cost.sinkhorn_iterations", "5", "--train.eval_batch", "4"])
+    rc = cli.main(
+        [
+            "--quiet",
+            "train",
+            str(dataset),
+            "--out",
+            str(ckpt),
+            "--model.hidden",
+            "16",
+            "--model.propagation_steps",
+            "1",
+            "--train.epochs",
+            "2",
+            "--train.batch_size",
+            "4",
+            "--train.cost.sinkhorn_iterations",
+            "5",
+            "--train.eval_batch",
+            "4",
+        ]
+    )
     assert rc == 0
     restored = load_checkpoint(ckpt)
     assert restored.model_config.hidden == 16 and restored.model_config.propagation_steps == 1
@@ -67,8 +98,9 @@ def test_corrupted_dataset_is_refused_with_a_clear_message(dataset, tmp_path, ca
 def test_config_overrides_reach_nested_dataclasses():
     parser = argparse.ArgumentParser()
     add_options(parser, "demo", DemoConfig())
-    args = parser.parse_args(["--demo.planner.samples", "32", "--demo.planner.terminal_only", "true",
-                              "--demo.steps", "5"])
+    args = parser.parse_args(
+        ["--demo.planner.samples", "32", "--demo.planner.terminal_only", "true", "--demo.steps", "5"]
+    )
     cfg = from_options(args, "demo", DemoConfig())
     assert cfg.planner == PlannerConfig(samples=32, refine=2, lbfgs_steps=6, terminal_only=True)
     assert cfg.steps == 5 and cfg.cost == DemoConfig().cost
@@ -78,8 +110,20 @@ def test_config_overrides_reach_nested_dataclasses():
     with pytest.raises(ValueError):  # validation re-runs on the overridden config
         from_options(parser.parse_args(["--demo.planner.refine", "999"]), "demo", DemoConfig())
     # Optional[bool] fields: true / false, or auto (None) for the default behaviour
-    on = from_options(parser.parse_args(["--demo.planner.unroll_horizon", "true", "--demo.cost.sinkhorn_unroll",
-                                         "false", "--demo.perception", "yes"]), "demo", DemoConfig())
+    on = from_options(
+        parser.parse_args(
+            [
+                "--demo.planner.unroll_horizon",
+                "true",
+                "--demo.cost.sinkhorn_unroll",
+                "false",
+                "--demo.perception",
+                "yes",
+            ]
+        ),
+        "demo",
+        DemoConfig(),
+    )
     assert on.planner.unroll_horizon is True and on.cost.sinkhorn_unroll is False and on.perception is True
     auto = from_options(parser.parse_args(["--demo.planner.unroll_horizon", "auto"]), "demo", DemoConfig())
     assert auto.planner.unroll_horizon is None
@@ -90,11 +134,11 @@ def test_demo_reports_a_missing_checkpoint(tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
-
 def test_demo_refuses_a_checkpoint_without_a_scene(tmp_path, capsys):
     shipped = load_checkpoint(DEMO_CHECKPOINT)
-    path = save_checkpoint(tmp_path / "sceneless.msgpack", shipped.params, shipped.model_config, scene=None,
-                           cost=shipped.cost)
+    path = save_checkpoint(
+        tmp_path / "sceneless.msgpack", shipped.params, shipped.model_config, scene=None, cost=shipped.cost
+    )
     assert cli.main(["--quiet", "demo", "--demo.checkpoint", str(path)]) == 2
     err = capsys.readouterr().err
     assert "sceneless.msgpack does not record the scene it was trained on" in err and "soijax train" in err
@@ -120,9 +164,31 @@ def test_demo_runs_an_objects_task_with_its_shipped_model(tmp_path, capsys):
 
     png = tmp_path / "hem.png"
     # the spelling (--object, --task) and a planner small enough to compile quickly
-    assert cli.main(["--quiet", "demo", "--object", "hem", "--task", "servo:LO-RO", "--demo.steps", "2",
-                     "--demo.out", str(png), "--demo.planner.horizon", "1", "--demo.planner.samples", "4",
-                     "--demo.planner.refine", "1", "--demo.planner.lbfgs_steps", "1"]) == 0
+    assert (
+        cli.main(
+            [
+                "--quiet",
+                "demo",
+                "--object",
+                "hem",
+                "--task",
+                "servo:LO-RO",
+                "--demo.steps",
+                "2",
+                "--demo.out",
+                str(png),
+                "--demo.planner.horizon",
+                "1",
+                "--demo.planner.samples",
+                "4",
+                "--demo.planner.refine",
+                "1",
+                "--demo.planner.lbfgs_steps",
+                "1",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "gnn model hem-small.msgpack" in out and "task servo:LO-RO on the hem" in out
     # it starts where the evaluation's trial 0 starts, as far from that trial's target

@@ -8,11 +8,10 @@ stays closed. One episode (20 steps) is run for the module.
 
 import time
 
-import numpy as np
-import pytest
-
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
 from soijax import costs
 from soijax import sim as sim_lib
@@ -51,9 +50,16 @@ def episode():
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     wall = time.perf_counter() - t0
-    return dict(log=log, controller=controller, target=target, start_particles=start_particles,
-                start_grippers=start_grippers, wall=wall, plant=plant,
-                compiles_after_first=sum(1 for c in compiles if c >= 1))
+    return dict(
+        log=log,
+        controller=controller,
+        target=target,
+        start_particles=start_particles,
+        start_grippers=start_grippers,
+        wall=wall,
+        plant=plant,
+        compiles_after_first=sum(1 for c in compiles if c >= 1),
+    )
 
 
 def test_compiled_once(episode):
@@ -71,8 +77,16 @@ def test_log_shapes(episode):
     assert log.plan_cost.shape == (STEPS,)
     assert log.solve_ms.shape == (STEPS,)
     assert log.closing_residual.shape == (STEPS + 1,)
-    for name in ("particles", "grippers", "actions", "distance", "plan_cost", "solve_ms", "closing_residual",
-                 "observed"):
+    for name in (
+        "particles",
+        "grippers",
+        "actions",
+        "distance",
+        "plan_cost",
+        "solve_ms",
+        "closing_residual",
+        "observed",
+    ):
         assert np.all(np.isfinite(getattr(log, name))), name
     assert log.perception_failures == 0 and not np.any(log.held)  # the simulator's particles are never refused
 
@@ -89,8 +103,7 @@ def test_log_is_consistent(episode):
     # the loop moved, and the distance column is the hybrid metric of the particles
     assert np.abs(log.particles[-1] - log.particles[0]).max() > 1e-3
     for i in (0, STEPS // 2, STEPS):
-        np.testing.assert_allclose(log.distance[i], costs.hybrid_metric(log.particles[i], episode["target"]),
-                                   rtol=1e-5)
+        np.testing.assert_allclose(log.distance[i], costs.hybrid_metric(log.particles[i], episode["target"]), rtol=1e-5)
     assert np.all(log.distance > 0) and np.all(log.plan_cost > 0)
 
 
@@ -108,9 +121,11 @@ def test_loop_stays_closed(episode):
 
 
 def test_episode_time(episode):
-    print(f"closed loop: {STEPS} steps in {episode['wall']:.1f} s, first solve {episode['log'].solve_ms[0]:.0f} ms, "
-          f"then median {np.median(episode['log'].solve_ms[1:]):.1f} ms; closing residual max "
-          f"{episode['log'].closing_residual.max() * 1e3:.3f} mm; actions sum {np.abs(episode['log'].actions).sum():.6f}")
+    print(
+        f"closed loop: {STEPS} steps in {episode['wall']:.1f} s, first solve {episode['log'].solve_ms[0]:.0f} ms, "
+        f"then median {np.median(episode['log'].solve_ms[1:]):.1f} ms; closing residual max "
+        f"{episode['log'].closing_residual.max() * 1e3:.3f} mm; actions sum {np.abs(episode['log'].actions).sum():.6f}"
+    )
     # the wall time: recorded, not asserted (the machine's load decides it); what bounds it, checked:
     # one compile, one solve a step
     assert episode["controller"].traces == 1 and len(episode["log"].solve_ms) == STEPS
@@ -150,9 +165,12 @@ def assert_chunked_matches(chunked, whole):
     assert np.all(np.diff(rc, axis=-1) > 2 * CHUNKED_REFINED_RTOL * rc[..., 1:])
     np.testing.assert_allclose(chunked.refined_costs, whole.refined_costs, rtol=CHUNKED_REFINED_RTOL)
     w = np.asarray(BOUNDS.weights)
-    np.testing.assert_allclose(np.asarray(chunked.actions, np.float64) * w / BOUNDS.eps,
-                               np.asarray(whole.actions, np.float64) * w / BOUNDS.eps,
-                               rtol=0, atol=CHUNKED_ACTIONS_EPS)
+    np.testing.assert_allclose(
+        np.asarray(chunked.actions, np.float64) * w / BOUNDS.eps,
+        np.asarray(whole.actions, np.float64) * w / BOUNDS.eps,
+        rtol=0,
+        atol=CHUNKED_ACTIONS_EPS,
+    )
     np.testing.assert_allclose(chunked.cost, whole.cost, rtol=CHUNKED_COST_RTOL)
 
 

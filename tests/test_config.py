@@ -82,9 +82,11 @@ class _Documented:
 def test_help_shows_each_fields_first_sentence_without_markup():
     from soijax.config import field_docs
 
-    assert field_docs(_Documented) == {"count": "how many, at least one",
-                                       "low": "the range, Bounds-like, in m; e.g. 0.1",
-                                       "high": "the range, Bounds-like, in m; e.g. 0.1"}
+    assert field_docs(_Documented) == {
+        "count": "how many, at least one",
+        "low": "the range, Bounds-like, in m; e.g. 0.1",
+        "high": "the range, Bounds-like, in m; e.g. 0.1",
+    }
     parser = argparse.ArgumentParser()
     add_options(parser, "d", _Documented())
     text = " ".join(parser.format_help().split())

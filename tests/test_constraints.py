@@ -7,11 +7,10 @@ independent float64 numpy computation (including the whole straight-line motion,
 only its end point, since the grippers move along the segment).
 """
 
-import numpy as np
-import pytest
-
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
 from soijax import constraints as cons
 from soijax.constraints import Bounds, action_norm, feasible_fraction, is_feasible, project, project_sequence
@@ -88,11 +87,7 @@ def _dist_path_np(bounds, g, a):
 def _check_feasible_np(bounds, g, a):
     d_end, d_min, n = _dist_path_np(bounds, g, a)
     # the maximum of a convex quadratic on the segment is at an end point
-    return (
-        n <= bounds.eps * (1 + TOL)
-        and d_end <= bounds.d_ub * (1 + TOL)
-        and d_min >= bounds.d_lb * (1 - TOL)
-    )
+    return n <= bounds.eps * (1 + TOL) and d_end <= bounds.d_ub * (1 + TOL) and d_min >= bounds.d_lb * (1 - TOL)
 
 
 @pytest.fixture(scope="module")
@@ -126,8 +121,9 @@ def test_project_random_always_feasible(project_batch):
     assert too_long.mean() > 0.2 and dist_cut.mean() > 0.1, (too_long.mean(), dist_cut.mean())
     # the weighted norm is exactly what action_norm computes
     norms = np.linalg.norm(p * BOUNDS.weights, axis=-1)
-    np.testing.assert_allclose(np.asarray(jax.vmap(lambda x: action_norm(BOUNDS, x))(jnp.asarray(p))), norms,
-                               rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(lambda x: action_norm(BOUNDS, x))(jnp.asarray(p))), norms, rtol=1e-5, atol=1e-9
+    )
 
 
 def test_project_random_feasible_with_package_defaults():
@@ -137,8 +133,9 @@ def test_project_random_feasible_with_package_defaults():
     n = 1000
     g = np.asarray(jnp.asarray(_random_grippers(rng, n, b), jnp.float32), np.float64)
     a = _random_actions(rng, n, b)
-    p = np.asarray(jax.jit(jax.vmap(lambda g, a: project(b, g, a)))(jnp.asarray(g, jnp.float32),
-                                                                     jnp.asarray(a, jnp.float32)))
+    p = np.asarray(
+        jax.jit(jax.vmap(lambda g, a: project(b, g, a)))(jnp.asarray(g, jnp.float32), jnp.asarray(a, jnp.float32))
+    )
     bad = [i for i in range(n) if not (is_feasible(b, g[i], p[i][None]) and _check_feasible_np(b, g[i], p[i]))]
     assert not bad, bad[:5]
 
@@ -156,8 +153,7 @@ def test_project_shrinks_large_actions_onto_the_ball(project_batch):
     norms = np.linalg.norm(p * BOUNDS.weights, axis=-1)
     np.testing.assert_allclose(norms, BOUNDS.eps, rtol=2e-4)
     assert np.all(norms <= BOUNDS.eps * (1 + TOL))
-    np.testing.assert_allclose(p / norms[:, None], a / np.linalg.norm(a * BOUNDS.weights, axis=-1)[:, None],
-                               atol=1e-5)
+    np.testing.assert_allclose(p / norms[:, None], a / np.linalg.norm(a * BOUNDS.weights, axis=-1)[:, None], atol=1e-5)
 
 
 def test_feasible_action_is_unchanged(project_batch):
@@ -463,6 +459,7 @@ def test_distance_quadratic_is_the_squared_distance_along_the_motion():
     for s in (0.0, 0.3, 1.0):
         end = (g64[0, :3] + s * a64[:, 0, :3]) - (g64[1, :3] + s * a64[:, 1, :3])
         np.testing.assert_allclose(c0 + c1 * s + c2 * s * s, np.sum(end * end, axis=-1), rtol=1e-5, atol=1e-9)
+
     # the same bits as the copies it replaces: feasible_fraction's (one action, vmapped by
     # the planner) and the policy's feasible_mask (a batch of candidates)
     def old_one(g, a):
@@ -475,7 +472,9 @@ def test_distance_quadratic_is_the_squared_distance_along_the_motion():
         return r @ r, 2.0 * (v @ r), jnp.sum(v * v, axis=1)
 
     new = lambda g, a: cons.distance_quadratic(*cons.relative_motion(g, a))  # noqa: E731
-    for got, want in ((jax.jit(jax.vmap(new, (None, 0)))(g, a), jax.jit(jax.vmap(old_one, (None, 0)))(g, a)),
-                      (jax.jit(new)(g, a), jax.jit(old_batch)(g, a))):
+    for got, want in (
+        (jax.jit(jax.vmap(new, (None, 0)))(g, a), jax.jit(jax.vmap(old_one, (None, 0)))(g, a)),
+        (jax.jit(new)(g, a), jax.jit(old_batch)(g, a)),
+    ):
         for x, y in zip(got, want):
             assert np.asarray(x).tobytes() == np.asarray(y).tobytes()

@@ -68,7 +68,9 @@ def _np_chamfer(x, y, squared=True):
     """Brute-force double loop: sum_x min_y D + sum_y min_x D, D = |x-y|^2 (squared) or |x-y|."""
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
-    dist = (lambda a, b: float(np.sum((a - b) ** 2))) if squared else (lambda a, b: float(np.sqrt(np.sum((a - b) ** 2))))
+    dist = (
+        (lambda a, b: float(np.sum((a - b) ** 2))) if squared else (lambda a, b: float(np.sqrt(np.sum((a - b) ** 2))))
+    )
     a = sum(min(dist(xi, yj) for yj in y) for xi in x)
     b = sum(min(dist(xi, yj) for xi in x) for yj in y)
     return a + b
@@ -152,12 +154,19 @@ def test_euclidean_chamfer_matches_brute_force_unsquared_distances(cloud_pair):
     np.testing.assert_allclose(float(_chamfer_mean(x, y, squared=False)), brute_mean, rtol=1e-5)
     # the default hybrid cost's Chamfer term is this one, in either reduction; the squared one is unchanged
     np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig(beta=0.0))), 0.15 * brute_mean, rtol=1e-5)
-    np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig(beta=0.0, reduction="sum"))),
-                               0.15 * (sum(nn_x) + sum(nn_y)), rtol=1e-5)
-    np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig(beta=0.0, chamfer="squared"))),
-                               0.15 * _np_chamfer_mean(x, y, True), rtol=1e-5)
-    np.testing.assert_allclose(float(costs.hybrid(x, y, costs.CostConfig.paper_literal(beta=0.0))),
-                               0.15 * _np_chamfer(x, y), rtol=1e-5)
+    np.testing.assert_allclose(
+        float(costs.hybrid(x, y, costs.CostConfig(beta=0.0, reduction="sum"))),
+        0.15 * (sum(nn_x) + sum(nn_y)),
+        rtol=1e-5,
+    )
+    np.testing.assert_allclose(
+        float(costs.hybrid(x, y, costs.CostConfig(beta=0.0, chamfer="squared"))),
+        0.15 * _np_chamfer_mean(x, y, True),
+        rtol=1e-5,
+    )
+    np.testing.assert_allclose(
+        float(costs.hybrid(x, y, costs.CostConfig.paper_literal(beta=0.0))), 0.15 * _np_chamfer(x, y), rtol=1e-5
+    )
 
 
 def test_chamfer_zero_for_identical_sets(cloud_pair):
@@ -263,9 +272,7 @@ def test_sinkhorn_emd_absolute_epsilon_is_scale_equivariant():
 def test_plain_sinkhorn_is_not_enough_at_100_iterations():
     # Documents why sinkhorn_plan anneals and over-relaxes by default.
     x, y = _loops(6, 4, 64, 0.3, 0.02, (0.0, 0.0, 0.0))
-    plain = jax.jit(
-        jax.vmap(lambda a, b: costs.sinkhorn_emd(a, b, reduction="mean", anneal=1.0, relaxation=1.0))
-    )(x, y)
+    plain = jax.jit(jax.vmap(lambda a, b: costs.sinkhorn_emd(a, b, reduction="mean", anneal=1.0, relaxation=1.0)))(x, y)
     ref = np.array([costs.exact_emd(a, b) for a, b in zip(x, y)])
     assert np.max(np.abs(np.asarray(plain) / ref - 1)) > 0.05
 
@@ -343,8 +350,12 @@ def test_fused_sinkhorn_is_the_log_domain_iteration(epsilon, iterations, anneal)
     """``fused`` (one kernel, matrix scalings) runs the log-domain updates of ``log``: same plan."""
     for name, x, y in _scaling_cases():
         x, y = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
-        plans = {s: np.asarray(jax.jit(lambda a, b, s=s: costs.sinkhorn_plan(a, b, epsilon, iterations, anneal, 1.7, s))(
-            x, y)) for s in ("fused", "log")}
+        plans = {
+            s: np.asarray(
+                jax.jit(lambda a, b, s=s: costs.sinkhorn_plan(a, b, epsilon, iterations, anneal, 1.7, s))(x, y)
+            )
+            for s in ("fused", "log")
+        }
         assert np.all(np.isfinite(plans["fused"])), name
         np.testing.assert_allclose(plans["fused"], plans["log"], atol=3e-4 / len(x), err_msg=name)
         emd = {s: float(jnp.sum(plans[s] * costs._dists(x, y))) for s in plans}
@@ -418,8 +429,9 @@ def test_paper_literal_is_the_summed_formula():
     assert costs.CostConfig.paper_literal() == costs.CostConfig(chamfer="squared", reduction="sum")
     d = np.linalg.norm(x.astype(np.float64)[:, None] - y.astype(np.float64)[None], axis=-1)
     cd_sum = np.sum(d.min(axis=1) ** 2) + np.sum(d.min(axis=0) ** 2)
-    np.testing.assert_allclose(float(_hybrid_paper(x, y)), 0.15 * cd_sum + 0.85 * costs.exact_emd(x, y, "sum"),
-                               rtol=0.02)  # the Sinkhorn EMD's tolerance (module docstring)
+    np.testing.assert_allclose(
+        float(_hybrid_paper(x, y)), 0.15 * cd_sum + 0.85 * costs.exact_emd(x, y, "sum"), rtol=0.02
+    )  # the Sinkhorn EMD's tolerance (module docstring)
     np.testing.assert_allclose(float(_hybrid_paper(x, y)), 0.15 * cd_sum + 0.85 * float(_emd_sum(x, y)), rtol=1e-5)
 
 
@@ -445,8 +457,11 @@ def test_hybrid_follows_its_cost_config():
     x, y = x[0], y[0]
     cfg = costs.CostConfig(alpha=0.4, beta=0.25, sinkhorn_epsilon=3e-3, sinkhorn_iterations=20, sinkhorn_solver="fused")
     emd = costs.sinkhorn_emd(x, y, 3e-3, 20, "mean", solver="fused")
-    np.testing.assert_allclose(float(jax.jit(lambda a, b: costs.hybrid(a, b, cfg))(x, y)),
-                               0.4 * _np_chamfer_mean(x, y, False) + 0.25 * float(emd), rtol=1e-5)
+    np.testing.assert_allclose(
+        float(jax.jit(lambda a, b: costs.hybrid(a, b, cfg))(x, y)),
+        0.4 * _np_chamfer_mean(x, y, False) + 0.25 * float(emd),
+        rtol=1e-5,
+    )
     only_cd = dataclasses.replace(cfg, beta=0.0)
     np.testing.assert_allclose(float(costs.hybrid(x, y, only_cd)), 0.4 * _np_chamfer_mean(x, y, False), rtol=1e-5)
     only_sq = dataclasses.replace(only_cd, chamfer="squared")
@@ -466,19 +481,34 @@ def test_cost_config_defaults_are_the_planners():
 
 def test_cost_config_from_dict_reads_a_record_without_chamfer_as_squared():
     # every cost recorded before the field existed was trained with the squared Chamfer
-    old = {k: v for k, v in costs.CostConfig(sinkhorn_iterations=50, sinkhorn_solver="ott").to_dict().items()
-           if k != "chamfer"}
-    assert costs.CostConfig.from_dict(old) == costs.CostConfig(sinkhorn_iterations=50, sinkhorn_solver="ott",
-                                                               chamfer="squared")
+    old = {
+        k: v
+        for k, v in costs.CostConfig(sinkhorn_iterations=50, sinkhorn_solver="ott").to_dict().items()
+        if k != "chamfer"
+    }
+    assert costs.CostConfig.from_dict(old) == costs.CostConfig(
+        sinkhorn_iterations=50, sinkhorn_solver="ott", chamfer="squared"
+    )
     assert costs.CostConfig.from_dict({}) == costs.CostConfig(chamfer="squared")
     assert costs.CostConfig.from_dict({"chamfer": "euclidean"}) == costs.CostConfig()
 
 
-@pytest.mark.parametrize("field, value", [
-    ("sinkhorn_epsilon", 0.0), ("sinkhorn_epsilon", -1e-3), ("sinkhorn_epsilon", float("nan")),
-    ("sinkhorn_iterations", 0), ("sinkhorn_iterations", 2.5), ("sinkhorn_solver", "pot"), ("reduction", "max"),
-    ("alpha", -0.1), ("beta", float("nan")), ("chamfer", "l1"), ("chamfer", None),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("sinkhorn_epsilon", 0.0),
+        ("sinkhorn_epsilon", -1e-3),
+        ("sinkhorn_epsilon", float("nan")),
+        ("sinkhorn_iterations", 0),
+        ("sinkhorn_iterations", 2.5),
+        ("sinkhorn_solver", "pot"),
+        ("reduction", "max"),
+        ("alpha", -0.1),
+        ("beta", float("nan")),
+        ("chamfer", "l1"),
+        ("chamfer", None),
+    ],
+)
 def test_cost_config_refuses_a_bad_value_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"CostConfig.{field}"):
         costs.CostConfig(**{field: value})

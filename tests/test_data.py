@@ -9,11 +9,10 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-import pytest
-
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
 from soijax.constraints import Bounds, is_feasible
 from soijax.data import (
@@ -22,6 +21,7 @@ from soijax.data import (
     FORMAT_VERSION,
     GenerateConfig,
     PolicyConfig,
+    cholesky_safe_width,
     config_from_dict,
     config_to_dict,
     generate,
@@ -29,7 +29,6 @@ from soijax.data import (
     random_action,
     render_observations,
     sample_ball,
-    cholesky_safe_width,
     split_episodes,
 )
 from soijax.sim.cameras import CameraConfig, camera_rig
@@ -79,11 +78,15 @@ def test_policy_always_feasible(draw):
     rng = np.random.default_rng(0)
     b = BOUNDS
     q = N_STATES // 8
-    dists = np.concatenate([
-        rng.uniform(b.d_lb, b.d_ub, 4 * q),  # anywhere
-        np.full(q, b.d_ub), np.full(q, b.d_lb),  # exactly on the bounds
-        b.d_ub * (1 - rng.uniform(0, 1e-3, q)), b.d_lb * (1 + rng.uniform(0, 1e-3, q)),  # just inside
-    ])
+    dists = np.concatenate(
+        [
+            rng.uniform(b.d_lb, b.d_ub, 4 * q),  # anywhere
+            np.full(q, b.d_ub),
+            np.full(q, b.d_lb),  # exactly on the bounds
+            b.d_ub * (1 - rng.uniform(0, 1e-3, q)),
+            b.d_lb * (1 + rng.uniform(0, 1e-3, q)),  # just inside
+        ]
+    )
     g = _states(rng, N_STATES, dists)
     g[-q:] = _states(rng, q, dists[-q:], z0=POLICY.z_min)  # some grippers on the floor clearance too
     keys = jax.random.split(jax.random.PRNGKey(0), N_STATES)
@@ -181,8 +184,9 @@ def test_policy_config_validation():
 # MJX backend: one jitted, vmapped batch function, 2 episodes a call padded to the
 # vmap width 4, the last call (1 episode) padded the same way; two frames per action
 # (the only MJX compile of this file: every MJX test shares it).
-CFG = GenerateConfig(n_episodes=3, actions_per_episode=4, n_particles=32, seed=7, batch_size=2, backend="mjx",
-                     frames_per_action=2)
+CFG = GenerateConfig(
+    n_episodes=3, actions_per_episode=4, n_particles=32, seed=7, batch_size=2, backend="mjx", frames_per_action=2
+)
 F_CFG, S_CFG = 4 * 2 + 1, 70 + 54 + 14  # frames; state size of the 16-link loop (nq + nv + mocap)
 
 
@@ -226,9 +230,12 @@ def test_generate_writes_the_format(generated):
     assert [c["n_episodes"] for c in meta["chunks"]] == [2, 1]  # last batch padded, written unpadded
     F, N = F_CFG, 32
     expected = {
-        "particles": ((2, F, N, 3), np.float32), "grippers": ((2, F, 2, 4), np.float32),
-        "handles": ((2, F, 2, 3), np.float32), "actions": ((2, 4, 8), np.float32),
-        "residual": ((2, F, 2), np.float32), "state": ((2, F, S_CFG), np.float64),
+        "particles": ((2, F, N, 3), np.float32),
+        "grippers": ((2, F, 2, 4), np.float32),
+        "handles": ((2, F, 2, 3), np.float32),
+        "actions": ((2, 4, 8), np.float32),
+        "residual": ((2, F, 2), np.float32),
+        "state": ((2, F, S_CFG), np.float64),
         "episode_index": ((2,), np.int64),
     }
     with np.load(os.path.join(a, "episodes_00000.npz")) as z:
@@ -263,8 +270,9 @@ def test_load_round_trips_and_content_is_sane(generated):
         np.testing.assert_allclose(ds.grippers[e, 1::2], grippers[e, 1:], atol=1e-6)
         assert np.abs(ds.particles[e, 1::2] - particles[e, 1:]).max() > 1e-5
     # the saved state holds the mocap poses (float32 widened)
-    np.testing.assert_allclose(ds.state[..., S_CFG - 14:S_CFG - 8].reshape(3, F_CFG, 2, 3), ds.grippers[..., :3],
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        ds.state[..., S_CFG - 14 : S_CFG - 8].reshape(3, F_CFG, 2, 3), ds.grippers[..., :3], atol=1e-7
+    )
     np.testing.assert_allclose(ds.grippers[:, 0], np.broadcast_to(ds.grippers[0, 0], (3, 2, 4)))  # frame 0 = rest
     assert not np.array_equal(ds.actions[0], ds.actions[1])  # episodes differ
     assert np.all(np.any(ds.actions != 0, axis=-1))
@@ -273,8 +281,9 @@ def test_load_round_trips_and_content_is_sane(generated):
     np.testing.assert_allclose(ds.handles, ds.grippers[..., :3], atol=5e-3)  # the welds lag mid-action
     # particle 0 is the start of link 0, half a link from handle 0's centre
     half_link = CFG.loop.radius * np.sin(np.pi / CFG.loop.n_links)
-    np.testing.assert_allclose(np.linalg.norm(ds.particles[:, :, 0] - ds.handles[:, :, 0], axis=-1),
-                               half_link, atol=1e-3)
+    np.testing.assert_allclose(
+        np.linalg.norm(ds.particles[:, :, 0] - ds.handles[:, :, 0], axis=-1), half_link, atol=1e-3
+    )
     sub = ds.subset([2, 0])
     np.testing.assert_array_equal(sub.episode_index, [2, 0])
     np.testing.assert_array_equal(sub.particles[1], ds.particles[0])
@@ -383,8 +392,14 @@ def test_camera_observations(with_images, host_sets):
     assert ds.meta["backend"] == "mujoco"  # auto picks the backend that renders
     np.testing.assert_array_equal(ds.obs_frame, [0, 3, 6])  # every 3rd of the 9 frames
     obs = ds.meta["observations"]
-    assert obs == {"camera_every": 3, "obs_frame": [0, 3, 6], "n_views": 4, "height": 30, "width": 40,
-                   "depth_dtype": "float16"}
+    assert obs == {
+        "camera_every": 3,
+        "obs_frame": [0, 3, 6],
+        "n_views": 4,
+        "height": 30,
+        "width": 40,
+        "depth_dtype": "float16",
+    }
     for cam, m in zip(camera_rig(SMALL_CAMS), ds.meta["cameras"]):
         np.testing.assert_allclose(m["K"], cam.K)
         np.testing.assert_allclose(m["T_world_cam"], cam.T_world_cam)
@@ -443,20 +458,38 @@ def test_version1_dataset_loads_as_one_frame_per_action(host_sets, tmp_path):
     src = host_sets[1]
     d = tmp_path / "v1"
     d.mkdir()
-    meta = {k: v for k, v in src.meta.items() if k in (
-        "format", "n_episodes", "n_frames", "n_particles", "n_actions", "created", "soijax_version",
-        "complete", "chunks", "backend")}
+    meta = {
+        k: v
+        for k, v in src.meta.items()
+        if k
+        in (
+            "format",
+            "n_episodes",
+            "n_frames",
+            "n_particles",
+            "n_actions",
+            "created",
+            "soijax_version",
+            "complete",
+            "chunks",
+            "backend",
+        )
+    }
     meta["version"] = 1
-    meta["config"] = {k: v for k, v in src.meta["config"].items()
-                      if k not in ("frames_per_action", "camera_every", "cameras")}
+    meta["config"] = {
+        k: v for k, v in src.meta["config"].items() if k not in ("frames_per_action", "camera_every", "cameras")
+    }
     (d / "meta.json").write_text(json.dumps(meta))
     for name in sorted(os.listdir(src.path)):
         if name.endswith(".npz"):
             with np.load(os.path.join(src.path, name)) as z:
                 np.savez(d / name, **{k: z[k] for k in z.files if k != "state"})
     old = load_dataset(str(d))
-    assert old.state is None and old.frames_per_action == 1 and old.config == dataclasses.replace(
-        src.config, frames_per_action=1)
+    assert (
+        old.state is None
+        and old.frames_per_action == 1
+        and old.config == dataclasses.replace(src.config, frames_per_action=1)
+    )
     assert "state" not in old.arrays()
     p, g, a = old.action_frames()
     np.testing.assert_array_equal(p, src.particles)
@@ -570,8 +603,17 @@ def test_wrong_format_or_version(copy):
 
 # ----------------------------------------------------------------------------- kill and resume
 
-KILL_CFG = GenerateConfig(n_episodes=6, actions_per_episode=3, batch_size=2, backend="mujoco", n_particles=16,
-                          seed=3, frames_per_action=2, camera_every=2, cameras=CameraConfig(width=32, height=24))
+KILL_CFG = GenerateConfig(
+    n_episodes=6,
+    actions_per_episode=3,
+    batch_size=2,
+    backend="mujoco",
+    n_particles=16,
+    seed=3,
+    frames_per_action=2,
+    camera_every=2,
+    cameras=CameraConfig(width=32, height=24),
+)
 
 # run in a subprocess, so that the test can SIGKILL it between chunks: the driver calls
 # generate(), and SOIJAX_KILL_AT (soijax.faults) kills it where the test says
@@ -598,8 +640,9 @@ def _generate_in_subprocess(out, cwd, kill_at=None):
         env["SOIJAX_KILL_AT"] = kill_at
     log = open(os.path.join(cwd, "stderr.log"), "ab")
     config = json.dumps(config_to_dict(KILL_CFG))
-    return subprocess.Popen([sys.executable, driver, str(out), config],
-                            cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=log)
+    return subprocess.Popen(
+        [sys.executable, driver, str(out), config], cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=log
+    )
 
 
 def test_killed_run_resumes_to_the_same_dataset(tmp_path):

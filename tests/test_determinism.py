@@ -35,8 +35,23 @@ def _demo(tmp_path, monkeypatch, name, seed=3, steps=4):
 
     monkeypatch.setattr(servoing, "run_demo", capture)
     # the default planner (its compile is cached by the other demo tests); only fewer steps
-    assert cli.main(["--quiet", "demo", "--demo.steps", str(steps), "--demo.backend", "mujoco", "--demo.seed",
-                     str(seed), "--demo.out", str(tmp_path / f"{name}.png")]) == 0
+    assert (
+        cli.main(
+            [
+                "--quiet",
+                "demo",
+                "--demo.steps",
+                str(steps),
+                "--demo.backend",
+                "mujoco",
+                "--demo.seed",
+                str(seed),
+                "--demo.out",
+                str(tmp_path / f"{name}.png"),
+            ]
+        )
+        == 0
+    )
     return results[-1].log
 
 
@@ -61,18 +76,49 @@ def model(tmp_path_factory):
     p = preset("bag")
     mcfg = ModelConfig(hidden=16, propagation_steps=1)
     scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object="bag")
-    save_checkpoint(path, init_params(mcfg, jax.random.PRNGKey(0), N), mcfg, scene=scene,
-                    cost=CostConfig(sinkhorn_iterations=5))
+    save_checkpoint(
+        path, init_params(mcfg, jax.random.PRNGKey(0), N), mcfg, scene=scene, cost=CostConfig(sinkhorn_iterations=5)
+    )
     return path
 
 
 def _evaluate(model, out, seed=0):
     # the CPU's default solver ("each": one solve per trial in turn), tests/test_evaluate.py's planner
-    assert cli.main(["--quiet", "evaluate", "--eval.task", "servo:LO-SO", "--eval.object", "bag", "--eval.trials", "3",
-                     "--eval.steps", "2", "--eval.model", str(model), "--eval.out", str(out), "--eval.batch", "2",
-                     "--eval.backend", "mujoco", "--eval.seed", str(seed), "--eval.planner.horizon", "2",
-                     "--eval.planner.samples", "8", "--eval.planner.refine", "1",
-                     "--eval.planner.lbfgs_steps", "1"]) == 0
+    assert (
+        cli.main(
+            [
+                "--quiet",
+                "evaluate",
+                "--eval.task",
+                "servo:LO-SO",
+                "--eval.object",
+                "bag",
+                "--eval.trials",
+                "3",
+                "--eval.steps",
+                "2",
+                "--eval.model",
+                str(model),
+                "--eval.out",
+                str(out),
+                "--eval.batch",
+                "2",
+                "--eval.backend",
+                "mujoco",
+                "--eval.seed",
+                str(seed),
+                "--eval.planner.horizon",
+                "2",
+                "--eval.planner.samples",
+                "8",
+                "--eval.planner.refine",
+                "1",
+                "--eval.planner.lbfgs_steps",
+                "1",
+            ]
+        )
+        == 0
+    )
     log = E.read_log(out)
     return [log["trials"][i] for i in sorted(log["trials"])]
 
@@ -81,7 +127,9 @@ def test_evaluate_twice_gives_the_same_records(model, tmp_path, capsys):
     a = _evaluate(model, tmp_path / "a.jsonl")
     b = _evaluate(model, tmp_path / "b.jsonl")
     assert len(a) == 3 and all(len(r["actions_sha256"]) == 64 for r in a)
-    strip = lambda recs: [json.dumps({k: v for k, v in r.items() if k != "solve_ms"}, sort_keys=True)  # noqa: E731
-                          for r in recs]
+
+    def strip(recs):
+        return [json.dumps({k: v for k, v in r.items() if k != "solve_ms"}, sort_keys=True) for r in recs]
+
     assert strip(a) == strip(b)
     assert len({r["actions_sha256"] for r in a}) == 3  # three trials, three different action sequences

@@ -87,8 +87,14 @@ def test_train_config_devices_default_and_cli():
 def four_devices(tmp_path_factory):
     out = tmp_path_factory.mktemp("md") / "result.json"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, str(SCRIPT), str(out)], env=env, capture_output=True, text=True,
-                          timeout=600, cwd=SCRIPT.parent.parent)
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=SCRIPT.parent.parent,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads(out.read_text())
     assert result["devices"] == 4
@@ -119,12 +125,19 @@ def test_planning_sharded_equals_single_device(four_devices):
     assert p["rel_cost_vs_full_batch"] < 1e-6
 
 
-@pytest.mark.skipif(os.environ.get("SOIJAX_TEST_MULTIHOST") != "1",
-                    reason="two processes × 2 CPU devices through jax.distributed: set SOIJAX_TEST_MULTIHOST=1")
+@pytest.mark.skipif(
+    os.environ.get("SOIJAX_TEST_MULTIHOST") != "1",
+    reason="two processes × 2 CPU devices through jax.distributed: set SOIJAX_TEST_MULTIHOST=1",
+)
 def test_two_processes_match_one_device(tmp_path):
     script = SCRIPT.with_name("multihost_check.py")
-    proc = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True, timeout=900,
-                          cwd=SCRIPT.parent.parent)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=SCRIPT.parent.parent,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     got = json.loads((tmp_path / "multihost.json").read_text())
     assert (got["processes"], got["devices"], got["local_devices"]) == (2, 4, 2)

@@ -29,8 +29,13 @@ T = importlib.import_module("soijax.dynamics.training")
 
 N = 32
 CFG = M.ModelConfig(hidden=32, propagation_steps=2, history=2)
-TCFG = T.TrainConfig(epochs=8, batch_size=8, learning_rate=1e-3, eval_batch=8,
-                     cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=20))
+TCFG = T.TrainConfig(
+    epochs=8,
+    batch_size=8,
+    learning_rate=1e-3,
+    eval_batch=8,
+    cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=20),
+)
 SCENE = SceneSpec(loop=LoopParams(n_links=12, radius=0.1), n_particles=N, object="test")
 E, F = 6, 6  # synthetic episodes x frames
 
@@ -240,7 +245,11 @@ def test_widths_configurable(hidden):
     f_node = 3 + 3 * (cfg.history - 1) + 6 + 8 + 4
     f_edge = 3 + 1 + 3  # offset, length, edge type
     assert set(layers) == {
-        "particle_encoder", "edge_encoder", "relation_propagator", "particle_propagator", "motion_predictor"
+        "particle_encoder",
+        "edge_encoder",
+        "relation_propagator",
+        "particle_propagator",
+        "motion_predictor",
     }
     assert layers["particle_encoder"] == [(f_node, w), (w, w), (w, w)]  # 3-layer MLP
     assert layers["edge_encoder"] == [(f_edge, w), (w, w), (w, w)]  # 3-layer MLP
@@ -292,8 +301,9 @@ def dataset():
 @pytest.fixture(scope="module")
 def trained(dataset, tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "dyn.msgpack"
-    result = T.train(*dataset, model_config=CFG, config=TCFG, checkpoint=path, progress=False, extra={"note": "t"},
-                     scene=SCENE)
+    result = T.train(
+        *dataset, model_config=CFG, config=TCFG, checkpoint=path, progress=False, extra={"note": "t"}, scene=SCENE
+    )
     return result, path
 
 
@@ -477,8 +487,15 @@ def test_device_data_pads_history_with_first_frame(dataset):
 _CKPT_CFG = M.ModelConfig(
     hidden=32, propagation_steps=2, history=2, radius=0.05, max_neighbors=10, action_scale=(0.01, 0.02, 0.03, 0.2)
 )
-_CKPT_COST = costs.CostConfig(alpha=0.3, beta=0.7, sinkhorn_epsilon=1e-3, sinkhorn_iterations=7, sinkhorn_solver="ott",
-                              sinkhorn_unroll=False, reduction="sum")
+_CKPT_COST = costs.CostConfig(
+    alpha=0.3,
+    beta=0.7,
+    sinkhorn_epsilon=1e-3,
+    sinkhorn_iterations=7,
+    sinkhorn_solver="ott",
+    sinkhorn_unroll=False,
+    reduction="sum",
+)
 
 
 def _assert_trees_bit_equal(a, b):
@@ -496,8 +513,9 @@ def test_checkpoint_roundtrip_bit_exact(params, state, action, tmp_path):
         treedef, [x + 1e-3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, jax.random.split(key, len(leaves)))]
     )
     extra = {"epoch": 3, "val_loss": 0.125, "nested": {"a": [1, 2]}}
-    path = ckpt_lib.save_checkpoint(tmp_path / "sub" / "c.msgpack", noisy, _CKPT_CFG, scene=SCENE, cost=_CKPT_COST,
-                                    extra=extra)
+    path = ckpt_lib.save_checkpoint(
+        tmp_path / "sub" / "c.msgpack", noisy, _CKPT_CFG, scene=SCENE, cost=_CKPT_COST, extra=extra
+    )
     assert path.is_file() and not list(path.parent.glob("*.tmp"))  # no temporary file left, dotted or not
     ck = ckpt_lib.load_checkpoint(path)
     _assert_trees_bit_equal(ck.params, noisy)
@@ -519,8 +537,9 @@ def test_checkpoint_missing(tmp_path):
 
 
 def test_checkpoint_truncated(params, tmp_path):
-    path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, scene=SCENE, cost=TCFG.cost,
-                                    extra={"epoch": 1})
+    path = ckpt_lib.save_checkpoint(
+        tmp_path / "c.msgpack", params, CFG, scene=SCENE, cost=TCFG.cost, extra={"epoch": 1}
+    )
     data = path.read_bytes()
     for cut in (len(data) - 1, len(data) // 2, 40, 1):
         bad = tmp_path / f"cut{cut}.msgpack"
@@ -596,8 +615,11 @@ def test_checkpoint_without_a_scene_round_trips_as_none(params, tmp_path):
 def test_version_1_checkpoint_is_refused_with_what_to_do(params, tmp_path):
     """A version-1 file (the format before scene and cost were recorded) says what it is and what to do."""
     v1 = {
-        "format": "soijax-checkpoint", "version": 1, "model_config": json.dumps(dataclasses.asdict(CFG)),
-        "extra": json.dumps({"epoch": 0}), "params": jax.tree.map(np.asarray, params),
+        "format": "soijax-checkpoint",
+        "version": 1,
+        "model_config": json.dumps(dataclasses.asdict(CFG)),
+        "extra": json.dumps({"epoch": 0}),
+        "params": jax.tree.map(np.asarray, params),
     }
     path = tmp_path / "old.msgpack"
     from flax import serialization
@@ -638,9 +660,14 @@ def test_bfloat16_keeps_activations_in_bfloat16(params, state, action):
     node, edge, g = M.features(CFG, state, action)
     bf = dataclasses.replace(CFG, compute_dtype="bfloat16")
     jaxpr = jax.make_jaxpr(lambda p: M.ParticleGNN(bf).apply({"params": p}, node, edge, g.senders, g.mask))(params)
-    edge_shaped = [v.aval for eqn in jaxpr.jaxpr.eqns for v in eqn.outvars
-                   if v.aval.shape[:2] == (N, CFG.max_neighbors) and v.aval.shape[-1] == CFG.hidden
-                   and eqn.primitive.name not in ("dot_general", "convert_element_type")]
+    edge_shaped = [
+        v.aval
+        for eqn in jaxpr.jaxpr.eqns
+        for v in eqn.outvars
+        if v.aval.shape[:2] == (N, CFG.max_neighbors)
+        and v.aval.shape[-1] == CFG.hidden
+        and eqn.primitive.name not in ("dot_general", "convert_element_type")
+    ]
     assert edge_shaped and all(a.dtype == jnp.bfloat16 for a in edge_shaped)
 
 
@@ -665,7 +692,11 @@ def test_onehot_gather_is_the_indexed_gather_with_a_dense_gradient():
     for r, g in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=1e-4, atol=1e-4 * float(jnp.abs(r).max()) + 1e-9)
     # the dense gradient really is used: the one-hot product, not a scatter, in the backward program
-    hlo = jax.jit(jax.grad(lambda p: jnp.sum(M.gather(p, jnp.array([[1, 0], [0, 1]]), "onehot")))).lower(pts[:2]).as_text()
+    hlo = (
+        jax.jit(jax.grad(lambda p: jnp.sum(M.gather(p, jnp.array([[1, 0], [0, 1]]), "onehot"))))
+        .lower(pts[:2])
+        .as_text()
+    )
     assert "scatter" not in hlo and "dot" in hlo
     with pytest.raises(ValueError, match="ModelConfig.gather"):
         M.ModelConfig(gather="sparse")

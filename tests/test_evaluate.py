@@ -46,8 +46,18 @@ def setup(tmp_path_factory):
 
     ckpt = load_checkpoint(model)
     controller = Controller(ckpt.model_config, ckpt.params, PLANNER, preset("bag").bounds, COST)
-    cfg = E.EvaluateConfig(task="servo:LO-SO", object="bag", trials=3, steps=STEPS, model=str(model),
-                           out=str(d / "full.jsonl"), batch=2, backend="mujoco", planner=PLANNER, solver="batch")
+    cfg = E.EvaluateConfig(
+        task="servo:LO-SO",
+        object="bag",
+        trials=3,
+        steps=STEPS,
+        model=str(model),
+        out=str(d / "full.jsonl"),
+        batch=2,
+        backend="mujoco",
+        planner=PLANNER,
+        solver="batch",
+    )
     full = E.evaluate(cfg, progress=False, controller=controller, echo=lambda *a: None)
     return d, model, ckpt, controller, cfg, full
 
@@ -63,8 +73,9 @@ ACTIONS_EPS = 3e-3
 def _close_actions(got, want):
     b = preset("bag").bounds
     w = np.asarray(b.weights)
-    np.testing.assert_allclose(np.asarray(got, np.float64) * w / b.eps, np.asarray(want, np.float64) * w / b.eps,
-                               rtol=0, atol=ACTIONS_EPS)
+    np.testing.assert_allclose(
+        np.asarray(got, np.float64) * w / b.eps, np.asarray(want, np.float64) * w / b.eps, rtol=0, atol=ACTIONS_EPS
+    )
 
 
 def _table(records):
@@ -97,8 +108,9 @@ def test_batched_equals_one_by_one(setup):
         plant.set_state(trial.start_state)
         log = run_closed_loop(plant, controller, trial.target_particles, STEPS, N, seed=trial.key % 2**31)
         _close_actions(rec["actions"], log.actions)
-        np.testing.assert_allclose(np.asarray(rec["distance_cm"]), 100 * log.distance,
-                                   atol=100 * STEPS * ACTIONS_EPS * p.bounds.eps)
+        np.testing.assert_allclose(
+            np.asarray(rec["distance_cm"]), 100 * log.distance, atol=100 * STEPS * ACTIONS_EPS * p.bounds.eps
+        )
 
 
 def test_each_solver_takes_the_batch_actions(setup):
@@ -108,8 +120,9 @@ def test_each_solver_takes_the_batch_actions(setup):
     d, model, ckpt, controller, cfg, full = setup
     p = preset("bag")
     chunk = [T.draw_trial(cfg.task_spec, "bag", i, cfg.seed, N) for i in (0, 1)]
-    parts, grips, acts, solve_ms, resid = E.run_chunk(HostBatch(p.loop, p.sim, 2), controller, chunk, STEPS, N,
-                                                      solver="each")
+    parts, grips, acts, solve_ms, resid = E.run_chunk(
+        HostBatch(p.loop, p.sim, 2), controller, chunk, STEPS, N, solver="each"
+    )
     for j in (0, 1):
         _close_actions(acts[j], full.records[j]["actions"])
 
@@ -117,14 +130,46 @@ def test_each_solver_takes_the_batch_actions(setup):
 def test_resume_after_sigkill_gives_the_same_table(setup):
     d, model, ckpt, controller, cfg, full = setup
     out = d / "killed.jsonl"
-    cmd = [sys.executable, "-m", "soijax.cli", "--quiet", "evaluate", "--eval.task", cfg.task, "--eval.object", "bag",
-           "--eval.trials", "3", "--eval.steps", str(STEPS), "--eval.model", str(model), "--eval.out", str(out),
-           "--eval.batch", "2", "--eval.backend", "mujoco", "--eval.solver", "batch", "--eval.planner.horizon", "2",
-           "--eval.planner.samples", "8", "--eval.planner.refine", "1", "--eval.planner.lbfgs_steps", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "soijax.cli",
+        "--quiet",
+        "evaluate",
+        "--eval.task",
+        cfg.task,
+        "--eval.object",
+        "bag",
+        "--eval.trials",
+        "3",
+        "--eval.steps",
+        str(STEPS),
+        "--eval.model",
+        str(model),
+        "--eval.out",
+        str(out),
+        "--eval.batch",
+        "2",
+        "--eval.backend",
+        "mujoco",
+        "--eval.solver",
+        "batch",
+        "--eval.planner.horizon",
+        "2",
+        "--eval.planner.samples",
+        "8",
+        "--eval.planner.refine",
+        "1",
+        "--eval.planner.lbfgs_steps",
+        "1",
+    ]
     # killed halfway through the append of the second chunk (header, run record, chunk 0, chunk 1):
     # trials 0 and 1 on disk, trial 2's line torn
-    env = dict(os.environ, SOIJAX_JAX_CACHE=os.environ.get("SOIJAX_TEST_CACHE", "/tmp/soijax_jax_cache"),
-               SOIJAX_KILL_AT="evaluate.append:4")
+    env = dict(
+        os.environ,
+        SOIJAX_JAX_CACHE=os.environ.get("SOIJAX_TEST_CACHE", "/tmp/soijax_jax_cache"),
+        SOIJAX_KILL_AT="evaluate.append:4",
+    )
     proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=600)  # hang guard
     assert proc.returncode == -signal.SIGKILL, proc.stdout.decode()[-2000:]
     killed = E.read_log(out)
@@ -132,23 +177,35 @@ def test_resume_after_sigkill_gives_the_same_table(setup):
     torn = out.read_bytes()
     assert not torn.endswith(b"\n") and torn[torn.rfind(b"\n") + 1 :].startswith(b'{"kind":"trial","index":2,')
     # the line torn by the kill is ignored and ended by the next append
-    resumed = E.evaluate(E.EvaluateConfig(**{**cfg.__dict__, "out": str(out)}), progress=False,
-                         controller=controller, echo=lambda *a: None)
+    resumed = E.evaluate(
+        E.EvaluateConfig(**{**cfg.__dict__, "out": str(out)}),
+        progress=False,
+        controller=controller,
+        echo=lambda *a: None,
+    )
     assert resumed.ran == 1
     assert _table(resumed.records) == _table(full.records)
     timing = ("solve_ms", "scenes_per_s")  # wall times differ between runs; every other number is the same
     same = lambda s: json.dumps({k: v for k, v in s.items() if k not in timing}, sort_keys=True)  # noqa: E731
     assert same(resumed.summary) == same(full.summary)
-    again = E.evaluate(E.EvaluateConfig(**{**cfg.__dict__, "out": str(out)}), progress=False,
-                       controller=controller, echo=lambda *a: None)
+    again = E.evaluate(
+        E.EvaluateConfig(**{**cfg.__dict__, "out": str(out)}),
+        progress=False,
+        controller=controller,
+        echo=lambda *a: None,
+    )
     assert again.ran == 0 and _table(again.records) == _table(full.records)
 
 
 def test_refusals(setup, tmp_path):
     d, model, ckpt, controller, cfg, full = setup
     with pytest.raises(ValueError, match="trained on bag.*not on the collar"):
-        E.evaluate(E.EvaluateConfig(task="servo:SO-RO", object="collar", trials=1, model=str(model),
-                                    out=str(tmp_path / "c.jsonl")), progress=False)
+        E.evaluate(
+            E.EvaluateConfig(
+                task="servo:SO-RO", object="collar", trials=1, model=str(model), out=str(tmp_path / "c.jsonl")
+            ),
+            progress=False,
+        )
     other = E.EvaluateConfig(**{**cfg.__dict__, "seed": 1})
     with pytest.raises(ValueError, match="log of another run"):
         E.evaluate(other, progress=False)
@@ -167,8 +224,20 @@ def test_refusals(setup, tmp_path):
 
 
 def test_summary_counts_only_successes():
-    recs = [{"task": "t", "object": "bag", "success": s, "error_cm": e, "initial_cm": 8.0, "final_cm": e,
-             "ratio": e / 8, "solve_ms": [10.0, 20.0], "batch": 2} for s, e in [(True, 1.0), (True, 3.0), (False, 9.0)]]
+    recs = [
+        {
+            "task": "t",
+            "object": "bag",
+            "success": s,
+            "error_cm": e,
+            "initial_cm": 8.0,
+            "final_cm": e,
+            "ratio": e / 8,
+            "solve_ms": [10.0, 20.0],
+            "batch": 2,
+        }
+        for s, e in [(True, 1.0), (True, 3.0), (False, 9.0)]
+    ]
     s = E.summarize(recs)
     assert s["success_rate"] == pytest.approx(200 / 3) and s["mean_cm"] == 2.0 and s["std_cm"] == 1.0
     assert s["median_final_cm"] == 3.0 and s["scenes_per_s"] == pytest.approx(2e3 / 15)

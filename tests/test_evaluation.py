@@ -46,10 +46,10 @@ def _gd_ref(x, y, k=8):
     g = np.full((m, m), np.inf)
     np.fill_diagonal(g, 0.0)
     for i in range(m):
-        for j in np.argsort(d[i], kind="stable")[1:min(k, m - 1) + 1]:
+        for j in np.argsort(d[i], kind="stable")[1 : min(k, m - 1) + 1]:
             g[i, j] = g[j, i] = d[i, j]
     for via in range(m):  # Floyd–Warshall
-        g = np.minimum(g, g[:, via:via + 1] + g[via:via + 1, :])
+        g = np.minimum(g, g[:, via : via + 1] + g[via : via + 1, :])
     rows, cols = linear_sum_assignment(_pairwise(x, y))
     n = len(x)
     return np.mean([g[i, n + j] if np.isfinite(g[i, n + j]) else d[i, n + j] for i, j in zip(rows, cols)])
@@ -113,7 +113,7 @@ def test_predictions_see_the_windows_history_grippers_and_actions():
     for i, (e, t) in enumerate(pairs):
         oldest = particles[e, max(t - h + 1, 0)]
         for k in range(T):
-            want = oldest + actions[e, t:t + k + 1, :3].sum(0) + grippers[e, t, :, 0].mean()
+            want = oldest + actions[e, t : t + k + 1, :3].sum(0) + grippers[e, t, :, 0].mean()
             np.testing.assert_allclose(pred[i, k], want, rtol=1e-5, atol=1e-5)
 
 
@@ -130,8 +130,8 @@ def test_a_model_is_scored_on_its_own_rollouts():
     m = ev.evaluate_model(cfg, params, particles, grippers, actions, pairs, T)
     assert m.shape == (2, T, 3)
     for i, (e, t) in enumerate(pairs):
-        state = DynState(particles[e, t:t + 1], grippers[e, t])
-        pred = np.asarray(rollout(cfg, params, state, actions[e, t:t + T])[1])
+        state = DynState(particles[e, t : t + 1], grippers[e, t])
+        pred = np.asarray(rollout(cfg, params, state, actions[e, t : t + T])[1])
         for k in range(T):
             np.testing.assert_allclose(m[i, k], ev.metrics_cm(pred[k], particles[e, t + 1 + k]), rtol=1e-4, atol=1e-5)
 
@@ -144,9 +144,10 @@ def test_the_no_motion_reference_and_a_perfect_prediction():
     for i, (e, t) in enumerate(pairs):
         for k in range(3):
             x, y = particles[e, t], particles[e, t + 1 + k]
-            assert ref[i, k] == pytest.approx((100 * _chamfer_ref(x, y), 100 * _emd_ref(x, y), 100 * _gd_ref(x, y)),
-                                              rel=1e-5)
-    future = np.stack([particles[e, t + 1:t + 4] for e, t in pairs])
+            assert ref[i, k] == pytest.approx(
+                (100 * _chamfer_ref(x, y), 100 * _emd_ref(x, y), 100 * _gd_ref(x, y)), rel=1e-5
+            )
+    future = np.stack([particles[e, t + 1 : t + 4] for e, t in pairs])
     np.testing.assert_allclose(ev.score_windows(future, particles, pairs), 0.0, atol=1e-6)
 
 
@@ -158,7 +159,10 @@ def test_summary_and_table_by_hand():
     np.testing.assert_allclose(s.horizon_mean, [7.5, 8.5, 9.5])
     np.testing.assert_allclose(ev.horizon_curves(m), [[4.5, 5.5, 6.5], [7.5, 8.5, 9.5], [10.5, 11.5, 12.5]])
     text = ev.metrics_table("loss", {"A": {"metrics": m.tolist(), "best_epoch": 7}}, 2)
-    assert "| A | 4.500 ± 4.500 | 5.500 ± 4.500 | 6.500 ± 4.500 | 7.500 ± 4.500 | 8.500 ± 4.500 | 9.500 ± 4.500 | 7 |" in text
+    assert (
+        "| A | 4.500 ± 4.500 | 5.500 ± 4.500 | 6.500 ± 4.500 | 7.500 ± 4.500 | 8.500 ± 4.500 | 9.500 ± 4.500 | 7 |"
+        in text
+    )
     assert text.startswith("| loss variant | CD (cm) one step |") and text.endswith("over 2 test windows.\n")
 
 
@@ -168,8 +172,15 @@ def test_committed_studies_are_reproduced(study):
     and its table is what ``metrics_table`` makes of its numbers."""
     d = json.loads((RESULTS / f"{study}.json").read_text())
     a = d["args"]
-    pairs = ev.sample_test_windows(a["episodes"], a["actions"] + 1, a["horizon"], (0.7, 0.15, 0.15), a["seed"],
-                                   a["windows"], np.random.default_rng(a["seed"]))
+    pairs = ev.sample_test_windows(
+        a["episodes"],
+        a["actions"] + 1,
+        a["horizon"],
+        (0.7, 0.15, 0.15),
+        a["seed"],
+        a["windows"],
+        np.random.default_rng(a["seed"]),
+    )
     assert pairs.tolist() == d["windows"]
     assert ev.metrics_table(study, d["results"], len(pairs)) in (RESULTS / f"{study}.md").read_text()
 

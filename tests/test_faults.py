@@ -60,14 +60,40 @@ IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 N = 16
 # tests/test_train_resume.py's dataset (the batch size does not change the data, only the chunks)
 DATA = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=1, backend="mujoco", n_particles=N, seed=5)
-DATA_ARGS = ["--data.n_episodes", "6", "--data.actions_per_episode", "4", "--data.batch_size", "1",
-             "--data.backend", "mujoco", "--data.n_particles", str(N), "--data.seed", "5"]
+DATA_ARGS = [
+    "--data.n_episodes",
+    "6",
+    "--data.actions_per_episode",
+    "4",
+    "--data.batch_size",
+    "1",
+    "--data.backend",
+    "mujoco",
+    "--data.n_particles",
+    str(N),
+    "--data.seed",
+    "5",
+]
 MODEL = ModelConfig(hidden=16, propagation_steps=1)
-TRAIN = TrainConfig(epochs=5, batch_size=4, eval_batch=8, seed=2,
-                    cost=dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=10))
-TRAIN_ARGS = ["--model.hidden", "16", "--model.propagation_steps", "1", "--train.epochs", "5",
-              "--train.batch_size", "4", "--train.eval_batch", "8", "--train.seed", "2",
-              "--train.cost.sinkhorn_iterations", "10"]
+TRAIN = TrainConfig(
+    epochs=5, batch_size=4, eval_batch=8, seed=2, cost=dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=10)
+)
+TRAIN_ARGS = [
+    "--model.hidden",
+    "16",
+    "--model.propagation_steps",
+    "1",
+    "--train.epochs",
+    "5",
+    "--train.batch_size",
+    "4",
+    "--train.eval_batch",
+    "8",
+    "--train.seed",
+    "2",
+    "--train.cost.sinkhorn_iterations",
+    "10",
+]
 PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1)
 COST = CostConfig(sinkhorn_iterations=5)
 STEPS = 2
@@ -188,19 +214,31 @@ def test_full_disk_is_refused_before_the_work(tmp_path, monkeypatch):
     real = shutil.disk_usage
     free = {"bytes": 10 << 20}  # 10 MB free, below the margin alone
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=free["bytes"]))
-    with pytest.raises(OutputError, match=r"not enough free disk space for the dataset.*10\.5 MB free.*free some space"):
+    with pytest.raises(
+        OutputError, match=r"not enough free disk space for the dataset.*10\.5 MB free.*free some space"
+    ):
         generate(DATA, str(tmp_path / "data"), progress=False)
     assert not (tmp_path / "data").exists()
     big = dataclasses.replace(DATA, n_episodes=1_000_000)  # 1e6 episodes need GBs: refused with the estimate
     free["bytes"] = 1 << 30
     with pytest.raises(OutputError, match=r"about [\d.]+ GB to write"):
         generate(big, str(tmp_path / "data"), progress=False)
-    ds = {"particles": np.zeros((6, 4, N, 3), np.float32), "grippers": np.zeros((6, 4, 2, 4), np.float32),
-          "actions": np.zeros((6, 3, 8), np.float32)}
+    ds = {
+        "particles": np.zeros((6, 4, N, 3), np.float32),
+        "grippers": np.zeros((6, 4, 2, 4), np.float32),
+        "actions": np.zeros((6, 3, 8), np.float32),
+    }
     free["bytes"] = 1 << 20
     with pytest.raises(OutputError, match="checkpoint"):
-        train(ds["particles"], ds["grippers"], ds["actions"], MODEL, TRAIN, checkpoint=tmp_path / "m.msgpack",
-              progress=False)
+        train(
+            ds["particles"],
+            ds["grippers"],
+            ds["actions"],
+            MODEL,
+            TRAIN,
+            checkpoint=tmp_path / "m.msgpack",
+            progress=False,
+        )
     assert not (tmp_path / "m.msgpack").exists()
 
 
@@ -248,7 +286,7 @@ def test_a_torn_last_line_is_dropped_even_when_it_parses(tmp_path):
         E._append(log, [{"kind": "trial", "index": 2}])  # the next append cuts the torn line off first
         assert log.read_bytes() == whole + b'{"kind":"trial","index":2}\n'
         assert sorted(E.read_log(log)["trials"]) == [0, 2]
-    log.write_bytes(whole + b'[1, 2]\n')
+    log.write_bytes(whole + b"[1, 2]\n")
     with pytest.raises(ValueError, match="line 3 is not"):  # a JSON object, or a record of the log
         E.read_log(log)
 
@@ -262,8 +300,13 @@ N_CHUNKS = -(-DATA.n_episodes // DATA.batch_size)
 def _model(path: Path) -> Path:
     p = preset("bag")
     params = model_lib.init_params(MODEL, jax.random.PRNGKey(0), N)
-    save_checkpoint(path, params, MODEL, scene=SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N,
-                                                         object="bag"), cost=COST)
+    save_checkpoint(
+        path,
+        params,
+        MODEL,
+        scene=SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object="bag"),
+        cost=COST,
+    )
     return path
 
 
@@ -271,27 +314,68 @@ EVAL_TRIALS = 8
 
 
 def _eval_config(model, out) -> E.EvaluateConfig:
-    return E.EvaluateConfig(task="servo:LO-SO", object="bag", trials=EVAL_TRIALS, steps=STEPS, model=str(model),
-                            out=str(out), batch=2, backend="mujoco", planner=PLANNER, solver="batch")
+    return E.EvaluateConfig(
+        task="servo:LO-SO",
+        object="bag",
+        trials=EVAL_TRIALS,
+        steps=STEPS,
+        model=str(model),
+        out=str(out),
+        batch=2,
+        backend="mujoco",
+        planner=PLANNER,
+        solver="batch",
+    )
 
 
 def _eval_args(model, out):
-    return ["evaluate", "--eval.task", "servo:LO-SO", "--eval.object", "bag", "--eval.trials", str(EVAL_TRIALS),
-            "--eval.steps", str(STEPS), "--eval.model", model, "--eval.out", out, "--eval.batch", "2",
-            "--eval.backend", "mujoco", "--eval.solver", "batch", "--eval.planner.horizon", "2",
-            "--eval.planner.samples", "8", "--eval.planner.refine", "1", "--eval.planner.lbfgs_steps", "1"]
+    return [
+        "evaluate",
+        "--eval.task",
+        "servo:LO-SO",
+        "--eval.object",
+        "bag",
+        "--eval.trials",
+        str(EVAL_TRIALS),
+        "--eval.steps",
+        str(STEPS),
+        "--eval.model",
+        model,
+        "--eval.out",
+        out,
+        "--eval.batch",
+        "2",
+        "--eval.backend",
+        "mujoco",
+        "--eval.solver",
+        "batch",
+        "--eval.planner.horizon",
+        "2",
+        "--eval.planner.samples",
+        "8",
+        "--eval.planner.refine",
+        "1",
+        "--eval.planner.lbfgs_steps",
+        "1",
+    ]
 
 
 # where each command can be killed with work left to do: (lo, hi), the n of SOIJAX_KILL_AT=point:n
 EVAL_CHUNKS = EVAL_TRIALS // 2
-GENERATE_POINTS = {"generate.chunk": (1, N_CHUNKS - 1),  # after chunk n - 1
-                   "fileio.write": (3, N_CHUNKS + 1)}  # writes: meta.json, then chunk c as write c + 2
-TRAIN_POINTS = {"train.epoch": (1, TRAIN.epochs - 1),  # after epoch n - 1's state
-                # writes: each epoch its best checkpoint (if better, always at epoch 0), then its state;
-                # the first epochs + 1 writes are the epochs'
-                "fileio.write": (3, TRAIN.epochs + 1)}
-EVAL_POINTS = {"evaluate.chunk": (1, EVAL_CHUNKS - 1),  # after trial chunk n - 1
-               "evaluate.append": (4, EVAL_CHUNKS + 2)}  # appends: header, run, then chunk c as append c + 3
+GENERATE_POINTS = {
+    "generate.chunk": (1, N_CHUNKS - 1),  # after chunk n - 1
+    "fileio.write": (3, N_CHUNKS + 1),
+}  # writes: meta.json, then chunk c as write c + 2
+TRAIN_POINTS = {
+    "train.epoch": (1, TRAIN.epochs - 1),  # after epoch n - 1's state
+    # writes: each epoch its best checkpoint (if better, always at epoch 0), then its state;
+    # the first epochs + 1 writes are the epochs'
+    "fileio.write": (3, TRAIN.epochs + 1),
+}
+EVAL_POINTS = {
+    "evaluate.chunk": (1, EVAL_CHUNKS - 1),  # after trial chunk n - 1
+    "evaluate.append": (4, EVAL_CHUNKS + 2),
+}  # appends: header, run, then chunk c as append c + 3
 
 
 @pytest.fixture(scope="module")
@@ -312,8 +396,11 @@ def kills(tmp_path_factory):
     ckpt = tr / "model.msgpack"
     train_args = ["train", str(gen / "ref"), "--out", str(ckpt), *TRAIN_ARGS]
     train_killer = Killer(_cli(*train_args), tr, TRAIN_POINTS)
-    return {"generate": (str(gen / "ref"), data, generate_killer), "train": (train_args, ckpt, train_killer),
-            "evaluate": (model, log, evaluate_killer)}
+    return {
+        "generate": (str(gen / "ref"), data, generate_killer),
+        "train": (train_args, ckpt, train_killer),
+        "evaluate": (model, log, evaluate_killer),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -377,8 +464,9 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
     args, out, killer = kills["train"]
     state = resume_path(out)
     ds = load_dataset(ref_dir)
-    result = train(*ds.action_frames(), MODEL, TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False,
-                   scene=ds.scene)
+    result = train(
+        *ds.action_frames(), MODEL, TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False, scene=ds.scene
+    )
     ref = load_checkpoint(tmp_path / "ref.msgpack")
     point, n = killer.result()
     writes, best = [], np.inf  # the run's atomic writes in order: "checkpoint" when better, then the epoch's state
@@ -389,9 +477,15 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
         writes.append(h["epoch"])
     # train.epoch:n: after epoch n - 1's state; fileio.write:n: inside write n, the writes before it done
     k = n if point == "train.epoch" else sum(isinstance(w, int) for w in writes[: n - 1])
-    print(f"train killed at {point}:{n}: {k} of {TRAIN.epochs} epochs on disk"
-          + ("" if point == "train.epoch" else ", killed writing "
-             + ("the best checkpoint" if writes[n - 1] == "checkpoint" else f"epoch {writes[n - 1]}'s state")))
+    print(
+        f"train killed at {point}:{n}: {k} of {TRAIN.epochs} epochs on disk"
+        + (
+            ""
+            if point == "train.epoch"
+            else ", killed writing "
+            + ("the best checkpoint" if writes[n - 1] == "checkpoint" else f"epoch {writes[n - 1]}'s state")
+        )
+    )
     saved = read_resume(state)  # the kill left a readable state and a readable checkpoint
     assert k == saved["epoch"] + 1, (point, n, writes)
     load_checkpoint(out)
@@ -416,7 +510,8 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
     history = json.loads(out.with_suffix(".history.json").read_text())
     assert history[: len(history_before)] == history_before  # the epochs before the kill, timings and all
     assert [(h["epoch"], h["train"], h["val"]) for h in history] == [
-        (h["epoch"], h["train"], h["val"]) for h in result.history]
+        (h["epoch"], h["train"], h["val"]) for h in result.history
+    ]
 
 
 # ----------------------------------------------------------------------------- perception failures
@@ -552,8 +647,9 @@ def test_evaluate_records_perception_failures(loop_setup, tmp_path, monkeypatch)
     assert b["perception_failures"] == 2 and [t for t, _ in b["perception_failed"]] == [1, 2]
     assert b["perception_recovered"] is False  # its last observation was refused
     for r in res.records:
-        assert np.all(np.isfinite(r["actions"])) and is_feasible(preset("bag").bounds,
-                                                                  np.asarray(r["start_grippers"]), r["actions"])
+        assert np.all(np.isfinite(r["actions"])) and is_feasible(
+            preset("bag").bounds, np.asarray(r["start_grippers"]), r["actions"]
+        )
 
 
 def test_a_camera_without_depth_makes_the_real_pipeline_raise(loop_setup):
@@ -600,18 +696,22 @@ def test_observation_check_validates():
 def _same_records(a, b):
     drop = ("solve_ms",)  # wall times; every other field is the same
     return [{k: v for k, v in r.items() if k not in drop} for r in a] == [
-        {k: v for k, v in r.items() if k not in drop} for r in b]
+        {k: v for k, v in r.items() if k not in drop} for r in b
+    ]
 
 
 def test_evaluate_killed_at_a_random_point_resumes_to_the_same_records(kills, loop_setup, tmp_path):
     model, out, killer = kills["evaluate"]
     controller = loop_setup[1]  # the planner, cost and bounds of the run's configuration
-    full = E.evaluate(_eval_config(model, tmp_path / "full.jsonl"), progress=False, echo=lambda *a: None,
-                      controller=controller)
+    full = E.evaluate(
+        _eval_config(model, tmp_path / "full.jsonl"), progress=False, echo=lambda *a: None, controller=controller
+    )
     point, n = killer.result()
     k, torn = (n, False) if point == "evaluate.chunk" else (n - 3, True)  # torn: killed appending chunk k
-    print(f"evaluate killed at {point}:{n}: {k} of {EVAL_CHUNKS} trial chunks on disk"
-          + (", the next one's last line torn" * torn))
+    print(
+        f"evaluate killed at {point}:{n}: {k} of {EVAL_CHUNKS} trial chunks on disk"
+        + (", the next one's last line torn" * torn)
+    )
     killed = out.read_bytes()
     assert killed.endswith(b"\n") != torn, (point, n, killed[-200:])
     kept = killed[: killed.rfind(b"\n") + 1]  # whole lines; a torn tail is the kill's

@@ -35,8 +35,9 @@ def _run(code, kill_at=None, cwd=None, timeout=120):
         env[faults.ENV] = kill_at
     env["PYTHONPATH"] = str(ROOT)
     # the timeout only guards against a hang; the checks read the exit status and the output
-    return subprocess.run([sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout
+    )
 
 
 @pytest.mark.parametrize("n", [1, 3, 5])
@@ -52,8 +53,10 @@ def test_other_points_and_an_unset_variable_do_nothing():
         assert p.returncode == 0 and p.stdout.split() == ["1", "2", "3", "4", "5", "done"], (kill_at, p.stderr)
 
 
-@pytest.mark.parametrize("value", ["train.epoch", "train.epoch:0", "train.epoch:-1", "train.epoch:x", "train.epochs:1",
-                                   ":1", "1", "train.epoch:1:2"])
+@pytest.mark.parametrize(
+    "value",
+    ["train.epoch", "train.epoch:0", "train.epoch:-1", "train.epoch:x", "train.epochs:1", ":1", "1", "train.epoch:1:2"],
+)
 def test_a_malformed_value_is_refused_in_one_line(value):
     with pytest.raises(ValueError) as e:
         faults.parse(value)
@@ -66,8 +69,10 @@ def test_a_command_refuses_a_malformed_value_at_its_first_point(tmp_path):
     args = ["--quiet", "generate", str(tmp_path / "d"), "--data.n_episodes", "1", "--data.backend", "mujoco"]
     p = _run(f"import sys; from soijax import cli; sys.exit(cli.main({args!r}))", "generate.chunk=1")
     assert p.returncode == 2, p.stderr
-    assert p.stderr.strip() == ("soijax generate: error: SOIJAX_KILL_AT='generate.chunk=1' is not POINT:N (N >= 1, "
-                                "the N-th time POINT is reached; POINT one of " + ", ".join(faults.POINTS) + ")")
+    assert p.stderr.strip() == (
+        "soijax generate: error: SOIJAX_KILL_AT='generate.chunk=1' is not POINT:N (N >= 1, "
+        "the N-th time POINT is reached; POINT one of " + ", ".join(faults.POINTS) + ")"
+    )
     assert not list((tmp_path / "d").glob("episodes_*"))
 
 

@@ -12,8 +12,7 @@ import pytest
 
 from soijax import constraints as cons
 from soijax import costs
-from soijax.baselines import FitConfig
-from soijax.baselines import fem
+from soijax.baselines import FitConfig, fem
 from soijax.baselines.fem import ElasticRod, FEMConfig, fit_dataset
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
@@ -98,8 +97,9 @@ def test_strains_of_a_regular_polygon_and_a_twist_are_closed_form():
     np.testing.assert_allclose(raw[:, 1], 2 * np.tan(np.pi / m), rtol=1e-5)
     np.testing.assert_allclose(raw[:, 2:], 0.0, atol=1e-6)
     col = lambda *v: jnp.asarray(v, jnp.float32)  # noqa: E731
-    s = fem.stencil_strains(col(0.0, 0, 0), col(0.1, 0, 0), col(0.2, 0, 0), col(0.0, 1, 0),
-                            col(0.0, np.cos(0.3), np.sin(0.3)))
+    s = fem.stencil_strains(
+        col(0.0, 0, 0), col(0.1, 0, 0), col(0.2, 0, 0), col(0.0, 1, 0), col(0.0, np.cos(0.3), np.sin(0.3))
+    )
     np.testing.assert_allclose(s, [0.1, 0.0, 0.0, 0.3], atol=1e-6)
 
 
@@ -109,8 +109,11 @@ def test_closed_form_jacobian_matches_finite_differences(rest):
     with jax.enable_x64(True):
         rng = np.random.default_rng(4)
         nodes = jnp.asarray(rest.nodes, jnp.float64) + 0.003 * jnp.asarray(rng.normal(size=rest.nodes.shape))
-        frames = fem.carry_frames(jnp.asarray(fem.tangents(rest.nodes), jnp.float64), fem.tangents(nodes),
-                                  jnp.asarray(rest.frames, jnp.float64))
+        frames = fem.carry_frames(
+            jnp.asarray(fem.tangents(rest.nodes), jnp.float64),
+            fem.tangents(nodes),
+            jnp.asarray(rest.frames, jnp.float64),
+        )
         st = fem.stencils(nodes, frames)
         jac = np.asarray(jax.jit(fem.stencil_jacobian)(st))
         h = 1e-6
@@ -126,6 +129,7 @@ def test_closed_form_jacobian_matches_finite_differences(rest):
                 d0 = fem.transport(t0, u0, turn(st.d0, t0, direction[9]))
                 d1 = fem.transport(t1, u1, turn(st.d1, t1, direction[10]))
                 return fem.stencil_strains(xp, xc, xn, d0, d1).T
+
             return (strains_at(direction) - strains_at(-direction)) / (2 * h)
 
         fd = np.asarray(jax.vmap(central)(h * jnp.eye(11, dtype=jnp.float64)))  # (11, m, 4)
@@ -188,10 +192,11 @@ def test_step_reaches_equilibrium(rest, frames):
     node_weight = CONFIG.weight / m
     for a in (actions[0, 1], actions[2, 0], 0.5 * actions[3, 2]):
         after = step(PARAMS, rest, jnp.asarray(a))
-        start = rest._replace(**dict(zip(("nodes", "frames"), predict(rest, rest.nodes, rest.frames, rest.grippers,
-                                                                      after.grippers))))
+        start = rest._replace(
+            **dict(zip(("nodes", "frames"), predict(rest, rest.nodes, rest.frames, rest.grippers, after.grippers)))
+        )
         res, res0 = np.asarray(residual(PARAMS, after)), np.asarray(residual(PARAMS, start))
-        assert np.max(np.abs(res[:3 * m])) < 0.05 * node_weight, np.max(np.abs(res[:3 * m]))
+        assert np.max(np.abs(res[: 3 * m])) < 0.05 * node_weight, np.max(np.abs(res[: 3 * m]))
         assert np.linalg.norm(res) < 1e-2 * np.linalg.norm(res0)
 
 
@@ -261,9 +266,18 @@ def test_planned_actions_are_feasible(obs, frames):
     particles, _, _ = frames
     bounds = BAG.bounds
     target = jnp.asarray(particles[1, 3])
-    solve = jax.jit(lambda state, grippers, target, key: plan(
-        lambda s, a: MODEL.step(PARAMS, s, a), lambda s, t: costs.hybrid(MODEL.points(s), MODEL.target_points(t), COST),
-        state, grippers, target, key, PlannerConfig(horizon=2, samples=6, refine=2, lbfgs_steps=2), bounds))
+    solve = jax.jit(
+        lambda state, grippers, target, key: plan(
+            lambda s, a: MODEL.step(PARAMS, s, a),
+            lambda s, t: costs.hybrid(MODEL.points(s), MODEL.target_points(t), COST),
+            state,
+            grippers,
+            target,
+            key,
+            PlannerConfig(horizon=2, samples=6, refine=2, lbfgs_steps=2),
+            bounds,
+        )
+    )
     result = solve(state_of(obs), obs.grippers, target, jax.random.PRNGKey(3))
     assert np.all(np.isfinite(np.asarray(result.actions))) and np.isfinite(float(result.cost))
     assert cons.is_feasible(bounds, np.asarray(obs.grippers), np.asarray(result.actions))

@@ -13,7 +13,11 @@ def _payload():
     rng = np.random.default_rng(0)
     return {
         "weights": {"w": rng.normal(size=(3, 4)).astype(np.float32), "b": np.arange(5, dtype=np.int32)},
-        "name": "x", "epoch": 3, "loss": 0.125, "none": None, "list": [1, 2.5, "z"],
+        "name": "x",
+        "epoch": 3,
+        "loss": 0.125,
+        "none": None,
+        "list": [1, 2.5, "z"],
     }
 
 
@@ -26,7 +30,12 @@ def test_round_trip_is_bit_exact(tmp_path):
         a, b = payload["weights"][k], got["weights"][k]
         assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
     assert {k: got[k] for k in ("name", "epoch", "loss", "none", "list")} == {
-        "name": "x", "epoch": 3, "loss": 0.125, "none": None, "list": [1, 2.5, "z"]}
+        "name": "x",
+        "epoch": 3,
+        "loss": 0.125,
+        "none": None,
+        "list": [1, 2.5, "z"],
+    }
 
 
 def test_missing_file(tmp_path):
@@ -45,7 +54,9 @@ def test_truncated_file(tmp_path):
 
 def test_foreign_files_name_what_they_are(tmp_path):
     other = write_msgpack(tmp_path / "other.msgpack", "soijax-other", 1, {})
-    with pytest.raises(ValueError, match="is not a thing: its format is 'soijax-other', a thing is 'soijax-test-thing'"):
+    with pytest.raises(
+        ValueError, match="is not a thing: its format is 'soijax-other', a thing is 'soijax-test-thing'"
+    ):
         read_msgpack(other, KIND, (1,), what="thing")
     for name, blob in {"list": msgpack.packb([1, 2]), "map": msgpack.packb({"a": 1}), "int": msgpack.packb(3)}.items():
         p = tmp_path / name

@@ -49,7 +49,7 @@ state = jax.jit(MODEL.state)  # eager, its sort and eigh would dispatch op by op
 
 def _obs(frames, e=0, t=2):
     particles, grippers, _ = frames
-    return DynState(jnp.asarray(particles[e, t - 1:t + 1]), jnp.asarray(grippers[e, t]))
+    return DynState(jnp.asarray(particles[e, t - 1 : t + 1]), jnp.asarray(grippers[e, t]))
 
 
 def test_is_a_planning_model_and_validates():
@@ -88,8 +88,9 @@ def test_keypoints_ignore_the_particles_order(frames):
     kp = np.asarray(a.current)
     assert np.linalg.norm(kp[:, None] - kp[None], axis=-1)[~np.eye(CONFIG.keypoints, dtype=bool)].min() > 0.02
     action = jnp.asarray(frames[2][0, 2])
-    np.testing.assert_allclose(np.asarray(step(PARAMS, b, action).current),
-                               np.asarray(step(PARAMS, a, action).current), atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(step(PARAMS, b, action).current), np.asarray(step(PARAMS, a, action).current), atol=1e-6
+    )
 
 
 def test_action_gradient_matches_finite_differences(frames):
@@ -103,7 +104,7 @@ def test_action_gradient_matches_finite_differences(frames):
 
         def scalar(a):
             nxt = MODEL.step(params, s, a)
-            return jnp.sum(wj * nxt.current) + jnp.sum(nxt.grippers ** 2)
+            return jnp.sum(wj * nxt.current) + jnp.sum(nxt.grippers**2)
 
         f = jax.jit(jax.value_and_grad(scalar))  # one compile for the gradient and the differences
         g = np.asarray(f(a0)[1])
@@ -138,9 +139,18 @@ def test_planned_actions_are_feasible(frames, fitted):
         return costs.hybrid(MODEL.points(s), target_kp, COST)
 
     planner = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1, linesearch="none")
-    r = jax.jit(lambda p, o, t, k: plan(lambda s, a: MODEL.step(p, s, a), stage_cost, MODEL.state(o), o.grippers,
-                                        MODEL.target_points(t), k, planner, bounds))(res.params, obs, target,
-                                                                                       jax.random.PRNGKey(0))
+    r = jax.jit(
+        lambda p, o, t, k: plan(
+            lambda s, a: MODEL.step(p, s, a),
+            stage_cost,
+            MODEL.state(o),
+            o.grippers,
+            MODEL.target_points(t),
+            k,
+            planner,
+            bounds,
+        )
+    )(res.params, obs, target, jax.random.PRNGKey(0))
     assert r.actions.shape == (2, 8) and np.isfinite(float(r.cost)) and float(r.cost) <= float(r.shooting_cost)
     assert cons.is_feasible(bounds, np.asarray(grippers[0, 2]), np.asarray(r.actions))
     assert float(np.abs(np.asarray(r.actions)).max()) > 1e-3  # it does move

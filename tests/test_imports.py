@@ -99,8 +99,9 @@ def cycles(edges: Dict[str, Set[str]]) -> List[List[str]]:
 
 
 def describe(edges: Dict[str, Set[str]], comp: List[str]) -> str:
-    return "cycle: " + ", ".join(comp) + "".join(
-        f"\n    {a} -> {sorted(e for e in edges[a] if e in comp)}" for a in comp)
+    return (
+        "cycle: " + ", ".join(comp) + "".join(f"\n    {a} -> {sorted(e for e in edges[a] if e in comp)}" for a in comp)
+    )
 
 
 def test_graph_reads_every_kind_of_import():

@@ -44,17 +44,24 @@ def lbfgs_run(ls, fn, x0, steps):
 @pytest.fixture(scope="module")
 def runs():
     """optax's and ours on Rosenbrock (16 starts) and on the walled bowl (8 starts), vmapped."""
-    starts = {"rosenbrock": 1.2 * jax.random.normal(jax.random.PRNGKey(0), (16, 6)),
-              "walled": 0.1 * jax.random.normal(jax.random.PRNGKey(1), (8, 4)) - 0.3}
+    starts = {
+        "rosenbrock": 1.2 * jax.random.normal(jax.random.PRNGKey(0), (16, 6)),
+        "walled": 0.1 * jax.random.normal(jax.random.PRNGKey(1), (8, 4)) - 0.3,
+    }
     fns = {"rosenbrock": rosenbrock, "walled": walled}
-    lss = {"optax": optax.scale_by_backtracking_linesearch(6, store_grad=True),
-           "ours": linesearch.scale_by_backtracking(6),
-           # the sequential search's 7 trials, all at once
-           "parallel": linesearch.scale_by_parallel_backtracking(7, decrease_factor=0.8),
-           # fewer trials than the sequential search may need: must differ somewhere
-           "parallel_short": linesearch.scale_by_parallel_backtracking(2, decrease_factor=0.8)}
-    return {(f, k): jax.jit(jax.vmap(lambda x, f=f, k=k: lbfgs_run(lss[k], fns[f], x, 5)))(starts[f])
-            for f in fns for k in lss}
+    lss = {
+        "optax": optax.scale_by_backtracking_linesearch(6, store_grad=True),
+        "ours": linesearch.scale_by_backtracking(6),
+        # the sequential search's 7 trials, all at once
+        "parallel": linesearch.scale_by_parallel_backtracking(7, decrease_factor=0.8),
+        # fewer trials than the sequential search may need: must differ somewhere
+        "parallel_short": linesearch.scale_by_parallel_backtracking(2, decrease_factor=0.8),
+    }
+    return {
+        (f, k): jax.jit(jax.vmap(lambda x, f=f, k=k: lbfgs_run(lss[k], fns[f], x, 5)))(starts[f])
+        for f in fns
+        for k in lss
+    }
 
 
 @pytest.mark.parametrize("ours", ["ours", "parallel"])
@@ -71,7 +78,7 @@ def test_same_trials_steps_values_and_iterates_as_optax(runs, fn, ours):
 
 def test_fewer_parallel_trials_than_needed_change_the_steps(runs):
     """The comparison above can fail: with 2 trials a step the walled bowl's search ends elsewhere."""
-    (_, lr0, n0, x0), (_, lr1, n1, x1) = runs[("walled", "optax")], runs[("walled", "parallel_short")]
+    (_, _, _, x0), (_, _, n1, x1) = runs[("walled", "optax")], runs[("walled", "parallel_short")]
     assert np.asarray(n1).max() <= 2
     assert not np.allclose(np.asarray(x1), np.asarray(x0), rtol=1e-5, atol=1e-6)
 
@@ -123,10 +130,16 @@ def test_planner_plans_what_it_planned_with_optax(monkeypatch):
     cfg = PlannerConfig(horizon=3, samples=16, refine=4, lbfgs_steps=6, linesearch="backtracking")
     ours = jax.jit(lambda k: plan(dynamics, stage_cost, jnp.zeros((2, 4)), grippers, target, k, cfg))
     res = ours(jax.random.PRNGKey(0))
-    monkeypatch.setattr(mpc, "_linesearch", lambda c: optax.scale_by_backtracking_linesearch(
-        max_backtracking_steps=mpc.MAX_LINESEARCH_STEPS["backtracking"], store_grad=True))
+    monkeypatch.setattr(
+        mpc,
+        "_linesearch",
+        lambda c: optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=mpc.MAX_LINESEARCH_STEPS["backtracking"], store_grad=True
+        ),
+    )
     ref = jax.jit(lambda k: plan(dynamics, stage_cost, jnp.zeros((2, 4)), grippers, target, k, cfg))(
-        jax.random.PRNGKey(0))
+        jax.random.PRNGKey(0)
+    )
     assert float(res.cost) < float(res.shooting_cost)  # refinement did something
     np.testing.assert_allclose(float(res.cost), float(ref.cost), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(res.actions), np.asarray(ref.actions), atol=1e-5)

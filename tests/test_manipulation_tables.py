@@ -25,8 +25,25 @@ N = 16
 PNG = b"\x89PNG\r\n\x1a\n"
 # the smallest planner that still refines; a random model, so the threshold is raised to 8 cm
 # (trials start 6 cm or more from their targets) to have successes and failures to count
-TINY = ["--trials", "2", "--steps", "1", "--batch", "2", "--backend", "mujoco", "--samples", "4", "--refine", "1",
-        "--linesearch", "none", "--threshold", "0.08", "--quiet"]
+TINY = [
+    "--trials",
+    "2",
+    "--steps",
+    "1",
+    "--batch",
+    "2",
+    "--backend",
+    "mujoco",
+    "--samples",
+    "4",
+    "--refine",
+    "1",
+    "--linesearch",
+    "none",
+    "--threshold",
+    "0.08",
+    "--quiet",
+]
 
 
 def _script(name: str):
@@ -55,8 +72,18 @@ def tables(tmp_path_factory):
     d = tmp_path_factory.mktemp("tables")
     models = _models(d / "models")
     mt = _script("manipulation_tables")
-    args = ["--table", "all", "--models", str(models), "--out", str(d / "out"), "--horizon", "1",
-            "--lbfgs-steps", "1"] + TINY
+    args = [
+        "--table",
+        "all",
+        "--models",
+        str(models),
+        "--out",
+        str(d / "out"),
+        "--horizon",
+        "1",
+        "--lbfgs-steps",
+        "1",
+    ] + TINY
     assert mt.main(args) == 0
     return mt, d / "out", models, args
 
@@ -66,8 +93,18 @@ def heatmap(tmp_path_factory):
     d = tmp_path_factory.mktemp("heatmap")
     models = _models(d / "models")
     hm = _script("mpc_heatmap")
-    args = ["--model", str(models / "bag.msgpack"), "--out", str(d / "out"), "--horizons", "1", "--lbfgs", "1,2",
-            "--repeats", "2"] + TINY
+    args = [
+        "--model",
+        str(models / "bag.msgpack"),
+        "--out",
+        str(d / "out"),
+        "--horizons",
+        "1",
+        "--lbfgs",
+        "1,2",
+        "--repeats",
+        "2",
+    ] + TINY
     assert hm.main(args) == 0
     return hm, d / "out", models, args
 
@@ -112,7 +149,8 @@ def test_tables_files_and_csv_match_the_logs(tables):
         assert set(groups) == {mt.OBJECT_LABELS[o] for o in pooled} | {"Total"}
         everything = [x for recs in pooled.values() for x in recs]
         assert float(groups["Total"]["success_rate"]) == pytest.approx(
-            100 * np.mean([x["success"] for x in everything]))
+            100 * np.mean([x["success"] for x in everything])
+        )
         assert int(groups["Bag"]["trials"]) == len(pooled["bag"]) == 6
 
 
@@ -128,8 +166,7 @@ def test_tables_markdown_and_json(tables):
     info = json.loads((out / "servo.json").read_text())
     assert info["seed"] == 0 and info["device"] and info["jax"] == jax.__version__
     cases = info["methods"]["gnn"]["cases"]
-    assert len(cases) == 5 and all(c["config"]["trials"] == 2 and c["config"]["planner"]["horizon"] == 1
-                                   for c in cases)
+    assert len(cases) == 5 and all(c["config"]["trials"] == 2 and c["config"]["planner"]["horizon"] == 1 for c in cases)
     for c in cases:
         assert c["model"]["sha256"] == file_digest(models / f"{c['object']}.msgpack")
         assert c["wall_s"] >= 0 and c["calls"] and c["run_config"]["backend"] == "mujoco"
@@ -182,8 +219,22 @@ def test_tables_from_logs_alone(tables, tmp_path):
     mt, out, models, args = tables
     logs = out / "logs"
     again = tmp_path / "again"
-    cli = ["--table", "servo", "--from-logs", "--logs", str(logs), "--out", str(again), "--trials", "2", "--steps", "1",
-           "--threshold", "0.08", "--quiet"]
+    cli = [
+        "--table",
+        "servo",
+        "--from-logs",
+        "--logs",
+        str(logs),
+        "--out",
+        str(again),
+        "--trials",
+        "2",
+        "--steps",
+        "1",
+        "--threshold",
+        "0.08",
+        "--quiet",
+    ]
     assert mt.main(cli) == 0
     timing = {"solve_ms", "scenes_per_s", "wall_s"}
     strip = lambda rows: [{k: v for k, v in r.items() if k not in timing} for r in rows]  # noqa: E731

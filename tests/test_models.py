@@ -86,8 +86,13 @@ def test_shipped_model_is_what_its_recipe_makes(path):
     assert [h["epoch"] for h in history] == list(range(want_t.epochs)), "every epoch's history ships beside it"
     best = min(history, key=lambda h: h["val"])
     assert ck.extra["epoch"] == best["epoch"] and ck.extra["val_loss"] == pytest.approx(best["val"])
-    assert gen == {"n_episodes": "600", "actions_per_episode": "20", "frames_per_action": "6",
-                   "batch_size": "600", "seed": "0"}
+    assert gen == {
+        "n_episodes": "600",
+        "actions_per_episode": "20",
+        "frames_per_action": "6",
+        "batch_size": "600",
+        "seed": "0",
+    }
 
 
 def test_a_model_is_refused_on_another_object():

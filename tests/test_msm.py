@@ -97,8 +97,9 @@ def test_undamped_free_ring_conserves_momentum_and_keeps_its_energy():
         h = 1e-3
         stiffness = jnp.array([0.1, 0.05]) / h**2  # k·h² well inside the stability bound
         zero = jnp.asarray(0.0)
-        coef = Coefficients(stiffness=stiffness, damping=zero, settle_damping=zero, gravity=jnp.zeros(3),
-                            rest_scale=jnp.asarray(1.0))
+        coef = Coefficients(
+            stiffness=stiffness, damping=zero, settle_damping=zero, gravity=jnp.zeros(3), rest_scale=jnp.asarray(1.0)
+        )
         held = jnp.zeros(x.shape[0], bool)
         energy = lambda x, v: 0.5 * jnp.sum(v * v) + spring_energy(x, rest, stiffness, spans)  # noqa: E731
 
@@ -140,8 +141,10 @@ def test_gradients_match_finite_differences(frames):
         ga, gp = vg(a0, params)[1]
         h = 1e-6
         fd_a = np.array([(f(a0.at[i].add(h), params) - f(a0.at[i].add(-h), params)) / (2 * h) for i in range(8)])
-        fd_p = {k: (f(a0, dict(params, **{k: params[k] + h})) - f(a0, dict(params, **{k: params[k] - h}))) / (2 * h)
-                for k in params}
+        fd_p = {
+            k: (f(a0, dict(params, **{k: params[k] + h})) - f(a0, dict(params, **{k: params[k] - h}))) / (2 * h)
+            for k in params
+        }
     assert np.asarray(ga).dtype == np.float64 and np.abs(np.asarray(ga)).max() > 1e-2
     np.testing.assert_allclose(np.asarray(ga), fd_a, rtol=1e-5, atol=1e-7)
     for k in params:
@@ -152,8 +155,13 @@ def test_gradients_match_finite_differences(frames):
 
 @pytest.fixture(scope="module")
 def fitted(frames):
-    config = FitConfig(epochs=3, batch_size=4, eval_batch=8, learning_rate=0.1,
-                       cost=dataclasses.replace(CostConfig(), sinkhorn_iterations=10))
+    config = FitConfig(
+        epochs=3,
+        batch_size=4,
+        eval_batch=8,
+        learning_rate=0.1,
+        cost=dataclasses.replace(CostConfig(), sinkhorn_iterations=10),
+    )
     return fit(MODEL, *frames, config, progress=False)
 
 
@@ -167,10 +175,18 @@ def test_planned_actions_satisfy_the_bounds(frames, dataset):
     particles, grippers, _ = frames
     s = STATE(_obs(frames, 1, 0))
     cfg = PlannerConfig(horizon=2, samples=4, refine=1, lbfgs_steps=1, linesearch="none")  # compiles fastest
-    result = jax.jit(lambda s, g, t, k: plan(lambda s, a: MODEL.step(PARAMS, s, a),
-                                             lambda s, t: hybrid(MODEL.points(s), t, CostConfig()),
-                                             s, g, t, k, cfg, bounds))(
-        s, jnp.asarray(grippers[1, 0]), jnp.asarray(particles[1, -1]), jax.random.PRNGKey(0))
+    result = jax.jit(
+        lambda s, g, t, k: plan(
+            lambda s, a: MODEL.step(PARAMS, s, a),
+            lambda s, t: hybrid(MODEL.points(s), t, CostConfig()),
+            s,
+            g,
+            t,
+            k,
+            cfg,
+            bounds,
+        )
+    )(s, jnp.asarray(grippers[1, 0]), jnp.asarray(particles[1, -1]), jax.random.PRNGKey(0))
     actions = np.asarray(result.actions)
     assert actions.shape == (2, 8) and np.isfinite(float(result.cost))
     assert np.abs(actions).max() > 0  # it moved
@@ -178,8 +194,9 @@ def test_planned_actions_satisfy_the_bounds(frames, dataset):
 
 
 def test_model_file_round_trip(tmp_path, dataset, fitted):
-    path = save_model(tmp_path / "m.msgpack", MODEL, fitted.params, scene=dataset.scene, cost=CostConfig(),
-                      extra={"note": 1})
+    path = save_model(
+        tmp_path / "m.msgpack", MODEL, fitted.params, scene=dataset.scene, cost=CostConfig(), extra={"note": 1}
+    )
     back = load_model(path)
     assert back.model == MODEL and back.model.kind == "msm" and back.scene == dataset.scene
     assert back.extra == {"note": 1} and back.cost == CostConfig()

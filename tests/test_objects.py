@@ -242,8 +242,22 @@ def test_cli_object_sets_scene_before_data_overrides(monkeypatch, tmp_path):
         return out
 
     monkeypatch.setattr(dataset, "generate", fake_generate)
-    assert cli.main(["--quiet", "generate", str(tmp_path / "d"), "--object", "collar",
-                     "--data.loop.mass", "0.03", "--data.bounds.eps", "0.01"]) == 0
+    assert (
+        cli.main(
+            [
+                "--quiet",
+                "generate",
+                str(tmp_path / "d"),
+                "--object",
+                "collar",
+                "--data.loop.mass",
+                "0.03",
+                "--data.bounds.eps",
+                "0.01",
+            ]
+        )
+        == 0
+    )
     cfg, collar = seen["cfg"], preset("collar")
     assert cfg.loop == LoopParams(**{**collar.loop.__dict__, "mass": 0.03})
     assert cfg.sim == collar.sim and cfg.bounds == Bounds(**{**collar.bounds.__dict__, "eps": 0.01})

@@ -45,8 +45,20 @@ def _truth(obj, actions=0):
 def scene(tmp_path_factory):
     d = tmp_path_factory.mktemp("perceive")
     paths = {k: d / f for k, f in (("frames", "bag.npz"), ("out", "bag.npy"), ("figure", "bag.png"))}
-    rc, out = _run(["perceive", "--scene", "bag", "--save-frames", str(paths["frames"]), "--out", str(paths["out"]),
-                    "--figure", str(paths["figure"])] + SMALL)
+    rc, out = _run(
+        [
+            "perceive",
+            "--scene",
+            "bag",
+            "--save-frames",
+            str(paths["frames"]),
+            "--out",
+            str(paths["out"]),
+            "--figure",
+            str(paths["figure"]),
+        ]
+        + SMALL
+    )
     assert rc == 0, out
     return paths, out, d
 
@@ -85,8 +97,20 @@ def test_perceiving_saved_frames_gives_the_rendered_scenes_particles(scene):
     assert rc == 0, out
     np.testing.assert_array_equal(np.load(d / "again.npy"), np.load(paths["out"]))  # same views, same seed
     assert "hybrid" in out and not (d / "perceived.png").exists()
-    rc, out = _run(["perceive", str(paths["frames"]), "--method", "lps", "--out", str(d / "lps.npy"),
-                    "--figure", str(d / "lps.png"), "--perception.n_particles", "48"])
+    rc, out = _run(
+        [
+            "perceive",
+            str(paths["frames"]),
+            "--method",
+            "lps",
+            "--out",
+            str(d / "lps.npy"),
+            "--figure",
+            str(d / "lps.png"),
+            "--perception.n_particles",
+            "48",
+        ]
+    )
     assert rc == 0, out
     lps = np.load(d / "lps.npy")
     assert lps.shape == (48, 3) and "LPS on" in out
@@ -111,8 +135,25 @@ def test_an_npz_out_is_an_observation_for_plan(scene, tmp_path, capsys):
 
 def test_a_scene_after_scripted_actions(tmp_path):
     frames = tmp_path / "moved.npz"
-    rc, out = _run(["perceive", "--scene", "hem", "--actions", "3", "--no-noise", "--method", "lps",
-                    "--save-frames", str(frames), "--out", str(tmp_path / "p.npy"), "--figure", ""] + SMALL)
+    rc, out = _run(
+        [
+            "perceive",
+            "--scene",
+            "hem",
+            "--actions",
+            "3",
+            "--no-noise",
+            "--method",
+            "lps",
+            "--save-frames",
+            str(frames),
+            "--out",
+            str(tmp_path / "p.npy"),
+            "--figure",
+            "",
+        ]
+        + SMALL
+    )
     assert rc == 0, out
     assert "the hem's scene after 3 scripted actions" in out
     truth, grippers = _truth("hem", actions=3)
@@ -144,8 +185,10 @@ def test_load_frames_refuses_bad_arrays(scene, tmp_path):
         (dict(rgb=rgb, depth=depth, K=K, T_world_cam=T * 2), "is not a rotation"),
         (dict(rgb=rgb, depth=np.zeros_like(depth), K=K, T_world_cam=T), "none of the 4 views has any valid depth"),
         (dict(rgb=rgb, depth=depth, K=K, T_world_cam=T, grippers=np.zeros((2, 3))), "grippers must be a (2, 4)"),
-        (dict(rgb=rgb, depth=depth, K=K, T_world_cam=T, particles=np.full((5, 3), np.nan)),
-         "particles holds NaN or infinite"),
+        (
+            dict(rgb=rgb, depth=depth, K=K, T_world_cam=T, particles=np.full((5, 3), np.nan)),
+            "particles holds NaN or infinite",
+        ),
     ]
     for arrays, fragment in bad:
         path = tmp_path / "bad.npz"

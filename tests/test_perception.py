@@ -13,8 +13,6 @@ import colorsys
 import numpy as np
 import pytest
 
-from soijax.sim import cameras as C  # noqa: I001  (GL backend before mujoco renders)
-
 from soijax.perception import (
     Perception,
     PerceptionConfig,
@@ -29,6 +27,7 @@ from soijax.perception import (
 from soijax.perception import stages as S
 from soijax.perception.gps import PAPER_ROWS, checked_views
 from soijax.sim import HostLoop
+from soijax.sim import cameras as C  # noqa: I001  (GL backend before mujoco renders)
 
 CFG = PerceptionConfig()
 
@@ -48,8 +47,14 @@ def scene():
     host.step(np.array([0.02, 0.01, 0.0, 0.1, -0.02, 0.0, 0.01, 0.0]))  # off the symmetric rest pose
     rig = C.camera_rig()
     frames = C.add_noise(C.render(host.model, host.data, rig), 7)
-    return dict(host=host, rig=rig, frames=frames, vertices=host.loop_vertices(),
-                handles=host.handle_positions(), grippers=host.gripper_pose())
+    return dict(
+        host=host,
+        rig=rig,
+        frames=frames,
+        vertices=host.loop_vertices(),
+        handles=host.handle_positions(),
+        grippers=host.gripper_pose(),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +83,10 @@ def test_hsv_mask_matches_colorsys():
         ok |= (100 <= h <= 140) and 0.3 <= s <= 0.9 and 0.2 <= v <= 0.8
         ref.append(ok)
         # colours on a box face to rounding (float32 here, float64 in colorsys) are not compared
-        edge.append(min(abs(h - b) for b in (340, 20, 100, 140)) < 1e-3
-                    or min(abs(x - b) for x, b in ((s, 0.5), (v, 0.1), (s, 0.3), (s, 0.9), (v, 0.2), (v, 0.8))) < 1e-6)
+        edge.append(
+            min(abs(h - b) for b in (340, 20, 100, 140)) < 1e-3
+            or min(abs(x - b) for x, b in ((s, 0.5), (v, 0.1), (s, 0.3), (s, 0.9), (v, 0.2), (v, 0.8))) < 1e-6
+        )
     got = S.hsv_mask(rgb, ranges)
     keep = ~np.array(edge)
     assert keep.sum() > 3900
@@ -269,16 +276,18 @@ def test_gps_timings_cover_the_paper_rows(gps):
 def test_filtering_in_image_equals_algorithm_1_order(scene, gps):
     import dataclasses
 
-    full = global_particle_sampling(scene["frames"], dataclasses.replace(CFG, filter_in_image=False),
-                                    grippers=scene["grippers"])
+    full = global_particle_sampling(
+        scene["frames"], dataclasses.replace(CFG, filter_in_image=False), grippers=scene["grippers"]
+    )
     np.testing.assert_allclose(full.cloud, gps.cloud, atol=1e-12)
     np.testing.assert_allclose(full.particles, gps.particles, atol=1e-12)
 
 
 def test_stacked_arrays_and_lps_interface(scene, gps, lps):
     f = scene["frames"]
-    views = as_views(np.stack([x.rgb for x in f]), np.stack([x.depth for x in f]), f[0].K,
-                     np.stack([x.T_world_cam for x in f]))
+    views = as_views(
+        np.stack([x.rgb for x in f]), np.stack([x.depth for x in f]), f[0].K, np.stack([x.T_world_cam for x in f])
+    )
     again = perceive(views, CFG, "gps", grippers=scene["grippers"])
     np.testing.assert_array_equal(again.particles, gps.particles)
     assert lps.particles.shape == (CFG.n_particles, 3) and len(lps.triangles) == 0
@@ -363,8 +372,9 @@ def test_unfixable_mesh_raises_or_falls_back(scene, monkeypatch):
     monkeypatch.setattr(S, "clean_mesh", refuse)
     with pytest.raises(PerceptionError, match="non-manifold"):
         global_particle_sampling(scene["frames"], CFG)
-    r = global_particle_sampling(scene["frames"], dataclasses.replace(CFG, mesh_fallback="points"),
-                                 grippers=scene["grippers"])
+    r = global_particle_sampling(
+        scene["frames"], dataclasses.replace(CFG, mesh_fallback="points"), grippers=scene["grippers"]
+    )
     assert any("sampled from the point cloud" in n for n in r.notes) and len(r.triangles) == 0
     assert r.particles.shape == (CFG.n_particles, 3)
     assert _dist_to_curve(r.particles, scene["vertices"]).max() < 0.015
@@ -436,8 +446,12 @@ def test_closed_loop_on_perceived_particles():
 
     n = 32
     model = model_lib.ModelConfig(hidden=32, propagation_steps=1, history=2)
-    controller = Controller(model, model_lib.init_params(model, jax.random.PRNGKey(0), n),
-                            PlannerConfig(samples=16, refine=2, lbfgs_steps=2, horizon=3), cost=CostConfig(sinkhorn_iterations=10))
+    controller = Controller(
+        model,
+        model_lib.init_params(model, jax.random.PRNGKey(0), n),
+        PlannerConfig(samples=16, refine=2, lbfgs_steps=2, horizon=3),
+        cost=CostConfig(sinkhorn_iterations=10),
+    )
     plant = HostLoop()
     truth0 = plant.particles(n)
     target = truth0 + [0.02, 0.0, 0.0]
@@ -458,7 +472,9 @@ def test_package_exports_perception_lazily():
     import subprocess
     import sys
 
-    code = ("import sys, soijax; assert 'open3d' not in sys.modules; "
-            "assert soijax.PerceptionConfig is soijax.perception.PerceptionConfig; "
-            "assert soijax.perceive is soijax.perception.perceive; assert 'open3d' not in sys.modules")
+    code = (
+        "import sys, soijax; assert 'open3d' not in sys.modules; "
+        "assert soijax.PerceptionConfig is soijax.perception.PerceptionConfig; "
+        "assert soijax.perceive is soijax.perception.perceive; assert 'open3d' not in sys.modules"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -12,12 +12,11 @@
 Each planner variant is jitted once for the module and reused by all its tests.
 """
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize
-
-import jax
-import jax.numpy as jnp
 
 from soijax.constraints import Bounds, is_feasible
 from soijax.planning.mpc import (
@@ -114,8 +113,9 @@ def lq_planners(lq):
     def get(linesearch):
         if linesearch not in fns:
             optimizer, _, ls = linesearch.rpartition("-")
-            cfg = PlannerConfig(horizon=T, samples=64, refine=4, lbfgs_steps=LQ_STEPS, linesearch=ls,
-                                optimizer=optimizer or "optax")
+            cfg = PlannerConfig(
+                horizon=T, samples=64, refine=4, lbfgs_steps=LQ_STEPS, linesearch=ls, optimizer=optimizer or "optax"
+            )
             fns[linesearch] = jax.jit(
                 lambda state, grippers, target, key, warm: plan(
                     lq.dynamics, lq.stage_cost, state, grippers, target, key, cfg, BOUNDS, warm
@@ -133,7 +133,10 @@ def lq_results(lq, lq_planners):
     def get(linesearch):
         if linesearch not in cache:
             cache[linesearch] = lq_planners(linesearch)(
-                lq.state, jnp.asarray(lq.grippers), jnp.asarray(lq.target, jnp.float32), jax.random.PRNGKey(0),
+                lq.state,
+                jnp.asarray(lq.grippers),
+                jnp.asarray(lq.target, jnp.float32),
+                jax.random.PRNGKey(0),
                 jnp.zeros((T, 8), jnp.float32),
             )
         return cache[linesearch]
@@ -208,7 +211,8 @@ def test_warm_start_at_the_optimum(lq, lq_planners):
     target = jnp.asarray(lq.target, jnp.float32)
     # the warm start survives the unsquash -> squash -> project round trip
     np.testing.assert_allclose(
-        np.asarray(feasible_actions(BOUNDS, jnp.asarray(lq.grippers), unsquash(BOUNDS, warm))[0]), lq.a_star,
+        np.asarray(feasible_actions(BOUNDS, jnp.asarray(lq.grippers), unsquash(BOUNDS, warm))[0]),
+        lq.a_star,
         atol=1e-7,
     )
     warm_cost = float(trajectory_cost(lq.dynamics, lq.stage_cost, lq.state, target, warm))
@@ -290,8 +294,12 @@ def test_random_adversarial_targets_stay_feasible(grip_plan):
     rng = np.random.default_rng(5)
     for i in range(6):
         d = rng.choice([rng.uniform(0.5, 1.5), rng.uniform(-0.1, 0.08)])
-        t = _target_at_distance(d, direction=rng.normal(size=3), centre=rng.normal(size=3) * 0.05 + [0, 0, 0.5],
-                                yaw=rng.uniform(-1, 1, size=2))
+        t = _target_at_distance(
+            d,
+            direction=rng.normal(size=3),
+            centre=rng.normal(size=3) * 0.05 + [0, 0, 0.5],
+            yaw=rng.uniform(-1, 1, size=2),
+        )
         res = grip_plan(jnp.asarray(GRIPPERS), jnp.asarray(t), jax.random.PRNGKey(10 + i), jnp.zeros((GRIP_T, 8)))
         assert is_feasible(BOUNDS, GRIPPERS, np.asarray(res.actions)), (i, d)
         assert float(res.cost) <= float(res.shooting_cost) + 1e-7
@@ -378,8 +386,12 @@ def test_plan_is_deterministic_and_jit_matches_eager(grip_plan):
     r3 = plan(grip_dynamics, grip_cost, g0, g0, target, key, GRIP_CONFIG, BOUNDS, warm)
     np.testing.assert_allclose(float(r3.shooting_cost), float(r1.shooting_cost), rtol=1e-5)
     w = BOUNDS.weights
-    np.testing.assert_allclose(np.asarray(r3.actions, np.float64) * w / BOUNDS.eps,
-                               np.asarray(r1.actions, np.float64) * w / BOUNDS.eps, rtol=0, atol=5e-4)
+    np.testing.assert_allclose(
+        np.asarray(r3.actions, np.float64) * w / BOUNDS.eps,
+        np.asarray(r1.actions, np.float64) * w / BOUNDS.eps,
+        rtol=0,
+        atol=5e-4,
+    )
     np.testing.assert_allclose(float(r3.cost), float(r1.cost), rtol=1e-4)
     # while another key gives another shooting set
     r4 = grip_plan(g0, target, jax.random.PRNGKey(4), warm)
@@ -388,8 +400,14 @@ def test_plan_is_deterministic_and_jit_matches_eager(grip_plan):
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(linesearch="wolfe"), dict(refine=0), dict(samples=4, refine=5), dict(horizon=0), dict(lbfgs_steps=-1),
-     dict(shoot_radius=1.0)],
+    [
+        dict(linesearch="wolfe"),
+        dict(refine=0),
+        dict(samples=4, refine=5),
+        dict(horizon=0),
+        dict(lbfgs_steps=-1),
+        dict(shoot_radius=1.0),
+    ],
 )
 def test_invalid_planner_config_raises(kwargs):
     with pytest.raises(ValueError):

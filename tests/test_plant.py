@@ -8,15 +8,12 @@ is held to ``TOL["mjx"]``. The last test holds the backends to each other, with 
 bound of ``tests/test_sim.py`` (loop vertices within 0.5 mm).
 """
 
+import mujoco
 import numpy as np
 import pytest
 
+from soijax.sim import HostLoop, LoopParams, MjxLoop, Plant, SimParams, cphysics, make_plant, pose
 from soijax.sim import cameras as C  # noqa: I001  (GL backend before mujoco renders)
-
-import mujoco
-
-from soijax.sim import HostLoop, LoopParams, MjxLoop, Plant, SimParams, make_plant
-from soijax.sim import cphysics, pose
 from soijax.sim.host import resample_closed_np
 from soijax.sim.scene import compile_model, dof, frame_boundaries, state_size, unpack_state
 
@@ -25,12 +22,14 @@ SIM = SimParams()
 BACKENDS = ("mujoco", "mjx")
 TOL = {"mujoco": 0.0, "mjx": 1e-5}  # float64 exact; float32 rounding of the positions (~0.5 m)
 # per arm (dx, dy, dz, dyaw): pull apart, lift, turn; small enough to stay feasible
-ACTIONS = np.array([
-    [0.010, 0.005, 0.000, 0.10, -0.010, 0.000, 0.005, -0.05],
-    [0.000, -0.010, 0.010, -0.05, 0.005, 0.010, 0.000, 0.10],
-    [-0.005, 0.000, -0.005, 0.00, 0.000, -0.005, 0.010, 0.05],
-    [0.010, 0.010, 0.005, 0.05, -0.010, -0.010, 0.000, 0.00],
-])
+ACTIONS = np.array(
+    [
+        [0.010, 0.005, 0.000, 0.10, -0.010, 0.000, 0.005, -0.05],
+        [0.000, -0.010, 0.010, -0.05, 0.005, 0.010, 0.000, 0.10],
+        [-0.005, 0.000, -0.005, 0.00, 0.000, -0.005, 0.010, 0.05],
+        [0.010, 0.010, 0.005, 0.05, -0.010, -0.010, 0.000, 0.00],
+    ]
+)
 LAYOUT = compile_model(LOOP, SIM)[1]
 
 
@@ -66,8 +65,12 @@ def test_both_simulators_are_plants(plant, backend):
 def test_shapes(plant):
     S = state_size(LOOP)
     assert dof(LOOP) == (plant.mj_model.nq, plant.mj_model.nv)  # the layout matches the model
-    for name, shape in [("gripper_pose", (2, 4)), ("handle_positions", (2, 3)),
-                        ("closing_residual", (2,)), ("state", (S,))]:
+    for name, shape in [
+        ("gripper_pose", (2, 4)),
+        ("handle_positions", (2, 3)),
+        ("closing_residual", (2,)),
+        ("state", (S,)),
+    ]:
         out = getattr(plant, name)()
         assert isinstance(out, np.ndarray) and out.shape == shape and out.dtype == np.float64, name
         assert np.all(np.isfinite(out)), name

@@ -45,7 +45,8 @@ def test_the_default_demo_prints_the_readmes_numbers(tmp_path, capsys):
     # the numbers are the hybrid metric in cm, and the final one is below the 5 cm threshold
     assert float(got[2]) < 5.0 < float(got[1])
     assert (got[1], got[2]) == (want[1], want[2]), (
-        f"the demo servoes {got[1]} cm → {got[2]} cm, the README says {want[1]} cm → {want[2]} cm")
+        f"the demo servoes {got[1]} cm → {got[2]} cm, the README says {want[1]} cm → {want[2]} cm"
+    )
 
 
 def test_every_results_table_is_made_from_the_committed_results():
@@ -61,7 +62,9 @@ def test_a_changed_result_is_a_stale_table(tmp_path):
 
     rt = _readme_tables()
     root = tmp_path / "repo"
-    shutil.copytree(ROOT / "experiments" / "results" / "manipulation", root / "experiments" / "results" / "manipulation")
+    shutil.copytree(
+        ROOT / "experiments" / "results" / "manipulation", root / "experiments" / "results" / "manipulation"
+    )
     (root / "benchmarks").mkdir()
     shutil.copy(ROOT / "benchmarks" / "RESULTS.md", root / "benchmarks" / "RESULTS.md")
     assert rt.render(README, root) == rt.render(README)
@@ -95,8 +98,9 @@ def test_the_two_locks_hold_the_same_versions_inside_pyprojects_ranges():
         assert norm(r.name) in locked, f"{r.name} is required but not locked"
         assert r.specifier.contains(locked[norm(r.name)]), f"locked {r.name} {locked[norm(r.name)]} outside {r}"
     for text in LOCKS.values():
-        assert all("--hash=sha256:" in block for block in re.split(r"(?m)^(?=[A-Za-z])", text.read_text())
-                   if "==" in block), "every locked package carries its hashes"
+        assert all(
+            "--hash=sha256:" in block for block in re.split(r"(?m)^(?=[A-Za-z])", text.read_text()) if "==" in block
+        ), "every locked package carries its hashes"
 
 
 def test_the_readme_names_the_locked_versions_and_the_venv_holds_them():

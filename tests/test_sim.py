@@ -25,15 +25,12 @@ The rollouts vmap 4 scenes: at most 4 wide, jaxlib 0.10's batched Cholesky stays
 its inline path on CPU (see ``soijax.data.dataset.cholesky_safe_width``).
 """
 
-import mujoco
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jax
-import jax.numpy as jnp
-
-from soijax.constraints import Bounds, action_norm, is_feasible
-from soijax.data import rest_data
+from soijax.constraints import Bounds, is_feasible
 from soijax.data.policy import PolicyConfig, random_action
 from soijax.sim import (
     HostLoop,
@@ -124,8 +121,15 @@ def sim():
     # prepend frame 0 (the rest state) to every record: arrays (B, T + 1, ...)
     frames = {k: np.concatenate([first[k][:, None], rec[k]], axis=1) for k in first}
     dist = np.linalg.norm(frames["grippers"][:, :, 0, :3] - frames["grippers"][:, :, 1, :3], axis=-1)
-    return dict(loop=loop, mj_model=mj_model, data0=data0, d_end=d_end, frames=frames,
-                actions=actions.astype(np.float32), dist=dist)
+    return dict(
+        loop=loop,
+        mj_model=mj_model,
+        data0=data0,
+        d_end=d_end,
+        frames=frames,
+        actions=actions.astype(np.float32),
+        dist=dist,
+    )
 
 
 def test_actions_are_feasible_and_nontrivial(sim):

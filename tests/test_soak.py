@@ -55,8 +55,20 @@ def model_path(tmp_path_factory):
 def run(bs, model_path):
     path = model_path
     flushes = []
-    r = bs.soak(STEPS, EPISODE, PLANNER, path, "trials", TASKS, 1, cost=COST, progress=False,
-                on_flush=flushes.append, flush_s=0.0, baseline_step=4)
+    r = bs.soak(
+        STEPS,
+        EPISODE,
+        PLANNER,
+        path,
+        "trials",
+        TASKS,
+        1,
+        cost=COST,
+        progress=False,
+        on_flush=flushes.append,
+        flush_s=0.0,
+        baseline_step=4,
+    )
     return r, flushes
 
 
@@ -81,8 +93,23 @@ def test_the_series_and_fields(bs, run):
     assert r["rss_end_mb"] == pytest.approx(s["rss_mb"][-1], abs=1e-3)
     assert r["median_ms"] == pytest.approx(np.median(s["solve_ms"][1:]), rel=1e-3)
     assert r["cpu_median_ms"] == pytest.approx(np.median(s["cpu_ms"][1:]), rel=1e-3)
-    for key in ("p90_ms", "p99_ms", "max_ms", "p99_over_median", "cpu_p99_over_median", "rss_growth_pct", "wall_s", "s_per_step",
-                "load_avg_start", "load_avg_end", "first_solve_s", "success_rate", "device", "versions", "date"):
+    for key in (
+        "p90_ms",
+        "p99_ms",
+        "max_ms",
+        "p99_over_median",
+        "cpu_p99_over_median",
+        "rss_growth_pct",
+        "wall_s",
+        "s_per_step",
+        "load_avg_start",
+        "load_avg_end",
+        "first_solve_s",
+        "success_rate",
+        "device",
+        "versions",
+        "date",
+    ):
         assert key in r, key
     assert set(r["criteria"]) == {"no_recompiles", "p99_within_1.5x_median", "rss_flat_5pct"}
     assert r["passed"] == all(r["criteria"].values())
@@ -112,9 +139,12 @@ def test_statistics_against_numpy(bs):
     assert m["rss_growth_pct"] == pytest.approx(6.0)
     ok = {"compiles_after_first_solve": 0, "traces": 1, "p99_over_median": 1.4, "rss_growth_pct": 4.9}
     assert all(bs.criteria(ok).values())
-    for change, failed in ((dict(compiles_after_first_solve=1), "no_recompiles"), (dict(traces=2), "no_recompiles"),
-                           (dict(p99_over_median=1.6), "p99_within_1.5x_median"),
-                           (dict(rss_growth_pct=5.1), "rss_flat_5pct")):
+    for change, failed in (
+        (dict(compiles_after_first_solve=1), "no_recompiles"),
+        (dict(traces=2), "no_recompiles"),
+        (dict(p99_over_median=1.6), "p99_within_1.5x_median"),
+        (dict(rss_growth_pct=5.1), "rss_flat_5pct"),
+    ):
         c = bs.criteria({**ok, **change})
         assert [k for k, v in c.items() if not v] == [failed]
 
@@ -168,14 +198,17 @@ def test_the_machine_is_measured_during_each_solve(run):
 def test_latency_by_line_search(model_path, tmp_path, monkeypatch):
     """bench_latency: every recorded state solved by each line search, the summary against numpy, a row each."""
     bl = importlib.import_module("bench_latency")
-    r = bl.latency(PLANNER, ["backtracking", "parallel"], episodes=2, episode_steps=2, model=model_path, cost=COST,
-                   progress=False)
+    r = bl.latency(
+        PLANNER, ["backtracking", "parallel"], episodes=2, episode_steps=2, model=model_path, cost=COST, progress=False
+    )
     assert r["states"] == 4 and r["states_from"] == "backtracking"
     for name in ("backtracking", "parallel"):
         s, series = r["linesearches"][name], r["series"][name]
         assert len(series["solve_ms"]) == len(series["cpu_ms"]) == len(series["steal_ms"]) == 4
         assert s["median_ms"] == pytest.approx(np.median(series["solve_ms"]))
-        assert s["p99_over_median"] == pytest.approx(np.percentile(series["solve_ms"], 99) / np.median(series["solve_ms"]))
+        assert s["p99_over_median"] == pytest.approx(
+            np.percentile(series["solve_ms"], 99) / np.median(series["solve_ms"])
+        )
     common = importlib.import_module("_common")
     results = tmp_path / "RESULTS.md"
     results.write_text("# Benchmark results\n")
@@ -191,8 +224,11 @@ def test_the_fixed_step_divides_the_drift_out():
     bl = importlib.import_module("bench_latency")
     drift = np.repeat([1.0, 2.0], 50)
     trials = np.tile([1.0, 1.0, 1.0, 2.0], 25)  # a sequential search's one or two trials
-    series = {"none": {"cpu_ms": list(100 * drift)}, "parallel": {"cpu_ms": list(180 * drift)},
-              "backtracking": {"cpu_ms": list(100 * drift * (0.3 + 0.7 * trials))}}
+    series = {
+        "none": {"cpu_ms": list(100 * drift)},
+        "parallel": {"cpu_ms": list(180 * drift)},
+        "backtracking": {"cpu_ms": list(100 * drift * (0.3 + 0.7 * trials))},
+    }
     par, back = bl.relative_to_fixed_step(series, "parallel"), bl.relative_to_fixed_step(series, "backtracking")
     assert par["x_none_median"] == pytest.approx(1.8) and par["x_none_p99_over_median"] == pytest.approx(1.0)
     assert back["x_none_median"] == pytest.approx(1.0) and back["x_none_p99"] == pytest.approx(1.7)

@@ -23,8 +23,9 @@ from soijax.fileio import write_msgpack
 
 DATA = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=16, seed=5)
 MODEL = ModelConfig(hidden=16, propagation_steps=1)
-TRAIN = TrainConfig(epochs=4, batch_size=4, eval_batch=8, seed=2,
-                    cost=dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=10))
+TRAIN = TrainConfig(
+    epochs=4, batch_size=4, eval_batch=8, seed=2, cost=dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=10)
+)
 
 DRIVER = '''
 """Train MODEL with TRAIN on a dataset."""
@@ -64,8 +65,9 @@ def _run(data, out, cwd, kill_at=None):
         env["SOIJAX_KILL_AT"] = kill_at
     log = open(os.path.join(cwd, "stderr.log"), "ab")
     args = [str(data), str(out), json.dumps(dataclasses.asdict(MODEL)), json.dumps(dataclasses.asdict(TRAIN))]
-    return subprocess.Popen([sys.executable, str(driver), *args], cwd=cwd, env=env, stdout=subprocess.DEVNULL,
-                            stderr=log)
+    return subprocess.Popen(
+        [sys.executable, str(driver), *args], cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=log
+    )
 
 
 def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_path):
@@ -113,8 +115,14 @@ def test_on_epoch_sees_every_epoch_after_its_state_is_saved(dataset_dir, tmp_pat
         seen.append((epoch, entry["epoch"], read_resume(resume_path(out))["epoch"]))
         entry["val"] = None  # the callback's copy: the run's history is not touched
 
-    result = train(*ds.action_frames(), MODEL, dataclasses.replace(TRAIN, epochs=2), checkpoint=out, progress=False,
-                   on_epoch=on_epoch)
+    result = train(
+        *ds.action_frames(),
+        MODEL,
+        dataclasses.replace(TRAIN, epochs=2),
+        checkpoint=out,
+        progress=False,
+        on_epoch=on_epoch,
+    )
     assert seen == [(0, 0, 0), (1, 1, 1)]
     assert all(h["val"] is not None for h in result.history)
 
@@ -152,7 +160,13 @@ def test_a_state_recorded_before_cost_chamfer_resumes_as_the_squared_chamfer(dat
     with pytest.raises(ValueError, match="another run"):
         train(*ds.action_frames(), MODEL, euclidean, checkpoint=out, progress=False)
     seen = []
-    result = train(*ds.action_frames(), MODEL, squared, checkpoint=out, progress=False,
-                   on_epoch=lambda epoch, entry: seen.append(epoch))
+    result = train(
+        *ds.action_frames(),
+        MODEL,
+        squared,
+        checkpoint=out,
+        progress=False,
+        on_epoch=lambda epoch, entry: seen.append(epoch),
+    )
     assert seen == [1] and [h["epoch"] for h in result.history] == [0, 1]  # resumed, not started over
     assert load_checkpoint(out).cost == squared.cost

@@ -24,7 +24,11 @@ def test_task_names_and_errors():
     with pytest.raises(ValueError, match="Task.carry_shift"):
         T.Task("preserve:LO", carry_shift=(0.1, 0.05))
     assert [T.Task("preserve:any").categories(i) for i in range(4)] == [
-        ("LO", "LO"), ("RO", "RO"), ("SO", "SO"), ("LO", "LO")]
+        ("LO", "LO"),
+        ("RO", "RO"),
+        ("SO", "SO"),
+        ("LO", "LO"),
+    ]
 
 
 def test_carry_is_a_rigid_motion_and_has_no_shape_error():

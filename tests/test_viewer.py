@@ -19,8 +19,7 @@ import jax
 import numpy as np
 import pytest
 
-from soijax import cli
-from soijax import costs
+from soijax import cli, costs
 from soijax import viewer as V
 from soijax.constraints import Bounds
 from soijax.costs import CostConfig
@@ -49,15 +48,29 @@ def synthetic(steps: int = S, m: int = N) -> V.Episode:
     radius = 0.12 - 0.006 * np.arange(steps + T + 1)
     parts = np.stack([_ring(radius[k], 0.3) for k in range(steps + 1)])
     grips = np.zeros((steps + 1, 2, 4), np.float32)
-    grips[:, 0, 0], grips[:, 1, 0], grips[:, :, 2] = radius[:steps + 1], -radius[:steps + 1], 0.3
+    grips[:, 0, 0], grips[:, 1, 0], grips[:, :, 2] = radius[: steps + 1], -radius[: steps + 1], 0.3
     grips[:, 0, 3] = 0.05 * np.arange(steps + 1)
     plan = np.stack([np.stack([_ring(radius[k + t + 1], 0.3, m) for t in range(T)]) for k in range(steps)])
     plan_grips = np.stack([np.stack([grips[min(k + t + 1, steps)] for t in range(T)]) for k in range(steps)])
     target = _ring(0.08, 0.3)
     dist = np.array([costs.hybrid_metric(p, target) for p in parts])
     actions = np.diff(grips.reshape(steps + 1, 8), axis=0)
-    return V.Episode(parts, parts + 0.002, grips, target, grips[-1], actions, plan.reshape(steps, T, m, 3),
-                     plan_grips, dist, np.full(steps, 12.5), np.linspace(1.0, 0.1, steps), Bounds(), 0.05, "synthetic")
+    return V.Episode(
+        parts,
+        parts + 0.002,
+        grips,
+        target,
+        grips[-1],
+        actions,
+        plan.reshape(steps, T, m, 3),
+        plan_grips,
+        dist,
+        np.full(steps, 12.5),
+        np.linspace(1.0, 0.1, steps),
+        Bounds(),
+        0.05,
+        "synthetic",
+    )
 
 
 def _arrays_equal(a: V.Episode, b: V.Episode) -> None:
@@ -204,10 +217,24 @@ def test_recorder_rebuilds_the_episode_from_its_steps():
     rec = V.Recorder(ep.target, ep.bounds, ep.threshold, predict, ep.target_grippers, "synthetic", shown.append)
     rec.begin(ep.particles[0], ep.grippers[0], ep.observed[0])
     for k in range(S):
-        plan = _FakePlan(np.concatenate([ep.actions[k:k + 1], np.zeros((T - 1, 8))]), ep.plan_grippers[k],
-                         ep.plan_cost[k])
-        rec(StepView(k, ep.particles[k], ep.observed[k], ep.grippers[k], k, plan, ep.solve_ms[k],
-                     ep.particles[k + 1], ep.observed[k + 1], ep.grippers[k + 1], ep.target))
+        plan = _FakePlan(
+            np.concatenate([ep.actions[k : k + 1], np.zeros((T - 1, 8))]), ep.plan_grippers[k], ep.plan_cost[k]
+        )
+        rec(
+            StepView(
+                k,
+                ep.particles[k],
+                ep.observed[k],
+                ep.grippers[k],
+                k,
+                plan,
+                ep.solve_ms[k],
+                ep.particles[k + 1],
+                ep.observed[k + 1],
+                ep.grippers[k + 1],
+                ep.target,
+            )
+        )
     assert [e.steps for e in shown] == list(range(S + 1))
     _arrays_equal(rec.episode(), ep)
     np.testing.assert_allclose(rec.episode().distance, ep.distance, rtol=1e-6)  # the recorder's own metric
@@ -268,11 +295,14 @@ def test_evaluate_chunks_hand_their_first_trial_to_the_recorder(solver):
     from soijax.tasks.evaluation import run_chunk
 
     b, steps = 2, 3
-    chunk = [SimpleNamespace(start_state=np.full(5, 0.01 * (i + 1)), target_particles=_ring(0.08, 0.3) + 0.01 * i,
-                             key=i) for i in range(b)]
+    chunk = [
+        SimpleNamespace(start_state=np.full(5, 0.01 * (i + 1)), target_particles=_ring(0.08, 0.3) + 0.01 * i, key=i)
+        for i in range(b)
+    ]
     views = []
-    parts, grips, acts, solve_ms, _ = run_chunk(_FakeBatch(b), _FakeController(), chunk, steps, N, solver=solver,
-                                                view=views.append)
+    parts, grips, acts, solve_ms, _ = run_chunk(
+        _FakeBatch(b), _FakeController(), chunk, steps, N, solver=solver, view=views.append
+    )
     assert [v.index for v in views] == list(range(steps))
     for k, v in enumerate(views):
         np.testing.assert_array_equal(v.particles, parts[0, k])
@@ -321,8 +351,9 @@ def test_scene_holds_every_documented_node(viewer):
     np.testing.assert_allclose(g.position, ep.grippers[2, 0, :3], atol=1e-6)
     yaw = 2 * np.arctan2(g.wxyz[3], g.wxyz[0])
     np.testing.assert_allclose(yaw, ep.grippers[2, 0, 3], atol=1e-6)
-    np.testing.assert_allclose(viewer.server.scene.get_handle_by_name("/bounds/step/1").position,
-                               ep.grippers[2, 1, :3], atol=1e-6)
+    np.testing.assert_allclose(
+        viewer.server.scene.get_handle_by_name("/bounds/step/1").position, ep.grippers[2, 1, :3], atol=1e-6
+    )
     # the rails: from d_lb/2 to d_ub/2 either side of the grippers' midpoint, green while the distance holds
     rails = _points(viewer, "/bounds/distance")
     mid = ep.grippers[2, :, :3].mean(axis=0)
@@ -382,9 +413,12 @@ def test_a_growing_episode_is_followed_live(viewer):
     rec = V.Recorder(ep.target, on_update=viewer.show)
     rec.begin(ep.particles[0], ep.grippers[0])
     assert viewer.frame == 0 and viewer.episode.steps == 0 and viewer.gui["step"].disabled
-    viewer.show(ep._replace(**{k: getattr(ep, k)[:3] for k in ("particles", "observed", "grippers", "distance")},
-                            **{k: getattr(ep, k)[:2] for k in ("actions", "plan", "plan_grippers", "solve_ms",
-                                                              "plan_cost")}))
+    viewer.show(
+        ep._replace(
+            **{k: getattr(ep, k)[:3] for k in ("particles", "observed", "grippers", "distance")},
+            **{k: getattr(ep, k)[:2] for k in ("actions", "plan", "plan_grippers", "solve_ms", "plan_cost")},
+        )
+    )
     assert viewer.frame == 2 and viewer.gui["step"].max == 2
     viewer.show(ep)
     assert viewer.frame == S
@@ -416,8 +450,9 @@ def test_headless_chromium_loads_the_page_and_draws_the_loop(tmp_path):
     exe = _chromium()
     if exe is None:
         pytest.skip("no Chromium on this machine (scripts/setup.sh installs Debian's chromium package)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the test extra: pip install "
-                                                                  "-e '.[test]'")
+    sync_api = pytest.importorskip(
+        "playwright.sync_api", reason="playwright is in the test extra: pip install -e '.[test]'"
+    )
     ep = synthetic()
     v = V.Viewer(port=0)
     v.gui["follow"].value = False
@@ -438,6 +473,7 @@ def test_headless_chromium_loads_the_page_and_draws_the_loop(tmp_path):
                 time.sleep(0.1)
             assert v.clients() == 1, f"the page never connected; its console: {console[-5:]}"
             assert page.locator("canvas").count() >= 1
+
             def settled(previous=None):
                 """A screenshot once two in a row agree (the first frames are drawn piecemeal, shader by
                 shader), and differ from ``previous``'s red count when given (a change is on its way)."""
@@ -445,8 +481,9 @@ def test_headless_chromium_loads_the_page_and_draws_the_loop(tmp_path):
                 while True:
                     png = page.screenshot(timeout=180_000)
                     now = _red_pixels(png)
-                    if (now == last and now[0] > 0 and (previous is None or now[0] != previous)) \
-                            or time.time() > deadline:
+                    if (
+                        now == last and now[0] > 0 and (previous is None or now[0] != previous)
+                    ) or time.time() > deadline:
                         return png, now
                     last = now
                     time.sleep(0.3)
@@ -459,8 +496,10 @@ def test_headless_chromium_loads_the_page_and_draws_the_loop(tmp_path):
             v.gui["simulator particles"].value = False
             _, (red_off, _, _) = settled(previous=red)
             v.gui["simulator particles"].value = True
-            assert red - red_off > 50, (f"{red} red pixels with the particles, {red_off} without: they are not drawn; "
-                                        f"see {tmp_path / 'viewer.png'}")
+            assert red - red_off > 50, (
+                f"{red} red pixels with the particles, {red_off} without: they are not drawn; "
+                f"see {tmp_path / 'viewer.png'}"
+            )
             # the page's Play button plays the episode on the server
             page.get_by_role("button", name="Play").click(force=True, timeout=10_000)
             while v.frame == 0 and time.time() < deadline:
@@ -493,8 +532,7 @@ def _plan_cost_of_rollout(plan: np.ndarray, target: np.ndarray) -> float:
 def test_demo_records_its_episode(tiny_model, tmp_path):
     from soijax.tasks.servoing import DemoConfig, episode_path, run_demo
 
-    cfg = DemoConfig(checkpoint=str(tiny_model), steps=2, target_steps=2, out=str(tmp_path / "d.png"),
-                     planner=PLANNER)
+    cfg = DemoConfig(checkpoint=str(tiny_model), steps=2, target_steps=2, out=str(tmp_path / "d.png"), planner=PLANNER)
     res = run_demo(cfg, progress=False, echo=lambda *a: None)
     assert res.episode == episode_path(cfg.out) == tmp_path / "d.episode.npz"
     ep = V.load_episode(res.episode)
@@ -513,8 +551,18 @@ def test_demo_records_its_episode(tiny_model, tmp_path):
 def test_evaluate_streams_its_first_trial(tiny_model, tmp_path):
     from soijax.tasks import evaluation as E
 
-    cfg = E.EvaluateConfig(task="servo:LO-SO", object="bag", trials=2, steps=2, model=str(tiny_model),
-                           out=str(tmp_path / "e.jsonl"), batch=2, backend="mujoco", planner=PLANNER, solver="each")
+    cfg = E.EvaluateConfig(
+        task="servo:LO-SO",
+        object="bag",
+        trials=2,
+        steps=2,
+        model=str(tiny_model),
+        out=str(tmp_path / "e.jsonl"),
+        batch=2,
+        backend="mujoco",
+        planner=PLANNER,
+        solver="each",
+    )
     seen = []
     result = E.evaluate(cfg, progress=False, echo=lambda *a: None, on_episode=seen.append)
     assert [e.steps for e in seen] == [0, 1, 2]  # the start, then each step

@@ -157,8 +157,7 @@ def test_window_least_squares_against_closed_form():
     # three motions: A along them, J unchanged on the weighted-orthogonal complement
     valid = np.zeros(12, np.float32)
     valid[:3] = 1
-    J2, n_sure = V.window_update(config, BOUNDS, jnp.asarray(J), jnp.asarray(dS), jnp.asarray(dV),
-                                 jnp.asarray(valid))
+    J2, n_sure = V.window_update(config, BOUNDS, jnp.asarray(J), jnp.asarray(dS), jnp.asarray(dV), jnp.asarray(valid))
     J2 = np.asarray(J2)
     assert int(n_sure) == 3
     np.testing.assert_allclose((J2 / W) @ dV[:3].T, (A / W) @ dV[:3].T, atol=1e-4)
@@ -181,8 +180,9 @@ def test_features_and_prior():
     x = _ring(rng, 40)
     t = np.array([0.03, -0.02, 0.01], np.float32)
     y = x + 2e-4 * rng.standard_normal(x.shape).astype(np.float32)
-    f, f_perm, f_moved, f_near = np.asarray(jax.vmap(feats)(jnp.asarray(np.stack(
-        [x, x[rng.permutation(40)], x + t, y]))))
+    f, f_perm, f_moved, f_near = np.asarray(
+        jax.vmap(feats)(jnp.asarray(np.stack([x, x[rng.permutation(40)], x + t, y])))
+    )
     assert f.shape == (36,)
     np.testing.assert_allclose(f_perm, f, atol=1e-6)
     np.testing.assert_allclose(f_moved, f + np.tile(t, 12), atol=1e-5)
@@ -236,16 +236,19 @@ def scenes():
     for i in range(B):
         f = CONFIG.n_features
         scale = [1.0, 1e-3, 1e3][i % 3]
-        mems.append(memory._replace(
-            J=jnp.asarray(rng.standard_normal((f, 8)) * scale, jnp.float32),
-            f_prev=jnp.asarray(rng.standard_normal(f) * 0.1, jnp.float32),
-            g_prev=jnp.asarray(grips[i] + rng.standard_normal((2, 4)) * 0.01, jnp.float32),
-            err_prev=jnp.asarray(rng.uniform(0, 1), jnp.float32),
-            grow=jnp.asarray(rng.integers(0, 3), jnp.int32),
-            step=jnp.asarray(i % 4, jnp.int32),
-            dS=jnp.asarray(rng.standard_normal((CONFIG.window, f)) * 0.01, jnp.float32),
-            dV=jnp.asarray(rng.standard_normal((CONFIG.window, 8)) * 0.01, jnp.float32),
-            valid=jnp.asarray(rng.integers(0, 2, CONFIG.window), jnp.float32)))
+        mems.append(
+            memory._replace(
+                J=jnp.asarray(rng.standard_normal((f, 8)) * scale, jnp.float32),
+                f_prev=jnp.asarray(rng.standard_normal(f) * 0.1, jnp.float32),
+                g_prev=jnp.asarray(grips[i] + rng.standard_normal((2, 4)) * 0.01, jnp.float32),
+                err_prev=jnp.asarray(rng.uniform(0, 1), jnp.float32),
+                grow=jnp.asarray(rng.integers(0, 3), jnp.int32),
+                step=jnp.asarray(i % 4, jnp.int32),
+                dS=jnp.asarray(rng.standard_normal((CONFIG.window, f)) * 0.01, jnp.float32),
+                dV=jnp.asarray(rng.standard_normal((CONFIG.window, 8)) * 0.01, jnp.float32),
+                valid=jnp.asarray(rng.integers(0, 2, CONFIG.window), jnp.float32),
+            )
+        )
     obs = DynState(jnp.asarray(np.stack(parts))[:, None], jnp.asarray(np.stack(grips)))
     mem = jax.tree.map(lambda *x: jnp.stack(x), *mems)
     keys = jax.random.split(jax.random.PRNGKey(0), B)

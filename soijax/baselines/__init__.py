@@ -11,5 +11,15 @@ physics models and the keypoints start from.
 from soijax.baselines.fitting import FitConfig, FitResult, fit, window_loss
 from soijax.baselines.ring import handle_nodes, plane_frame, ring_angles, ring_nodes, ring_order, ring_particles
 
-__all__ = ["FitConfig", "FitResult", "fit", "handle_nodes", "plane_frame", "ring_angles", "ring_nodes", "ring_order",
-           "ring_particles", "window_loss"]
+__all__ = [
+    "FitConfig",
+    "FitResult",
+    "fit",
+    "handle_nodes",
+    "plane_frame",
+    "ring_angles",
+    "ring_nodes",
+    "ring_order",
+    "ring_particles",
+    "window_loss",
+]

@@ -120,8 +120,12 @@ def _rigidities(loop) -> dict:
     """``EA, EI, GJ, m·g`` of a :class:`~soijax.sim.scene.LoopParams` (see :meth:`FEMConfig.from_loop`)."""
     link = 2 * loop.radius * math.sin(math.pi / loop.n_links)
     ei = loop.bend_stiffness * link
-    return {"stretch_rigidity": 4 * ei / loop.capsule_radius**2, "bend_rigidity": ei, "twist_rigidity": ei,
-            "weight": loop.mass * GRAVITY}
+    return {
+        "stretch_rigidity": 4 * ei / loop.capsule_radius**2,
+        "bend_rigidity": ei,
+        "twist_rigidity": ei,
+        "weight": loop.mass * GRAVITY,
+    }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,8 +158,10 @@ class FEMConfig:
         if self.nodes < 8:
             raise ValueError(f"FEMConfig.nodes must be >= 8, got {self.nodes}")
         if self.clamp_neighbors < 0 or 2 * (2 * self.clamp_neighbors + 1) > self.nodes // 2:
-            raise ValueError(f"FEMConfig.clamp_neighbors must be >= 0 and leave free nodes between the clamps, "
-                             f"got {self.clamp_neighbors} for {self.nodes} nodes")
+            raise ValueError(
+                f"FEMConfig.clamp_neighbors must be >= 0 and leave free nodes between the clamps, "
+                f"got {self.clamp_neighbors} for {self.nodes} nodes"
+            )
         for name in ("newton_steps", "load_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"FEMConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -183,8 +189,12 @@ class Rigidities(NamedTuple):
 
 
 def rigidities(params: dict) -> Rigidities:
-    return Rigidities(jnp.exp(params["log_stretch"]), jnp.exp(params["log_bend"]), jnp.exp(params["log_twist"]),
-                      jnp.exp(params["log_weight"]))
+    return Rigidities(
+        jnp.exp(params["log_stretch"]),
+        jnp.exp(params["log_bend"]),
+        jnp.exp(params["log_twist"]),
+        jnp.exp(params["log_weight"]),
+    )
 
 
 class RodState(NamedTuple):
@@ -337,8 +347,14 @@ def stencil_jacobian(st: Stencils) -> jax.Array:
     de1 = [t1, (-k1 * tl - _cross(t0, dm2)) / l1, (-k2 * tl + _cross(t0, dm1)) / l1, kb / (2 * l1)]
     pos = jnp.stack([jnp.concatenate([-a, a - b, b], axis=0) for a, b in zip(de0, de1)])  # (4, 9, m)
     zs = jnp.zeros_like(l0)
-    turn = jnp.stack([jnp.stack([zs, zs]), jnp.stack([-0.5 * _dot(kb, d0), -0.5 * _dot(kb, d1)]),
-                      jnp.stack([-0.5 * _dot(kb, m20), -0.5 * _dot(kb, m21)]), jnp.stack([zs - 1.0, zs + 1.0])])
+    turn = jnp.stack(
+        [
+            jnp.stack([zs, zs]),
+            jnp.stack([-0.5 * _dot(kb, d0), -0.5 * _dot(kb, d1)]),
+            jnp.stack([-0.5 * _dot(kb, m20), -0.5 * _dot(kb, m21)]),
+            jnp.stack([zs - 1.0, zs + 1.0]),
+        ]
+    )
     return jnp.transpose(jnp.concatenate([pos, turn], axis=1), (2, 0, 1))
 
 
@@ -361,8 +377,10 @@ def strain_scales(k: Rigidities, rest: jax.Array) -> jax.Array:
     """(m, 4) ``s`` with elastic energy ``½ Σ (s·Δstrain)²``: ``√(EA/l̄)``, ``√(EI/ℓ̄)`` (×2), ``√(GJ/ℓ̄)``."""
     l0 = rest[:, 0]
     voronoi = 0.5 * (l0 + jnp.roll(l0, 1))
-    return jnp.stack([jnp.sqrt(k.stretch / l0), jnp.sqrt(k.bend / voronoi), jnp.sqrt(k.bend / voronoi),
-                      jnp.sqrt(k.twist / voronoi)], axis=1)
+    return jnp.stack(
+        [jnp.sqrt(k.stretch / l0), jnp.sqrt(k.bend / voronoi), jnp.sqrt(k.bend / voronoi), jnp.sqrt(k.twist / voronoi)],
+        axis=1,
+    )
 
 
 def elastic_energy(k: Rigidities, nodes, frames, rest: jax.Array, prestress=None) -> jax.Array:
@@ -399,7 +417,7 @@ def _free_mask(state: RodState) -> jax.Array:
 
 def _gravity(weight, m: int, free: jax.Array, dtype) -> jax.Array:
     """(4m,) gradient of the weight's potential ``(m·g/m) Σ z`` on the free degrees of freedom."""
-    return jnp.zeros(4 * m, dtype).at[2:3 * m:3].set(weight / m) * free
+    return jnp.zeros(4 * m, dtype).at[2 : 3 * m : 3].set(weight / m) * free
 
 
 def _assemble(blocks: jax.Array) -> jax.Array:
@@ -475,11 +493,13 @@ def _prestress_bwd(res, r0_bar):
     m = rest_jac.shape[0]
     mu = _solve_factored(factor, free, _scatter(jnp.einsum("mki,mk->mi", jac, r0_bar)) * free)
     mu_local = mu[stencil_index(m)]
-    jac_bar = (r0_bar[:, :, None] * y_local[:, None, :]
-               - jnp.einsum("mki,mi->mk", jac, y_local)[:, :, None] * mu_local[:, None, :]
-               - jnp.einsum("mki,mi->mk", jac, mu_local)[:, :, None] * y_local[:, None, :])
+    jac_bar = (
+        r0_bar[:, :, None] * y_local[:, None, :]
+        - jnp.einsum("mki,mi->mk", jac, y_local)[:, :, None] * mu_local[:, None, :]
+        - jnp.einsum("mki,mi->mk", jac, mu_local)[:, :, None] * y_local[:, None, :]
+    )
     scale_bar = jnp.sum(jac_bar * rest_jac, axis=2)
-    weight_bar = jnp.sum(mu[2:3 * m:3]) / m
+    weight_bar = jnp.sum(mu[2 : 3 * m : 3]) / m
     return scale_bar, weight_bar, jac_bar * scale[:, :, None], jnp.zeros_like(free)
 
 
@@ -512,8 +532,8 @@ STEP_LENGTHS = (1.0, 0.5, 0.25)
 def _move(x, d, delta, s):
     """Nodes and frames after the step ``s·delta`` (4m,): nodes shift, frames turn, then follow their edges."""
     m = x.shape[0]
-    x1 = x + s * delta[:3 * m].reshape(m, 3)
-    return x1, carry_frames(tangents(x), tangents(x1), d, s * delta[3 * m:])
+    x1 = x + s * delta[: 3 * m].reshape(m, 3)
+    return x1, carry_frames(tangents(x), tangents(x1), d, s * delta[3 * m :])
 
 
 def _newton(config: FEMConfig, scale, weight, r0, rest, free, x0, d0):
@@ -603,7 +623,7 @@ def _equilibrium_bwd(config, res, cotangent):
     scale, weight, r0, rest, free, x, d = res
     x_bar, d_bar = cotangent
     m = x.shape[0]
-    held_edge = 1.0 - free[3 * m:]
+    held_edge = 1.0 - free[3 * m :]
     t = tangents(x)
     length = jnp.sqrt(jnp.sum((jnp.roll(x, -1, axis=0) - x) ** 2, axis=1))
     # the output frames of free edges: a turn about the tangent and parallel transport
@@ -620,14 +640,14 @@ def _equilibrium_bwd(config, res, cotangent):
     fallback = _solve_spd(_newton_matrix(st, jac, resid, scale), free, z_bar)
     lam = jnp.where(jnp.all(jnp.isfinite(lam)), lam, fallback)  # off a stable equilibrium
     held_bar = (z_bar - h @ lam) * (1.0 - free)
-    x0_bar = held_bar[:3 * m].reshape(m, 3)
-    d0_bar = held_edge[:, None] * (d_bar + held_bar[3 * m:, None] * jnp.cross(t, d))
+    x0_bar = held_bar[: 3 * m].reshape(m, 3)
+    d0_bar = held_edge[:, None] * (d_bar + held_bar[3 * m :, None] * jnp.cross(t, d))
     u = jnp.einsum("mki,mi->mk", jac / scale[:, :, None], lam[stencil_index(m)])
     delta = strain_difference(strains(st), rest)
     scale_bar = -u * (2 * scale * delta - r0)
     r0_bar = u * scale
     rest_bar = u * scale * scale
-    weight_bar = -jnp.sum(lam[2:3 * m:3]) / m
+    weight_bar = -jnp.sum(lam[2 : 3 * m : 3]) / m
     return scale_bar, weight_bar, r0_bar, rest_bar, jnp.zeros_like(free), x0_bar, d0_bar
 
 
@@ -636,9 +656,10 @@ equilibrium.defvjp(_equilibrium_fwd, _equilibrium_bwd)
 
 def _clamp_targets(state: RodState, grippers: jax.Array):
     """Held nodes' positions (m, 3) and held edges' material vectors (m, 3) at ``grippers`` (2, 4)."""
-    pos = sum(state.node_owner[:, k:k + 1] * (grippers[k, :3] + rotate_z(grippers[k, 3], state.offsets))
-              for k in range(2))
-    ref = sum(state.edge_owner[:, k:k + 1] * rotate_z(grippers[k, 3], state.clamp_frames) for k in range(2))
+    pos = sum(
+        state.node_owner[:, k : k + 1] * (grippers[k, :3] + rotate_z(grippers[k, 3], state.offsets)) for k in range(2)
+    )
+    ref = sum(state.edge_owner[:, k : k + 1] * rotate_z(grippers[k, 3], state.clamp_frames) for k in range(2))
     return pos, ref
 
 
@@ -721,10 +742,21 @@ def build_state(config: FEMConfig, obs: DynState) -> RodState:
     _, plane = plane_frame(nodes)
     frames = _unit(jnp.cross(jnp.broadcast_to(plane[:, 2], t.shape), t))  # the in-plane normal
     st = stencils(nodes, frames)
-    offsets = sum(node_owner[:, k:k + 1] * rotate_z(-grippers[k, 3], nodes - grippers[k, :3]) for k in range(2))
-    clamp_frames = sum(edge_owner[:, k:k + 1] * rotate_z(-grippers[k, 3], frames) for k in range(2))
-    return RodState(nodes, frames, grippers, strains(st), stencil_jacobian(st), node_owner, edge_owner, offsets,
-                    clamp_frames, node_blend, edge_blend)
+    offsets = sum(node_owner[:, k : k + 1] * rotate_z(-grippers[k, 3], nodes - grippers[k, :3]) for k in range(2))
+    clamp_frames = sum(edge_owner[:, k : k + 1] * rotate_z(-grippers[k, 3], frames) for k in range(2))
+    return RodState(
+        nodes,
+        frames,
+        grippers,
+        strains(st),
+        stencil_jacobian(st),
+        node_owner,
+        edge_owner,
+        offsets,
+        clamp_frames,
+        node_blend,
+        edge_blend,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -752,9 +784,15 @@ class ElasticRod:
     def init_params(self, key: jax.Array) -> dict:
         """The configuration's rigidities and weight, in log-space (``key`` is unused: nothing is random)."""
         c = self.config
-        return {name: jnp.asarray(math.log(v), jnp.float32) for name, v in (
-            ("log_stretch", c.stretch_rigidity), ("log_bend", c.bend_rigidity), ("log_twist", c.twist_rigidity),
-            ("log_weight", c.weight))}
+        return {
+            name: jnp.asarray(math.log(v), jnp.float32)
+            for name, v in (
+                ("log_stretch", c.stretch_rigidity),
+                ("log_bend", c.bend_rigidity),
+                ("log_twist", c.twist_rigidity),
+                ("log_weight", c.weight),
+            )
+        }
 
     def state(self, obs: DynState) -> RodState:
         return build_state(self.config, obs)
@@ -778,8 +816,9 @@ class ElasticRod:
 FIT = FitConfig(epochs=15, batch_size=32, learning_rate=5e-2, windows_per_epoch=1024, eval_windows=0)
 
 
-def fit_dataset(path_to_dataset, out_path, config: Optional[FEMConfig] = None, fit: FitConfig = FIT,
-                progress: bool = True) -> FitResult:
+def fit_dataset(
+    path_to_dataset, out_path, config: Optional[FEMConfig] = None, fit: FitConfig = FIT, progress: bool = True
+) -> FitResult:
     """Fit :class:`ElasticRod` on a dataset's training split and write the model file.
 
     ``config`` None: :meth:`FEMConfig.from_loop` of the dataset's loop (its preset's
@@ -788,18 +827,51 @@ def fit_dataset(path_to_dataset, out_path, config: Optional[FEMConfig] = None, f
     losses (m), the best epoch, the wall time, the dataset's path and fingerprint and the
     fitted rigidities; the full history goes beside it (``.history.json``).
     """
+
     def make_model(ds, n):
         return ElasticRod(FEMConfig.from_loop(ds.scene.loop) if config is None else config, n)
 
     def extra_of(model, result, data):
         k = rigidities(result.params)
-        return {"rigidities": {"stretch": float(k.stretch), "bend": float(k.bend), "twist": float(k.twist),
-                               "weight": float(k.weight)}}
+        return {
+            "rigidities": {
+                "stretch": float(k.stretch),
+                "bend": float(k.bend),
+                "twist": float(k.twist),
+                "weight": float(k.weight),
+            }
+        }
 
     return fitting.fit_and_save(make_model, path_to_dataset, out_path, fit, progress, extra_of)
 
 
-__all__ = ["FEMConfig", "FIT", "ElasticRod", "Rigidities", "RodState", "Stencils", "build_state", "carry_frames",
-           "elastic_energy", "equilibrium", "equilibrium_residual", "fit_dataset", "predict", "prestress",
-           "rigidities", "rotate_z", "signed_angle", "solve", "stencil_index", "stencil_jacobian", "stencil_strains",
-           "stencils", "strain_difference", "strain_scales", "strains", "tangents", "total_energy", "transport"]
+__all__ = [
+    "FEMConfig",
+    "FIT",
+    "ElasticRod",
+    "Rigidities",
+    "RodState",
+    "Stencils",
+    "build_state",
+    "carry_frames",
+    "elastic_energy",
+    "equilibrium",
+    "equilibrium_residual",
+    "fit_dataset",
+    "predict",
+    "prestress",
+    "rigidities",
+    "rotate_z",
+    "signed_angle",
+    "solve",
+    "stencil_index",
+    "stencil_jacobian",
+    "stencil_strains",
+    "stencils",
+    "strain_difference",
+    "strain_scales",
+    "strains",
+    "tangents",
+    "total_energy",
+    "transport",
+]

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, NamedTuple, Optional
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -111,16 +111,27 @@ def window_loss(model, cost: CostConfig, rollout_steps: int, params, data: dict,
 def _data(particles, grippers, actions, history: int) -> dict:
     particles = np.asarray(particles, np.float32)
     pad = np.repeat(particles[:, :1], history - 1, axis=1)
-    return {"particles": jnp.asarray(particles), "padded": jnp.asarray(np.concatenate([pad, particles], axis=1)),
-            "grippers": jnp.asarray(grippers, jnp.float32), "actions": jnp.asarray(actions, jnp.float32)}
+    return {
+        "particles": jnp.asarray(particles),
+        "padded": jnp.asarray(np.concatenate([pad, particles], axis=1)),
+        "grippers": jnp.asarray(grippers, jnp.float32),
+        "actions": jnp.asarray(actions, jnp.float32),
+    }
 
 
 def _subset(idx: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return idx if n == 0 or n >= len(idx) else idx[np.sort(rng.choice(len(idx), n, replace=False))]
 
 
-def fit(model, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
-        config: FitConfig = FitConfig(), params=None, progress: bool = True) -> FitResult:
+def fit(
+    model,
+    particles: np.ndarray,
+    grippers: np.ndarray,
+    actions: np.ndarray,
+    config: FitConfig = FitConfig(),
+    params=None,
+    progress: bool = True,
+) -> FitResult:
     """Fit ``model`` on episodes ``particles`` (E, A+1, N, 3), ``grippers`` (E, A+1, 2, 4),
     ``actions`` (E, A, 8) (:meth:`soijax.data.Dataset.action_frames`).
 
@@ -143,7 +154,8 @@ def fit(model, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
 
     def batch_loss(params, idx, weight):
         losses = jax.vmap(lambda e, t: window_loss(model, config.cost, config.rollout_steps, params, data, e, t))(
-            idx[:, 0], idx[:, 1])
+            idx[:, 0], idx[:, 1]
+        )
         return jnp.sum(losses * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
     @jax.jit
@@ -159,9 +171,9 @@ def fit(model, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
         b = config.eval_batch
         total, count = 0.0, 0
         for s in range(0, len(idx), b):
-            chunk = idx[s:s + b]
+            chunk = idx[s : s + b]
             w = np.zeros(b, np.float32)
-            w[:len(chunk)] = 1
+            w[: len(chunk)] = 1
             padded = np.concatenate([chunk, np.repeat(chunk[:1], b - len(chunk), axis=0)])
             total += float(eval_loss(params, jnp.asarray(padded), jnp.asarray(w))) * len(chunk)
             count += len(chunk)
@@ -180,10 +192,10 @@ def fit(model, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
         bar = tqdm(total=config.epochs, desc=f"fit {model.kind}", unit="epoch")
     for epoch in range(1, config.epochs + 1):
         t0 = time.time()
-        order = rng.permutation(len(w_train))[:steps * config.batch_size]
+        order = rng.permutation(len(w_train))[: steps * config.batch_size]
         losses = []
         for s in range(steps):
-            idx = jnp.asarray(w_train[order[s * config.batch_size:(s + 1) * config.batch_size]])
+            idx = jnp.asarray(w_train[order[s * config.batch_size : (s + 1) * config.batch_size]])
             params, opt_state, loss = train_step(params, opt_state, idx)
             losses.append(loss)
         train_loss = float(np.mean(jax.device_get(losses)))
@@ -200,8 +212,9 @@ def fit(model, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
     return FitResult(best[2], initial_params, best[1], best[0], initial, test, history, time.time() - t_start)
 
 
-def fit_and_save(make_model, path_to_dataset, out_path, fit_config: FitConfig, progress: bool = True,
-                 extra_of=None) -> FitResult:
+def fit_and_save(
+    make_model, path_to_dataset, out_path, fit_config: FitConfig, progress: bool = True, extra_of=None
+) -> FitResult:
     """Fit the model ``make_model(dataset, n_particles)`` on a dataset and write its model file.
 
     What every baseline's ``fit_dataset`` does: the output directory is checked writable

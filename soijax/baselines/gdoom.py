@@ -36,7 +36,8 @@ position enters a feature, so the model is translation invariant, like the GNN.
 
 Dynamics. An interaction network: node and edge encoders (2-layer MLPs), then
 ``message_steps`` rounds of messages ``m_ij = relu(W [z_ij; h_i; h_j] + b)`` (the
-relation propagator of DPI-Net and of our GNN) gated and averaged over senders, and a residual node update ``h_i ← h_i + MLP(h_i, agg_i)``
+relation propagator of DPI-Net and of our GNN) gated and averaged over senders, and a
+residual node update ``h_i ← h_i + MLP(h_i, agg_i)``
 (weights shared between rounds), then a decoder that predicts each keypoint's
 displacement in units of ``motion_scale``. The grippers advance by the action (poses
 add). The state is the last ``history`` keypoint sets and the gripper poses.
@@ -156,8 +157,9 @@ def graph_features(config: GDOOMConfig, state: KeypointState, action: jax.Array)
     grip = state.grippers[:, :3].astype(x.dtype)
     pos = jnp.concatenate([x, grip], axis=0)  # (N, 3)
     n = k + 2
-    types = jnp.concatenate([jnp.tile(jnp.eye(NODE_TYPES, dtype=x.dtype)[:1], (k, 1)),
-                             jnp.eye(NODE_TYPES, dtype=x.dtype)[1:]], axis=0)  # (N, 3)
+    types = jnp.concatenate(
+        [jnp.tile(jnp.eye(NODE_TYPES, dtype=x.dtype)[:1], (k, 1)), jnp.eye(NODE_TYPES, dtype=x.dtype)[1:]], axis=0
+    )  # (N, 3)
     a = action.astype(x.dtype) / jnp.tile(jnp.asarray(config.action_scale, x.dtype), 2)
     own = jnp.concatenate([jnp.zeros((k, 4), x.dtype), a.reshape(2, 4)], axis=0)
     inv = 1.0 / config.length_scale
@@ -225,7 +227,7 @@ class InteractionNetwork(nn.Module):
         edge_term = z_edge @ kernel[:w] + bias
         h = z_node
         for _ in range(c.message_steps):
-            recv, send = h @ kernel[w:2 * w], h @ kernel[2 * w:]
+            recv, send = h @ kernel[w : 2 * w], h @ kernel[2 * w :]
             msg = nn.relu(edge_term + recv[:, None, :] + send[None, :, :]) * gate
             agg = jnp.sum(msg, axis=1) / (n - 1)  # a mean, so the scale does not grow with K
             h = h + update(jnp.concatenate([h, agg], axis=-1))
@@ -296,8 +298,17 @@ class KeypointGraph:
         return ring_particles(state.current, self.n_particles)
 
 
-def particle_error(model: KeypointGraph, params, particles: np.ndarray, grippers: np.ndarray, actions: np.ndarray,
-                   fit: FitConfig = FitConfig(), which: str = "test", max_windows: int = 0, batch: int = 256) -> dict:
+def particle_error(
+    model: KeypointGraph,
+    params,
+    particles: np.ndarray,
+    grippers: np.ndarray,
+    actions: np.ndarray,
+    fit: FitConfig = FitConfig(),
+    which: str = "test",
+    max_windows: int = 0,
+    batch: int = 256,
+) -> dict:
     """One-step particle error of ``model`` on a split's windows, comparable with the GNN's.
 
     The predicted keypoints are resampled into particles (:meth:`KeypointGraph.particles`)
@@ -326,12 +337,16 @@ def particle_error(model: KeypointGraph, params, particles: np.ndarray, grippers
     run = jax.jit(jax.vmap(one))
     out = {"hybrid": [], "hybrid_floor": [], "metric": [], "metric_floor": []}
     for s in range(0, len(w), batch):
-        e, t = w[s:s + batch, 0], w[s:s + batch, 1]
+        e, t = w[s : s + batch, 0], w[s : s + batch, 1]
         # the history repeats the first frame before an episode starts, as the fitter's windows do
         hist = np.stack([particles[e, np.maximum(t + i - h + 1, 0)] for i in range(h)], axis=1)
         y = particles[e, t + 1]
-        pred, floor, hy, hf = run(jnp.asarray(hist, jnp.float32), jnp.asarray(grippers[e, t], jnp.float32),
-                                  jnp.asarray(actions[e, t], jnp.float32), jnp.asarray(y, jnp.float32))
+        pred, floor, hy, hf = run(
+            jnp.asarray(hist, jnp.float32),
+            jnp.asarray(grippers[e, t], jnp.float32),
+            jnp.asarray(actions[e, t], jnp.float32),
+            jnp.asarray(y, jnp.float32),
+        )
         pred, floor = np.asarray(pred), np.asarray(floor)
         out["hybrid"] += list(np.asarray(hy))
         out["hybrid_floor"] += list(np.asarray(hf))
@@ -352,8 +367,9 @@ def particle_error(model: KeypointGraph, params, particles: np.ndarray, grippers
 FIT = FitConfig(epochs=40, batch_size=32, learning_rate=3e-3, windows_per_epoch=4096, eval_windows=1024)
 
 
-def fit_dataset(path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), fit: FitConfig = FIT,
-                progress: bool = True) -> FitResult:
+def fit_dataset(
+    path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), fit: FitConfig = FIT, progress: bool = True
+) -> FitResult:
     """Train :class:`KeypointGraph` on a dataset's training split and write the model file.
 
     The model file ``out_path`` (:func:`~soijax.dynamics.interface.save_model`) records the
@@ -363,10 +379,24 @@ def fit_dataset(path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), 
     the full history goes beside it (``.history.json``).
     """
     return fitting.fit_and_save(
-        lambda ds, n: KeypointGraph(config, n), path_to_dataset, out_path, fit, progress,
+        lambda ds, n: KeypointGraph(config, n),
+        path_to_dataset,
+        out_path,
+        fit,
+        progress,
         extra_of=lambda model, result, data: {
-            "test_particles": particle_error(model, result.params, *data, fit, "test")})
+            "test_particles": particle_error(model, result.params, *data, fit, "test")
+        },
+    )
 
 
-__all__ = ["FIT", "GDOOMConfig", "InteractionNetwork", "KeypointGraph", "KeypointState", "fit_dataset",
-           "graph_features", "particle_error"]
+__all__ = [
+    "FIT",
+    "GDOOMConfig",
+    "InteractionNetwork",
+    "KeypointGraph",
+    "KeypointState",
+    "fit_dataset",
+    "graph_features",
+    "particle_error",
+]

@@ -133,8 +133,9 @@ class MSMConfig:
         spans = tuple(self.spans)
         valid = all(1 <= s and 2 * s < self.nodes for s in spans) and len(set(spans)) == len(spans)
         if not spans or spans[0] != 1 or not valid:
-            raise ValueError(f"MSMConfig.spans must start with 1 and hold distinct spans in [1, nodes/2), "
-                             f"got {self.spans}")
+            raise ValueError(
+                f"MSMConfig.spans must start with 1 and hold distinct spans in [1, nodes/2), got {self.spans}"
+            )
         if not 0 < self.move_fraction <= 1:
             raise ValueError(f"MSMConfig.move_fraction must lie in (0, 1], got {self.move_fraction}")
         if not self.period > 0:
@@ -269,7 +270,7 @@ def held_positions(grippers: jax.Array, owner: jax.Array, offsets: jax.Array) ->
 
 def coefficients(config: MSMConfig, params) -> Coefficients:
     """The bounded physical coefficients of ``params`` (see the module docstring)."""
-    k_max = config.stability / (len(config.spans) * config.dt ** 2)
+    k_max = config.stability / (len(config.spans) * config.dt**2)
     k = jnp.exp(jnp.stack([params["log_stiffness"]] + [params["log_bending"]] * (len(config.spans) - 1)))
     g = config.gravity * jnp.exp(params["log_gravity"])
     zero = jnp.zeros_like(g)
@@ -302,8 +303,14 @@ class MassSpring:
     def init_params(self, key: jax.Array) -> dict:
         """Plausible physical values (module docstring); ``key`` is unused (nothing is random)."""
         c = self.config
-        p = {"log_stiffness": c.init_stiffness, "log_bending": c.init_bending, "log_damping": c.init_damping,
-             "log_settle_damping": c.init_settle_damping, "log_gravity": 1.0, "log_rest_scale": 1.0}
+        p = {
+            "log_stiffness": c.init_stiffness,
+            "log_bending": c.init_bending,
+            "log_damping": c.init_damping,
+            "log_settle_damping": c.init_settle_damping,
+            "log_gravity": 1.0,
+            "log_rest_scale": 1.0,
+        }
         return {k: jnp.asarray(math.log(v), jnp.float32) for k, v in p.items()}
 
     def state(self, obs: DynState) -> MSMState:
@@ -333,8 +340,18 @@ class MassSpring:
             return held_positions(g0 + s * (g1 - g0), state.owner, state.offsets)
 
         coef = jax.tree.map(lambda a: a.astype(g0.dtype), coefficients(c, params))
-        x, v = integrate(state.nodes, state.velocities, state.rest, state.held, targets_at, coef, c.dt, c.substeps,
-                         n_move, tuple(c.spans))
+        x, v = integrate(
+            state.nodes,
+            state.velocities,
+            state.rest,
+            state.held,
+            targets_at,
+            coef,
+            c.dt,
+            c.substeps,
+            n_move,
+            tuple(c.spans),
+        )
         if not c.keep_velocity:
             v = jnp.zeros_like(v)
         return state._replace(nodes=x, velocities=v, grippers=g1)
@@ -353,8 +370,9 @@ class MassSpring:
 FIT = FitConfig(epochs=40, batch_size=32, learning_rate=0.1, windows_per_epoch=1024, eval_windows=0)
 
 
-def fit_dataset(path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit: FitConfig = FIT,
-                progress: bool = True) -> FitResult:
+def fit_dataset(
+    path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit: FitConfig = FIT, progress: bool = True
+) -> FitResult:
     """Fit :class:`MassSpring` on a dataset's training split and write the model file.
 
     The model file ``out_path`` (:func:`~soijax.dynamics.interface.save_model`) records the
@@ -363,9 +381,27 @@ def fit_dataset(path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit:
     path and fingerprint; the full history goes beside it (``.history.json``).
     """
     return fitting.fit_and_save(
-        lambda ds, n: MassSpring(config, n), path_to_dataset, out_path, fit, progress,
-        extra_of=lambda model, result, data: {"params": {k: float(v) for k, v in result.params.items()}})
+        lambda ds, n: MassSpring(config, n),
+        path_to_dataset,
+        out_path,
+        fit,
+        progress,
+        extra_of=lambda model, result, data: {"params": {k: float(v) for k, v in result.params.items()}},
+    )
 
 
-__all__ = ["Coefficients", "FIT", "MSMConfig", "MSMState", "MassSpring", "coefficients", "fit_dataset",
-           "held_positions", "integrate", "spring_accelerations", "spring_energy", "spring_lengths", "substep"]
+__all__ = [
+    "Coefficients",
+    "FIT",
+    "MSMConfig",
+    "MSMState",
+    "MassSpring",
+    "coefficients",
+    "fit_dataset",
+    "held_positions",
+    "integrate",
+    "spring_accelerations",
+    "spring_energy",
+    "spring_lengths",
+    "substep",
+]

@@ -335,12 +335,12 @@ def window_push(memory: VSMemory, ds: jax.Array, dv: jax.Array, ok: jax.Array) -
     dS = jnp.concatenate([ds[None], memory.dS[:-1]], axis=0)
     dV = jnp.concatenate([dv[None], memory.dV[:-1]], axis=0)
     valid = jnp.concatenate([jnp.ones((1,), memory.valid.dtype), memory.valid[:-1]])
-    return memory._replace(dS=jnp.where(ok, dS, memory.dS), dV=jnp.where(ok, dV, memory.dV),
-                           valid=jnp.where(ok, valid, memory.valid))
+    return memory._replace(
+        dS=jnp.where(ok, dS, memory.dS), dV=jnp.where(ok, dV, memory.dV), valid=jnp.where(ok, valid, memory.valid)
+    )
 
 
-def window_update(config: VSConfig, bounds: cons.Bounds, J: jax.Array, dS: jax.Array, dV: jax.Array,
-                  valid: jax.Array):
+def window_update(config: VSConfig, bounds: cons.Bounds, J: jax.Array, dS: jax.Array, dV: jax.Array, valid: jax.Array):
     """Weighted least-squares ``J`` (F, 8) over the window, along its confident directions only.
 
     ``dS`` (W, F), ``dV`` (W, 8) weighted motions, newest first; ``valid`` (W,). With
@@ -391,13 +391,28 @@ def initial_memory(config: VSConfig) -> VSMemory:
     """A scene's memory before its first observation (the prior is built at the first step)."""
     f, w = config.n_features, config.window
     z = jnp.zeros
-    return VSMemory(z((f, 8), jnp.float32), z((f,), jnp.float32), z((2, 4), jnp.float32), z((), jnp.float32),
-                    z((), jnp.int32), z((), jnp.int32), z((w, f), jnp.float32), z((w, 8), jnp.float32),
-                    z((w,), jnp.float32))
+    return VSMemory(
+        z((f, 8), jnp.float32),
+        z((f,), jnp.float32),
+        z((2, 4), jnp.float32),
+        z((), jnp.float32),
+        z((), jnp.int32),
+        z((), jnp.int32),
+        z((w, f), jnp.float32),
+        z((w, 8), jnp.float32),
+        z((w,), jnp.float32),
+    )
 
 
-def feature_step(config: VSConfig, bounds: cons.Bounds, s: jax.Array, s_star: jax.Array, grippers: jax.Array,
-                 memory: VSMemory, prior: jax.Array):
+def feature_step(
+    config: VSConfig,
+    bounds: cons.Bounds,
+    s: jax.Array,
+    s_star: jax.Array,
+    grippers: jax.Array,
+    memory: VSMemory,
+    prior: jax.Array,
+):
     """One servo step in feature space: learn from the last motion, reset if needed, act.
 
     ``s``, ``s_star`` (F,) current and target features; ``grippers`` (2, 4) now; ``prior``
@@ -436,8 +451,7 @@ def feature_step(config: VSConfig, bounds: cons.Bounds, s: jax.Array, s_star: ja
 
     action, after = control(config, bounds, J, e, grippers)
     pred = e + J @ action
-    info = VSInfo(err, rms, jnp.sum(pred * pred),
-                  jnp.linalg.norm((J / w).T @ e), learned & ~reset, reset, cond)
+    info = VSInfo(err, rms, jnp.sum(pred * pred), jnp.linalg.norm((J / w).T @ e), learned & ~reset, reset, cond)
     memory = VSMemory(J, s, grippers, err, grow.astype(jnp.int32), memory.step + 1, mem.dS, mem.dV, valid)
     return action, memory, info, after
 
@@ -457,8 +471,9 @@ def plan_result(config: VSConfig, action: jax.Array, after: jax.Array, info: VSI
     """The step as a :class:`~soijax.planning.mpc.PlanResult` (horizon 1): ``cost`` and
     ``shooting_cost`` are ``‖e‖²`` now, ``refined_costs`` the predicted ``‖e + J a‖²``."""
     cost = info.error**2
-    return PlanResult(action[None], cost, cost, after[None], info.rms < config.tol, info.grad_norm,
-                      info.predicted[None])
+    return PlanResult(
+        action[None], cost, cost, after[None], info.rms < config.tol, info.grad_norm, info.predicted[None]
+    )
 
 
 class VisualServo:
@@ -506,7 +521,22 @@ class VisualServo:
 
 
 __all__ = [
-    "ESTIMATORS", "FRAMES", "VSConfig", "VSInfo", "VSMemory", "VisualServo", "broyden_update", "condition", "control",
-    "feature_step", "features", "initial_memory", "keypoints", "plan_result", "rigid_prior", "servo_step",
-    "window_push", "window_update",
+    "ESTIMATORS",
+    "FRAMES",
+    "VSConfig",
+    "VSInfo",
+    "VSMemory",
+    "VisualServo",
+    "broyden_update",
+    "condition",
+    "control",
+    "feature_step",
+    "features",
+    "initial_memory",
+    "keypoints",
+    "plan_result",
+    "rigid_prior",
+    "servo_step",
+    "window_push",
+    "window_update",
 ]

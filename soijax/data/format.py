@@ -172,11 +172,13 @@ def array_schema(camera_every: int = 0) -> Dict[str, Dict[str, Any]]:
         "episode_index": {"dtype": "int64", "shape": ["E"]},
     }
     if camera_every:
-        schema.update({
-            "rgb": {"dtype": "uint8", "shape": ["E", "F_obs", "V", "H", "W", 3]},
-            "depth": {"dtype": "float16", "shape": ["E", "F_obs", "V", "H", "W"]},
-            "obs_frame": {"dtype": "int64", "shape": ["F_obs"]},
-        })
+        schema.update(
+            {
+                "rgb": {"dtype": "uint8", "shape": ["E", "F_obs", "V", "H", "W", 3]},
+                "depth": {"dtype": "float16", "shape": ["E", "F_obs", "V", "H", "W"]},
+                "obs_frame": {"dtype": "int64", "shape": ["F_obs"]},
+            }
+        )
     return schema
 
 
@@ -201,8 +203,13 @@ def config_layout(config: GenerateConfig) -> ChunkLayout:
     if config.camera_every:
         c = config.cameras
         obs = (config.obs_frame, len(c.azimuths), c.height, c.width)
-    return ChunkLayout(int(config.n_frames), int(config.actions_per_episode), int(config.n_particles),
-                       int(state_size(config.loop)), obs)
+    return ChunkLayout(
+        int(config.n_frames),
+        int(config.actions_per_episode),
+        int(config.n_particles),
+        int(state_size(config.loop)),
+        obs,
+    )
 
 
 def meta_layout(meta: Dict[str, Any], meta_path: str) -> ChunkLayout:
@@ -235,8 +242,13 @@ def _soijax_version() -> Optional[str]:
 
 def _rig_meta(cams: CameraConfig) -> list:
     return [
-        {"name": c.name, "width": c.width, "height": c.height, "K": np.asarray(c.K).tolist(),
-         "T_world_cam": np.asarray(c.T_world_cam).tolist()}
+        {
+            "name": c.name,
+            "width": c.width,
+            "height": c.height,
+            "K": np.asarray(c.K).tolist(),
+            "T_world_cam": np.asarray(c.T_world_cam).tolist(),
+        }
         for c in camera_rig(cams)
     ]
 
@@ -261,15 +273,21 @@ def build_meta(config: GenerateConfig, backend: str) -> Dict[str, Any]:
         "n_actions": config.actions_per_episode,
         "frames_per_action": config.frames_per_action,
         "action_frame": config.action_frame.tolist(),
-        "frame_steps": list(frame_boundaries(config.sim.move_steps + config.sim.settle_steps,
-                                             config.frames_per_action)),
+        "frame_steps": list(
+            frame_boundaries(config.sim.move_steps + config.sim.settle_steps, config.frames_per_action)
+        ),
         "state_size": state_size(config.loop),
         "state_layout": {k: list(v) for k, v in state_layout(config.loop).items()},
         "cameras": _rig_meta(config.cameras),
-        "observations": None if not config.camera_every else {
-            "camera_every": config.camera_every, "obs_frame": obs_frame.tolist(),
-            "n_views": len(config.cameras.azimuths), "height": config.cameras.height,
-            "width": config.cameras.width, "depth_dtype": "float16",
+        "observations": None
+        if not config.camera_every
+        else {
+            "camera_every": config.camera_every,
+            "obs_frame": obs_frame.tolist(),
+            "n_views": len(config.cameras.azimuths),
+            "height": config.cameras.height,
+            "width": config.cameras.width,
+            "depth_dtype": "float16",
         },
         "config": json_config(config),
         "scene": json.loads(json.dumps(config.scene.to_dict())),
@@ -294,14 +312,18 @@ def read_meta(path: str) -> Dict[str, Any]:
       ValueError: unreadable JSON, another format, or a version not in :data:`READ_VERSIONS`.
     """
     if os.path.isfile(path):
-        raise FileNotFoundError(f"{path!r} is a file, not a dataset: a dataset is the directory `soijax generate "
-                                f"DIR` writes ({META_FILE} and episodes_*.npz)")
+        raise FileNotFoundError(
+            f"{path!r} is a file, not a dataset: a dataset is the directory `soijax generate "
+            f"DIR` writes ({META_FILE} and episodes_*.npz)"
+        )
     if not os.path.isdir(path):
         raise FileNotFoundError(f"no dataset directory at {path!r}; make one with `soijax generate {path}`")
     meta_path = os.path.join(path, META_FILE)
     if not os.path.isfile(meta_path):
-        raise FileNotFoundError(f"{path!r} is not a soijax dataset: it has no {META_FILE} (a dataset is the "
-                                f"directory `soijax generate DIR` writes)")
+        raise FileNotFoundError(
+            f"{path!r} is not a soijax dataset: it has no {META_FILE} (a dataset is the "
+            f"directory `soijax generate DIR` writes)"
+        )
     try:
         with open(meta_path) as f:
             meta = json.load(f)
@@ -399,8 +421,26 @@ def read_chunk(path: str, layout: ChunkLayout, expected_index=None) -> Dict[str,
 
 
 __all__ = [
-    "ARRAY_NAMES", "CHUNK_PATTERN", "CHUNK_RE", "ChunkLayout", "FORMAT_NAME", "FORMAT_VERSION",
-    "LAZY_ARRAY_NAMES", "META_FILE", "OBS_ARRAY_NAMES", "READ_VERSIONS", "TMP_RE", "array_schema",
-    "build_meta", "chunk_files", "config_layout", "empty_arrays", "json_config", "meta_layout", "read_chunk",
-    "read_meta", "write_chunk", "write_meta",
+    "ARRAY_NAMES",
+    "CHUNK_PATTERN",
+    "CHUNK_RE",
+    "ChunkLayout",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "LAZY_ARRAY_NAMES",
+    "META_FILE",
+    "OBS_ARRAY_NAMES",
+    "READ_VERSIONS",
+    "TMP_RE",
+    "array_schema",
+    "build_meta",
+    "chunk_files",
+    "config_layout",
+    "empty_arrays",
+    "json_config",
+    "meta_layout",
+    "read_chunk",
+    "read_meta",
+    "write_chunk",
+    "write_meta",
 ]

@@ -73,10 +73,12 @@ def render_frame(config, state: np.ndarray, episode: int, frame: int, depth_dtyp
     host = render_host(config.loop, config.sim)
     frames = render_state(host, state, camera_rig(cams))
     rgb = np.stack([f.rgb for f in frames])
-    depth = np.stack([
-        apply_depth_noise(f.depth, cams.seed, cams, stream=noise_stream(config.seed, episode, frame, v))
-        for v, f in enumerate(frames)
-    ])
+    depth = np.stack(
+        [
+            apply_depth_noise(f.depth, cams.seed, cams, stream=noise_stream(config.seed, episode, frame, v))
+            for v, f in enumerate(frames)
+        ]
+    )
     return rgb, depth.astype(depth_dtype)
 
 

@@ -85,10 +85,7 @@ def generate_episode(
     keys = jax.random.split(key, n_actions)
     _, (actions, frames) = jax.lax.scan(body, data0, keys)  # frames: (A, fpa, ...)
     first = _frame(loop_model, data0, n_particles)
-    out = {
-        k: jnp.concatenate([first[k][None], frames[k].reshape((-1,) + frames[k].shape[2:])], axis=0)
-        for k in first
-    }
+    out = {k: jnp.concatenate([first[k][None], frames[k].reshape((-1,) + frames[k].shape[2:])], axis=0) for k in first}
     out["actions"] = actions
     return out
 
@@ -113,7 +110,11 @@ def cholesky_safe_width(nv: int) -> int:
 
 @functools.lru_cache(maxsize=8)
 def make_batch_fn(
-    n_actions: int, n_particles: int, bounds: Bounds, policy: PolicyConfig, vmap_width: int,
+    n_actions: int,
+    n_particles: int,
+    bounds: Bounds,
+    policy: PolicyConfig,
+    vmap_width: int,
     frames_per_action: int = 1,
 ):
     """A jitted ``f(loop, data0, base_key, indices (P,)) -> dict of (P, ...) arrays``.

@@ -107,8 +107,10 @@ class Dataset:
           ValueError: the dataset stores no images (render them with :func:`render_observations`).
         """
         if not self.meta.get("observations") or self.path is None or self.source_file is None:
-            raise ValueError("this dataset stores no camera observations (camera_every = 0); "
-                             "render them from the saved states with render_observations")
+            raise ValueError(
+                "this dataset stores no camera observations (camera_every = 0); "
+                "render them from the saved states with render_observations"
+            )
         path = os.path.join(self.path, str(self.source_file[episode]))
         row = int(self.source_row[episode])
         with np.load(path, allow_pickle=False) as z:
@@ -165,9 +167,13 @@ def load_dataset(path: str) -> Dataset:
     order = np.argsort(idx, kind="stable")
     stacked = {k: v[order] for k, v in stacked.items()}
     stacked["episode_index"] = stacked["episode_index"].astype(np.int64)
-    return Dataset(**stacked, meta=meta, path=os.path.abspath(path),
-                   source_file=source_file[order] if len(files) else None,
-                   source_row=source_row[order] if len(files) else None)
+    return Dataset(
+        **stacked,
+        meta=meta,
+        path=os.path.abspath(path),
+        source_file=source_file[order] if len(files) else None,
+        source_row=source_row[order] if len(files) else None,
+    )
 
 
 def render_observations(dataset: Dataset, episode: int, frame: int, config: Optional[CameraConfig] = None):

@@ -15,7 +15,8 @@ from __future__ import annotations
 import functools
 
 import jax
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from soijax import distributed as dist
 from soijax.data.mjx_gen import make_batch_fn
@@ -23,7 +24,13 @@ from soijax.data.mjx_gen import make_batch_fn
 
 @functools.lru_cache(maxsize=8)
 def make_sharded_batch_fn(
-    n_actions: int, n_particles: int, bounds, policy, vmap_width: int, frames_per_action: int, mesh: Mesh,
+    n_actions: int,
+    n_particles: int,
+    bounds,
+    policy,
+    vmap_width: int,
+    frames_per_action: int,
+    mesh: Mesh,
     axis: str = dist.AXIS,
 ):
     """``f(loop, data0, base_key, indices (P,)) -> dict of (P, ...) arrays``, jitted over ``mesh``.
@@ -33,7 +40,11 @@ def make_sharded_batch_fn(
     """
     one_device = make_batch_fn(n_actions, n_particles, bounds, policy, vmap_width, frames_per_action)
     sharded = jax.shard_map(
-        one_device, mesh=mesh, in_specs=(P(), P(), P(), P(axis)), out_specs=P(axis), check_vma=False,
+        one_device,
+        mesh=mesh,
+        in_specs=(P(), P(), P(), P(axis)),
+        out_specs=P(axis),
+        check_vma=False,
     )
     run = jax.jit(sharded)
     rep = dist.replicated_sharding(mesh)
@@ -41,7 +52,8 @@ def make_sharded_batch_fn(
     def batch(loop_model, data0, base_key, indices):
         # arrays committed to one device (the scene, its start state) go whole to every device
         loop_model, data0, base_key = jax.tree_util.tree_map(
-            lambda x: jax.device_put(x, rep) if isinstance(x, jax.Array) else x, (loop_model, data0, base_key))
+            lambda x: jax.device_put(x, rep) if isinstance(x, jax.Array) else x, (loop_model, data0, base_key)
+        )
         return run(loop_model, data0, base_key, dist.shard_batch(indices, mesh, axis))
 
     return batch

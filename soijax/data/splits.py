@@ -15,8 +15,10 @@ def check_split(fractions, name: str = "fractions") -> None:
     """Refuse ``fractions`` other than three positive numbers summing to 1 (``name`` says whose)."""
     f = np.asarray(fractions, dtype=np.float64)
     if f.shape != (3,) or not np.all(f > 0) or abs(f.sum() - 1.0) > 1e-6:
-        raise ValueError(f"{name} must be three positive train, validation and test fractions summing to 1 "
-                         f"(e.g. 0.7,0.15,0.15), got {tuple(fractions)}")
+        raise ValueError(
+            f"{name} must be three positive train, validation and test fractions summing to 1 "
+            f"(e.g. 0.7,0.15,0.15), got {tuple(fractions)}"
+        )
 
 
 def split_episodes(

@@ -54,8 +54,12 @@ def _holds_config(meta_path: str, cfg_dict: Dict[str, Any]) -> bool:
             old = json.load(f)
     except (OSError, ValueError):
         return False
-    return (isinstance(old, dict) and old.get("format") == fmt.FORMAT_NAME
-            and old.get("version") == fmt.FORMAT_VERSION and old.get("config") == cfg_dict)
+    return (
+        isinstance(old, dict)
+        and old.get("format") == fmt.FORMAT_NAME
+        and old.get("version") == fmt.FORMAT_VERSION
+        and old.get("config") == cfg_dict
+    )
 
 
 def dataset_bytes(config: GenerateConfig, n_episodes: Optional[int] = None) -> int:
@@ -130,8 +134,14 @@ def _mjx_runner(config: GenerateConfig, width: int, n_dev: int) -> Callable[[np.
     loop_model, mj_model = sim_env.make_loop(config.loop, config.sim)
     data0 = rest_data(mj_model, config)
     base_key = jax.random.PRNGKey(config.seed)
-    sizes = (config.actions_per_episode, config.n_particles, config.bounds, config.policy, width,
-             config.frames_per_action)
+    sizes = (
+        config.actions_per_episode,
+        config.n_particles,
+        config.bounds,
+        config.policy,
+        width,
+        config.frames_per_action,
+    )
     if n_dev > 1:
         batch_fn = make_sharded_batch_fn(*sizes, dist.make_mesh(n_dev, local=True))
     else:

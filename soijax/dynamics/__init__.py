@@ -16,10 +16,31 @@ from soijax.dynamics.model import (
 from soijax.dynamics.training import TrainConfig, TrainResult, loss_curve_png, train
 
 __all__ = [
-    "Checkpoint", "DynState", "ModelConfig", "ParticleGNN", "TrainConfig", "TrainResult",
-    "apply_action", "features", "init_params", "initial_state", "load_checkpoint", "loss_curve_png",
-    "predict_motion", "rollout", "save_checkpoint", "step", "train",
+    "Checkpoint",
+    "DynState",
+    "ModelConfig",
+    "ParticleGNN",
+    "TrainConfig",
+    "TrainResult",
+    "apply_action",
+    "features",
+    "init_params",
+    "initial_state",
+    "load_checkpoint",
+    "loss_curve_png",
+    "predict_motion",
+    "rollout",
+    "save_checkpoint",
+    "step",
+    "train",
 ]
 from soijax.dynamics.evaluation import (  # noqa: E402
-    Summary, WindowOptions, evaluate_model, metrics_cm, metrics_table, sample_test_windows)
+    Summary,
+    WindowOptions,
+    evaluate_model,
+    metrics_cm,
+    metrics_table,
+    sample_test_windows,
+)
+
 __all__ += ["Summary", "WindowOptions", "evaluate_model", "metrics_cm", "metrics_table", "sample_test_windows"]

@@ -62,10 +62,12 @@ class Checkpoint(NamedTuple):
 
 
 def _v1_message(path: Path) -> str:
-    return (f"{path} is a version-1 soijax checkpoint, from before checkpoints recorded the scene a model was "
-            f"trained on and the cost it was trained with. It is not read: a model run on another scene than "
-            f"the one it learned fails quietly, so the scene is not guessed. Train the model again with this "
-            f"soijax (`soijax train DATASET --out {path.name}`), which records both.")
+    return (
+        f"{path} is a version-1 soijax checkpoint, from before checkpoints recorded the scene a model was "
+        f"trained on and the cost it was trained with. It is not read: a model run on another scene than "
+        f"the one it learned fails quietly, so the scene is not guessed. Train the model again with this "
+        f"soijax (`soijax train DATASET --out {path.name}`), which records both."
+    )
 
 
 def save_checkpoint(
@@ -99,8 +101,10 @@ def load_checkpoint(path) -> Checkpoint:
         if e.found == 1:
             raise ValueError(_v1_message(path)) from None
         if e.found == 3:  # a baseline's model file (soijax.dynamics.interface.save_model), not a GNN
-            raise ValueError(f"{path} is a baseline's model file, not a GNN checkpoint; read it with "
-                             f"soijax.dynamics.interface.load_model (soijax evaluate --eval.model reads both)") from None
+            raise ValueError(
+                f"{path} is a baseline's model file, not a GNN checkpoint; read it with "
+                f"soijax.dynamics.interface.load_model (soijax evaluate --eval.model reads both)"
+            ) from None
         raise
     try:
         config = from_dict(ModelConfig, json.loads(payload["model_config"]))

@@ -80,8 +80,15 @@ def metrics_cm(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
     return 100.0 * cd, 100.0 * costs.exact_emd(x, y), 100.0 * costs.geodesic_distance(x, y)
 
 
-def sample_test_windows(n_episodes: int, n_frames: int, horizon: int, split: Sequence[float], seed: int,
-                        count: int, rng: np.random.Generator) -> np.ndarray:
+def sample_test_windows(
+    n_episodes: int,
+    n_frames: int,
+    horizon: int,
+    split: Sequence[float],
+    seed: int,
+    count: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """(W, 2) ``(episode, start frame)`` of test episodes with ``horizon`` frames after the start.
 
     The test episodes are those of ``split_episodes(n_episodes, split, seed)``; ``W`` is
@@ -103,8 +110,9 @@ def model_rollout(config: model_lib.ModelConfig, params) -> Rollout:
     return lambda state, actions: model_lib.rollout(config, params, state, actions)[1]
 
 
-def predict_windows(rollout: Rollout, history: int, particles, grippers, actions, pairs: np.ndarray,
-                    horizon: int) -> np.ndarray:
+def predict_windows(
+    rollout: Rollout, history: int, particles, grippers, actions, pairs: np.ndarray, horizon: int
+) -> np.ndarray:
     """(W, T, N, 3) open-loop predictions from each window, all windows in one jitted vmap.
 
     A window starting at ``t`` sees frames ``t-h+1 .. t`` (``h = history``; before the
@@ -125,8 +133,15 @@ def predict_windows(rollout: Rollout, history: int, particles, grippers, actions
         return rollout(state, jax.lax.dynamic_slice_in_dim(actions[e], t, horizon))
 
     run = jax.jit(jax.vmap(window, in_axes=(None, None, None, 0, 0)))
-    return np.asarray(run(jnp.asarray(particles), jnp.asarray(grippers), jnp.asarray(actions),
-                          jnp.asarray(pairs[:, 0]), jnp.asarray(pairs[:, 1])))
+    return np.asarray(
+        run(
+            jnp.asarray(particles),
+            jnp.asarray(grippers),
+            jnp.asarray(actions),
+            jnp.asarray(pairs[:, 0]),
+            jnp.asarray(pairs[:, 1]),
+        )
+    )
 
 
 def no_motion(particles: np.ndarray, pairs: np.ndarray, horizon: int) -> np.ndarray:
@@ -145,8 +160,15 @@ def score_windows(pred: np.ndarray, particles: np.ndarray, pairs: np.ndarray) ->
     return out
 
 
-def evaluate_model(config: model_lib.ModelConfig, params, particles: np.ndarray, grippers: np.ndarray,
-                   actions: np.ndarray, pairs: np.ndarray, horizon: int) -> np.ndarray:
+def evaluate_model(
+    config: model_lib.ModelConfig,
+    params,
+    particles: np.ndarray,
+    grippers: np.ndarray,
+    actions: np.ndarray,
+    pairs: np.ndarray,
+    horizon: int,
+) -> np.ndarray:
     """(W, T, 3) CD / EMD / GD in cm of the model's open-loop rollout from each window.
 
     ``params`` None scores the no-motion reference instead. Shapes as :func:`predict_windows`.
@@ -154,8 +176,9 @@ def evaluate_model(config: model_lib.ModelConfig, params, particles: np.ndarray,
     if params is None:
         pred = no_motion(particles, pairs, horizon)
     else:
-        pred = predict_windows(model_rollout(config, params), config.history, particles, grippers, actions, pairs,
-                               horizon)
+        pred = predict_windows(
+            model_rollout(config, params), config.history, particles, grippers, actions, pairs, horizon
+        )
     return score_windows(pred, particles, pairs)
 
 
@@ -163,8 +186,9 @@ def summarize_metrics(metrics) -> Summary:
     """The :class:`Summary` of ``metrics`` (W, T, 3) from :func:`evaluate_model` (std: numpy's, ddof 0)."""
     m = np.asarray(metrics)
     one, over = m[:, 0], m.mean(axis=1)
-    return Summary(_by_column(np.mean, one), _by_column(np.std, one), _by_column(np.mean, over),
-                   _by_column(np.std, over))
+    return Summary(
+        _by_column(np.mean, one), _by_column(np.std, one), _by_column(np.mean, over), _by_column(np.std, over)
+    )
 
 
 def _by_column(f, a: np.ndarray) -> np.ndarray:
@@ -181,9 +205,11 @@ def metrics_table(study: str, results: Mapping[str, Mapping], n_windows: int) ->
       results: label -> ``{"metrics": (W, T, 3) nested lists or array, "best_epoch": ...}``.
       n_windows: ``W``, said under the table.
     """
-    rows = [f"| {study} variant | CD (cm) one step | EMD (cm) one step | GD (cm) one step | "
-            f"CD (cm) horizon mean | EMD (cm) horizon mean | GD (cm) horizon mean | best epoch |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = [
+        f"| {study} variant | CD (cm) one step | EMD (cm) one step | GD (cm) one step | "
+        f"CD (cm) horizon mean | EMD (cm) horizon mean | GD (cm) horizon mean | best epoch |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for label, r in results.items():
         s = summarize_metrics(r["metrics"])
         cells = [f"{s.one_step_mean[j]:.3f} ± {s.one_step_std[j]:.3f}" for j in range(3)]
@@ -222,7 +248,20 @@ def horizon_png(results: Mapping[str, Mapping], path: "str | Path", dpi: int = 1
 
 
 __all__ = [
-    "METRICS", "Rollout", "Summary", "WindowOptions", "add_evaluation_args", "evaluate_model", "horizon_curves",
-    "horizon_png", "metrics_cm", "metrics_table", "model_rollout", "no_motion", "predict_windows",
-    "sample_test_windows", "score_windows", "summarize_metrics",
+    "METRICS",
+    "Rollout",
+    "Summary",
+    "WindowOptions",
+    "add_evaluation_args",
+    "evaluate_model",
+    "horizon_curves",
+    "horizon_png",
+    "metrics_cm",
+    "metrics_table",
+    "model_rollout",
+    "no_motion",
+    "predict_windows",
+    "sample_test_windows",
+    "score_windows",
+    "summarize_metrics",
 ]

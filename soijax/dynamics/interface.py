@@ -149,8 +149,12 @@ class FittedModel(NamedTuple):
 
 
 def _model_to_dict(model) -> dict:
-    return {f.name: getattr(model, f.name) if not dataclasses.is_dataclass(getattr(model, f.name))
-            else dataclasses.asdict(getattr(model, f.name)) for f in dataclasses.fields(model)}
+    return {
+        f.name: getattr(model, f.name)
+        if not dataclasses.is_dataclass(getattr(model, f.name))
+        else dataclasses.asdict(getattr(model, f.name))
+        for f in dataclasses.fields(model)
+    }
 
 
 def save_model(path, model, params, *, scene, cost: CostConfig, extra: Optional[dict] = None) -> Path:

@@ -51,7 +51,8 @@ def window_loss(
 def batch_loss_sum(model_config, cost, rollout_steps, params, data, idx: jax.Array, weight: jax.Array) -> jax.Array:
     """``Σ_i weight_i · window_loss(idx_i)`` over windows ``idx`` (B, 2) with weights (B,)."""
     losses = jax.vmap(lambda e, t: window_loss(model_config, cost, rollout_steps, params, data, e, t))(
-        idx[:, 0], idx[:, 1])
+        idx[:, 0], idx[:, 1]
+    )
     return jnp.sum(losses * weight)
 
 

@@ -77,8 +77,9 @@ class ModelConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
         if len(self.action_scale) != 4 or not all(s > 0 for s in self.action_scale):
-            raise ValueError(f"ModelConfig.action_scale must be 4 positive numbers (dx, dy, dz, dyaw), "
-                             f"got {self.action_scale}")
+            raise ValueError(
+                f"ModelConfig.action_scale must be 4 positive numbers (dx, dy, dz, dyaw), got {self.action_scale}"
+            )
 
 
 def _matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
@@ -99,7 +100,7 @@ def _gather_onehot_bwd(res, ct):
     idx, n = res
     onehot = jax.nn.one_hot(idx.reshape(-1), n, dtype=ct.dtype)  # (n·k, n)
     flat = ct.reshape(onehot.shape[0], -1)
-    return (onehot.T @ flat).reshape((n,) + ct.shape[idx.ndim:]), None
+    return (onehot.T @ flat).reshape((n,) + ct.shape[idx.ndim :]), None
 
 
 _gather_onehot.defvjp(_gather_onehot_fwd, _gather_onehot_bwd)
@@ -188,7 +189,7 @@ class BlockDense(nn.Module):
     def block_kernel(self, i: int) -> jax.Array:
         """``W_i`` (block_sizes[i], features)."""
         start = sum(self.block_sizes[:i])
-        return self.kernel[start:start + self.block_sizes[i]]
+        return self.kernel[start : start + self.block_sizes[i]]
 
     def block(self, i: int, x: jax.Array) -> jax.Array:
         """``x (..., block_sizes[i]) @ W_i`` (no bias)."""
@@ -206,7 +207,7 @@ class BlockDense(nn.Module):
         """``Σ_j x_j @ W_{first+j}`` (no bias) as one product on the concatenated inputs."""
         stop = first + len(xs)
         start = sum(self.block_sizes[:first])
-        return _matmul(jnp.concatenate(xs, axis=-1), self.kernel[start:sum(self.block_sizes[:stop])], self.dtype)
+        return _matmul(jnp.concatenate(xs, axis=-1), self.kernel[start : sum(self.block_sizes[:stop])], self.dtype)
 
     def __call__(self, *xs: jax.Array) -> jax.Array:
         return sum(self.block(i, x) for i, x in enumerate(xs)) + self.bias.astype(self.dtype)

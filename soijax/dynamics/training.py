@@ -176,8 +176,9 @@ def resume_path(checkpoint) -> Path:
 
 def _resume_key(config: TrainConfig, model_config, fp: str) -> str:
     cfg = {k: v for k, v in dataclasses.asdict(config).items() if k not in _RESUME_FREE}
-    return json.dumps({"train": cfg, "model": dataclasses.asdict(model_config), "fingerprint": fp}, sort_keys=True,
-                      default=list)
+    return json.dumps(
+        {"train": cfg, "model": dataclasses.asdict(model_config), "fingerprint": fp}, sort_keys=True, default=list
+    )
 
 
 def _canonical_key(key) -> Any:
@@ -195,16 +196,23 @@ def _canonical_key(key) -> Any:
     return json.dumps(d, sort_keys=True, default=list)
 
 
-def _save_resume(path: Path, key: str, epoch: int, params, opt_state, best, history, rng,
-                 complete: bool = False) -> None:
+def _save_resume(
+    path: Path, key: str, epoch: int, params, opt_state, best, history, rng, complete: bool = False
+) -> None:
     from flax import serialization
 
     to_np = lambda t: jax.tree.map(np.asarray, serialization.to_state_dict(t))  # noqa: E731
     state = {
-        "key": key, "epoch": epoch,
-        "params": to_np(params), "opt_state": to_np(opt_state), "best_params": to_np(best[2]),
-        "best_val": float(best[0]), "best_epoch": int(best[1]),
-        "history": json.dumps(history), "rng": json.dumps(rng.bit_generator.state), "complete": bool(complete),
+        "key": key,
+        "epoch": epoch,
+        "params": to_np(params),
+        "opt_state": to_np(opt_state),
+        "best_params": to_np(best[2]),
+        "best_val": float(best[0]),
+        "best_epoch": int(best[1]),
+        "history": json.dumps(history),
+        "rng": json.dumps(rng.bit_generator.state),
+        "complete": bool(complete),
     }
     write_msgpack(path, TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, state)  # a kill leaves the old state or the new one
 
@@ -228,8 +236,10 @@ def _load_resume(path: Path, key: str, params, opt_state, rng):
     if _canonical_key(state.get("key")) != _canonical_key(key):
         if state.get("complete", False):
             return None
-        raise ValueError(f"{path} belongs to another run (a different training or model configuration, or "
-                         f"another dataset); delete it or choose another --out")
+        raise ValueError(
+            f"{path} belongs to another run (a different training or model configuration, or "
+            f"another dataset); delete it or choose another --out"
+        )
     rng.bit_generator.state = json.loads(state["rng"])
     restore = serialization.from_state_dict
     params = jax.tree.map(jnp.asarray, restore(params, state["params"]))
@@ -267,7 +277,8 @@ def train(
     n_ep, n_frames, n_particles = particles.shape[:3]
     if actions.shape[:2] != (n_ep, n_frames - 1) or grippers.shape[:2] != (n_ep, n_frames):
         raise ValueError(
-            f"inconsistent episode arrays: particles {particles.shape}, grippers {grippers.shape}, actions {actions.shape}"
+            f"inconsistent episode arrays: particles {particles.shape}, grippers {grippers.shape}, "
+            f"actions {actions.shape}"
         )
     if n_frames <= config.rollout_steps:
         raise ValueError(f"episodes of {n_frames} frames are too short for rollout_steps={config.rollout_steps}")
@@ -343,8 +354,9 @@ def train(
             if bar is not None:
                 bar.update(1)
                 if s % _POSTFIX_EVERY == 0 or s == steps_per_epoch - 1:
-                    bar.set_postfix(epoch=epoch, loss=f"{float(jnp.mean(jnp.stack(running))):.3e}",
-                                    best_val=f"{best[0]:.3e}")
+                    bar.set_postfix(
+                        epoch=epoch, loss=f"{float(jnp.mean(jnp.stack(running))):.3e}", best_val=f"{best[0]:.3e}"
+                    )
         running = np.asarray(jax.device_get(running), np.float64)
         val = evaluate(eval_loss, params, data, w_val, config.eval_batch)
         if not np.isfinite(val):
@@ -391,6 +403,14 @@ def loss_curve_png(history: list, path) -> None:
 
 
 __all__ = [
-    "TrainConfig", "TrainResult", "device_data", "evaluate", "fingerprint", "loss_curve_png",
-    "make_steps", "read_resume", "resume_path", "train",
+    "TrainConfig",
+    "TrainResult",
+    "device_data",
+    "evaluate",
+    "fingerprint",
+    "loss_curve_png",
+    "make_steps",
+    "read_resume",
+    "resume_path",
+    "train",
 ]

@@ -28,7 +28,20 @@ from soijax.perception.observe import observer
 from soijax.perception.stages import HSVRange, PerceptionError
 
 __all__ = [
-    "FRAME_ARRAYS", "HSVRange", "METHODS", "PAPER_MS", "PAPER_ROWS", "Perception", "PerceptionConfig",
-    "PerceptionError", "as_views", "global_particle_sampling", "load_frames", "local_particle_sampling", "observer",
-    "paper_rows", "perceive", "save_frames",
+    "FRAME_ARRAYS",
+    "HSVRange",
+    "METHODS",
+    "PAPER_MS",
+    "PAPER_ROWS",
+    "Perception",
+    "PerceptionConfig",
+    "PerceptionError",
+    "as_views",
+    "global_particle_sampling",
+    "load_frames",
+    "local_particle_sampling",
+    "observer",
+    "paper_rows",
+    "perceive",
+    "save_frames",
 ]

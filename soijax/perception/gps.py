@@ -50,8 +50,12 @@ PAPER_ROWS = {
     "Particle Sampling": ("particle_sampling",),
 }
 PAPER_MS = {
-    "Point Cloud Registration": 3.13, "SOI Extraction": 6.94, "Down-sampling": 7.05,
-    "Outlier Removal": 8.75, "Ball Pivoting": 15.65, "Particle Sampling": 6.08,
+    "Point Cloud Registration": 3.13,
+    "SOI Extraction": 6.94,
+    "Down-sampling": 7.05,
+    "Outlier Removal": 8.75,
+    "Ball Pivoting": 15.65,
+    "Particle Sampling": 6.08,
 }
 
 
@@ -162,8 +166,15 @@ class PerceptionConfig:
         for name in ("icp_iterations", "cleanup_rounds"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PerceptionConfig.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("voxel_size", "handle_radius", "sor_std_ratio", "normal_radius", "icp_voxel",
-                     "icp_max_correction", "lps_cell"):
+        for name in (
+            "voxel_size",
+            "handle_radius",
+            "sor_std_ratio",
+            "normal_radius",
+            "icp_voxel",
+            "icp_max_correction",
+            "lps_cell",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PerceptionConfig.{name} must be positive, got {getattr(self, name)}")
         if not self.icp_max_distance >= 0:
@@ -200,8 +211,10 @@ def _flat_boxes(value, name: str) -> tuple:
     if len(items) == 4:
         items += [1.0, 1.0]
     if len(items) % 6:
-        raise ValueError(f"PerceptionConfig.{name}: want 6 numbers per HSV box (hue_min, hue_max, sat_min, val_min, sat_max, "
-                         f"val_max), got {len(items)}")
+        raise ValueError(
+            f"PerceptionConfig.{name}: want 6 numbers per HSV box (hue_min, hue_max, sat_min, val_min, sat_max, "
+            f"val_max), got {len(items)}"
+        )
     return tuple(float(x) for x in items)
 
 
@@ -253,9 +266,13 @@ def _unpack(view, i):
     if isinstance(view, (tuple, list)) and len(view) == 4 and not hasattr(view, "rgb"):
         return S.check_frame(*view, name=f"view {i}")
     try:
-        return S.check_frame(view.rgb, view.depth, view.K, view.T_world_cam, name=getattr(view, "name", "") or f"view {i}")
+        return S.check_frame(
+            view.rgb, view.depth, view.K, view.T_world_cam, name=getattr(view, "name", "") or f"view {i}"
+        )
     except AttributeError as e:
-        raise PerceptionError(f"view {i}: want a Frame (rgb, depth, K, T_world_cam) or a 4-tuple, got {type(view)}") from e
+        raise PerceptionError(
+            f"view {i}: want a Frame (rgb, depth, K, T_world_cam) or a 4-tuple, got {type(view)}"
+        ) from e
 
 
 def checked_views(views: Sequence) -> tuple[list[tuple], list[str]]:
@@ -300,8 +317,12 @@ def extract_soi(views, config: PerceptionConfig, clock: _Clock | None = None):
     """
     clock = clock or _Clock()
     ranges = soi_ranges(config)
-    icp = dict(icp_max_distance=config.icp_max_distance, icp_iterations=config.icp_iterations,
-               icp_max_correction=config.icp_max_correction, icp_voxel=config.icp_voxel)
+    icp = dict(
+        icp_max_distance=config.icp_max_distance,
+        icp_iterations=config.icp_iterations,
+        icp_max_correction=config.icp_max_correction,
+        icp_voxel=config.icp_voxel,
+    )
     if config.filter_in_image:
         masks = [S.hsv_masks(v[0], ranges, config.handle_boxes) for v in views]
         clock.lap("soi_extraction")
@@ -340,7 +361,9 @@ def _handles(handle_points, config, grippers, notes, clock):
     return handles
 
 
-def global_particle_sampling(views: Sequence, config: PerceptionConfig = PerceptionConfig(), grippers=None) -> Perception:
+def global_particle_sampling(
+    views: Sequence, config: PerceptionConfig = PerceptionConfig(), grippers=None
+) -> Perception:
     """SOI particles from multi-view RGB-D (the paper's Algorithm 1); see the module docstring.
 
     Args:
@@ -370,8 +393,9 @@ def global_particle_sampling(views: Sequence, config: PerceptionConfig = Percept
         raise PerceptionError(
             f"too few SOI points for ball pivoting: {len(pts)} after outlier removal, at least {config.min_points}"
         )
-    normals = S.estimate_normals(pts, config.normal_radius * config.voxel_size, config.normal_max_nn,
-                                 viewpoints=camera_centres(views))
+    normals = S.estimate_normals(
+        pts, config.normal_radius * config.voxel_size, config.normal_max_nn, viewpoints=camera_centres(views)
+    )
     clock.lap("normals")
     spacing = S.mean_spacing(pts)
     empty_v, empty_t = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
@@ -400,6 +424,15 @@ def paper_rows(timings: dict) -> dict:
 
 
 __all__ = [
-    "PAPER_MS", "PAPER_ROWS", "Perception", "PerceptionConfig", "as_views", "camera_centres", "checked_views",
-    "extract_soi", "global_particle_sampling", "paper_rows", "soi_ranges",
+    "PAPER_MS",
+    "PAPER_ROWS",
+    "Perception",
+    "PerceptionConfig",
+    "as_views",
+    "camera_centres",
+    "checked_views",
+    "extract_soi",
+    "global_particle_sampling",
+    "paper_rows",
+    "soi_ranges",
 ]

@@ -109,7 +109,7 @@ def local_particle_sampling(views, config: PerceptionConfig = PerceptionConfig()
     for (v, t), k in zip(hulls, counts[: len(hulls)]):
         if k:
             out.append(S.sample_triangles(v, t, int(k), rng))
-    for p, k in zip(loose, counts[len(hulls):]):
+    for p, k in zip(loose, counts[len(hulls) :]):
         if k:
             out.append(p[rng.choice(len(p), int(k), replace=len(p) < k)])
     particles = np.concatenate(out)
@@ -117,8 +117,9 @@ def local_particle_sampling(views, config: PerceptionConfig = PerceptionConfig()
     handles = G._handles(np.concatenate(handle_pts), config, grippers, notes, clock)
     arm = S.handle_arms(particles, handles, config.handle_radius)
     cloud = np.concatenate(partial)
-    return Perception(particles, handles, arm >= 0, arm, clock.ms, cloud, np.zeros((0, 3)),
-                      np.zeros((0, 3), np.int64), tuple(notes))
+    return Perception(
+        particles, handles, arm >= 0, arm, clock.ms, cloud, np.zeros((0, 3)), np.zeros((0, 3), np.int64), tuple(notes)
+    )
 
 
 __all__ = ["convex_pieces", "local_particle_sampling"]

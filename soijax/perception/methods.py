@@ -53,10 +53,12 @@ def save_frames(path, frames, grippers=None, particles=None) -> Path:
     from soijax.fileio import atomic_write_bytes
 
     views = [(f.rgb, f.depth, f.K, f.T_world_cam) if hasattr(f, "rgb") else tuple(f) for f in frames]
-    arrays = {"rgb": np.stack([np.asarray(v[0], np.uint8) for v in views]),
-              "depth": np.stack([np.asarray(v[1], np.float32) for v in views]),
-              "K": np.stack([np.asarray(v[2], np.float64) for v in views]),
-              "T_world_cam": np.stack([np.asarray(v[3], np.float64) for v in views])}
+    arrays = {
+        "rgb": np.stack([np.asarray(v[0], np.uint8) for v in views]),
+        "depth": np.stack([np.asarray(v[1], np.float32) for v in views]),
+        "K": np.stack([np.asarray(v[2], np.float64) for v in views]),
+        "T_world_cam": np.stack([np.asarray(v[3], np.float64) for v in views]),
+    }
     for name, value in (("grippers", grippers), ("particles", particles)):
         if value is not None:
             arrays[name] = np.asarray(value, np.float64)
@@ -101,15 +103,19 @@ def load_frames(path) -> tuple[list[tuple], dict]:
     except (OSError, EOFError, ValueError) as e:
         with open(path, "rb") as f:
             kind = looks_like(f.read(4096))
-        raise PerceptionError(f"{path} is not a frames .npz ({f'it is {kind}' if kind else type(e).__name__}); "
-                              f"write one with numpy.savez(path, rgb=..., depth=..., K=..., T_world_cam=...) or "
-                              f"`soijax perceive --scene OBJ --save-frames PATH`") from None
+        raise PerceptionError(
+            f"{path} is not a frames .npz ({f'it is {kind}' if kind else type(e).__name__}); "
+            f"write one with numpy.savez(path, rgb=..., depth=..., K=..., T_world_cam=...) or "
+            f"`soijax perceive --scene OBJ --save-frames PATH`"
+        ) from None
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise PerceptionError(f"{path} is one array, not a frames .npz with {', '.join(FRAME_ARRAYS)}")
     missing = [k for k in FRAME_ARRAYS if k not in data.files]
     if missing:
-        raise PerceptionError(f"{path} lacks {', '.join(missing)} (a frames .npz holds {', '.join(FRAME_ARRAYS)}; "
-                              f"it holds {', '.join(sorted(data.files)) or 'nothing'})")
+        raise PerceptionError(
+            f"{path} lacks {', '.join(missing)} (a frames .npz holds {', '.join(FRAME_ARRAYS)}; "
+            f"it holds {', '.join(sorted(data.files)) or 'nothing'})"
+        )
     try:
         views = as_views(*(data[k] for k in FRAME_ARRAYS))
         checked_views(views)  # every view's dtype, shapes and calibration, named by view

@@ -140,8 +140,9 @@ def _hausdorff(a: np.ndarray, b: np.ndarray) -> float:
     return float(max(d.min(axis=1).max(), d.min(axis=0).max()))
 
 
-def check_observation(points, n_particles: int, reference: Optional[np.ndarray] = None,
-                      max_jump: float = np.inf) -> str:
+def check_observation(
+    points, n_particles: int, reference: Optional[np.ndarray] = None, max_jump: float = np.inf
+) -> str:
     """Why ``points`` cannot be planned on, or ``""`` when it can.
 
     ``points``: what an observer returned; it must be ``(n_particles, 3)`` and finite, and
@@ -160,8 +161,10 @@ def check_observation(points, n_particles: int, reference: Optional[np.ndarray] 
     if reference is not None:
         jump = _hausdorff(p.astype(np.float64), np.asarray(reference, np.float64))
         if jump > max_jump:
-            return (f"perceived points {100 * jump:.1f} cm (Hausdorff) from where the loop was believed to be, more "
-                    f"than {100 * max_jump:.1f} cm (SOI hidden?)")
+            return (
+                f"perceived points {100 * jump:.1f} cm (Hausdorff) from where the loop was believed to be, more "
+                f"than {100 * max_jump:.1f} cm (SOI hidden?)"
+            )
     return ""
 
 
@@ -176,8 +179,13 @@ class ObservationGuard:
     observation) are the record.
     """
 
-    def __init__(self, n_particles: int, check: ObservationCheck = ObservationCheck(),
-                 predict: Optional[Callable] = None, eps: float = 0.03):
+    def __init__(
+        self,
+        n_particles: int,
+        check: ObservationCheck = ObservationCheck(),
+        predict: Optional[Callable] = None,
+        eps: float = 0.03,
+    ):
         self.n, self.check, self.predict, self.eps = n_particles, check, predict, float(eps)
         self.last_good: Optional[np.ndarray] = None
         self.belief: Optional[np.ndarray] = None  # what the planner is given: an observation or a prediction
@@ -224,8 +232,11 @@ class ObservationGuard:
 
     def hold(self) -> bool:
         """Whether this control step must execute the zero action without planning."""
-        return self.belief is None or self.in_a_row > 0 and (self.predict is None or
-                                                             self.in_a_row >= self.check.hold_after)
+        return (
+            self.belief is None
+            or self.in_a_row > 0
+            and (self.predict is None or self.in_a_row >= self.check.hold_after)
+        )
 
     def executed(self, state, action) -> None:
         """Record the step's planner ``state`` and executed ``action`` (zero when held)."""

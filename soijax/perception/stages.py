@@ -254,7 +254,10 @@ def register(
             if len(pts[i]) < 10 or len(target) < 10:
                 continue
             res = reg.registration_icp(
-                thin(pts[i]), thin(target), icp_max_distance, np.eye(4),
+                thin(pts[i]),
+                thin(target),
+                icp_max_distance,
+                np.eye(4),
                 reg.TransformationEstimationPointToPoint(),
                 reg.ICPConvergenceCriteria(max_iteration=int(icp_iterations)),
             )
@@ -265,9 +268,7 @@ def register(
                 Ts[i] = D @ Ts[i]
     if not pts:
         raise PerceptionError("no camera views given")
-    return Registered(
-        np.concatenate(pts), np.concatenate(cols), np.concatenate(vid), np.stack(Ts)
-    )
+    return Registered(np.concatenate(pts), np.concatenate(cols), np.concatenate(vid), np.stack(Ts))
 
 
 # ----------------------------------------------------------------- point-cloud stages
@@ -526,8 +527,28 @@ def handle_arms(particles, handles, radius: float) -> np.ndarray:
 
 
 __all__ = [
-    "HSVRange", "PerceptionError", "Registered", "backproject_pixels", "ball_pivoting", "check_frame",
-    "check_mesh", "check_points", "clean_mesh", "estimate_normals", "farthest_point_sampling", "handle_arms",
-    "hsv_mask", "hsv_masks", "is_manifold", "locate_handles", "mean_spacing", "register", "remove_outliers", "sample_mesh",
-    "sample_triangles", "triangle_areas", "two_clusters", "voxel_downsample",
+    "HSVRange",
+    "PerceptionError",
+    "Registered",
+    "backproject_pixels",
+    "ball_pivoting",
+    "check_frame",
+    "check_mesh",
+    "check_points",
+    "clean_mesh",
+    "estimate_normals",
+    "farthest_point_sampling",
+    "handle_arms",
+    "hsv_mask",
+    "hsv_masks",
+    "is_manifold",
+    "locate_handles",
+    "mean_spacing",
+    "register",
+    "remove_outliers",
+    "sample_mesh",
+    "sample_triangles",
+    "triangle_areas",
+    "two_clusters",
+    "voxel_downsample",
 ]

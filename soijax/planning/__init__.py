@@ -12,8 +12,14 @@ from soijax.planning.mpc import (
 )
 
 __all__ = [
-    "PlanResult", "PlannerConfig", "feasible_actions", "plan", "shift", "squash",
-    "trajectory_cost", "unsquash",
+    "PlanResult",
+    "PlannerConfig",
+    "feasible_actions",
+    "plan",
+    "shift",
+    "squash",
+    "trajectory_cost",
+    "unsquash",
 ]
 from soijax.costs import CostConfig  # noqa: E402  (the one cost definition, shared with training)
 from soijax.planning.closed_loop import Controller, EpisodeLog, StepView, particle_cost, run_closed_loop  # noqa: E402

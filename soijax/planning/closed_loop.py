@@ -83,15 +83,19 @@ def check_inputs(state: model_lib.DynState, target, history: int, batch: bool = 
     stays as it is. ``batch``: every input has a leading scene axis.
     """
     lead, extra = ("B, ", 1) if batch else ("", 0)
-    for name, x, tail in (("state.particles", state.particles, f"{history}, n, 3"),
-                          ("state.grippers", state.grippers, "2, 4"), ("target", target, "n, 3")):
+    for name, x, tail in (
+        ("state.particles", state.particles, f"{history}, n, 3"),
+        ("state.grippers", state.grippers, "2, 4"),
+        ("target", target, "n, 3"),
+    ):
         shape = getattr(x, "shape", None)
         if shape is None:
             raise ValueError(f"{name} must be an array ({lead}{tail}), got {type(x).__name__}")
         want = (history, None, 3) if name == "state.particles" else (2, 4) if name == "state.grippers" else (None, 3)
         if len(shape) != len(want) + extra or any(w is not None and s != w for s, w in zip(shape[extra:], want)):
-            raise ValueError(f"{name} must be ({lead}{tail}) (the model's history is {history}), got shape "
-                             f"{tuple(shape)}")
+            raise ValueError(
+                f"{name} must be ({lead}{tail}) (the model's history is {history}), got shape {tuple(shape)}"
+            )
         if isinstance(x, np.ndarray) and not np.all(np.isfinite(x)):
             raise ValueError(f"{name} holds NaN or infinite values; the planner needs finite particles and poses")
 
@@ -136,16 +140,27 @@ class Controller:
         def _solve(params, obs, grippers, target, key, warm):
             self.traces += 1  # runs only while tracing
             dynamics = lambda s, a: model.step(params, s, a)  # noqa: E731
-            return plan(dynamics, stage_cost, model.state(obs), grippers, model.target_points(target), key,
-                        planner, bounds, warm)
+            return plan(
+                dynamics,
+                stage_cost,
+                model.state(obs),
+                grippers,
+                model.target_points(target),
+                key,
+                planner,
+                bounds,
+                warm,
+            )
 
         self._solve = jax.jit(_solve)
         # many independent scenes at once (experiments, benchmarks): vmap over scenes
         if scene_batch is None:
             batched = jax.vmap(_solve, in_axes=(None, 0, 0, 0, 0, 0))
         else:
+
             def batched(params, *scenes):
                 return jax.lax.map(lambda scene: _solve(params, *scene), scenes, batch_size=scene_batch)
+
         self._batched = jax.jit(batched)
 
     @property
@@ -265,9 +280,12 @@ def observation_guard(controller, n_particles: int, check=None, predict=None):
     :func:`model_predictor`, for several scenes), the controller's step bound as the unit."""
     from soijax.perception.observe import ObservationCheck, ObservationGuard
 
-    return ObservationGuard(n_particles, check or ObservationCheck(),
-                            model_predictor(controller) if predict is None else predict,
-                            getattr(controller, "bounds", cons.Bounds()).eps)
+    return ObservationGuard(
+        n_particles,
+        check or ObservationCheck(),
+        model_predictor(controller) if predict is None else predict,
+        getattr(controller, "bounds", cons.Bounds()).eps,
+    )
 
 
 def planner_frames(hist: list, h: int) -> np.ndarray:
@@ -414,12 +432,34 @@ def run_closed_loop(
         held.append(hold)
         if on_step is not None:
             shown = standstill(controller.horizon, grips[-2]) if hold else res
-            on_step(StepView(k, truth[-2], obs[-2], grips[-2], state, shown, solve_ms[-1], truth[-1], obs[-1],
-                             grips[-1], np.asarray(target)))
+            on_step(
+                StepView(
+                    k,
+                    truth[-2],
+                    obs[-2],
+                    grips[-2],
+                    state,
+                    shown,
+                    solve_ms[-1],
+                    truth[-1],
+                    obs[-1],
+                    grips[-1],
+                    np.asarray(target),
+                )
+            )
     distance = np.array([costs.hybrid_metric(p, target) for p in truth])
     ok = np.ones(steps + 1, bool) if guard is None else np.array(guard.ok)
     reasons = () if guard is None else tuple(guard.reasons)  # nothing checked: the simulator's particles
     return EpisodeLog(
-        np.stack(truth), np.stack(grips), np.stack(actions), distance, np.array(plan_cost), np.array(solve_ms),
-        np.array(resid), np.stack(obs), ok, reasons, np.array(held, bool),
+        np.stack(truth),
+        np.stack(grips),
+        np.stack(actions),
+        distance,
+        np.array(plan_cost),
+        np.array(solve_ms),
+        np.array(resid),
+        np.stack(obs),
+        ok,
+        reasons,
+        np.array(held, bool),
     )

@@ -57,8 +57,9 @@ def scale_by_backtracking(
             learning_rate=jnp.array(1.0, dtype),
             value=jnp.array(jnp.inf, dtype),
             grad=optax.tree.zeros_like(params),
-            info=BacktrackingLinesearchInfo(num_linesearch_steps=jnp.asarray(0),
-                                            decrease_error=jnp.array(jnp.inf, dtype)),
+            info=BacktrackingLinesearchInfo(
+                num_linesearch_steps=jnp.asarray(0), decrease_error=jnp.array(jnp.inf, dtype)
+            ),
         )
 
     def update_fn(updates, state, params, *, value, grad, value_fn: Callable, **extra_args):
@@ -88,11 +89,14 @@ def scale_by_backtracking(
             return lr, v.astype(new_value.dtype), res, e.astype(err.dtype), it + 1
 
         lr, new_value, residuals, err, it = jax.lax.while_loop(
-            cond, body, (lr, new_value, residuals, err, jnp.asarray(1)))
+            cond, body, (lr, new_value, residuals, err, jnp.asarray(1))
+        )
         (new_grad,) = jax.tree.unflatten(treedef, residuals)(jnp.ones_like(new_value))
         new_lr = jnp.where(jnp.isinf(err), 0.0, lr).astype(lr.dtype)
         new_state = ScaleByBacktrackingLinesearchState(
-            learning_rate=new_lr, value=new_value, grad=new_grad,
+            learning_rate=new_lr,
+            value=new_value,
+            grad=new_grad,
             info=BacktrackingLinesearchInfo(num_linesearch_steps=it, decrease_error=err),
         )
         return optax.tree.scale(new_lr, updates), optax.tree.cast_like(new_state, other_tree=state)
@@ -132,8 +136,9 @@ def scale_by_parallel_backtracking(
     if not 0 < decrease_factor < 1:
         raise ValueError(f"decrease_factor must lie in (0, 1), got {decrease_factor}")
 
-    init_fn = scale_by_backtracking(trials - 1, slope_rtol, decrease_factor, increase_factor,
-                                    max_learning_rate, atol, rtol).init
+    init_fn = scale_by_backtracking(
+        trials - 1, slope_rtol, decrease_factor, increase_factor, max_learning_rate, atol, rtol
+    ).init
 
     def update_fn(updates, state, params, *, value, grad, value_fn: Callable, **extra_args):
         if extra_args:
@@ -158,7 +163,9 @@ def scale_by_parallel_backtracking(
         (new_grad,) = jax.tree.unflatten(treedef[0], [r[k] for r in residuals])(jnp.ones_like(new_value))
         new_lr = jnp.where(jnp.isinf(err), 0.0, lr).astype(dtype)
         new_state = ScaleByBacktrackingLinesearchState(
-            learning_rate=new_lr, value=new_value, grad=new_grad,
+            learning_rate=new_lr,
+            value=new_value,
+            grad=new_grad,
             info=BacktrackingLinesearchInfo(num_linesearch_steps=k + 1, decrease_error=err),
         )
         return optax.tree.scale(new_lr, updates), optax.tree.cast_like(new_state, other_tree=state)

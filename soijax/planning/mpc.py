@@ -90,11 +90,14 @@ class PlannerConfig:
         if self.optimizer not in ("optax", "jaxopt"):
             raise ValueError(f"PlannerConfig.optimizer must be 'optax' or 'jaxopt', got {self.optimizer!r}")
         if self.linesearch not in LINESEARCHES:
-            raise ValueError(f"PlannerConfig.linesearch must be one of {', '.join(LINESEARCHES)}, "
-                             f"got {self.linesearch!r}")
+            raise ValueError(
+                f"PlannerConfig.linesearch must be one of {', '.join(LINESEARCHES)}, got {self.linesearch!r}"
+            )
         if self.optimizer == "jaxopt" and self.linesearch == "parallel":
-            raise ValueError("PlannerConfig.linesearch='parallel' is optax's only; with optimizer='jaxopt' "
-                             "use 'backtracking', 'zoom' or 'none'")
+            raise ValueError(
+                "PlannerConfig.linesearch='parallel' is optax's only; with optimizer='jaxopt' "
+                "use 'backtracking', 'zoom' or 'none'"
+            )
         for name in ("horizon", "samples", "memory"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -214,8 +217,9 @@ def _refine_jaxopt(objective, u0, config: PlannerConfig):
         warnings.simplefilter("ignore", DeprecationWarning)
         import jaxopt
 
-    kwargs = dict(fun=objective, maxiter=config.lbfgs_steps, history_size=config.memory, tol=config.tol,
-                  implicit_diff=False)
+    kwargs = dict(
+        fun=objective, maxiter=config.lbfgs_steps, history_size=config.memory, tol=config.tol, implicit_diff=False
+    )
     if config.linesearch == "none":
         kwargs["stepsize"] = config.learning_rate
     else:
@@ -224,7 +228,11 @@ def _refine_jaxopt(objective, u0, config: PlannerConfig):
     v, g = jax.value_and_grad(objective)(u)
     v0, g0 = jax.value_and_grad(objective)(u0)
     better = jnp.isfinite(v) & (v <= v0)
-    return jnp.where(better, u, u0), jnp.where(better, v, v0), jnp.where(better, optax.tree.norm(g), optax.tree.norm(g0))
+    return (
+        jnp.where(better, u, u0),
+        jnp.where(better, v, v0),
+        jnp.where(better, optax.tree.norm(g), optax.tree.norm(g0)),
+    )
 
 
 def _refine(objective, u0, config: PlannerConfig):
@@ -254,8 +262,7 @@ def _refine(objective, u0, config: PlannerConfig):
         return u, state, best_u, best_v, best_g
 
     init = (u0, opt.init(u0), u0, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(jnp.inf, u0.dtype))
-    u, state, best_u, best_v, best_g = jax.lax.fori_loop(0, config.lbfgs_steps, body, init,
-                                                         unroll=config.unroll_lbfgs)
+    u, state, best_u, best_v, best_g = jax.lax.fori_loop(0, config.lbfgs_steps, body, init, unroll=config.unroll_lbfgs)
     # the last iterate has not been evaluated yet
     v, g = jax.value_and_grad(objective)(u)
     better = v < best_v

@@ -16,7 +16,8 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from soijax import distributed as dist
 from soijax.dynamics import model as model_lib
@@ -34,8 +35,7 @@ class ShardedController:
       mesh: a 1-D mesh with axis ``axis`` (:func:`soijax.distributed.make_mesh`).
     """
 
-    def __init__(self, controller: Controller, devices: int = 0, mesh: Optional[Mesh] = None,
-                 axis: str = dist.AXIS):
+    def __init__(self, controller: Controller, devices: int = 0, mesh: Optional[Mesh] = None, axis: str = dist.AXIS):
         self.controller = controller
         self.mesh = mesh if mesh is not None else dist.make_mesh(devices)
         self.axis = axis
@@ -46,15 +46,17 @@ class ShardedController:
             return controller.solve_batch(states, targets, keys, warm)
 
         spec = P(axis)
-        self._solve = jax.jit(jax.shard_map(local, mesh=self.mesh, in_specs=(spec, spec, spec, spec),
-                                            out_specs=spec, check_vma=False))
+        self._solve = jax.jit(
+            jax.shard_map(local, mesh=self.mesh, in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
+        )
 
     @property
     def n_devices(self) -> int:
         return self.mesh.size
 
-    def solve_batch(self, states: model_lib.DynState, targets: jax.Array, keys: jax.Array,
-                    warm: Optional[jax.Array] = None) -> PlanResult:
+    def solve_batch(
+        self, states: model_lib.DynState, targets: jax.Array, keys: jax.Array, warm: Optional[jax.Array] = None
+    ) -> PlanResult:
         """Solve ``B`` independent scenes; same arguments and result as :meth:`Controller.solve_batch`.
 
         The result's arrays are split over the mesh along the scene axis (``B`` rows; in

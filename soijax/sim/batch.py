@@ -208,7 +208,10 @@ class MjxBatch:
     """
 
     def __init__(
-        self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams(), size: int = 1,
+        self,
+        loop: LoopParams = LoopParams(),
+        sim: SimParams = SimParams(),
+        size: int = 1,
         vmap_width: Optional[int] = None,
     ):
         size = _check_size(size)

@@ -92,9 +92,7 @@ def _probe_gl(backend: str, timeout: float = 120.0) -> bool:
     attempt would leave PyOpenGL bound to the wrong platform in this process)."""
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     try:
-        r = subprocess.run(
-            [sys.executable, "-c", _PROBE, backend], env=env, capture_output=True, timeout=timeout
-        )
+        r = subprocess.run([sys.executable, "-c", _PROBE, backend], env=env, capture_output=True, timeout=timeout)
     except (OSError, subprocess.TimeoutExpired):
         return False
     return r.returncode == 0
@@ -208,11 +206,15 @@ class CameraConfig:
         if not self.noise_a >= 0:
             raise ValueError(f"CameraConfig.noise_a must be >= 0, got {self.noise_a}")
         if not 0 <= self.min_depth < self.max_depth:
-            raise ValueError(f"CameraConfig.min_depth and max_depth need 0 <= min_depth < max_depth, got "
-                             f"{self.min_depth}, {self.max_depth}")
+            raise ValueError(
+                f"CameraConfig.min_depth and max_depth need 0 <= min_depth < max_depth, got "
+                f"{self.min_depth}, {self.max_depth}"
+            )
         if not self.distance > 0 or len(self.target) != 3 or not self.azimuths:
-            raise ValueError(f"CameraConfig needs distance > 0, a 3-vector target and at least one azimuth, got "
-                             f"distance={self.distance}, target={self.target}, azimuths={self.azimuths}")
+            raise ValueError(
+                f"CameraConfig needs distance > 0, a 3-vector target and at least one azimuth, got "
+                f"distance={self.distance}, target={self.target}, azimuths={self.azimuths}"
+            )
 
     @property
     def fovx(self) -> float:
@@ -309,9 +311,7 @@ def add_cameras(mj_model_xml: str, rig: Sequence[Camera]) -> str:
             f'<camera name="{c.name}" mode="fixed" pos="{fmt_mjcf(c.T_world_cam[:3, 3])}" '
             f'xyaxes="{fmt_mjcf(R[:, 0])} {fmt_mjcf(-R[:, 1])}" fovy="{_fovy_of(c):.12g}"/>'
         )
-    xml, n = re.subn(
-        r"(<worldbody[^>]*>)", lambda m: m.group(1) + "\n    " + "".join(cams), mj_model_xml, count=1
-    )
+    xml, n = re.subn(r"(<worldbody[^>]*>)", lambda m: m.group(1) + "\n    " + "".join(cams), mj_model_xml, count=1)
     if n != 1:
         raise ValueError("no <worldbody> in the MJCF text")
     w = max((c.width for c in rig), default=0)
@@ -491,14 +491,10 @@ def apply_depth_noise(
     return np.where(valid & (noisy > 0), noisy, np.float32(0)).astype(np.float32)
 
 
-def add_noise(
-    frames: Sequence[Frame], key_or_seed=None, config: CameraConfig = CameraConfig()
-) -> list[Frame]:
+def add_noise(frames: Sequence[Frame], key_or_seed=None, config: CameraConfig = CameraConfig()) -> list[Frame]:
     """``frames`` with noisy depth, view ``i`` on sub-stream ``i`` of ``key_or_seed``."""
     key = config.seed if key_or_seed is None else key_or_seed
-    return [
-        f._replace(depth=apply_depth_noise(f.depth, key, config, stream=(i,))) for i, f in enumerate(frames)
-    ]
+    return [f._replace(depth=apply_depth_noise(f.depth, key, config, stream=(i,))) for i, f in enumerate(frames)]
 
 
 def render_plant(plant, rig: Sequence[Camera], renderer=None) -> list[Frame]:
@@ -568,7 +564,22 @@ def point_cloud(frame: Frame, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
 
 
 __all__ = [
-    "Camera", "CameraConfig", "Frame", "add_cameras", "add_noise", "apply_depth_noise", "backproject",
-    "camera_rig", "close_renderers", "ensure_gl", "get_renderer", "intrinsics", "look_at", "point_cloud",
-    "project", "render", "render_plant", "render_state",
+    "Camera",
+    "CameraConfig",
+    "Frame",
+    "add_cameras",
+    "add_noise",
+    "apply_depth_noise",
+    "backproject",
+    "camera_rig",
+    "close_renderers",
+    "ensure_gl",
+    "get_renderer",
+    "intrinsics",
+    "look_at",
+    "point_cloud",
+    "project",
+    "render",
+    "render_plant",
+    "render_state",
 ]

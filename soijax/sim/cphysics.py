@@ -113,6 +113,12 @@ def rest_mjx_data(loop: LoopParams = LoopParams(), sim: SimParams = SimParams(),
 
 
 __all__ = [
-    "drive", "gripper_pose", "load_state", "rest_mjx_data", "rest_state", "state_data", "step_frames",
+    "drive",
+    "gripper_pose",
+    "load_state",
+    "rest_mjx_data",
+    "rest_state",
+    "state_data",
+    "step_frames",
     "step_reference",
 ]

@@ -225,9 +225,7 @@ def rest_vertices(loop: LoopParams) -> np.ndarray:
     """
     n = loop.n_links
     theta = 2 * np.pi * (np.arange(n) - 0.5) / n
-    return np.stack(
-        [loop.radius * np.cos(theta), loop.radius * np.sin(theta), np.full(n, loop.height)], axis=1
-    )
+    return np.stack([loop.radius * np.cos(theta), loop.radius * np.sin(theta), np.full(n, loop.height)], axis=1)
 
 
 def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) -> str:
@@ -247,10 +245,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
             f'mass="{link_mass:.9g}" material="rim"/>'
         )
 
-    joint = (
-        f'<joint type="ball" stiffness="{loop.bend_stiffness:.9g}" damping="{loop.damping:.9g}" '
-        'armature="1e-5"/>'
-    )
+    joint = f'<joint type="ball" stiffness="{loop.bend_stiffness:.9g}" damping="{loop.damping:.9g}" armature="1e-5"/>'
 
     def body(name, pos_w, rot_w, parent_pos, parent_rot, inner, extra=""):
         rel_p = parent_rot.T @ (pos_w - parent_pos)
@@ -278,7 +273,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
         fwd = [(h + 1 + j) % n for j in range(q)]
         bwd = [(h - 1 - j) % n for j in range(q - 1)]
         inner = (
-            '<freejoint/>'
+            "<freejoint/>"
             + geom(-link_len / 2, link_len / 2).replace('material="rim"', 'material="handle"')
             + chain(fwd, True, pos, rot)
             + chain(bwd, False, pos, rot)
@@ -300,9 +295,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
             f'solref="{sim.closing_solref:.9g} 1"/>'
         )
     for k, h in enumerate(handles):
-        eqs.append(
-            f'<weld name="hold{k}" body1="grip{k}" body2="link{h}" solref="{sim.weld_solref:.9g} 1"/>'
-        )
+        eqs.append(f'<weld name="hold{k}" body1="grip{k}" body2="link{h}" solref="{sim.weld_solref:.9g} 1"/>')
 
     return f"""<mujoco model="soi_loop">
   <option timestep="{sim.timestep:.9g}" integrator="implicitfast" solver="Newton"

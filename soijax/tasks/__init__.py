@@ -5,7 +5,21 @@ from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig, DemoResult, rollo
 from soijax.tasks.trials import Task, Trial, carry, draw_trial, shape_error, task_names
 
 __all__ = [
-    "DEMO_CHECKPOINT", "DemoConfig", "DemoResult", "EvaluateConfig", "EvaluateResult", "Task", "Trial", "carry",
-    "draw_trial", "evaluate", "read_log", "rollout_target", "run_demo", "shape_error", "squeeze_and_turn",
-    "summarize", "task_names",
+    "DEMO_CHECKPOINT",
+    "DemoConfig",
+    "DemoResult",
+    "EvaluateConfig",
+    "EvaluateResult",
+    "Task",
+    "Trial",
+    "carry",
+    "draw_trial",
+    "evaluate",
+    "read_log",
+    "rollout_target",
+    "run_demo",
+    "shape_error",
+    "squeeze_and_turn",
+    "summarize",
+    "task_names",
 ]

@@ -186,8 +186,10 @@ def default_model(obj: str, size: str = "auto", kind: str = "gnn") -> Path:
     if kind != "gnn":
         path = MODELS / f"{obj}-{kind}.msgpack"
         if not path.exists():
-            raise FileNotFoundError(f"no {kind} model is shipped for {obj!r} ({path}); fit one with "
-                                    f"`soijax fit DATASET --fit.kind {kind} --out PATH` and pass --eval.model PATH")
+            raise FileNotFoundError(
+                f"no {kind} model is shipped for {obj!r} ({path}); fit one with "
+                f"`soijax fit DATASET --fit.kind {kind} --out PATH` and pass --eval.model PATH"
+            )
         return path
     if size == "auto":
         size = "paper" if on_accelerator() else "small"
@@ -195,8 +197,10 @@ def default_model(obj: str, size: str = "auto", kind: str = "gnn") -> Path:
         raise ValueError(f"model size must be paper, small or auto, got {size!r}")
     path = MODELS / f"{obj}-{size}.msgpack"
     if not path.exists():
-        raise FileNotFoundError(f"no {size} model is shipped for {obj!r} ({path}); pass --eval.model PATH, or make "
-                                f"one with experiments/make_models.sh")
+        raise FileNotFoundError(
+            f"no {size} model is shipped for {obj!r} ({path}); pass --eval.model PATH, or make "
+            f"one with experiments/make_models.sh"
+        )
     return path
 
 
@@ -206,14 +210,18 @@ def check_scene(ckpt, obj: str, path) -> None:
 
     scene = ckpt.scene
     if scene is None:
-        raise ValueError(f"{path} records no scene, so it cannot be checked against {obj!r}; retrain it with "
-                         f"`soijax train` (which records the dataset's scene)")
+        raise ValueError(
+            f"{path} records no scene, so it cannot be checked against {obj!r}; retrain it with "
+            f"`soijax train` (which records the dataset's scene)"
+        )
     p = preset(obj)
     trained_on = scene.object or "a custom loop"
     if (scene.object and scene.object != p.name) or scene.loop != p.loop or scene.sim != p.sim:
-        raise ValueError(f"{path} was trained on {trained_on} ({scene.loop.n_links} links, radius "
-                         f"{scene.loop.radius} m), not on the {p.name} ({p.loop.n_links} links, radius "
-                         f"{p.loop.radius} m): a model only knows the object it learned; pass the {p.name}'s model")
+        raise ValueError(
+            f"{path} was trained on {trained_on} ({scene.loop.n_links} links, radius "
+            f"{scene.loop.radius} m), not on the {p.name} ({p.loop.n_links} links, radius "
+            f"{p.loop.radius} m): a model only knows the object it learned; pass the {p.name}'s model"
+        )
     if scene.bounds != p.bounds:
         raise ValueError(f"{path} was trained with bounds {scene.bounds}, the {p.name} preset has {p.bounds}")
 
@@ -249,8 +257,10 @@ def read_log(path) -> Dict:
             raise ValueError(f"{path}: line {k + 1} is not JSON; the log is damaged (move it away to start over)")
         kind = rec.get("kind") if isinstance(rec, dict) else None
         if not isinstance(kind, str) or (kind == "trial" and not isinstance(rec.get("index"), int)):
-            raise ValueError(f"{path}: line {k + 1} is not a record of an evaluation log (a JSON object with a "
-                             f"\"kind\"); pass another --eval.out, or move the file away to start over")
+            raise ValueError(
+                f"{path}: line {k + 1} is not a record of an evaluation log (a JSON object with a "
+                f'"kind"); pass another --eval.out, or move the file away to start over'
+            )
         if kind == "header":
             out["header"] = rec
         elif kind == "run":
@@ -295,8 +305,17 @@ def _round(a, digits: int = 7):
     return np.round(np.asarray(a, np.float64), digits).tolist()
 
 
-def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grippers, actions, solve_ms,
-                 residual, batch: int, perception: Optional[dict] = None) -> dict:
+def trial_record(
+    trial: trials_lib.Trial,
+    task: trials_lib.Task,
+    particles,
+    grippers,
+    actions,
+    solve_ms,
+    residual,
+    batch: int,
+    perception: Optional[dict] = None,
+) -> dict:
     """The log line of one finished trial.
 
     ``particles`` (S+1, n, 3) and ``grippers`` (S+1, 2, 4) are the simulator's, before each
@@ -310,30 +329,48 @@ def trial_record(trial: trials_lib.Trial, task: trials_lib.Task, particles, grip
     """
     dist = np.array([hybrid_metric(p, trial.target_particles) for p in particles])
     rec = {
-        "kind": "trial", "index": trial.index, "key": trial.key, "task": trial.task, "object": trial.object,
-        "start_category": trial.start_category, "target_category": trial.target_category, "draws": trial.draws,
-        "initial_cm": 100 * float(dist[0]), "final_cm": 100 * float(dist[-1]),
-        "ratio": float(dist[-1] / dist[0]), "success": bool(dist[-1] < task.threshold),
+        "kind": "trial",
+        "index": trial.index,
+        "key": trial.key,
+        "task": trial.task,
+        "object": trial.object,
+        "start_category": trial.start_category,
+        "target_category": trial.target_category,
+        "draws": trial.draws,
+        "initial_cm": 100 * float(dist[0]),
+        "final_cm": 100 * float(dist[-1]),
+        "ratio": float(dist[-1] / dist[0]),
+        "success": bool(dist[-1] < task.threshold),
         "distance_cm": _round(100 * dist, 4),
     }
     if task.kind == "preserve":
-        shape = np.array([trials_lib.shape_error(p, g, trial.start_particles, trial.start_grippers)
-                          for p, g in zip(particles, grippers)])
+        shape = np.array(
+            [
+                trials_lib.shape_error(p, g, trial.start_particles, trial.start_grippers)
+                for p, g in zip(particles, grippers)
+            ]
+        )
         rec["shape_error_cm"] = _round(100 * shape, 4)
         rec["mean_shape_error_cm"] = 100 * float(shape[1:].mean())
         rec["error_cm"] = rec["mean_shape_error_cm"]
     else:
         rec["error_cm"] = rec["final_cm"]
-    rec.update({
-        "actions": _round(actions, 9),
-        # the executed float32 actions bit for bit: two runs of one command compare on this
-        "actions_sha256": hashlib.sha256(np.ascontiguousarray(actions, np.float32).tobytes()).hexdigest(),
-        "solve_ms": _round(solve_ms, 3), "batch": int(batch),
-        "closing_gap_mm": 1e3 * float(np.max(residual)),
-        "start": _round(trial.start_particles, 5), "target": _round(trial.target_particles, 5),
-        "final": _round(particles[-1], 5), "start_grippers": _round(trial.start_grippers, 6),
-        "target_grippers": _round(trial.target_grippers, 6), "final_grippers": _round(grippers[-1], 6),
-    })
+    rec.update(
+        {
+            "actions": _round(actions, 9),
+            # the executed float32 actions bit for bit: two runs of one command compare on this
+            "actions_sha256": hashlib.sha256(np.ascontiguousarray(actions, np.float32).tobytes()).hexdigest(),
+            "solve_ms": _round(solve_ms, 3),
+            "batch": int(batch),
+            "closing_gap_mm": 1e3 * float(np.max(residual)),
+            "start": _round(trial.start_particles, 5),
+            "target": _round(trial.target_particles, 5),
+            "final": _round(particles[-1], 5),
+            "start_grippers": _round(trial.start_grippers, 6),
+            "target_grippers": _round(trial.target_grippers, 6),
+            "final_grippers": _round(grippers[-1], 6),
+        }
+    )
     if perception is not None:
         rec.update(perception)
     return rec
@@ -369,9 +406,19 @@ def _scene(state, targets, keys, memory, i):
     return jax.tree.map(lambda x: x[i], (state, targets, keys, memory))
 
 
-def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_particles: int,
-              observers=None, on_step=None, solver: str = "batch", view=None, check=None,
-              perception_log=None):
+def run_chunk(
+    plants,
+    controller,
+    chunk: List[trials_lib.Trial],
+    steps: int,
+    n_particles: int,
+    observers=None,
+    on_step=None,
+    solver: str = "batch",
+    view=None,
+    check=None,
+    perception_log=None,
+):
     """Run the trials of ``chunk`` at once, one batched solve per step.
 
     ``view``: called after each step with the :class:`~soijax.planning.closed_loop.StepView`
@@ -397,7 +444,6 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
     solve_ms (S,), residual (B, S+1)), all from the simulator.
     """
     from soijax.dynamics import model as model_lib
-
     from soijax.planning.closed_loop import model_predictor, observation_guard, planner_frames, stack_memory
 
     b = len(chunk)
@@ -449,7 +495,8 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
             a = np.where(hold[:, None], np.float32(0), a)
             keep = jnp.asarray(hold)
             new_memory = jax.tree.map(
-                lambda new, old: jnp.where(keep.reshape((b,) + (1,) * (new.ndim - 1)), old, new), new_memory, memory)
+                lambda new, old: jnp.where(keep.reshape((b,) + (1,) * (new.ndim - 1)), old, new), new_memory, memory
+            )
         memory = new_memory
         solve_ms.append(1e3 * (time.perf_counter() - t0))
         if guards is not None:
@@ -471,8 +518,19 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
             res0 = first_of(res) if solver == "batch" else outs[0][0]
             if hold[0]:
                 res0 = standstill(controller.horizon, before[2])
-            view(StepView(len(actions) - 1, *before, first_of(state), res0, solve_ms[-1], truth[0], seen[0],
-                          grips[-1][0], np.asarray(chunk[0].target_particles)))
+            view(
+                StepView(
+                    len(actions) - 1,
+                    *before,
+                    first_of(state),
+                    res0,
+                    solve_ms[-1],
+                    truth[0],
+                    seen[0],
+                    grips[-1][0],
+                    np.asarray(chunk[0].target_particles),
+                )
+            )
         if on_step is not None:
             on_step()
     if perception_log is not None:
@@ -481,8 +539,7 @@ def run_chunk(plants, controller, chunk: List[trials_lib.Trial], steps: int, n_p
             ok = guards[i].ok if guards is not None else [True] * (steps + 1)
             reasons = guards[i].reasons if guards is not None else [""] * (steps + 1)
             perception_log.append(perception_record(ok, reasons, held_steps[i]))
-    return (np.stack(parts, 1), np.stack(grips, 1), np.stack(actions, 1), np.array(solve_ms),
-            np.stack(resid, 1))
+    return (np.stack(parts, 1), np.stack(grips, 1), np.stack(actions, 1), np.array(solve_ms), np.stack(resid, 1))
 
 
 def perception_record(ok, reasons, held) -> dict:
@@ -495,9 +552,12 @@ def perception_record(ok, reasons, held) -> dict:
     when the trial's last observation was refused (it ended blind).
     """
     failed = [[t, r] for t, (good, r) in enumerate(zip(ok, reasons)) if not good]
-    return {"perception_failures": len(failed), "perception_failed": failed,
-            "held_steps": [int(t) for t in np.flatnonzero(np.asarray(held, bool))],
-            "perception_recovered": bool(ok[-1]) if len(ok) else True}
+    return {
+        "perception_failures": len(failed),
+        "perception_failed": failed,
+        "held_steps": [int(t) for t in np.flatnonzero(np.asarray(held, bool))],
+        "perception_recovered": bool(ok[-1]) if len(ok) else True,
+    }
 
 
 class EvaluateResult(NamedTuple):
@@ -510,23 +570,42 @@ class EvaluateResult(NamedTuple):
 def _header(config: EvaluateConfig, model_info: dict, scene, planner, cost, batch, backend, solver) -> dict:
     import soijax
 
-    cfg = {"task": config.task, "object": config.object, "trials": config.trials, "steps": config.steps,
-           "threshold": config.threshold, "seed": config.seed, "batch": batch, "backend": backend,
-           "solver": solver, "perception": config.perception, "planner": dataclasses.asdict(planner),
-           "cost": cost.to_dict()}
+    cfg = {
+        "task": config.task,
+        "object": config.object,
+        "trials": config.trials,
+        "steps": config.steps,
+        "threshold": config.threshold,
+        "seed": config.seed,
+        "batch": batch,
+        "backend": backend,
+        "solver": solver,
+        "perception": config.perception,
+        "planner": dataclasses.asdict(planner),
+        "cost": cost.to_dict(),
+    }
     if config.controller != "mpc":  # logs from before other controllers existed stay resumable
         cfg["controller"] = config.controller
     return {
-        "kind": "header", "format": 1, "config": cfg, "model": model_info,
-        "scene": scene.to_dict(), "task_spec": dataclasses.asdict(config.task_spec),
-        "soijax": getattr(soijax, "__version__", "?"), "jax": jax.__version__,
+        "kind": "header",
+        "format": 1,
+        "config": cfg,
+        "model": model_info,
+        "scene": scene.to_dict(),
+        "task_spec": dataclasses.asdict(config.task_spec),
+        "soijax": getattr(soijax, "__version__", "?"),
+        "jax": jax.__version__,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 
 
 def _model_info(path, fitted) -> dict:
-    info = {"path": str(path), "sha256": file_digest(path), "config": dataclasses.asdict(fitted.model.config),
-            "dataset_fingerprint": (fitted.extra or {}).get("dataset_fingerprint")}
+    info = {
+        "path": str(path),
+        "sha256": file_digest(path),
+        "config": dataclasses.asdict(fitted.model.config),
+        "dataset_fingerprint": (fitted.extra or {}).get("dataset_fingerprint"),
+    }
     if fitted.model.kind != "gnn":  # a GNN's header reads as it did before other kinds existed
         info["kind"] = fitted.model.kind
     return info
@@ -558,20 +637,26 @@ def build_controller(config: EvaluateConfig, planner=None, cost=None):
     check_scene(fitted, config.object, path)
     n = fitted.scene.n_particles
     if config.particles and config.particles != n:
-        raise ValueError(f"{path} was fitted on {n} particles a scene, not the {config.particles} asked for "
-                         f"(EvaluateConfig.particles); leave it at 0")
+        raise ValueError(
+            f"{path} was fitted on {n} particles a scene, not the {config.particles} asked for "
+            f"(EvaluateConfig.particles); leave it at 0"
+        )
     cost = cost or config.cost or fitted.cost or CostConfig()
     controller = Controller(fitted.model, fitted.params, planner, obj.bounds, cost)
     return controller, _model_info(path, fitted), fitted.scene, n, planner, cost
 
 
 def _same_run(a: dict, b: dict) -> bool:
-    return (a["config"] == b["config"] and a["model"]["sha256"] == b["model"]["sha256"]
-            and a["model"].get("kind") == b["model"].get("kind"))
+    return (
+        a["config"] == b["config"]
+        and a["model"]["sha256"] == b["model"]["sha256"]
+        and a["model"].get("kind") == b["model"].get("kind")
+    )
 
 
-def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False, echo=print,
-             controller=None, on_episode=None) -> EvaluateResult:
+def evaluate(
+    config: EvaluateConfig, progress: bool = True, fresh: bool = False, echo=print, controller=None, on_episode=None
+) -> EvaluateResult:
     """Run (or resume) the trials of ``config``; return the log's path, summary and records.
 
     ``controller``: a :class:`~soijax.planning.Controller` to reuse across calls (it must be
@@ -608,17 +693,25 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
             raise ValueError(f"{path} holds trials but no header line; move it away to start over")
         _append(path, [header])
     elif not _same_run(log["header"], header):
-        raise ValueError(f"{path} is the log of another run (its configuration or model differs from this one); "
-                         f"pass --fresh to start it over, or another --eval.out")
+        raise ValueError(
+            f"{path} is the log of another run (its configuration or model differs from this one); "
+            f"pass --fresh to start it over, or another --eval.out"
+        )
     done = log["trials"]
-    todo = [k for k in range(0, config.trials, batch)
-            if any(i not in done for i in range(k, min(k + batch, config.trials)))]
+    todo = [
+        k for k in range(0, config.trials, batch) if any(i not in done for i in range(k, min(k + batch, config.trials)))
+    ]
     ran = 0
-    if controller is not None and (getattr(controller, "planner", None) != getattr(built, "planner", None)
-                                   or getattr(controller, "cost", None) != getattr(built, "cost", None)
-                                   or controller.bounds != obj.bounds or type(controller) is not type(built)):
-        raise ValueError("the controller passed to evaluate plans with other settings than the run's (planner, cost "
-                         "or bounds); build it from the same EvaluateConfig, or pass none")
+    if controller is not None and (
+        getattr(controller, "planner", None) != getattr(built, "planner", None)
+        or getattr(controller, "cost", None) != getattr(built, "cost", None)
+        or controller.bounds != obj.bounds
+        or type(controller) is not type(built)
+    ):
+        raise ValueError(
+            "the controller passed to evaluate plans with other settings than the run's (planner, cost "
+            "or bounds); build it from the same EvaluateConfig, or pass none"
+        )
     if todo:
         if controller is None:
             controller = built
@@ -638,30 +731,60 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
             if config.perception != "none":
                 from soijax.perception import PerceptionConfig, observer
 
-                observers = [observer(PerceptionConfig(n_particles=n), method=config.perception, seed=t.key)
-                             for t in chunk]
+                observers = [
+                    observer(PerceptionConfig(n_particles=n), method=config.perception, seed=t.key) for t in chunk
+                ]
             if compile_s is None:  # compile outside the timed steps, on this chunk's shapes
                 t0 = time.perf_counter()
                 _warm_up(controller, chunk, n, batch, solver)
                 compile_s = time.perf_counter() - t0
-                _append(path, [{"kind": "run", "device": jax.devices()[0].device_kind, "backend": backend,
-                                "compile_s": round(compile_s, 2), "jax": jax.__version__,
-                                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}])
+                _append(
+                    path,
+                    [
+                        {
+                            "kind": "run",
+                            "device": jax.devices()[0].device_kind,
+                            "backend": backend,
+                            "compile_s": round(compile_s, 2),
+                            "jax": jax.__version__,
+                            "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                        }
+                    ],
+                )
             recorder = None
             if on_episode is not None and ran == 0:
                 from soijax.viewer import Recorder, plan_predictor
 
                 t = chunk[0]
-                recorder = Recorder(t.target_particles, obj.bounds, config.threshold, plan_predictor(controller),
-                                    t.target_grippers, label=f"{config.object} {config.task}, trial {t.index}",
-                                    on_update=on_episode)
+                recorder = Recorder(
+                    t.target_particles,
+                    obj.bounds,
+                    config.threshold,
+                    plan_predictor(controller),
+                    t.target_grippers,
+                    label=f"{config.object} {config.task}, trial {t.index}",
+                    on_update=on_episode,
+                )
                 recorder.begin(t.start_particles, t.start_grippers)
             plog = None if observers is None else []
-            parts, grips, acts, solve_ms, resid = run_chunk(plants, controller, chunk, config.steps, n, observers,
-                                                            solver=solver, view=recorder, perception_log=plog)
-            recs = [trial_record(chunk[j], task, parts[j], grips[j], acts[j], solve_ms, resid[j], batch,
-                                 None if plog is None else plog[j])
-                    for j in range(len(idx)) if idx[j] not in done]
+            parts, grips, acts, solve_ms, resid = run_chunk(
+                plants, controller, chunk, config.steps, n, observers, solver=solver, view=recorder, perception_log=plog
+            )
+            recs = [
+                trial_record(
+                    chunk[j],
+                    task,
+                    parts[j],
+                    grips[j],
+                    acts[j],
+                    solve_ms,
+                    resid[j],
+                    batch,
+                    None if plog is None else plog[j],
+                )
+                for j in range(len(idx))
+                if idx[j] not in done
+            ]
             _append(path, recs)
             faults.checkpoint("evaluate.chunk")
             for r in recs:
@@ -673,8 +796,10 @@ def evaluate(config: EvaluateConfig, progress: bool = True, fresh: bool = False,
                 bar.set_postfix(success=f"{100 * np.mean(ok):.0f}%")
         if bar is not None:
             bar.close()
-        echo(f"{config.object} {config.task}: {ran} trials in {time.time() - t_run:.0f} s "
-             f"(compile {compile_s:.0f} s) on {jax.devices()[0].device_kind}")
+        echo(
+            f"{config.object} {config.task}: {ran} trials in {time.time() - t_run:.0f} s "
+            f"(compile {compile_s:.0f} s) on {jax.devices()[0].device_kind}"
+        )
     records = [done[i] for i in sorted(done) if i < config.trials]
     return EvaluateResult(path, summarize(records), records, ran)
 
@@ -685,8 +810,9 @@ def _warm_up(controller, chunk, n, batch, solver) -> None:
 
     h = controller.history
     p = jnp.asarray(np.stack([t.start_particles for t in chunk]), jnp.float32)
-    state = model_lib.DynState(jnp.repeat(p[:, None], h, axis=1), jnp.asarray(np.stack([t.start_grippers for t in chunk]),
-                                                                              jnp.float32))
+    state = model_lib.DynState(
+        jnp.repeat(p[:, None], h, axis=1), jnp.asarray(np.stack([t.start_grippers for t in chunk]), jnp.float32)
+    )
     targets = jnp.asarray(np.stack([t.target_particles for t in chunk]), jnp.float32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch))
     memory = stack_memory(controller.initial_memory(), batch)
@@ -714,7 +840,10 @@ def summarize(records: List[dict]) -> dict:
     solve = np.concatenate([r["solve_ms"] for r in records])
     batch = records[0]["batch"]
     out = {
-        "task": records[0]["task"], "object": records[0]["object"], "trials": len(records), "successes": len(ok),
+        "task": records[0]["task"],
+        "object": records[0]["object"],
+        "trials": len(records),
+        "successes": len(ok),
         "success_rate": 100.0 * len(ok) / len(records),
         "mean_cm": float(err.mean()) if len(ok) else float("nan"),
         "std_cm": float(err.std()) if len(ok) else float("nan"),
@@ -722,7 +851,8 @@ def summarize(records: List[dict]) -> dict:
         "min_initial_cm": float(np.min([r["initial_cm"] for r in records])),
         "median_final_cm": float(np.median([r["final_cm"] for r in records])),
         "median_ratio": float(np.median([r["ratio"] for r in records])),
-        "solve_ms": float(np.median(solve)), "batch": batch,
+        "solve_ms": float(np.median(solve)),
+        "batch": batch,
         "scenes_per_s": float(1e3 * batch / np.median(solve)),
     }
     if "mean_shape_error_cm" in records[0]:
@@ -734,17 +864,38 @@ def format_summary(s: dict) -> str:
     """A few lines of a :func:`summarize` result, for the terminal."""
     if not s.get("trials"):
         return "no trials"
-    err = (f"error over the successful {s['mean_cm']:.2f} ± {s['std_cm']:.2f} cm" if s["successes"]
-           else "no error to average (none succeeded)")
-    lines = [f"{s['object']} {s['task']}: {s['successes']}/{s['trials']} succeeded ({s['success_rate']:.1f} %), {err}",
-             f"  distance to target, median: initial {s['median_initial_cm']:.2f} cm (min {s['min_initial_cm']:.2f}), "
-             f"final {s['median_final_cm']:.2f} cm, final/initial {s['median_ratio']:.3f}"]
+    err = (
+        f"error over the successful {s['mean_cm']:.2f} ± {s['std_cm']:.2f} cm"
+        if s["successes"]
+        else "no error to average (none succeeded)"
+    )
+    lines = [
+        f"{s['object']} {s['task']}: {s['successes']}/{s['trials']} succeeded ({s['success_rate']:.1f} %), {err}",
+        f"  distance to target, median: initial {s['median_initial_cm']:.2f} cm (min {s['min_initial_cm']:.2f}), "
+        f"final {s['median_final_cm']:.2f} cm, final/initial {s['median_ratio']:.3f}",
+    ]
     if "median_shape_error_cm" in s:
-        lines.append(f"  shape error over the episode, median of the trials' means: {s['median_shape_error_cm']:.2f} cm")
-    lines.append(f"  solve: median {s['solve_ms']:.0f} ms a step for {s['batch']} scenes at once "
-                 f"({s['scenes_per_s']:.1f} scenes/s)")
+        lines.append(
+            f"  shape error over the episode, median of the trials' means: {s['median_shape_error_cm']:.2f} cm"
+        )
+    lines.append(
+        f"  solve: median {s['solve_ms']:.0f} ms a step for {s['batch']} scenes at once "
+        f"({s['scenes_per_s']:.1f} scenes/s)"
+    )
     return "\n".join(lines)
 
 
-__all__ = ["CPU_PLANNER", "format_summary", "EvaluateConfig", "EvaluateResult", "check_scene", "default_model", "evaluate",
-           "perception_record", "read_log", "run_chunk", "summarize", "trial_record"]
+__all__ = [
+    "CPU_PLANNER",
+    "format_summary",
+    "EvaluateConfig",
+    "EvaluateResult",
+    "check_scene",
+    "default_model",
+    "evaluate",
+    "perception_record",
+    "read_log",
+    "run_chunk",
+    "summarize",
+    "trial_record",
+]

@@ -23,7 +23,6 @@ from soijax.planning.mpc import PlannerConfig
 from soijax.tasks.evaluation import CPU_PLANNER, default_model, on_accelerator
 
 
-
 def add_planner_args(ap: argparse.ArgumentParser, horizon: bool = True, lbfgs: bool = True) -> None:
     """Planner and cost overrides: unset ones keep the default planner (the paper's on an
     accelerator, evaluate's CPU_PLANNER on a CPU) and the cost the model was trained with."""
@@ -40,9 +39,17 @@ def add_planner_args(ap: argparse.ArgumentParser, horizon: bool = True, lbfgs: b
 
 def base_planner(args) -> PlannerConfig:
     base = PlannerConfig() if on_accelerator() else CPU_PLANNER
-    over = {k: getattr(args, a) for k, a in (("horizon", "horizon"), ("samples", "samples"), ("refine", "refine"),
-                                              ("lbfgs_steps", "lbfgs_steps"), ("linesearch", "linesearch"))
-            if getattr(args, a, None) is not None}
+    over = {
+        k: getattr(args, a)
+        for k, a in (
+            ("horizon", "horizon"),
+            ("samples", "samples"),
+            ("refine", "refine"),
+            ("lbfgs_steps", "lbfgs_steps"),
+            ("linesearch", "linesearch"),
+        )
+        if getattr(args, a, None) is not None
+    }
     return dataclasses.replace(base, **over)
 
 
@@ -114,5 +121,14 @@ def clean(x):
     return x
 
 
-__all__ = ["add_planner_args", "base_planner", "clean", "device_kind", "enable_cache", "model_path", "model_size",
-           "parse_models", "planning_cost"]
+__all__ = [
+    "add_planner_args",
+    "base_planner",
+    "clean",
+    "device_kind",
+    "enable_cache",
+    "model_path",
+    "model_size",
+    "parse_models",
+    "planning_cost",
+]

@@ -115,16 +115,19 @@ class DemoConfig:
             from soijax.sim.objects import PRESETS
 
             if self.object not in PRESETS:
-                raise ValueError(f"DemoConfig.object must be one of {', '.join(PRESETS)} (or empty: the bag), "
-                                 f"got {self.object!r}")
+                raise ValueError(
+                    f"DemoConfig.object must be one of {', '.join(PRESETS)} (or empty: the bag), got {self.object!r}"
+                )
         if self.task:
             from soijax.tasks.trials import parse, task_names
 
             try:
                 parse(self.task)
             except ValueError:
-                raise ValueError(f"DemoConfig.task must be one of {', '.join(task_names())} (or empty: the scripted "
-                                 f"squeeze), got {self.task!r}") from None
+                raise ValueError(
+                    f"DemoConfig.task must be one of {', '.join(task_names())} (or empty: the scripted "
+                    f"squeeze), got {self.task!r}"
+                ) from None
 
 
 def planning_cost(config: DemoConfig, ckpt) -> CostConfig:
@@ -159,11 +162,9 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     ``viewer``: a :class:`soijax.viewer.Viewer` to stream each step into (the start first, while
     the solve compiles); None: the episode is only recorded.
     """
-    from soijax.viz import loops_gif, loops_png
-
     from soijax.dynamics.interface import load_model
-
     from soijax.tasks.evaluation import check_scene, default_model
+    from soijax.viz import loops_gif, loops_png
 
     t0 = time.time()
     obj = config.object or "bag"
@@ -175,16 +176,21 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         path = default_model(obj, kind=config.model)
     ckpt = load_model(path)
     if ckpt.scene is None:  # a model only knows the scene it learned: no guessing
-        raise ValueError(f"{path} does not record the scene it was trained on, so the demo cannot know which "
-                         f"loop to servo; train it with `soijax train` (which records the dataset's scene) or "
-                         f"pass scene=Dataset.scene to soijax.dynamics.train")
+        raise ValueError(
+            f"{path} does not record the scene it was trained on, so the demo cannot know which "
+            f"loop to servo; train it with `soijax train` (which records the dataset's scene) or "
+            f"pass scene=Dataset.scene to soijax.dynamics.train"
+        )
     if config.object:  # a model of another object (or particle count) is refused, not run
         check_scene(ckpt, config.object, path)
     scene = ckpt.scene
     n = scene.n_particles
     bounds = scene.bounds
-    what = ("model-free visual servoing" if config.controller == "vs" else
-            f"{ckpt.model.kind} model {path.name} (history {ckpt.model.history})")
+    what = (
+        "model-free visual servoing"
+        if config.controller == "vs"
+        else f"{ckpt.model.kind} model {path.name} (history {ckpt.model.history})"
+    )
     echo(f"controller: {what}; scene: {scene.loop.n_links}-link loop, {n} particles, simulator: {config.backend}")
     plant = sim_lib.make_plant(config.backend, scene.loop, scene.sim)
     if config.task:
@@ -193,8 +199,10 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         trial = draw_trial(Task(config.task), obj, 0, config.seed, n)
         target, target_grip = trial.target_particles, trial.target_grippers
         plant.set_state(trial.start_state)
-        echo(f"task {config.task} on the {obj}: trial 0 of seed {config.seed}, from a {trial.start_category} "
-             f"to a {trial.target_category} shape, {100 * trial.initial_distance:.2f} cm apart")
+        echo(
+            f"task {config.task} on the {obj}: trial 0 of seed {config.seed}, from a {trial.start_category} "
+            f"to a {trial.target_category} shape, {100 * trial.initial_distance:.2f} cm apart"
+        )
     else:
         target_actions = squeeze_and_turn(config.target_steps)
         if not cons.is_feasible(bounds, plant.gripper_pose(), target_actions):
@@ -202,9 +210,11 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         target, target_grip = rollout_target(plant, target_actions, n)
     cost = planning_cost(config, ckpt)
     source = "the checkpoint's" if config.cost is None else "--demo.cost"
-    echo(f"planning cost ({source}): "
-         f"{cost.alpha}·CD + {cost.beta}·EMD, {cost.chamfer} Chamfer, {cost.reduction}, "
-         f"Sinkhorn {cost.sinkhorn_solver} {cost.sinkhorn_iterations} it., ε {cost.sinkhorn_epsilon} m")
+    echo(
+        f"planning cost ({source}): "
+        f"{cost.alpha}·CD + {cost.beta}·EMD, {cost.chamfer} Chamfer, {cost.reduction}, "
+        f"Sinkhorn {cost.sinkhorn_solver} {cost.sinkhorn_iterations} it., ε {cost.sinkhorn_epsilon} m"
+    )
     if config.controller == "vs":
         from soijax.baselines.vs import VisualServo, VSConfig
 
@@ -218,11 +228,27 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         perception = PerceptionConfig(n_particles=n)
     from soijax.viewer import Recorder, plan_predictor, save_episode
 
-    recorder = Recorder(target, bounds, config.threshold, plan_predictor(controller), target_grip,
-                        label=f"demo: {what}", on_update=None if viewer is None else viewer.show)
+    recorder = Recorder(
+        target,
+        bounds,
+        config.threshold,
+        plan_predictor(controller),
+        target_grip,
+        label=f"demo: {what}",
+        on_update=None if viewer is None else viewer.show,
+    )
     recorder.begin(plant.particles(n), plant.gripper_pose())
-    log = run_closed_loop(plant, controller, target, config.steps, n, config.seed, progress=progress,
-                          perception=perception, on_step=recorder)
+    log = run_closed_loop(
+        plant,
+        controller,
+        target,
+        config.steps,
+        n,
+        config.seed,
+        progress=progress,
+        perception=perception,
+        on_step=recorder,
+    )
     initial_cm, final_cm = 100 * float(log.distance[0]), 100 * float(log.distance[-1])
     success = bool(log.distance[-1] < config.threshold)
     fig = loops_png(
@@ -236,13 +262,25 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     gif = loops_gif(Path(config.out).with_suffix(".gif"), log.particles, target, log.distance)
     episode = save_episode(episode_path(config.out), recorder.episode())
     seconds = time.time() - t0
-    echo(f"hybrid distance to target: initial {initial_cm:.2f} cm, final {final_cm:.2f} cm "
-         f"(threshold {100 * config.threshold:.0f} cm) -> {'SUCCESS' if success else 'FAILURE'}")
-    echo(f"solve time: first {log.solve_ms[0] / 1e3:.1f} s (compile), then median {np.median(log.solve_ms[1:]):.0f} ms "
-         f"on {jax.devices()[0].device_kind}; closing gap <= {1e3 * log.closing_residual.max():.2f} mm")
+    echo(
+        f"hybrid distance to target: initial {initial_cm:.2f} cm, final {final_cm:.2f} cm "
+        f"(threshold {100 * config.threshold:.0f} cm) -> {'SUCCESS' if success else 'FAILURE'}"
+    )
+    echo(
+        f"solve time: first {log.solve_ms[0] / 1e3:.1f} s (compile), then median {np.median(log.solve_ms[1:]):.0f} ms "
+        f"on {jax.devices()[0].device_kind}; closing gap <= {1e3 * log.closing_residual.max():.2f} mm"
+    )
     echo(f"figure: {fig}, animation: {gif}, episode: {episode} (soijax view {episode})  ({seconds:.0f} s in all)")
     return DemoResult(log, initial_cm, final_cm, success, fig, seconds, episode)
 
 
-__all__ = ["DEMO_CHECKPOINT", "DemoConfig", "DemoResult", "episode_path", "planning_cost", "rollout_target",
-           "run_demo", "squeeze_and_turn"]
+__all__ = [
+    "DEMO_CHECKPOINT",
+    "DemoConfig",
+    "DemoResult",
+    "episode_path",
+    "planning_cost",
+    "rollout_target",
+    "run_demo",
+    "squeeze_and_turn",
+]

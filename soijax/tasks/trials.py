@@ -153,8 +153,13 @@ def task_names() -> Tuple[str, ...]:
 # the paper's cases: (object, task) of its servoing and preserving tables; the collar's
 # servoing case is ours (the paper names none): a collar picked up at two points
 # collapses into a short oval, and dressing needs it opened round (SO -> RO)
-SERVO_TABLE = (("bag", "servo:LO-SO"), ("bag", "servo:SO-RO"), ("bag", "servo:LO-RO"),
-               ("hem", "servo:LO-RO"), ("collar", "servo:SO-RO"))
+SERVO_TABLE = (
+    ("bag", "servo:LO-SO"),
+    ("bag", "servo:SO-RO"),
+    ("bag", "servo:LO-RO"),
+    ("hem", "servo:LO-RO"),
+    ("collar", "servo:SO-RO"),
+)
 PRESERVE_BAG_TABLE = (("bag", "preserve:LO"), ("bag", "preserve:RO"), ("bag", "preserve:SO"))
 PRESERVE_OBJECT_TABLE = (("collar", "preserve:any"), ("hem", "preserve:any"))
 
@@ -221,8 +226,9 @@ def shape_error(points, grippers, start_points, start_grippers) -> float:
     return hybrid_metric(points, carry(start_points, start_grippers, grippers))
 
 
-def pose_at(grippers, separation: float, mirrored_yaw: float, rest_grippers, shift=(0.0, 0.0, 0.0),
-            turn: float = 0.0) -> np.ndarray:
+def pose_at(
+    grippers, separation: float, mirrored_yaw: float, rest_grippers, shift=(0.0, 0.0, 0.0), turn: float = 0.0
+) -> np.ndarray:
     """(2, 4) gripper poses: the midpoint of ``grippers`` moved by ``shift``, the axis turned
     by ``turn`` from ``grippers``' heading, the two ``separation`` apart, and yaws of
     ``rest_grippers`` plus ``(+mirrored_yaw, −mirrored_yaw)`` plus the total turn from rest."""
@@ -260,8 +266,9 @@ def move_actions(g_from, g_to, bounds: cons.Bounds, settle_actions: int = 3) -> 
     def waypoint(s: float) -> np.ndarray:
         m = ma + s * (mb - ma)
         h = ha + s * dh
-        half = 0.5 * np.array([(sa + s * (sb - sa)) * math.cos(h), (sa + s * (sb - sa)) * math.sin(h),
-                               za + s * (zb - za)])
+        half = 0.5 * np.array(
+            [(sa + s * (sb - sa)) * math.cos(h), (sa + s * (sb - sa)) * math.sin(h), za + s * (zb - za)]
+        )
         w = np.empty((2, 4))
         w[0, :3], w[1, :3] = m + half, m - half
         w[:, 3] = a[:, 3] + s * (b[:, 3] - a[:, 3])
@@ -301,8 +308,9 @@ def _scene(obj: str):
 def _drive(plant, bounds, actions) -> None:
     g = plant.gripper_pose()
     if not cons.is_feasible(bounds, g, actions):
-        raise RuntimeError("a scripted trial motion broke the constraints (a bug: move_actions is feasible "
-                           "by construction)")
+        raise RuntimeError(
+            "a scripted trial motion broke the constraints (a bug: move_actions is feasible by construction)"
+        )
     for act in actions:
         plant.step(act)
 
@@ -320,8 +328,7 @@ def _direction(rng) -> np.ndarray:
     return np.array([math.cos(phi), math.sin(phi), 0.0])
 
 
-def draw_trial(task: Task, obj: str, index: int, seed: int = 0, n_particles: int = 64,
-               max_draws: int = 50) -> Trial:
+def draw_trial(task: Task, obj: str, index: int, seed: int = 0, n_particles: int = 64, max_draws: int = 50) -> Trial:
     """Trial ``index`` of ``task`` on object preset ``obj`` (see the module docstring)."""
     p, plant, rest = _scene(obj)
     bounds = p.bounds
@@ -357,17 +364,46 @@ def draw_trial(task: Task, obj: str, index: int, seed: int = 0, n_particles: int
         if initial >= task.min_initial and ok_start and ok_target:
             break
     else:
-        raise ValueError(f"{obj} {task.name}: no draw in {max_draws} met the task's conditions (start within "
-                         f"{100 * task.min_initial:.1f} cm of the target, or a shape not of its category); "
-                         f"lower Task.min_initial or widen the target offsets")
+        raise ValueError(
+            f"{obj} {task.name}: no draw in {max_draws} met the task's conditions (start within "
+            f"{100 * task.min_initial:.1f} cm of the target, or a shape not of its category); "
+            f"lower Task.min_initial or widen the target offsets"
+        )
     for arr in (start_state, start_p, start_g, target_p, target_g):
         arr.setflags(write=False)
-    return Trial(task.name, obj, int(index), int(seed), key, c0, c1, start_state, start_p, start_g,
-                 target_p, target_g, float(initial), draw)
+    return Trial(
+        task.name,
+        obj,
+        int(index),
+        int(seed),
+        key,
+        c0,
+        c1,
+        start_state,
+        start_p,
+        start_g,
+        target_p,
+        target_g,
+        float(initial),
+        draw,
+    )
 
 
 __all__ = [
-    "KINDS", "PRESERVE_BAG_TABLE", "PRESERVE_OBJECT_TABLE", "SERVO_CASES", "SERVO_TABLE", "Task", "Trial",
-    "carry", "draw_trial", "gripper_frame", "move_actions", "parse", "pose_at", "shape_error", "task_names",
+    "KINDS",
+    "PRESERVE_BAG_TABLE",
+    "PRESERVE_OBJECT_TABLE",
+    "SERVO_CASES",
+    "SERVO_TABLE",
+    "Task",
+    "Trial",
+    "carry",
+    "draw_trial",
+    "gripper_frame",
+    "move_actions",
+    "parse",
+    "pose_at",
+    "shape_error",
+    "task_names",
     "trial_key",
 ]
