@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.dynamics import DynState, ModelConfig, init_params
+from soijax.models import DynState, ModelConfig, init_params
 from soijax.planning import Controller, CostConfig, PlannerConfig
 from soijax.tasks import trials as trials_lib
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from _common import add_output_args, device_name, record_json, record_row, scene
 
-from soijax.dynamics import DynState, ModelConfig, init_params, step
+from soijax.models import DynState, ModelConfig, init_params, step
 
 SECTION = "## GNN inference (`benchmarks/bench_gnn.py`)\n\n"
 HEADER = (

@@ -131,7 +131,7 @@ def latency(
     ``model``: a model file (None: the demo's); ``cost``: the planning cost (None: the
     model's own, as the demo plans). Returns the summary per line search and the series.
     """
-    from soijax.dynamics.interface import load_model
+    from soijax.models.base import load_model
 
     if not linesearches or episodes < 1 or episode_steps < 1:
         raise ValueError("give at least one line search, one episode and one step an episode")

@@ -5,8 +5,8 @@ exists are skipped) it measures, compile time apart (a first call, then timed ca
 
 * generation: :func:`soijax.data.generate` on the MJX backend with ``devices=n``, in
   frames/s (episodes × frames per episode / seconds);
-* training: the data-parallel step (:mod:`soijax.dynamics.parallel`; one device:
-  :func:`soijax.dynamics.training.make_steps`) at a fixed global batch, in steps/s;
+* training: the data-parallel step (:mod:`soijax.models.parallel`; one device:
+  :func:`soijax.models.training.make_steps`) at a fixed global batch, in steps/s;
 * planning: :class:`soijax.planning.ShardedController` (one device:
   :meth:`Controller.solve_batch`) on a fixed batch of scenes, in scenes/s.
 
@@ -131,9 +131,9 @@ def bench_train(n: int, a) -> dict:
     import optax
 
     from soijax.data import windows
-    from soijax.dynamics import model as M
-    from soijax.dynamics import training as T
-    from soijax.dynamics.parallel import make_sharded_steps
+    from soijax.models import gnn as M
+    from soijax.models import training as T
+    from soijax.models.parallel import make_sharded_steps
 
     rng = np.random.default_rng(0)
     E, F, N = 8, 11, a.particles
@@ -181,7 +181,7 @@ def bench_train(n: int, a) -> dict:
 
 
 def bench_plan(n: int, a) -> dict:
-    from soijax.dynamics import model as M
+    from soijax.models import gnn as M
     from soijax.planning import Controller, CostConfig, PlannerConfig, ShardedController
 
     N, B = a.particles, a.plan_batch

@@ -287,7 +287,7 @@ def soak(
     ``on_flush(result)`` is called with the result so far every ``flush_s`` seconds and at
     the end (``result["complete"]`` tells which).
     """
-    from soijax.dynamics.interface import load_model
+    from soijax.models.base import load_model
 
     if steps < 1 or episode_steps < 1:
         raise ValueError(f"steps and episode_steps must be >= 1, got {steps} and {episode_steps}")

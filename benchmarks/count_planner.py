@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from _common import add_config_args, config_from_args, scene
 
 from soijax import constraints as cons
-from soijax.dynamics import DynState, ModelConfig, init_params, step
+from soijax.models import DynState, ModelConfig, init_params, step
 from soijax.planning import CostConfig, mpc
 from soijax.planning.closed_loop import particle_cost
 

@@ -38,7 +38,7 @@ from _common import load_test_module
 
 from soijax import costs
 from soijax import sim as sim_lib
-from soijax.dynamics import model as model_lib
+from soijax.models import gnn as model_lib
 from soijax.planning import Controller, mpc
 
 t = load_test_module("test_closed_loop")

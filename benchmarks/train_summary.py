@@ -28,8 +28,8 @@ HEADER = (
 
 
 def summary(ckpt: str) -> dict:
-    from soijax.dynamics import load_checkpoint
-    from soijax.dynamics.training import read_resume, resume_path
+    from soijax.models import load_checkpoint
+    from soijax.models.training import read_resume, resume_path
 
     extra = load_checkpoint(ckpt).extra
     history, complete = extra["history"], False

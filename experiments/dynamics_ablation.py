@@ -12,7 +12,7 @@ the horizon), ``<out>/<study>.json`` (every number, the seed and configurations)
     python experiments/dynamics_ablation.py --study loss --episodes 600 --epochs 120 --hidden 300
 
 The test windows, the metrics (CD, exact EMD, GD in cm), the table and the figure are
-:mod:`soijax.dynamics.evaluation`'s, which ``evaluate_checkpoint.py`` uses too.
+:mod:`soijax.models.evaluation`'s, which ``evaluate_checkpoint.py`` uses too.
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ import jax
 import numpy as np
 
 from soijax.data import GenerateConfig, generate, load_dataset
-from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train
-from soijax.dynamics import evaluation as ev
-from soijax.dynamics.training import resume_path
+from soijax.models import ModelConfig, TrainConfig, load_checkpoint, train
+from soijax.models import evaluation as ev
+from soijax.models.training import resume_path
 from soijax.sim.objects import preset
 
 STUDIES = {

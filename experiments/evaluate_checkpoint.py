@@ -1,6 +1,6 @@
 """Evaluate a trained model on a dataset's test split: CD, exact EMD and GD over the horizon.
 
-The metrics, windows and table are :mod:`soijax.dynamics.evaluation`'s, as in
+The metrics, windows and table are :mod:`soijax.models.evaluation`'s, as in
 ``dynamics_ablation.py`` (same split, same definitions), for a checkpoint trained
 elsewhere, e.g. on a GPU machine at the paper's scale:
 
@@ -22,8 +22,8 @@ import jax
 import numpy as np
 
 from soijax.data import load_dataset
-from soijax.dynamics import ModelConfig, load_checkpoint
-from soijax.dynamics import evaluation as ev
+from soijax.models import ModelConfig, load_checkpoint
+from soijax.models import evaluation as ev
 
 
 def main(argv=None) -> int:

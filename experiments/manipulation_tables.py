@@ -38,7 +38,7 @@ Methods
 Each row of a table is a method of :data:`METHODS` (``--method``, repeatable; ``--method
 paper`` is the paper's rows of each table): ``gnn``, the learned model with the MPC; the
 baselines ``msm``, ``fem`` and ``gdoom``, each a fitted model file planned by the same MPC
-on the same cost (:mod:`soijax.baselines`); and ``vs``, model-free visual servoing. Each
+on the same cost (:mod:`soijax.models`); and ``vs``, model-free visual servoing. Each
 method's logs go to ``<logs>/<method>/`` and its row appears in every table it is run for.
 
 Models: ``--model OBJ=PATH`` (repeatable), else ``--models DIR`` (``DIR/<obj>.msgpack``
@@ -108,7 +108,7 @@ class Method(NamedTuple):
 
     label: str
     controller: str = "mpc"
-    model: str = "gnn"  # a kind of soijax.dynamics.interface.KINDS; ignored by vs
+    model: str = "gnn"  # a kind of soijax.models.base.KINDS; ignored by vs
 
 
 METHODS: Dict[str, Method] = {
@@ -216,7 +216,7 @@ class Runner:
         self.done: Dict[Path, dict] = {}
 
     def case(self, method: str, obj: str, task: str) -> dict:
-        from soijax.dynamics.interface import load_model
+        from soijax.models.base import load_model
 
         a = self.args
         log = log_path(Path(a.logs), method, obj, task, a.perception)

@@ -111,7 +111,7 @@ def error_cell(records) -> dict:
 
 def time_solve(controller, trial, history: int, repeats: int) -> dict:
     """Compile one ``Controller.solve`` on ``trial``'s start, then time ``repeats`` calls."""
-    from soijax.dynamics.model import DynState
+    from soijax.models.gnn import DynState
 
     p = jnp.asarray(trial.start_particles, jnp.float32)
     state = DynState(jnp.repeat(p[None], history, axis=0), jnp.asarray(trial.start_grippers, jnp.float32))
@@ -277,7 +277,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     trials_lib.parse(args.task)
     enable_cache()
-    from soijax.dynamics.checkpoint import load_checkpoint
+    from soijax.models.checkpoint import load_checkpoint
     from soijax.planning import Controller
     from soijax.sim.objects import preset
 

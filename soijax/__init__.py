@@ -1,7 +1,7 @@
 """soijax: bimanual manipulation of deformable loops through a structure of interest.
 
 MJX simulation and data (:mod:`soijax.sim`, :mod:`soijax.data`), particle graphs and a
-Flax GNN dynamics model (:mod:`soijax.graph`, :mod:`soijax.dynamics`), point-set costs
+Flax GNN dynamics model (:mod:`soijax.graph`, :mod:`soijax.models`), point-set costs
 (:mod:`soijax.costs`), constraints and MPC (:mod:`soijax.constraints`,
 :mod:`soijax.planning`), tasks (:mod:`soijax.tasks`).
 """
@@ -21,7 +21,7 @@ from soijax.costs import (  # noqa: E402
     sinkhorn_emd,
 )
 from soijax.distributed import initialize, make_mesh, replicate, shard_batch  # noqa: E402
-from soijax.dynamics import DynState, ModelConfig, TrainConfig, load_checkpoint, save_checkpoint  # noqa: E402
+from soijax.models import DynState, ModelConfig, TrainConfig, load_checkpoint, save_checkpoint  # noqa: E402
 from soijax.planning import Controller, PlannerConfig, PlanResult, ShardedController, plan  # noqa: E402
 
 _LAZY = {"perception": None, "PerceptionConfig": "PerceptionConfig", "perceive": "perceive"}

@@ -86,8 +86,8 @@ def _generate(args) -> int:
 def _train(args) -> int:
     from soijax.config import from_options
     from soijax.data import load_dataset
-    from soijax.dynamics import ModelConfig, TrainConfig, loss_curve_png, train
     from soijax.fileio import atomic_write_bytes
+    from soijax.models import ModelConfig, TrainConfig, loss_curve_png, train
 
     mcfg = from_options(args, "model", ModelConfig())  # the options first: a typo fails before the data load
     tcfg = from_options(args, "train", TrainConfig())
@@ -122,8 +122,8 @@ def _fit(args) -> int:
     import inspect
 
     from soijax.config import from_options
-    from soijax.dynamics.interface import KINDS
     from soijax.fileio import atomic_write_bytes
+    from soijax.models.base import KINDS
 
     if args.kind == "gnn":
         raise ValueError(
@@ -275,8 +275,8 @@ def _plan(args) -> int:
     import numpy as np
 
     from soijax.config import from_options
-    from soijax.dynamics.interface import load_model
-    from soijax.dynamics.model import DynState
+    from soijax.models.base import load_model
+    from soijax.models.gnn import DynState
     from soijax.planning import Controller, PlannerConfig
     from soijax.sim import make_plant
     from soijax.tasks.evaluation import CPU_PLANNER, on_accelerator
@@ -578,7 +578,7 @@ def _add_view_options(p, what: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from soijax.config import add_options
     from soijax.data import GenerateConfig
-    from soijax.dynamics import ModelConfig, TrainConfig
+    from soijax.models import ModelConfig, TrainConfig
     from soijax.tasks.servoing import DemoConfig
 
     parser = Parser(prog="soijax", description=__doc__.splitlines()[0].replace("``", ""))
@@ -636,12 +636,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(p, "train", TrainConfig())
     p.set_defaults(func=_train)
 
-    from soijax.baselines.fitting import FitConfig
+    from soijax.models.fitting import FitConfig
 
     p = sub.add_parser(
         "fit",
         help="fit a baseline dynamics model (mass-spring, FEM, keypoint graph) to a dataset",
-        description="Fit a baseline model of soijax.baselines to a dataset's training split, on the "
+        description="Fit a baseline model of soijax.models to a dataset's training split, on the "
         "GNN's split and loss; writes a model file `soijax evaluate --eval.model PATH` "
         "plans with. The --fit.* defaults shown are the generic ones; each kind starts "
         "from its own budget (its fit_dataset's), and options given replace its fields.",

@@ -479,7 +479,7 @@ def resolve_unroll(setting: Optional[bool]) -> bool:
 class CostConfig:
     """The hybrid cost ``alpha * CD + beta * EMD`` and how its terms are computed.
 
-    One configuration for training and planning: ``soijax.dynamics.TrainConfig``'s
+    One configuration for training and planning: ``soijax.models.TrainConfig``'s
     default ``cost`` is ``CostConfig()``, a checkpoint records the cost its model was
     trained with (``Checkpoint.cost``), and the demo plans with that cost.  The
     Sinkhorn defaults (``fused`` solver, 30 iterations, epsilon 2e-3 m) are the

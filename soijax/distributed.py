@@ -11,11 +11,11 @@ every device needs whole replicated (:func:`replicate`). The three users:
   processes the chunks are dealt out over the processes (chunk ``c`` to process
   ``c mod process_count``) and process 0 writes ``meta.json``. The C MuJoCo backend
   steps on the host CPU: devices do not enter it, only processes do.
-* training (:func:`soijax.dynamics.train`, ``TrainConfig.devices``): data parallel,
+* training (:func:`soijax.models.train`, ``TrainConfig.devices``): data parallel,
   the global batch of ``TrainConfig.batch_size`` windows split over the devices
   (padded with zero-weight windows to a multiple of the device count), parameters and
   optimiser state replicated, the gradient summed across devices by XLA (``psum``
-  inside ``shard_map``, see :func:`soijax.dynamics.parallel.make_sharded_steps`).
+  inside ``shard_map``, see :func:`soijax.models.parallel.make_sharded_steps`).
 * batched planning (:class:`soijax.planning.ShardedController`): the scenes of
   :meth:`Controller.solve_batch` split over the devices, the batch padded to a multiple
   of the device count and the padding stripped from the result.

@@ -18,7 +18,7 @@ ENV = "SOIJAX_KILL_AT"
 
 POINTS = {
     "generate.chunk": "a dataset chunk is on disk (soijax.data.writer.generate)",
-    "train.epoch": "an epoch's resumable state is on disk (soijax.dynamics.training.train)",
+    "train.epoch": "an epoch's resumable state is on disk (soijax.models.training.train)",
     "evaluate.chunk": "a chunk of trials is appended to the log (soijax.tasks.evaluation.evaluate)",
     "evaluate.append": "part of an append's text is in the log, the rest not yet: a torn last line",
     "fileio.write": "an atomic write's temporary file is on disk, not yet renamed over its path",

@@ -255,7 +255,7 @@ def plan_predictor(controller) -> Optional[Callable]:
         return None
     import jax
 
-    from soijax.dynamics.interface import rollout
+    from soijax.models.base import rollout
 
     predict = jax.jit(lambda params, obs, actions: rollout(model, params, model.state(obs), actions)[1])
     return lambda state, actions: np.asarray(predict(params, state, actions), np.float32)

@@ -77,8 +77,8 @@ def check_generate() -> dict:
 def check_train() -> dict:
     import dataclasses
 
-    from soijax.dynamics import model as M
-    from soijax.dynamics import training as T
+    from soijax.models import gnn as M
+    from soijax.models import training as T
 
     particles, grippers, actions, _ = synthetic_episodes()
     E, F, N = particles.shape[:3]
@@ -100,7 +100,7 @@ def check_train() -> dict:
 
     from soijax import distributed as dist
     from soijax.data import windows
-    from soijax.dynamics.parallel import make_sharded_steps
+    from soijax.models.parallel import make_sharded_steps
 
     params = M.init_params(mcfg, jax.random.PRNGKey(0), N)
     data = T.device_data(particles, grippers, actions, mcfg.history)
@@ -121,7 +121,7 @@ def check_train() -> dict:
 
 
 def check_plan() -> dict:
-    from soijax.dynamics import model as M
+    from soijax.models import gnn as M
     from soijax.planning import Controller, CostConfig, PlannerConfig
     from soijax.planning.sharded import ShardedController
 

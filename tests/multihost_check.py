@@ -25,8 +25,8 @@ def _problem():
     import numpy as np
     from multidevice_check import synthetic_episodes  # the same data as the single-host checks
 
-    from soijax.dynamics import model as M
-    from soijax.dynamics import training as T
+    from soijax.models import gnn as M
+    from soijax.models import training as T
     from soijax.planning import Controller, CostConfig, PlannerConfig
 
     particles, grippers, actions, ring = synthetic_episodes()
@@ -60,7 +60,7 @@ def worker(out_dir):
     import jax
     import numpy as np
 
-    from soijax.dynamics import training as T
+    from soijax.models import training as T
     from soijax.planning import ShardedController
 
     (particles, grippers, actions, mcfg, tcfg), ctrl, scenes = _problem()
@@ -87,7 +87,7 @@ def reference():
     import jax
     import numpy as np
 
-    from soijax.dynamics import training as T
+    from soijax.models import training as T
 
     (particles, grippers, actions, mcfg, tcfg), ctrl, scenes = _problem()
     r = T.train(particles, grippers, actions, mcfg, dataclasses.replace(tcfg, devices=1), progress=False)

@@ -16,7 +16,7 @@ import pytest
 
 import soijax
 from soijax import cli
-from soijax.dynamics import load_checkpoint, save_checkpoint
+from soijax.models import load_checkpoint, save_checkpoint
 from soijax.tasks.servoing import DEMO_CHECKPOINT
 
 MODEL = str(DEMO_CHECKPOINT)  # the bag's small GNN: 64 particles
@@ -294,15 +294,15 @@ def test_help_has_no_internal_artefacts(capsys):
 
 
 def _configs():
-    from soijax.baselines.fem import FEMConfig
-    from soijax.baselines.fitting import FitConfig
-    from soijax.baselines.gdoom import GDOOMConfig
-    from soijax.baselines.msm import MSMConfig
-    from soijax.baselines.vs import VSConfig
     from soijax.constraints import Bounds
+    from soijax.control.vs import VSConfig
     from soijax.costs import CostConfig
     from soijax.data import GenerateConfig, PolicyConfig
-    from soijax.dynamics import ModelConfig, TrainConfig
+    from soijax.models import ModelConfig, TrainConfig
+    from soijax.models.fem import FEMConfig
+    from soijax.models.fitting import FitConfig
+    from soijax.models.gdoom import GDOOMConfig
+    from soijax.models.msm import MSMConfig
     from soijax.perception import PerceptionConfig
     from soijax.planning import PlannerConfig
     from soijax.sim.cameras import CameraConfig
@@ -380,7 +380,7 @@ def test_every_configuration_dataclass_validates():
 
 @pytest.fixture(scope="module")
 def controller():
-    from soijax.dynamics.interface import load_model
+    from soijax.models.base import load_model
     from soijax.planning import Controller, PlannerConfig
 
     fitted = load_model(DEMO_CHECKPOINT)
@@ -392,7 +392,7 @@ def test_controller_refuses_bad_host_inputs_before_compiling(controller):
     import jax
     import jax.numpy as jnp
 
-    from soijax.dynamics.model import DynState
+    from soijax.models.gnn import DynState
 
     n, key = 64, jax.random.PRNGKey(0)
     grip = np.array([[0.15, 0.0, 0.5, 0.0], [-0.15, 0.0, 0.5, 0.0]], np.float32)

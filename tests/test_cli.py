@@ -11,7 +11,7 @@ from soijax import cli
 from soijax.config import add_options, from_dict, from_options, to_dict
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.dynamics import TrainConfig, load_checkpoint, save_checkpoint
+from soijax.models import TrainConfig, load_checkpoint, save_checkpoint
 from soijax.planning import PlannerConfig
 from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig, planning_cost
 

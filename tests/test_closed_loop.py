@@ -16,7 +16,7 @@ import pytest
 from soijax import costs
 from soijax import sim as sim_lib
 from soijax.constraints import Bounds, is_feasible
-from soijax.dynamics import model as model_lib
+from soijax.models import gnn as model_lib
 from soijax.planning import Controller, CostConfig, PlannerConfig, run_closed_loop
 
 STEPS = 20

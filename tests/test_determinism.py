@@ -16,9 +16,9 @@ import pytest
 
 from soijax import cli
 from soijax.costs import CostConfig
-from soijax.dynamics import ModelConfig
-from soijax.dynamics.checkpoint import save_checkpoint
-from soijax.dynamics.model import init_params
+from soijax.models import ModelConfig
+from soijax.models.checkpoint import save_checkpoint
+from soijax.models.gnn import init_params
 from soijax.sim.objects import preset
 from soijax.sim.scene import SceneSpec
 from soijax.tasks import evaluation as E

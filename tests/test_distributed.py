@@ -74,7 +74,7 @@ def test_initialize_without_coordinator_is_a_no_op(monkeypatch):
 def test_train_config_devices_default_and_cli():
     from soijax.cli import build_parser
     from soijax.config import from_options
-    from soijax.dynamics import TrainConfig
+    from soijax.models import TrainConfig
 
     assert TrainConfig().devices == 0  # all devices; one here, so the single-device step
     args = build_parser().parse_args(["train", "data", "--train.devices", "2"])

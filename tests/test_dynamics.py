@@ -1,4 +1,4 @@
-"""Tests for soijax.dynamics: symmetries of the model, step/rollout, widths,
+"""Tests for soijax.models: symmetries of the model, step/rollout, widths,
 training on a dataset of known dynamics, the episode split and checkpoints.
 
 One small model (hidden 32, 2 propagation steps, history 2, 32 particles) with
@@ -19,13 +19,13 @@ import pytest
 
 from soijax import costs
 from soijax.data import split_episodes, windows
-from soijax.dynamics import checkpoint as ckpt_lib
-from soijax.dynamics import model as M
 from soijax.fileio import write_msgpack
+from soijax.models import checkpoint as ckpt_lib
+from soijax.models import gnn as M
 from soijax.sim.scene import LoopParams, SceneSpec
 
-# the training module (its `train` function is re-exported by soijax.dynamics)
-T = importlib.import_module("soijax.dynamics.training")
+# the training module (its `train` function is re-exported by soijax.models)
+T = importlib.import_module("soijax.models.training")
 
 N = 32
 CFG = M.ModelConfig(hidden=32, propagation_steps=2, history=2)
@@ -571,7 +571,7 @@ def test_checkpoint_foreign_msgpack(params, tmp_path):
     (tmp_path / "v9.msgpack").write_bytes(msgpack.packb(v9))
     with pytest.raises(ValueError, match="version 9 is not supported"):
         ckpt_lib.load_checkpoint(tmp_path / "v9.msgpack")
-    # version 3 is a baseline's model file (soijax.dynamics.interface.save_model): said so, not "unsupported"
+    # version 3 is a baseline's model file (soijax.models.base.save_model): said so, not "unsupported"
     (tmp_path / "v3.msgpack").write_bytes(msgpack.packb(dict(state, version=3)))
     with pytest.raises(ValueError, match="baseline's model file"):
         ckpt_lib.load_checkpoint(tmp_path / "v3.msgpack")

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from soijax.costs import CostConfig
-from soijax.dynamics import ModelConfig
-from soijax.dynamics.checkpoint import save_checkpoint
-from soijax.dynamics.model import init_params
+from soijax.models import ModelConfig
+from soijax.models.checkpoint import save_checkpoint
+from soijax.models.gnn import init_params
 from soijax.planning import Controller, PlannerConfig, run_closed_loop
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset
@@ -42,7 +42,7 @@ def _model(path: Path, obj: str = "bag") -> Path:
 def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("evaluate")
     model = _model(d / "bag.msgpack")
-    from soijax.dynamics.checkpoint import load_checkpoint
+    from soijax.models.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(model)
     controller = Controller(ckpt.model_config, ckpt.params, PLANNER, preset("bag").bounds, COST)

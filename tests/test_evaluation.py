@@ -1,4 +1,4 @@
-"""soijax.dynamics.evaluation against independent references, on tiny inputs.
+"""soijax.models.evaluation against independent references, on tiny inputs.
 
 References: brute-force numpy Chamfer, scipy's ``linear_sum_assignment`` and a search
 over every permutation for the EMD, Floyd–Warshall on the k-nearest-neighbour graph for
@@ -18,8 +18,8 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 from soijax.data import split_episodes
-from soijax.dynamics import DynState, ModelConfig, init_params, rollout
-from soijax.dynamics import evaluation as ev
+from soijax.models import DynState, ModelConfig, init_params, rollout
+from soijax.models import evaluation as ev
 
 RESULTS = Path(__file__).resolve().parent.parent / "experiments" / "results" / "dynamics"
 

@@ -35,11 +35,11 @@ from soijax.constraints import is_feasible
 from soijax.costs import CostConfig
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.data.writer import dataset_bytes
-from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train, training
-from soijax.dynamics import model as model_lib
-from soijax.dynamics.checkpoint import save_checkpoint
-from soijax.dynamics.training import read_resume, resume_path
 from soijax.fileio import OutputError, check_writable
+from soijax.models import ModelConfig, TrainConfig, load_checkpoint, train, training
+from soijax.models import gnn as model_lib
+from soijax.models.checkpoint import save_checkpoint
+from soijax.models.training import read_resume, resume_path
 from soijax.perception import PerceptionError
 from soijax.perception.observe import ObservationCheck, ObservationGuard, check_observation
 from soijax.planning import Controller, PlannerConfig, run_closed_loop
@@ -183,7 +183,7 @@ def test_read_only_directory_is_refused_before_the_work(read_only, capsys):
     assert not (read_only / "data").exists()
     with pytest.raises(OutputError, match="evaluation log"):
         E.evaluate(E.EvaluateConfig(trials=1, out=str(read_only / "log.jsonl")), progress=False)
-    from soijax.baselines import msm
+    from soijax.models import msm
 
     with pytest.raises(OutputError, match="model file"):  # before the dataset is even read
         msm.fit_dataset(read_only / "no-dataset-needed", read_only / "msm.msgpack")

@@ -12,12 +12,12 @@ import pytest
 
 from soijax import constraints as cons
 from soijax import costs
-from soijax.baselines import FitConfig, fem
-from soijax.baselines.fem import ElasticRod, FEMConfig, fit_dataset
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.dynamics.interface import KINDS, PlanningModel, kind_class, load_model, save_model
-from soijax.dynamics.model import DynState
+from soijax.models import FitConfig, fem
+from soijax.models.base import KINDS, PlanningModel, kind_class, load_model, save_model
+from soijax.models.fem import ElasticRod, FEMConfig, fit_dataset
+from soijax.models.gnn import DynState
 from soijax.planning import PlannerConfig, plan
 from soijax.sim.objects import preset
 
@@ -69,7 +69,7 @@ def rest(obs):
 
 def test_is_a_planning_model_and_validates():
     assert isinstance(MODEL, PlanningModel) and MODEL.kind == "fem" and MODEL.history == 1
-    assert kind_class("fem") is ElasticRod and KINDS["fem"] == "soijax.baselines.fem:ElasticRod"
+    assert kind_class("fem") is ElasticRod and KINDS["fem"] == "soijax.models.fem:ElasticRod"
     with pytest.raises(ValueError, match="FEMConfig.newton_steps"):
         FEMConfig(newton_steps=0)
     with pytest.raises(ValueError, match="FEMConfig.bend_rigidity"):

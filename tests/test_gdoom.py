@@ -10,12 +10,12 @@ import pytest
 
 from soijax import constraints as cons
 from soijax import costs
-from soijax.baselines import FitConfig
-from soijax.baselines.gdoom import GDOOMConfig, KeypointGraph, KeypointState, fit_dataset
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.dynamics.interface import PlanningModel, load_model
-from soijax.dynamics.model import DynState
+from soijax.models import FitConfig
+from soijax.models.base import PlanningModel, load_model
+from soijax.models.gdoom import GDOOMConfig, KeypointGraph, KeypointState, fit_dataset
+from soijax.models.gnn import DynState
 from soijax.planning import PlannerConfig, plan
 from soijax.sim.objects import preset
 

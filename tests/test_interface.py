@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 
 from soijax import constraints as cons
-from soijax.baselines import FitConfig, fit, ring_nodes, ring_particles
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.dynamics import ModelConfig
-from soijax.dynamics.interface import GNN, PlanningModel, load_model, save_model
-from soijax.dynamics.model import DynState, apply_action, init_params
+from soijax.models import FitConfig, ModelConfig, fit, ring_nodes, ring_particles
+from soijax.models.base import GNN, PlanningModel, load_model, save_model
+from soijax.models.gnn import DynState, apply_action, init_params
 from soijax.planning import Controller, PlannerConfig, run_closed_loop
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset

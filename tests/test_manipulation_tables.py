@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from soijax.costs import CostConfig
-from soijax.dynamics import ModelConfig
-from soijax.dynamics.checkpoint import save_checkpoint
-from soijax.dynamics.model import init_params
+from soijax.models import ModelConfig
+from soijax.models.checkpoint import save_checkpoint
+from soijax.models.gnn import init_params
 from soijax.sim.objects import preset
 from soijax.sim.scene import SceneSpec
 from soijax.tasks.evaluation import file_digest, read_log

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from soijax.costs import CostConfig
-from soijax.dynamics import ModelConfig, TrainConfig
-from soijax.dynamics.checkpoint import load_checkpoint
+from soijax.models import ModelConfig, TrainConfig
+from soijax.models.checkpoint import load_checkpoint
 from soijax.sim.objects import PRESETS
 from soijax.tasks.evaluation import MODELS, check_scene, default_model
 from soijax.tasks.servoing import DEMO_CHECKPOINT
@@ -47,7 +47,7 @@ def _losses(extra: dict):
 def test_shipped_baseline_is_fitted_on_its_objects_dataset(obj, kind):
     """Each baseline is shipped for each object, of its kind, on that object's scene, fitted on
     the dataset the object's GNN learned from, and better on held-out episodes than unfitted."""
-    from soijax.dynamics.interface import load_model
+    from soijax.models.base import load_model
 
     path = default_model(obj, kind=kind)
     fitted = load_model(path)

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from soijax import constraints as cons
-from soijax.baselines import FitConfig, fit
-from soijax.baselines.msm import Coefficients, MassSpring, MSMConfig, integrate, spring_accelerations, spring_energy
 from soijax.costs import CostConfig, hybrid
 from soijax.data import GenerateConfig, generate, load_dataset
-from soijax.dynamics.interface import load_model, save_model
-from soijax.dynamics.model import DynState
+from soijax.models import FitConfig, fit
+from soijax.models.base import load_model, save_model
+from soijax.models.gnn import DynState
+from soijax.models.msm import Coefficients, MassSpring, MSMConfig, integrate, spring_accelerations, spring_energy
 from soijax.planning import PlannerConfig, plan
 
 DATA = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=16, seed=5)

@@ -441,7 +441,7 @@ def test_closed_loop_on_perceived_particles():
     import jax
 
     from soijax import costs
-    from soijax.dynamics import model as model_lib
+    from soijax.models import gnn as model_lib
     from soijax.planning import Controller, CostConfig, PlannerConfig, run_closed_loop
 
     n = 32

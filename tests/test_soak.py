@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from soijax.costs import CostConfig
-from soijax.dynamics import ModelConfig, init_params
-from soijax.dynamics.checkpoint import save_checkpoint
+from soijax.models import ModelConfig, init_params
+from soijax.models.checkpoint import save_checkpoint
 from soijax.planning import PlannerConfig
 from soijax.sim.objects import preset
 from soijax.sim.scene import SceneSpec

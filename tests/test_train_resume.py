@@ -1,7 +1,7 @@
 """A killed training run resumes to the weights of an uninterrupted run (same seed).
 
 The run under test is a separate process (a small driver script written here) that
-calls :func:`soijax.dynamics.train`; ``SOIJAX_KILL_AT=train.epoch:N`` (:mod:`soijax.faults`)
+calls :func:`soijax.models.train`; ``SOIJAX_KILL_AT=train.epoch:N`` (:mod:`soijax.faults`)
 SIGKILLs it once epoch N - 1's state is on disk, between epochs, as a user's kill would land.
 """
 
@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from soijax.data import GenerateConfig, generate, load_dataset
-from soijax.dynamics import ModelConfig, TrainConfig, load_checkpoint, train
-from soijax.dynamics.training import TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, read_resume, resume_path
 from soijax.fileio import write_msgpack
+from soijax.models import ModelConfig, TrainConfig, load_checkpoint, train
+from soijax.models.training import TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, read_resume, resume_path
 
 DATA = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=16, seed=5)
 MODEL = ModelConfig(hidden=16, propagation_steps=1)
@@ -38,7 +38,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from soijax.config import from_dict
 from soijax.data import load_dataset
-from soijax.dynamics import ModelConfig, TrainConfig, train
+from soijax.models import ModelConfig, TrainConfig, train
 
 data, out, model, config = sys.argv[1:5]
 ds = load_dataset(data)

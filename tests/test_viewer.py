@@ -23,10 +23,10 @@ from soijax import cli, costs
 from soijax import viewer as V
 from soijax.constraints import Bounds
 from soijax.costs import CostConfig
-from soijax.dynamics import ModelConfig
-from soijax.dynamics.checkpoint import save_checkpoint
-from soijax.dynamics.model import init_params
 from soijax.fileio import UnsupportedVersion
+from soijax.models import ModelConfig
+from soijax.models.checkpoint import save_checkpoint
+from soijax.models.gnn import init_params
 from soijax.planning import PlannerConfig
 from soijax.sim.objects import preset
 from soijax.sim.scene import SceneSpec

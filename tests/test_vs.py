@@ -1,4 +1,4 @@
-"""Visual servoing (soijax.baselines.vs): its estimator on a known linear system, its
+"""Visual servoing (soijax.control.vs): its estimator on a known linear system, its
 secant and least-squares updates against closed forms, feasibility, jit/vmap agreement,
 and a short closed loop in the C MuJoCo bag scene."""
 
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from soijax import constraints as cons
-from soijax.baselines import vs as V
+from soijax.control import vs as V
 from soijax.costs import hybrid_metric
-from soijax.dynamics.model import DynState
+from soijax.models.gnn import DynState
 
 BOUNDS = cons.Bounds()
 W = np.asarray(BOUNDS.weights, np.float32)

@@ -28,7 +28,7 @@ import numpy as np
 from soijax import constraints as cons
 from soijax import costs
 from soijax.costs import CostConfig
-from soijax.dynamics import model as model_lib
+from soijax.models import gnn as model_lib
 from soijax.planning.mpc import PlannerConfig, PlanResult, plan, shift
 
 
@@ -44,7 +44,7 @@ def particle_cost(config: CostConfig):
 class ClosedLoopController(Protocol):
     """What :func:`run_closed_loop` and :func:`soijax.tasks.evaluate` drive: any controller
     that returns feasible actions (the MPC :class:`Controller`, or a model-free one such as
-    :class:`soijax.baselines.vs.VisualServo`).
+    :class:`soijax.control.vs.VisualServo`).
 
     ``memory`` is what the controller carries from one control step to the next, for one
     scene (the MPC: its shifted previous plan; visual servoing: its Jacobian estimate).
@@ -101,8 +101,8 @@ def check_inputs(state: model_lib.DynState, target, history: int, batch: bool = 
 
 
 def _as_model(model, n_particles: int):
-    """A :class:`~soijax.dynamics.interface.PlanningModel`; a bare ``ModelConfig`` is the GNN."""
-    from soijax.dynamics.interface import GNN
+    """A :class:`~soijax.models.base.PlanningModel`; a bare ``ModelConfig`` is the GNN."""
+    from soijax.models.base import GNN
 
     return GNN(model, n_particles) if isinstance(model, model_lib.ModelConfig) else model
 
@@ -110,8 +110,8 @@ def _as_model(model, n_particles: int):
 class Controller:
     """A jitted MPC solve for one dynamics model; ``solve`` never retraces for equal shapes.
 
-    ``model``: any :class:`~soijax.dynamics.interface.PlanningModel` (the GNN, a baseline),
-    or a :class:`~soijax.dynamics.model.ModelConfig`, which means the GNN. The planner
+    ``model``: any :class:`~soijax.models.base.PlanningModel` (the GNN, a baseline),
+    or a :class:`~soijax.models.gnn.ModelConfig`, which means the GNN. The planner
     minimises the hybrid cost between the model's predicted ``points`` and the target's
     ``target_points``; the observation is turned into the model's state inside the solve.
     """
@@ -165,7 +165,7 @@ class Controller:
 
     @property
     def model_config(self):
-        """The GNN's :class:`~soijax.dynamics.model.ModelConfig` (for a GNN controller), else the model's config."""
+        """The GNN's :class:`~soijax.models.gnn.ModelConfig` (for a GNN controller), else the model's config."""
         return self.model.config
 
     @property
@@ -258,7 +258,7 @@ _predict_fn = functools.lru_cache(maxsize=32)(_jit_predict)
 
 def model_predictor(controller) -> Optional[Callable]:
     """``predict(state, action) -> (n, 3)``: the particles the controller's model expects after
-    ``action`` from planner state ``state`` (a :class:`~soijax.dynamics.model.DynState`), the
+    ``action`` from planner state ``state`` (a :class:`~soijax.models.gnn.DynState`), the
     perception fallback's belief; None for a controller without a model (visual servoing).
 
     Compiled on the first call only, so a loop whose perception never fails pays nothing.
@@ -313,7 +313,7 @@ class StepView(NamedTuple):
       index: the step, 0-based.
       particles, observed, grippers: before the step: the simulator's particles (n, 3), what
         the planner was given (n, 3) and the gripper poses (2, 4).
-      state: the controller's input (a :class:`~soijax.dynamics.model.DynState`, history included).
+      state: the controller's input (a :class:`~soijax.models.gnn.DynState`, history included).
       result: the controller's :class:`~soijax.planning.mpc.PlanResult`; ``actions[0]`` was executed.
       solve_ms: wall time of the solve, ms.
       next_particles, next_observed, next_grippers: the same three after the step.

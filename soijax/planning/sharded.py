@@ -20,7 +20,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from soijax import distributed as dist
-from soijax.dynamics import model as model_lib
+from soijax.models import gnn as model_lib
 from soijax.planning.closed_loop import Controller
 from soijax.planning.mpc import PlanResult
 

@@ -85,10 +85,10 @@ class EvaluateConfig:
       model: the dynamics model the MPC plans with: a kind (``gnn``, ``msm``, ``fem``,
         ``gdoom``: the file shipped for the object, :func:`default_model`; the GNN
         paper-sized on an accelerator, small on a CPU) or a model file's path (any kind,
-        read by :func:`soijax.dynamics.interface.load_model`); empty: ``gnn``. Ignored by
+        read by :func:`soijax.models.base.load_model`); empty: ``gnn``. Ignored by
         ``controller="vs"``.
       controller: ``"mpc"`` (the planner with ``model``) or ``"vs"`` (model-free visual
-        servoing, :mod:`soijax.baselines.vs`).
+        servoing, :mod:`soijax.control.vs`).
       particles: particles a scene is observed with when the controller has no model file
         to say (``vs``); 0: as many as the object's shipped GNN.
       out: the JSONL log; empty: ``runs/evaluate/<object>_<task>[_<perception>].jsonl``.
@@ -165,7 +165,7 @@ class EvaluateConfig:
             return "vs"
         if not self.model or self.model in MODEL_KINDS:
             return self.model or "gnn"
-        from soijax.dynamics.interface import load_model
+        from soijax.models.base import load_model
 
         return load_model(self.model).model.kind
 
@@ -443,7 +443,7 @@ def run_chunk(
     Returns (particles (B, S+1, n, 3), grippers (B, S+1, 2, 4), actions (B, S, 8),
     solve_ms (S,), residual (B, S+1)), all from the simulator.
     """
-    from soijax.dynamics import model as model_lib
+    from soijax.models import gnn as model_lib
     from soijax.planning.closed_loop import model_predictor, observation_guard, planner_frames, stack_memory
 
     b = len(chunk)
@@ -614,15 +614,15 @@ def _model_info(path, fitted) -> dict:
 def build_controller(config: EvaluateConfig, planner=None, cost=None):
     """``(controller, model_info, scene, n_particles, planner, cost)`` for ``config``: the MPC with
     its model (checked against the object), or visual servoing."""
-    from soijax.dynamics.interface import load_model
+    from soijax.models.base import load_model
     from soijax.planning.closed_loop import Controller
     from soijax.sim.objects import preset
 
     obj = preset(config.object)
     planner = planner or config.planner or (PlannerConfig() if on_accelerator() else CPU_PLANNER)
     if config.controller == "vs":
-        from soijax.baselines.vs import VisualServo, VSConfig
-        from soijax.dynamics.checkpoint import load_checkpoint
+        from soijax.control.vs import VisualServo, VSConfig
+        from soijax.models.checkpoint import load_checkpoint
 
         reference = load_checkpoint(default_model(config.object))  # the scene (and particle count) trials use
         n = config.particles or reference.scene.n_particles
@@ -805,7 +805,7 @@ def evaluate(
 
 
 def _warm_up(controller, chunk, n, batch, solver) -> None:
-    from soijax.dynamics import model as model_lib
+    from soijax.models import gnn as model_lib
     from soijax.planning.closed_loop import stack_memory
 
     h = controller.history

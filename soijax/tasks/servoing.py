@@ -57,7 +57,7 @@ class DemoConfig:
         With ``object`` set, its scene must be that object's (a model only knows what it learned).
       model: the dynamics model the MPC plans with when ``checkpoint`` is empty: ``gnn``
         (the shipped small model of the object), or a baseline's shipped model, ``msm``,
-        ``fem`` or ``gdoom`` (:mod:`soijax.baselines`).
+        ``fem`` or ``gdoom`` (:mod:`soijax.models`).
       object: ``bag``, ``collar`` or ``hem`` (:mod:`soijax.sim.objects`); empty: the bag.
       task: a task of the evaluation (:func:`soijax.tasks.trials.task_names`, e.g.
         ``servo:LO-RO``): the episode starts and aims where that task's trial 0 of
@@ -162,7 +162,7 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     ``viewer``: a :class:`soijax.viewer.Viewer` to stream each step into (the start first, while
     the solve compiles); None: the episode is only recorded.
     """
-    from soijax.dynamics.interface import load_model
+    from soijax.models.base import load_model
     from soijax.tasks.evaluation import check_scene, default_model
     from soijax.viz import loops_gif, loops_png
 
@@ -179,7 +179,7 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         raise ValueError(
             f"{path} does not record the scene it was trained on, so the demo cannot know which "
             f"loop to servo; train it with `soijax train` (which records the dataset's scene) or "
-            f"pass scene=Dataset.scene to soijax.dynamics.train"
+            f"pass scene=Dataset.scene to soijax.models.train"
         )
     if config.object:  # a model of another object (or particle count) is refused, not run
         check_scene(ckpt, config.object, path)
@@ -216,7 +216,7 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         f"Sinkhorn {cost.sinkhorn_solver} {cost.sinkhorn_iterations} it., ε {cost.sinkhorn_epsilon} m"
     )
     if config.controller == "vs":
-        from soijax.baselines.vs import VisualServo, VSConfig
+        from soijax.control.vs import VisualServo, VSConfig
 
         controller = VisualServo(VSConfig(), bounds, n)
     else:

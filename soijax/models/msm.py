@@ -3,14 +3,14 @@
 Makiyeh et al. servo a soft object with a mass-spring model built from the object they
 observe: its nodes are the observed points, its springs' rest lengths the distances it
 sees, so the model's rest shape is the shape it starts from. This is that model for a
-loop, as a :class:`~soijax.dynamics.interface.PlanningModel`.
+loop, as a :class:`~soijax.models.base.PlanningModel`.
 
-State. From an observation (unordered particles) :func:`~soijax.baselines.ring.ring_nodes`
+State. From an observation (unordered particles) :func:`~soijax.models.ring.ring_nodes`
 gives ``m`` ordered ring nodes; springs join ring neighbours (structural, span 1) and
 nodes two apart (bending, span 2; ``MSMConfig.spans`` may add longer ones, which share
 the bending stiffness), each with its rest length measured on the observed nodes.
 Velocities start at zero: the dataset's frames are taken after each action has settled.
-The node nearest each gripper (:func:`~soijax.baselines.ring.handle_nodes`) and the
+The node nearest each gripper (:func:`~soijax.models.ring.handle_nodes`) and the
 nodes within ``handle_reach`` mean spring lengths of it (by default its two ring
 neighbours) are held by that gripper, with their offsets in its frame: a gripper holds
 a short stretch of the loop rigidly, as the simulator welds a handle link to its
@@ -53,7 +53,7 @@ Parameters (``params``, log-space): ``log_stiffness`` and ``log_bending`` (``k_�
 length). Initial values are a stiff rim (structural 2·10⁴ /s², bending 2·10³ /s²),
 damping of a 0.1 s and a 0.025 s relaxation time, gravity and rest lengths as observed.
 
-The cost compares :func:`~soijax.baselines.ring.ring_particles` of the nodes (the
+The cost compares :func:`~soijax.models.ring.ring_particles` of the nodes (the
 dataset's particle count, evenly spaced along the ring) with the observed particles.
 
 Fitted (:func:`fit_dataset`, the shipped ``{bag,collar,hem}-msm.msgpack``). On every
@@ -85,10 +85,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from soijax.baselines import fitting
-from soijax.baselines.fitting import FitConfig, FitResult
-from soijax.baselines.ring import handle_nodes, ring_nodes, ring_particles
-from soijax.dynamics.model import DynState, apply_action
+from soijax.models import fitting
+from soijax.models.fitting import FitConfig, FitResult
+from soijax.models.gnn import DynState, apply_action
+from soijax.models.ring import handle_nodes, ring_nodes, ring_particles
 
 
 @dataclasses.dataclass(frozen=True)
@@ -285,7 +285,7 @@ def coefficients(config: MSMConfig, params) -> Coefficients:
 
 @dataclasses.dataclass(frozen=True)
 class MassSpring:
-    """The mass-spring model (module docstring) as a :class:`~soijax.dynamics.interface.PlanningModel`.
+    """The mass-spring model (module docstring) as a :class:`~soijax.models.base.PlanningModel`.
 
     Attributes:
       config: the :class:`MSMConfig`.
@@ -375,7 +375,7 @@ def fit_dataset(
 ) -> FitResult:
     """Fit :class:`MassSpring` on a dataset's training split and write the model file.
 
-    The model file ``out_path`` (:func:`~soijax.dynamics.interface.save_model`) records the
+    The model file ``out_path`` (:func:`~soijax.models.base.save_model`) records the
     dataset's scene, the fit's cost, and in ``extra`` the fit configuration, the initial,
     best validation and test losses (m), the best epoch, the wall time, the dataset's
     path and fingerprint; the full history goes beside it (``.history.json``).

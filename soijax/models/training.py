@@ -42,11 +42,11 @@ import optax
 
 from soijax import costs, faults
 from soijax.data import splits  # module, not names: training re-exports neither split_episodes nor windows
-from soijax.dynamics import model as model_lib
-from soijax.dynamics.checkpoint import save_checkpoint
-from soijax.dynamics.loss import batch_loss_sum
-from soijax.dynamics.parallel import make_sharded_steps
 from soijax.fileio import check_writable, read_msgpack, write_msgpack
+from soijax.models import gnn as model_lib
+from soijax.models.checkpoint import save_checkpoint
+from soijax.models.loss import batch_loss_sum
+from soijax.models.parallel import make_sharded_steps
 from soijax.sim.scene import SceneSpec
 
 TRAIN_STATE_FORMAT = "soijax-train-state"
@@ -69,7 +69,7 @@ class TrainConfig:
       split: train / validation / test fractions of the episodes.
       seed: initialisation, shuffling and split seed.
       eval_batch: windows per validation call.
-      devices: devices to train data-parallel on (:mod:`soijax.dynamics.parallel`): ``0``
+      devices: devices to train data-parallel on (:mod:`soijax.models.parallel`): ``0``
         all (every local device of every process), ``n`` the first ``n``. The global
         batch stays ``batch_size`` windows, split over the devices; with one device the
         single-device step runs, as before the option existed.

@@ -1,7 +1,7 @@
 """Data-parallel training steps over a device mesh (see :mod:`soijax.distributed`).
 
 :func:`make_sharded_steps` returns the same two functions as
-:func:`soijax.dynamics.training.make_steps`, with the same call signatures, for a mesh
+:func:`soijax.models.training.make_steps`, with the same call signatures, for a mesh
 of several devices: the global batch of window indices is padded with zero-weight
 windows to a multiple of the device count and split over the mesh's ``"data"`` axis;
 parameters, optimiser state and the dataset arrays are replicated. Inside
@@ -22,12 +22,12 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from soijax import distributed as dist
-from soijax.dynamics import model as model_lib
-from soijax.dynamics.loss import batch_loss_sum
+from soijax.models import gnn as model_lib
+from soijax.models.loss import batch_loss_sum
 
 
 def make_sharded_steps(mcfg: model_lib.ModelConfig, tcfg, optimizer, mesh: Mesh, axis: str = dist.AXIS):
-    """``(train_step, eval_loss)`` like :func:`~soijax.dynamics.training.make_steps`, sharded over ``mesh``.
+    """``(train_step, eval_loss)`` like :func:`~soijax.models.training.make_steps`, sharded over ``mesh``.
 
     ``train_step(params, opt_state, data, idx (B, 2))`` and ``eval_loss(params, data,
     idx (B, 2), weight (B,))`` take host or device arrays of any ``B``; ``params``,

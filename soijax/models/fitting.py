@@ -1,6 +1,6 @@
-"""Fitting any :class:`~soijax.dynamics.interface.PlanningModel` to a dataset's training split.
+"""Fitting any :class:`~soijax.models.base.PlanningModel` to a dataset's training split.
 
-The same windows, split and loss as the GNN's training (:mod:`soijax.dynamics.training`):
+The same windows, split and loss as the GNN's training (:mod:`soijax.models.training`):
 episodes split 70/15/15 by :func:`soijax.data.split_episodes` with the same seed, so the
 held-out episodes are the same ones; a window is ``h`` observed frames, the ``K``
 actions that follow and the ``K`` frames they lead to; its loss is the mean over the
@@ -25,7 +25,7 @@ import optax
 from soijax import costs
 from soijax.costs import CostConfig
 from soijax.data.splits import check_split, split_episodes, windows
-from soijax.dynamics.model import DynState
+from soijax.models.gnn import DynState
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,7 +219,7 @@ def fit_and_save(
 
     What every baseline's ``fit_dataset`` does: the output directory is checked writable
     before the fit (not after it); the model file ``out_path``
-    (:func:`~soijax.dynamics.interface.save_model`) records the dataset's scene, the fit's
+    (:func:`~soijax.models.base.save_model`) records the dataset's scene, the fit's
     cost, and in ``extra`` the fit configuration, the initial, best validation and test
     losses (m), the best epoch, the wall time, the dataset's path and fingerprint, and what
     ``extra_of(model, result, (particles, grippers, actions))`` adds (e.g. fitted
@@ -229,9 +229,9 @@ def fit_and_save(
     from pathlib import Path
 
     from soijax.data import load_dataset
-    from soijax.dynamics.interface import save_model
-    from soijax.dynamics.training import fingerprint
     from soijax.fileio import atomic_write_bytes, check_writable
+    from soijax.models.base import save_model
+    from soijax.models.training import fingerprint
 
     check_writable(Path(out_path).parent, 0, "model file")
     ds = load_dataset(str(path_to_dataset))

@@ -14,7 +14,7 @@ Features
   direction, not by a particle: keypoint ``j`` is the point of the closed polygon
   through the particles (sorted by angle about their centroid) at angle
   ``-π + 2πj/K``, interpolated linearly in angle, exactly as
-  :func:`soijax.baselines.ring.ring_nodes` samples the ring. The same rule applied to
+  :func:`soijax.models.ring.ring_nodes` samples the ring. The same rule applied to
   the target gives ``s*``, so ``e = s − s*`` compares the loop with the target
   direction by direction (a polar description of shape and position at once; the
   centroid is the keypoints' mean and is not added again). Lagneau et al. servo the 3D
@@ -26,7 +26,7 @@ Features
   opening held up at two points: over the bag, collar and hem datasets the best-fit
   plane's normal has a vertical component of at least 0.64 (median 0.99), so the
   horizontal projection of the ring is star-shaped about its centroid whenever the
-  ring is. :func:`~soijax.baselines.ring.plane_frame`'s origin rule (the world axis
+  ring is. :func:`~soijax.models.ring.plane_frame`'s origin rule (the world axis
   least aligned with the normal) is discontinuous for such near-horizontal loops:
   the normal's ``x`` and ``y`` components are both near zero, the chosen axis flips
   between ``x`` and ``y`` from one frame to the next (measured: 825 vs 1275 of 2100
@@ -115,8 +115,8 @@ import jax
 import jax.numpy as jnp
 
 from soijax import constraints as cons
-from soijax.baselines.ring import ring_nodes
-from soijax.dynamics.model import DynState
+from soijax.models.gnn import DynState
+from soijax.models.ring import ring_nodes
 from soijax.planning.mpc import PlanResult
 
 ESTIMATORS = ("window", "broyden")
@@ -130,7 +130,7 @@ class VSConfig:
     Attributes:
       keypoints: ``K``, keypoints of the feature vector (``F = 3K``).
       frame: ``"vertical"`` (angles about the vertical through the centroid, from ``+x``)
-        or ``"plane"`` (:func:`~soijax.baselines.ring.ring_nodes`' best-fit plane frame).
+        or ``"plane"`` (:func:`~soijax.models.ring.ring_nodes`' best-fit plane frame).
       gain: ``λ`` of the control law, the fraction of the Gauss-Newton step taken.
       damping: ``μ`` relative to the mean eigenvalue of ``J_wᵀ J_w``.
       estimator: ``"window"`` (sliding-window weighted least squares with the

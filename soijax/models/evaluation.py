@@ -30,7 +30,7 @@ import numpy as np
 
 from soijax import costs
 from soijax.data.splits import split_episodes
-from soijax.dynamics import model as model_lib
+from soijax.models import gnn as model_lib
 
 METRICS = ("CD", "EMD", "GD")
 

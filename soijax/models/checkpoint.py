@@ -31,8 +31,8 @@ from flax import serialization
 
 from soijax.config import from_dict
 from soijax.costs import CostConfig
-from soijax.dynamics.model import ModelConfig
 from soijax.fileio import UnsupportedVersion, read_msgpack, write_msgpack
+from soijax.models.gnn import ModelConfig
 from soijax.sim.scene import SceneSpec
 
 FORMAT = "soijax-checkpoint"
@@ -100,10 +100,10 @@ def load_checkpoint(path) -> Checkpoint:
     except UnsupportedVersion as e:
         if e.found == 1:
             raise ValueError(_v1_message(path)) from None
-        if e.found == 3:  # a baseline's model file (soijax.dynamics.interface.save_model), not a GNN
+        if e.found == 3:  # a baseline's model file (soijax.models.base.save_model), not a GNN
             raise ValueError(
                 f"{path} is a baseline's model file, not a GNN checkpoint; read it with "
-                f"soijax.dynamics.interface.load_model (soijax evaluate --eval.model reads both)"
+                f"soijax.models.base.load_model (soijax evaluate --eval.model reads both)"
             ) from None
         raise
     try:

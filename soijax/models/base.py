@@ -2,7 +2,7 @@
 
 The MPC (:func:`soijax.planning.plan`) plans with any ``dynamics(state, action) ->
 state`` and any stage cost. A :class:`PlanningModel` is what turns an observation into
-those: the learned GNN (:class:`GNN`), and the baselines of :mod:`soijax.baselines`
+those: the learned GNN (:class:`GNN`), and the baselines of :mod:`soijax.models`
 (mass-spring, finite elements, keypoint graph dynamics) implement it, so each is
 planned by the same solver, on the same cost, inside the same tasks.
 
@@ -13,7 +13,7 @@ jits over the parameters, so a fitted model and its initial guess share one comp
 Contract (every function pure and ``jit``-able, written for one scene):
 
 - ``state(obs)``: the model's state from an observation, a
-  :class:`~soijax.dynamics.model.DynState` of the last ``history`` observed particle
+  :class:`~soijax.models.gnn.DynState` of the last ``history`` observed particle
   sets (h, n, 3), oldest first, and the gripper poses (2, 4). Observed particles carry
   no order and no correspondence between frames.
 - ``step(params, state, action (8,)) -> state``: one control step; differentiable in
@@ -24,7 +24,7 @@ Contract (every function pure and ``jit``-able, written for one scene):
 - ``init_params(key)``: parameters before fitting.
 
 Model files: :func:`save_model` / :func:`load_model`, the
-:mod:`soijax.dynamics.checkpoint` container, version 3, with the kind's name beside its
+:mod:`soijax.models.checkpoint` container, version 3, with the kind's name beside its
 configuration. A version-2 checkpoint (before other kinds existed) reads as a GNN.
 """
 
@@ -43,15 +43,15 @@ from flax import serialization
 
 from soijax.config import from_dict
 from soijax.costs import CostConfig
-from soijax.dynamics import model as model_lib
-from soijax.dynamics.model import DynState
+from soijax.models import gnn as model_lib
+from soijax.models.gnn import DynState
 
 # the kinds of model there are: name -> "module:Class" (imported when first asked for)
 KINDS = {
-    "gnn": "soijax.dynamics.interface:GNN",
-    "msm": "soijax.baselines.msm:MassSpring",
-    "fem": "soijax.baselines.fem:ElasticRod",
-    "gdoom": "soijax.baselines.gdoom:KeypointGraph",
+    "gnn": "soijax.models.base:GNN",
+    "msm": "soijax.models.msm:MassSpring",
+    "fem": "soijax.models.fem:ElasticRod",
+    "gdoom": "soijax.models.gdoom:KeypointGraph",
 }
 
 
@@ -80,7 +80,7 @@ class PlanningModel(Protocol):
 
 @dataclasses.dataclass(frozen=True)
 class GNN:
-    """The learned particle-graph network (:mod:`soijax.dynamics.model`) as a :class:`PlanningModel`.
+    """The learned particle-graph network (:mod:`soijax.models.gnn`) as a :class:`PlanningModel`.
 
     Its state is the observation itself; its points are its particles.
     """
@@ -161,11 +161,11 @@ def save_model(path, model, params, *, scene, cost: CostConfig, extra: Optional[
     """Write a model file (any kind) atomically; returns its path.
 
     A GNN is written as a version-2 checkpoint, which every reader of
-    :mod:`soijax.dynamics.checkpoint` knows; the other kinds as version 3, with ``kind``
+    :mod:`soijax.models.checkpoint` knows; the other kinds as version 3, with ``kind``
     and ``model`` (the JSON of the kind's dataclass fields) in the payload.
     """
-    from soijax.dynamics.checkpoint import FORMAT, save_checkpoint
     from soijax.fileio import write_msgpack
+    from soijax.models.checkpoint import FORMAT, save_checkpoint
 
     if model.kind == "gnn":
         extra = dict(extra or {}, n_particles=model.n_particles)
@@ -185,8 +185,8 @@ def save_model(path, model, params, *, scene, cost: CostConfig, extra: Optional[
 
 def load_model(path) -> FittedModel:
     """Read a model file of any kind; a GNN checkpoint (version 2) reads as :class:`GNN`."""
-    from soijax.dynamics.checkpoint import FORMAT, MODEL_FILE_FIX, VERSION, load_checkpoint
     from soijax.fileio import UnsupportedVersion, read_msgpack
+    from soijax.models.checkpoint import FORMAT, MODEL_FILE_FIX, VERSION, load_checkpoint
     from soijax.sim.scene import SceneSpec
 
     path = Path(path)

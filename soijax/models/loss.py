@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from soijax import costs
-from soijax.dynamics import model as model_lib
+from soijax.models import gnn as model_lib
 
 
 def window_loss(
@@ -31,7 +31,7 @@ def window_loss(
       model_config, params: the model.
       cost: the hybrid cost scoring each predicted frame.
       rollout_steps: ``K``.
-      data: the arrays of :func:`soijax.dynamics.training.device_data`: ``padded``
+      data: the arrays of :func:`soijax.models.training.device_data`: ``padded``
         (E, h-1+F, N, 3), ``particles`` (E, F, N, 3), ``grippers`` (E, F, 2, 4),
         ``actions`` (E, F-1, 8).
       e, t: () episode and start frame.

@@ -20,7 +20,7 @@ Why a rod and not beam elements or a mass-spring net: the loop is a thin band wh
 length hardly changes and whose shape is set by bending; a rod element measures bending
 as curvature in the material frame, so a curved rest shape (every observed loop is
 curved) bent out of its plane costs energy, while a mass-spring net (the other
-physics baseline, :mod:`soijax.baselines.msm`) only sees distances and has no notion of
+physics baseline, :mod:`soijax.models.msm`) only sees distances and has no notion of
 twist. The clamp is where twist enters: each gripper holds its handle by a weld, which
 imposes the handle edges' position, tangent *and* material frame; turning a gripper
 (its yaw) while the loop hangs out of the horizontal twists the free spans. Co-rotational
@@ -35,7 +35,7 @@ parallel transport (the "time-parallel" reference frame of Bergou et al., 2010),
 frame is ever rebuilt from scratch and none jumps.
 
 Rest state: the observed configuration. Rest lengths, curvatures and twists are those of
-the ring nodes :func:`~soijax.baselines.ring.ring_nodes` recovers from the observed
+the ring nodes :func:`~soijax.models.ring.ring_nodes` recovers from the observed
 particles, with material frames whose first vector is the in-plane normal of the loop's
 best-fit plane (``normal × tangent``). But the observed loop hangs under its weight, in
 equilibrium; with gravity and a rest state equal to what was observed it would sag further
@@ -50,7 +50,7 @@ drop, as the tension it carries (its geometric stiffness) dictates.
 
 Step (quasi-static). The grippers move by the action (poses add, translation and yaw
 about each gripper's position). The held nodes (the node nearest each gripper,
-:func:`~soijax.baselines.ring.handle_nodes`, and ``clamp_neighbors`` ring neighbours on
+:func:`~soijax.models.ring.handle_nodes`, and ``clamp_neighbors`` ring neighbours on
 each side; with 32 nodes on the bag's rim that is the 6 cm handle link the simulator
 welds to the gripper) move rigidly with their gripper, their offsets and material frames
 fixed in its frame. The free nodes start from a predictor: each follows a blend of the
@@ -91,7 +91,7 @@ chain), ``GJ = EI`` (its ball joints are equally stiff about every axis), ``EA =
 (scaling all four leaves it unchanged), so one direction of the four is free; the fit
 moves the ratios.
 
-Points: :func:`~soijax.baselines.ring.ring_particles` of the nodes (the dataset's
+Points: :func:`~soijax.models.ring.ring_particles` of the nodes (the dataset's
 particle count, evenly spaced along the ring), compared with the observed particles.
 """
 
@@ -106,10 +106,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.baselines import fitting
-from soijax.baselines.fitting import FitConfig, FitResult
-from soijax.baselines.ring import handle_nodes, plane_frame, ring_nodes, ring_particles
-from soijax.dynamics.model import DynState
+from soijax.models import fitting
+from soijax.models.fitting import FitConfig, FitResult
+from soijax.models.gnn import DynState
+from soijax.models.ring import handle_nodes, plane_frame, ring_nodes, ring_particles
 
 GRAVITY = 9.81
 STENCIL = 11  # degrees of freedom a node's 4 strains depend on: 3 nodes x 3, 2 frame turns
@@ -762,7 +762,7 @@ def build_state(config: FEMConfig, obs: DynState) -> RodState:
 @dataclasses.dataclass(frozen=True)
 class ElasticRod:
     """The loop as a quasi-static discrete elastic rod (see the module docstring): a
-    :class:`~soijax.dynamics.interface.PlanningModel`.
+    :class:`~soijax.models.base.PlanningModel`.
 
     Attributes:
       config: the rod's settings and initial rigidities.

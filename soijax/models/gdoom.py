@@ -5,11 +5,11 @@ describes a deformable object by a few keypoints found in images by a Transporte
 network, infers a graph over them, learns graph dynamics on the keypoints with a
 contrastive objective in latent space, and plans with MPC on a cost over keypoints.
 :class:`KeypointGraph` is that model for our loops, as a
-:class:`~soijax.dynamics.interface.PlanningModel`, planned by the same solver on the
+:class:`~soijax.models.base.PlanningModel`, planned by the same solver on the
 same hybrid cost as the GNN.
 
 Keypoints. We observe particles (from perception or the simulator), not images, so
-the keypoints are :func:`~soijax.baselines.ring.ring_nodes` of the particles: ``K``
+the keypoints are :func:`~soijax.models.ring.ring_nodes` of the particles: ``K``
 points at evenly spaced angles around the loop about its centroid in its best-fit
 plane, starting from a canonical direction. They play the Transporter keypoints'
 role: a sparse set of points, the same number in every frame, indexed consistently
@@ -45,12 +45,12 @@ add). The state is the last ``history`` keypoint sets and the gripper poses.
 Objective. G-DOOM's contrastive latent objective is there to learn the keypoints and
 the dynamics together from images; our keypoints are given, so the dynamics are
 fitted by direct supervised keypoint prediction, with the same hybrid loss, windows
-and split as the GNN (:func:`~soijax.baselines.fitting.fit`): the loss compares the
-predicted keypoints with :func:`~soijax.baselines.ring.ring_nodes` of the next
+and split as the GNN (:func:`~soijax.models.fitting.fit`): the loss compares the
+predicted keypoints with :func:`~soijax.models.ring.ring_nodes` of the next
 observed frame. The planner's cost is the same hybrid cost over keypoints
 (``points`` against ``target_points``). For an error comparable with the GNN's in
 centimetres, :func:`particle_error` resamples the predicted keypoints into particles
-(:func:`~soijax.baselines.ring.ring_particles`) and scores them against the true next
+(:func:`~soijax.models.ring.ring_particles`) and scores them against the true next
 particles; it also reports the floor of that comparison, the error of the true next
 frame's own keypoints resampled the same way, which no keypoint model can beat.
 
@@ -74,10 +74,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from soijax import costs
-from soijax.baselines import fitting
-from soijax.baselines.fitting import FitConfig, FitResult
-from soijax.baselines.ring import ring_nodes, ring_particles
-from soijax.dynamics.model import DynState, apply_action
+from soijax.models import fitting
+from soijax.models.fitting import FitConfig, FitResult
+from soijax.models.gnn import DynState, apply_action
+from soijax.models.ring import ring_nodes, ring_particles
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,7 +243,7 @@ def _dummy_state(config: GDOOMConfig) -> KeypointState:
 
 @dataclasses.dataclass(frozen=True)
 class KeypointGraph:
-    """Keypoint graph dynamics (module docstring) as a :class:`~soijax.dynamics.interface.PlanningModel`.
+    """Keypoint graph dynamics (module docstring) as a :class:`~soijax.models.base.PlanningModel`.
 
     Attributes:
       config: the :class:`GDOOMConfig`.
@@ -372,7 +372,7 @@ def fit_dataset(
 ) -> FitResult:
     """Train :class:`KeypointGraph` on a dataset's training split and write the model file.
 
-    The model file ``out_path`` (:func:`~soijax.dynamics.interface.save_model`) records the
+    The model file ``out_path`` (:func:`~soijax.models.base.save_model`) records the
     dataset's scene, the fit's cost, and in ``extra`` the fit configuration, the initial,
     best validation and test keypoint losses (m), the best epoch, the wall time, the
     dataset's path and fingerprint, and the test particle error of :func:`particle_error`;
