@@ -25,7 +25,7 @@ _emd_mean = jax.jit(lambda x, y, eps: costs.sinkhorn_emd(x, y, epsilon=eps, redu
 _emd_mean_b = jax.jit(jax.vmap(_emd_mean, in_axes=(0, 0, None)))
 _emd_sum = jax.jit(lambda x, y: costs.sinkhorn_emd(x, y, reduction="sum"))
 # the hybrid tests run at sinkhorn_emd's own defaults (ε 1e-3, 100 ott iterations),
-# whose accuracy the module docstring documents, so that they compare against the
+# whose accuracy benchmarks/RESULTS.md records, so that they compare against the
 # same references as the EMD tests
 REF = costs.CostConfig(sinkhorn_epsilon=1e-3, sinkhorn_iterations=100, sinkhorn_solver="ott")
 REF_SUM = dataclasses.replace(REF, reduction="sum")
