@@ -96,7 +96,7 @@ def _timed(fn, repeats: int):
 
 def bench_generate(n: int, a) -> dict:
     from soijax.data import GenerateConfig, generate
-    from soijax.sim.scene import LoopParams
+    from soijax.scene import LoopParams
 
     cfg = GenerateConfig(
         n_episodes=a.gen_episodes,

@@ -148,12 +148,16 @@ def field_docs(cls) -> dict:
 
     Entries are ``name: text`` (or ``a, b: text``, ``a / b: text``), continued on deeper-indented
     lines; reStructuredText roles and literals are reduced to their text (the help shows no markup).
+    A field inherited from a dataclass base takes the base's entry unless ``cls`` documents it.
     """
+    inherited = {
+        k: v for base in cls.__mro__[:0:-1] if dataclasses.is_dataclass(base) for k, v in field_docs(base).items()
+    }
     lines = (cls.__doc__ or "").splitlines()
     try:
         start = next(i for i, line in enumerate(lines) if line.strip() == "Attributes:") + 1
     except StopIteration:
-        return {}
+        return inherited
     docs, names, indent = {}, [], None
     for line in lines[start:]:
         if not line.strip():
@@ -178,7 +182,7 @@ def field_docs(cls) -> dict:
         ).replace("``", "")
         first = re.match(r"(.+?)\.(\s+[A-Z]|$)", text)  # the first sentence: what the option is
         out[n] = first.group(1) if first else text
-    return out
+    return {**inherited, **out}  # a dataclass's bases document the fields it inherits
 
 
 def from_options(args: argparse.Namespace, name: str, instance):

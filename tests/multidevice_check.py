@@ -48,7 +48,7 @@ def synthetic_episodes(E: int = 6, F: int = 5, N: int = 16, seed: int = 0):
 
 def check_generate() -> dict:
     from soijax.data import GenerateConfig, generate, load_dataset
-    from soijax.sim.scene import LoopParams
+    from soijax.scene import LoopParams
 
     # 5 episodes in chunks of 4: the sharded call pads 4 -> 4 and 1 -> 4 (vmap width 1, 4 devices)
     cfg = GenerateConfig(

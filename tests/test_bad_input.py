@@ -305,8 +305,8 @@ def _configs():
     from soijax.models.msm import MSMConfig
     from soijax.perception import PerceptionConfig
     from soijax.planning import PlannerConfig
+    from soijax.scene import LoopParams, SceneSpec, SimParams
     from soijax.sim.cameras import CameraConfig
-    from soijax.sim.scene import LoopParams, SceneSpec, SimParams
     from soijax.tasks.evaluation import EvaluateConfig
     from soijax.tasks.servoing import DemoConfig
 

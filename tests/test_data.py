@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 
 from soijax.constraints import Bounds, is_feasible
+from soijax.sim import cholesky_safe_width
 from soijax.data import (
     CHUNK_PATTERN,
     FORMAT_NAME,
     FORMAT_VERSION,
     GenerateConfig,
     PolicyConfig,
-    cholesky_safe_width,
     config_from_dict,
     config_to_dict,
     generate,

@@ -19,8 +19,8 @@ from soijax.costs import CostConfig
 from soijax.models import ModelConfig
 from soijax.models.checkpoint import save_checkpoint
 from soijax.models.gnn import init_params
+from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
-from soijax.sim.scene import SceneSpec
 from soijax.tasks import evaluation as E
 from soijax.tasks import servoing
 

@@ -22,7 +22,7 @@ from soijax.data import split_episodes, windows
 from soijax.fileio import write_msgpack
 from soijax.models import checkpoint as ckpt_lib
 from soijax.models import gnn as M
-from soijax.sim.scene import LoopParams, SceneSpec
+from soijax.scene import LoopParams, SceneSpec
 
 # the training module (its `train` function is re-exported by soijax.models)
 T = importlib.import_module("soijax.models.training")

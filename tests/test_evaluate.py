@@ -17,9 +17,9 @@ from soijax.models import ModelConfig
 from soijax.models.checkpoint import save_checkpoint
 from soijax.models.gnn import init_params
 from soijax.planning import Controller, PlannerConfig, run_closed_loop
+from soijax.scene import SceneSpec
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset
-from soijax.sim.scene import SceneSpec
 from soijax.tasks import evaluation as E
 from soijax.tasks import trials as T
 

@@ -44,9 +44,9 @@ from soijax.perception import PerceptionError
 from soijax.perception.observe import ObservationCheck, ObservationGuard, check_observation
 from soijax.planning import Controller, PlannerConfig, run_closed_loop
 from soijax.planning.closed_loop import model_predictor
+from soijax.scene import SceneSpec
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset
-from soijax.sim.scene import SceneSpec
 from soijax.tasks import evaluation as E
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -16,8 +16,8 @@ from soijax.costs import CostConfig
 from soijax.models import ModelConfig
 from soijax.models.checkpoint import save_checkpoint
 from soijax.models.gnn import init_params
+from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
-from soijax.sim.scene import SceneSpec
 from soijax.tasks.evaluation import file_digest, read_log
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -22,7 +22,7 @@ Every bound fails loudly for a broken scene: with a soft closing connect (solref
 17 mm and lags 0.6 rad in yaw.
 
 The rollouts vmap 4 scenes: at most 4 wide, jaxlib 0.10's batched Cholesky stays on
-its inline path on CPU (see ``soijax.data.dataset.cholesky_safe_width``).
+its inline path on CPU (see ``soijax.sim.cholesky_safe_width``).
 """
 
 import jax

@@ -23,8 +23,8 @@ from soijax.costs import CostConfig
 from soijax.models import ModelConfig, init_params
 from soijax.models.checkpoint import save_checkpoint
 from soijax.planning import PlannerConfig
+from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
-from soijax.sim.scene import SceneSpec
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))

@@ -28,8 +28,8 @@ from soijax.models import ModelConfig
 from soijax.models.checkpoint import save_checkpoint
 from soijax.models.gnn import init_params
 from soijax.planning import PlannerConfig
+from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
-from soijax.sim.scene import SceneSpec
 
 S, N, T = 5, 32, 3
 # the small model and planner of tests/test_evaluate.py: the same compiled solve (persistent cache)

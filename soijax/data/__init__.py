@@ -11,7 +11,7 @@ MuJoCo), :mod:`~soijax.data.writer` (:func:`generate`, resumable),
 
 from soijax.data.config import GenerateConfig, config_from_dict, config_to_dict
 from soijax.data.format import ARRAY_NAMES, CHUNK_PATTERN, FORMAT_NAME, FORMAT_VERSION, META_FILE, OBS_ARRAY_NAMES
-from soijax.data.mjx_gen import cholesky_safe_width, generate_episode, make_batch_fn, rest_data
+from soijax.data.mjx_gen import generate_episode, make_batch_fn, rest_data
 from soijax.data.policy import PolicyConfig, episode_keys, feasible_mask, random_action, sample_ball
 from soijax.data.reader import Dataset, load_dataset, render_observations
 from soijax.data.splits import split_episodes, windows
@@ -25,7 +25,6 @@ __all__ = [
     "META_FILE",
     "Dataset",
     "GenerateConfig",
-    "cholesky_safe_width",
     "PolicyConfig",
     "config_from_dict",
     "config_to_dict",

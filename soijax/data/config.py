@@ -9,10 +9,10 @@ import jax
 import numpy as np
 
 from soijax.config import from_dict
-from soijax.constraints import Bounds
 from soijax.data.policy import PolicyConfig
+from soijax.scene import SceneSpec
 from soijax.sim.cameras import CameraConfig
-from soijax.sim.scene import LoopParams, SceneSpec, SimParams, frame_boundaries
+from soijax.sim.scene import frame_boundaries
 
 
 def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
@@ -23,52 +23,39 @@ def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
-class GenerateConfig:
-    """What :func:`soijax.data.generate` produces.
+class GenerateConfig(SceneSpec):
+    """What :func:`soijax.data.generate` produces: a scene and the episodes made in it.
+
+    The scene's fields (``loop``, ``sim``, ``bounds``, ``n_particles``, ``object``) are
+    :class:`~soijax.scene.SceneSpec`'s, inherited, so that they are defined once;
+    :attr:`scene` is that record alone.
 
     Attributes:
       n_episodes: number of episodes.
       actions_per_episode: actions per episode (the paper uses 20).
-      n_particles: ground-truth particles per frame.
       seed: base PRNG seed; episode ``i`` uses ``fold_in(PRNGKey(seed), i)``.
       batch_size: episodes simulated at once (vmap); also the episodes per chunk file.
-      loop, sim: the scene (see :mod:`soijax.sim.scene`).
-      bounds: step / gripper-distance constraints of the policy.
       policy: rejection settings of the random policy.
-      backend: physics: ``"mjx"`` (vmapped over the batch, for accelerators),
-        ``"mujoco"`` (C MuJoCo on the host, several times faster on a CPU and free
-        of the XLA CPU wedge, see :mod:`soijax.sim.host`) or ``"auto"`` (MJX when
-        JAX has an accelerator, else C MuJoCo; C MuJoCo whenever ``camera_every > 0``).
-      vmap_width: MJX backend: episodes vectorised together inside one call (``None``:
-        the widest safe from a jaxlib 0.10 CPU deadlock,
-        :func:`soijax.data.mjx_gen.cholesky_safe_width`, 4 for the default loop).
-        Batches are padded to a multiple of it. At one width the arrays are
-        bit-identical for any ``batch_size``; another width changes the simulated
-        arrays at float32 rounding level (~1e-7 m).
-      frames_per_action: frames recorded per action (the paper: 6), evenly spaced over
-        its motion and settling, the last at its end; frames per episode
-        ``actions_per_episode · frames_per_action + 1``. At most
-        ``sim.move_steps + sim.settle_steps``.
-      camera_every: ``0``: no images (the default: see :mod:`soijax.data.format`, they
-        are ~6 MB a frame and can be rendered later from the saved states with
-        :func:`soijax.data.render_observations`); ``k``: store the RGB-D views of
-        ``cameras`` at every ``k``-th frame (C MuJoCo backend only).
+      backend: physics: ``"mjx"`` (vmapped, for accelerators), ``"mujoco"`` (C MuJoCo on
+        the host: faster on a CPU, see :mod:`soijax.sim.host`) or ``"auto"`` (MJX with an
+        accelerator, else C MuJoCo; C MuJoCo whenever ``camera_every > 0``).
+      vmap_width: MJX backend: episodes vectorised together in one call (``None``: the
+        widest safe on CPU, :func:`soijax.sim.cholesky_safe_width`). Batches are padded to
+        a multiple of it; one width gives the same arrays for any ``batch_size``.
+      frames_per_action: frames recorded per action (the paper: 6), evenly spaced, the last
+        at its end; at most ``sim.move_steps + sim.settle_steps``.
+      camera_every: ``0``: no images (they can be rendered later from the saved states,
+        :func:`soijax.data.render_observations`); ``k``: the RGB-D views of ``cameras`` at
+        every ``k``-th frame (C MuJoCo backend only).
       cameras: the camera rig and depth noise (:class:`soijax.sim.cameras.CameraConfig`).
-      object: name of the preset (:mod:`soijax.sim.objects`) the scene came from, if any;
-        informational, the scene itself is ``loop``/``sim``/``bounds``.
     """
 
     n_episodes: int = 8
     actions_per_episode: int = 10
-    n_particles: int = 64
     seed: int = 0
     batch_size: int = 4
-    loop: LoopParams = LoopParams()
-    sim: SimParams = SimParams()
-    bounds: Bounds = Bounds()
     policy: PolicyConfig = PolicyConfig()
     backend: str = "auto"
-    object: str = ""
     vmap_width: Optional[int] = None
     frames_per_action: int = 1
     camera_every: int = 0
@@ -79,7 +66,8 @@ class GenerateConfig:
             raise ValueError(f"GenerateConfig.backend must be 'auto', 'mjx' or 'mujoco', got {self.backend!r}")
         if self.vmap_width is not None and self.vmap_width < 1:
             raise ValueError(f"GenerateConfig.vmap_width must be at least 1, got {self.vmap_width}")
-        for name in ("n_episodes", "actions_per_episode", "n_particles", "batch_size", "frames_per_action"):
+        super().__post_init__()
+        for name in ("n_episodes", "actions_per_episode", "batch_size", "frames_per_action"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"GenerateConfig.{name} must be at least 1, got {getattr(self, name)}")
         frame_boundaries(self.sim.move_steps + self.sim.settle_steps, self.frames_per_action)
@@ -97,8 +85,8 @@ class GenerateConfig:
 
     @property
     def scene(self) -> SceneSpec:
-        """The scene these episodes are made in (what a model trained on them learns)."""
-        return SceneSpec(self.loop, self.sim, self.bounds, self.n_particles, self.object)
+        """The scene alone: what a model trained on these episodes learns."""
+        return SceneSpec(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SceneSpec)})
 
     @property
     def action_frame(self) -> np.ndarray:

@@ -42,7 +42,7 @@ integration by one step), so ``HostLoop.set_state(state)`` reproduces the frame.
   "width", "depth_dtype"}`` when images are stored;
 * ``config``: the full :class:`~soijax.data.GenerateConfig` as nested dicts
   (``dataclasses.asdict``: ``loop``, ``sim``, ``bounds``, ``policy``, ``cameras`` are dicts);
-* ``scene``: the :class:`~soijax.sim.scene.SceneSpec` the episodes are made in
+* ``scene``: the :class:`~soijax.scene.SceneSpec` the episodes are made in
   (``SceneSpec.to_dict``: ``loop``, ``sim``, ``bounds`` as dicts, ``n_particles``,
   ``object``), the typed answer to "which scene is this"; datasets written before it
   lack it, and :attr:`soijax.data.Dataset.scene` then derives it from ``config``;

@@ -5,7 +5,7 @@ gripper poses, draw a feasible random action with
 :func:`soijax.data.policy.random_action`, step the simulator with
 :func:`soijax.sim.env.step_frames`, recording ``frames_per_action`` frames).
 :func:`make_batch_fn` vmaps it under one ``jax.jit``, ``vmap_width`` episodes at a time
-(see :func:`cholesky_safe_width` for why that width is capped on CPU);
+(see :func:`soijax.sim.cholesky_safe_width` for why that width is capped on CPU);
 :mod:`soijax.data.sharded` splits a batch over devices and :mod:`soijax.data.writer`
 calls either per chunk. Episode ``i`` uses the key
 ``jax.random.fold_in(jax.random.PRNGKey(seed), i)``, so a seed fixes the dataset
@@ -90,24 +90,6 @@ def generate_episode(
     return out
 
 
-# jaxlib 0.10.x on CPU runs a batched Cholesky (``lapack_?potrf_ffi``; MJX factors the
-# mass matrix, the implicit-integrator matrix and the Newton Hessian with it) in
-# parallel chunks on XLA's intra-op thread pool once ``batch * n**3 // 3 >= 200_000`` and
-# the batch is bigger than ``ceil(200_000 / (n**3 // 3))`` -- and the kernel BLOCKS its
-# pool thread until its chunks are done. MJX issues two independent factorisations per
-# step, so with a 2-thread pool both threads can end up waiting for chunks that nobody
-# is left to run: a silent deadlock, every thread asleep (seen here with 16 episodes
-# per vmap of the 16-link loop, nv = 54, also with ``--xla_cpu_multi_thread_eigen=false``).
-# Keeping every vmap at most this wide keeps the kernel on its inline path.
-_POTRF_PARALLEL_WORK = 200_000
-
-
-def cholesky_safe_width(nv: int) -> int:
-    """Widest vmap whose batched ``nv x nv`` Cholesky stays on jaxlib 0.10's inline CPU path."""
-    cost = max(int(nv) ** 3 // 3, 1)
-    return max(1, -(-_POTRF_PARALLEL_WORK // cost))
-
-
 @functools.lru_cache(maxsize=8)
 def make_batch_fn(
     n_actions: int,
@@ -123,7 +105,7 @@ def make_batch_fn(
     (``vmap``) in a ``lax.map`` over the groups, so every episode is computed at the
     same vector width whatever ``P`` is (the same episode gives bit-identical arrays in
     any batch) and the batched Cholesky stays ``vmap_width`` wide (see
-    :func:`cholesky_safe_width`). Memoised, so :func:`soijax.data.generate` calls that
+    :func:`soijax.sim.cholesky_safe_width`). Memoised, so :func:`soijax.data.generate` calls that
     differ only in seed, episode count or batch size share one compiled function; the
     loop model, start state and base key are arguments, not constants.
     """
@@ -149,4 +131,4 @@ def rest_data(mj_model, config: "GenerateConfig | None" = None):
     return rest_mjx_data(config.loop, config.sim, mj_model)
 
 
-__all__ = ["cholesky_safe_width", "generate_episode", "make_batch_fn", "rest_data"]
+__all__ = ["generate_episode", "make_batch_fn", "rest_data"]

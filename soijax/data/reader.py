@@ -12,8 +12,8 @@ import numpy as np
 from soijax.data import format as fmt
 from soijax.data.config import GenerateConfig, config_from_dict
 from soijax.data.host import render_frame
+from soijax.scene import SceneSpec
 from soijax.sim.cameras import CameraConfig
-from soijax.sim.scene import SceneSpec
 
 
 @dataclasses.dataclass
@@ -76,7 +76,7 @@ class Dataset:
 
     @property
     def scene(self) -> SceneSpec:
-        """The :class:`~soijax.sim.scene.SceneSpec` the episodes were made in."""
+        """The :class:`~soijax.scene.SceneSpec` the episodes were made in."""
         if "scene" in self.meta:
             return SceneSpec.from_dict(self.meta["scene"])
         return self.config.scene

@@ -36,7 +36,7 @@ from soijax import faults
 from soijax.data import format as fmt
 from soijax.data.config import GenerateConfig, resolve_backend
 from soijax.data.host import generate_batch_host
-from soijax.data.mjx_gen import cholesky_safe_width, make_batch_fn, rest_data
+from soijax.data.mjx_gen import make_batch_fn, rest_data
 from soijax.data.sharded import make_sharded_batch_fn
 from soijax.fileio import check_writable
 from soijax.sim import env as sim_env
@@ -116,13 +116,13 @@ def _mjx_width(config: GenerateConfig, n_dev: int) -> Tuple[int, int]:
     """``(vmap_width, padded batch)`` of the MJX backend: episodes per vmap, and the chunk
     size rounded up to a multiple of ``vmap_width · n_dev``."""
     bsz = config.batch_size
-    safe = cholesky_safe_width(dof(config.loop)[1])
+    safe = sim_env.cholesky_safe_width(dof(config.loop)[1])
     # the cap matters on a CPU only; an accelerator vectorises the whole batch
     width = config.vmap_width or (safe if jax.default_backend() == "cpu" else -(-bsz // n_dev))
     if width > safe and jax.default_backend() == "cpu":
         warnings.warn(
             f"vmap_width={width} > {safe}: jaxlib 0.10's parallel batched Cholesky can deadlock "
-            "on CPU at this width (see soijax.data.cholesky_safe_width)",
+            "on CPU at this width (see soijax.sim.cholesky_safe_width)",
             RuntimeWarning,
             stacklevel=3,
         )

@@ -136,7 +136,7 @@ class FittedModel(NamedTuple):
     Attributes:
       model: the :class:`PlanningModel` (its kind and configuration).
       params: its parameters.
-      scene: the :class:`~soijax.sim.scene.SceneSpec` of its training data (None if it had none).
+      scene: the :class:`~soijax.scene.SceneSpec` of its training data (None if it had none).
       cost: the loss it was fitted with (what it is planned with by default).
       extra: free-form metadata (fitting configuration, dataset fingerprint, history, …).
     """
@@ -187,7 +187,7 @@ def load_model(path) -> FittedModel:
     """Read a model file of any kind; a GNN checkpoint (version 2) reads as :class:`GNN`."""
     from soijax.fileio import UnsupportedVersion, read_msgpack
     from soijax.models.checkpoint import FORMAT, MODEL_FILE_FIX, VERSION, load_checkpoint
-    from soijax.sim.scene import SceneSpec
+    from soijax.scene import SceneSpec
 
     path = Path(path)
     try:

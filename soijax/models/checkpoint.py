@@ -2,7 +2,7 @@
 
 Format: a :func:`soijax.fileio.write_msgpack` file of kind ``soijax-checkpoint``,
 version 2, whose payload is a map with ``model_config`` (JSON text of
-:class:`ModelConfig`), ``scene`` (JSON text of :class:`~soijax.sim.scene.SceneSpec`,
+:class:`ModelConfig`), ``scene`` (JSON text of :class:`~soijax.scene.SceneSpec`,
 or ``null`` for a model trained without one), ``cost`` (JSON text of the
 :class:`~soijax.costs.CostConfig` of its loss), ``extra`` (JSON text: training
 configuration, dataset fingerprint, epoch, losses, …) and ``params`` (the Flax
@@ -33,7 +33,7 @@ from soijax.config import from_dict
 from soijax.costs import CostConfig
 from soijax.fileio import UnsupportedVersion, read_msgpack, write_msgpack
 from soijax.models.gnn import ModelConfig
-from soijax.sim.scene import SceneSpec
+from soijax.scene import SceneSpec
 
 FORMAT = "soijax-checkpoint"
 VERSION = 2

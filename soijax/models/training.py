@@ -47,7 +47,7 @@ from soijax.models import gnn as model_lib
 from soijax.models.checkpoint import save_checkpoint
 from soijax.models.loss import batch_loss_sum
 from soijax.models.parallel import make_sharded_steps
-from soijax.sim.scene import SceneSpec
+from soijax.scene import SceneSpec
 
 TRAIN_STATE_FORMAT = "soijax-train-state"
 TRAIN_STATE_VERSION = 2  # 2: in the soijax.fileio container, with the cost nested in the training configuration

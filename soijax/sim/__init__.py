@@ -11,12 +11,14 @@ try:
 except ImportError:  # mujoco missing: the planner and costs still work
     pass
 
+from soijax.scene import LoopParams, SceneSpec, SimParams
 from soijax.sim.batch import HostBatch, MjxBatch, PlantBatch, make_batch
 from soijax.sim.cphysics import rest_mjx_data, step_reference
 from soijax.sim.env import (
     ACTION_DIM,
     Loop,
     MjxLoop,
+    cholesky_safe_width,
     closing_residual,
     gripper_pose,
     handle_positions,
@@ -32,16 +34,7 @@ from soijax.sim.env import (
 )
 from soijax.sim.host import HostLoop
 from soijax.sim.plant import Plant, make_plant
-from soijax.sim.scene import (
-    LoopParams,
-    SceneSpec,
-    SimParams,
-    build_mjcf,
-    compile_model,
-    rest_vertices,
-    state_layout,
-    state_size,
-)
+from soijax.sim.scene import build_mjcf, compile_model, rest_vertices, state_layout, state_size
 
 __all__ = [
     "ACTION_DIM",
@@ -56,6 +49,7 @@ __all__ = [
     "SceneSpec",
     "SimParams",
     "build_mjcf",
+    "cholesky_safe_width",
     "closing_residual",
     "compile_model",
     "gripper_pose",

@@ -34,10 +34,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax.scene import LoopParams, SimParams
 from soijax.sim import cphysics
 from soijax.sim import env as sim_env
 from soijax.sim.host import HostLoop
-from soijax.sim.scene import STATE_PARTS, LoopParams, SimParams, state_size
+from soijax.sim.scene import STATE_PARTS, state_size
 
 
 @runtime_checkable
@@ -203,7 +204,7 @@ class MjxBatch:
       vmap_width: scenes per ``vmap`` of :meth:`step`; wider batches run in groups of
         this many, one group after another (``lax.map``). Default: all of them at once,
         except on a CPU backend, where it is capped at
-        :func:`soijax.data.mjx_gen.cholesky_safe_width` (jaxlib 0.10's CPU runtime can
+        :func:`soijax.sim.env.cholesky_safe_width` (jaxlib 0.10's CPU runtime can
         deadlock on wider batched Cholesky factorisations, see there).
     """
 
@@ -220,9 +221,7 @@ class MjxBatch:
         if vmap_width is None:
             vmap_width = size
             if jax.default_backend() == "cpu":
-                from soijax.data.mjx_gen import cholesky_safe_width  # soijax.data imports soijax.sim
-
-                vmap_width = min(size, cholesky_safe_width(self.model.nv))
+                vmap_width = min(size, sim_env.cholesky_safe_width(self.model.nv))
         else:
             vmap_width = min(_check_size(vmap_width, "vmap_width"), size)
         self.vmap_width = vmap_width
@@ -314,7 +313,7 @@ def _jit_step(width: int):
     of its last scene to a multiple of ``width`` and mapped group by group
     (``lax.map``), as :func:`soijax.data.mjx_gen.make_batch_fn` does, so that no batched
     Cholesky is wider than ``width`` (the CPU deadlock of
-    :func:`soijax.data.mjx_gen.cholesky_safe_width`); the copies are dropped after.
+    :func:`soijax.sim.env.cholesky_safe_width`); the copies are dropped after.
     """
     from mujoco import mjx
 

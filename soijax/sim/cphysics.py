@@ -12,8 +12,9 @@ from typing import Iterator
 
 import numpy as np
 
+from soijax.scene import LoopParams, SimParams
 from soijax.sim import pose
-from soijax.sim.scene import LoopParams, SimParams, compile_model, frame_boundaries, pack_state, unpack_state
+from soijax.sim.scene import compile_model, frame_boundaries, pack_state, unpack_state
 
 
 def drive(model, data, start: np.ndarray, action, move_steps: int, first: int, last: int) -> None:

@@ -17,9 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax.scene import LoopParams, SimParams
 from soijax.sim import cphysics
 from soijax.sim.pose import interpolate, pose_of, yaw_quat
-from soijax.sim.scene import LoopParams, SimParams, compile_model, frame_boundaries, pack_state
+from soijax.sim.scene import compile_model, frame_boundaries, pack_state
 
 ACTION_DIM = 8  # (dx, dy, dz, drz) for each of the two arms
 
@@ -202,6 +203,24 @@ def closing_residual(loop: Loop, data) -> jax.Array:
     mat = data.xmat[b]
     anchors = pos + jnp.einsum("abij,abj->abi", mat, loop.closing_anchor)
     return jnp.linalg.norm(anchors[:, 0] - anchors[:, 1], axis=-1)
+
+
+# jaxlib 0.10.x on CPU runs a batched Cholesky (``lapack_?potrf_ffi``; MJX factors the
+# mass matrix, the implicit-integrator matrix and the Newton Hessian with it) in
+# parallel chunks on XLA's intra-op thread pool once ``batch * n**3 // 3 >= 200_000`` and
+# the batch is bigger than ``ceil(200_000 / (n**3 // 3))`` -- and the kernel BLOCKS its
+# pool thread until its chunks are done. MJX issues two independent factorisations per
+# step, so with a 2-thread pool both threads can end up waiting for chunks that nobody
+# is left to run: a silent deadlock, every thread asleep (seen here with 16 episodes
+# per vmap of the 16-link loop, nv = 54, also with ``--xla_cpu_multi_thread_eigen=false``).
+# Keeping every vmap at most this wide keeps the kernel on its inline path.
+_POTRF_PARALLEL_WORK = 200_000
+
+
+def cholesky_safe_width(nv: int) -> int:
+    """Widest vmap whose batched ``nv x nv`` Cholesky stays on jaxlib 0.10's inline CPU path."""
+    cost = max(int(nv) ** 3 // 3, 1)
+    return max(1, -(-_POTRF_PARALLEL_WORK // cost))
 
 
 class MjxLoop:

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from soijax.scene import LoopParams, SimParams
 from soijax.sim import cphysics
-from soijax.sim.scene import LoopParams, SimParams, compile_model, pack_state
+from soijax.sim.scene import compile_model, pack_state
 
 
 def resample_closed_np(vertices: np.ndarray, n: int) -> np.ndarray:

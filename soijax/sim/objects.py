@@ -1,95 +1,17 @@
 """Objects as parameters: named presets of the loop scene (``"bag"``, ``"collar"``, ``"hem"``).
 
-Every object is the same MJCF scene (:func:`soijax.sim.scene.build_mjcf`: a closed
-chain of capsules on ball-joint springs, held at two opposite handle links by two
-mocap grippers) with its own :class:`~soijax.sim.scene.LoopParams`, and with
-gripper-distance bounds scaled to its length. :func:`preset` returns an
-:class:`ObjectPreset`; :data:`PRESETS` holds them all.
+Every object is the same MJCF scene (:mod:`soijax.sim.scene`) with its own
+:class:`~soijax.scene.LoopParams` (each value's reason beside it in :data:`PRESETS`) and
+gripper bounds scaled to its length (:func:`scaled_bounds`). :func:`preset` returns an
+:class:`ObjectPreset`, :meth:`ObjectPreset.scene` its :class:`~soijax.scene.SceneSpec`.
+How each sags and bends at rest is in ``benchmarks/RESULTS.md`` (Object presets).
 
-The presets
------------
-Numbers in brackets are measured in C MuJoCo (:class:`soijax.sim.host.HostLoop`) at
-the settled rest pose: ``sag`` is how far the lowest point of the loop hangs below
-the grippers, divided by the rest radius; ``G`` is the gravity-bending number of
-:func:`gravity_bending_number` (weight per length × radius³ / bending rigidity: above
-1 gravity wins over bending, below 1 the loop holds its shape).
-
-``bag`` — the opening rim of a fabric tote bag: the library defaults, unchanged
-  (``LoopParams()``, ``SimParams()``, ``Bounds()``), so ``--object bag`` reproduces
-  the datasets and the shipped demo model. 16 links, radius 0.15 m: a 0.94 m rim
-  (tote openings are ~0.8–1.0 m round). 0.08 kg: the hemmed rim band (~3 cm of
-  doubled canvas, ~15–20 g) plus the share of the bag wall that hangs from it,
-  lumped into the rim. Bending 0.02 N·m/rad per joint (rigidity k·l ≈ 1.2e-3 N·m²),
-  damping 0.004 N·m·s/rad. [sag 0.65, G 2.4]
-
-``collar`` — the ribbed neckband of a T-shirt: small, light, floppy. 24 links
-  (the most this module allows, see below), radius 0.0764 m: a 0.48 m collar (adult
-  neck openings are ~0.45–0.5 m). 0.02 kg: a 2 cm rib band (~5 g) plus the neckline
-  seam and the few cm of jersey next to it. Bending 0.003 N·m/rad per joint over
-  2 cm links (rigidity ≈ 6e-5 N·m², 20× below the bag; being also 4× lighter and
-  half the size, it is relative to its weight only a quarter floppier than the bag),
-  damping 0.0015 (relaxation time ``damping / stiffness`` 0.5 s, the bag's 0.2 s
-  order of magnitude; in the action after a full-size step the loop still moves 1 %
-  of its radius, the bag 2 %). [sag 0.72, G 3.0]
-
-  *Why not floppier.* The bending stiffness is the lowest that still lets the
-  collar open into a short oval when the grippers close in: at 0.002 N·m/rad
-  (G 4.5, sag 0.78) the loop at ``d_lb`` is an oval of aspect 1.40, hardly past
-  round (1.25); at 0.003 it is 1.67. Softer still, the two halves droop into a cup.
-
-  *Stretch.* A rib knit stretches by 30–50 %, and the chain here is inextensible
-  (rigid links, ball joints). Of the two ways to fake it — a soft closing /
-  segment constraint, or more links with very low stiffness — this preset takes
-  the second: the collar's compliance is in bending (the highest gravity
-  number of the three, 50 % more links, so more shape freedom per unit length), and
-  its length stays fixed. A soft ``connect`` would put all of the stretch into the two closing
-  points as a gap that grows with load (the constraint acts as a spring of
-  ``solref`` time constant), which is not how a knit stretches (uniformly); it
-  would also break the invariant the data and every test hold the scene to
-  (closing gap < 1 mm). The gripper bounds stay below the taut length.
-
-``hem`` — the folded, stitched bottom hem of a T-shirt: larger, heavier, stiff.
-  16 links, radius 0.16 m: a 1.0 m hem (a shirt ~50 cm wide laid flat). 0.12 kg:
-  the hem band (2.5 cm, three layers of ~150 g/m² jersey, ~11 g) plus the part of
-  the shirt body that hangs from it while it is held, lumped in. Bending 0.12
-  N·m/rad per joint (rigidity ≈ 7.5e-3 N·m², 6× the bag: the fold and the stitching
-  make a hem the stiffest line of a shirt), damping 0.02 (relaxation time 0.17 s, as
-  the bag's; 1 % of the radius in the action after a full step). [sag 0.33, G 0.64]
-
-All three use the default :class:`~soijax.sim.scene.SimParams` (2 ms steps, 0.1 s
-actions, closing and weld ``solref`` 4 ms): the lighter and the stiffer links are both
-stable at that step with the implicit integrator. The closing gap stays < 1 mm over
-random feasible actions (measured <= 0.2 mm for bag and collar, 0.5 mm for the stiff
-hem, ``tests/test_objects.py``); it only opens past 1 mm in the corner of the bounds
-where the grippers sit at ``d_ub`` *and* are turned by a radian or more (at 1.5 rad
-of mirrored yaw: bag 5.4 mm, hem 5.7 mm; the hem 1.6 mm already at 1 rad), a
-property of the rigid-link scene, not of the presets.
-
-Every preset can be brought from rest into each shape category of
-:mod:`soijax.tasks.shapes` (long oval, round, short oval) by
-:func:`soijax.tasks.shapes.find_grippers`.
-
-Bounds
-------
-The bag keeps ``Bounds()`` (``eps`` 0.03 m, ``d_lb`` 0.12 m, ``d_ub`` 0.36 m,
-``rot_radius`` 0.1 m). The others are the bag's scaled by the ratio of half-perimeters
-(:func:`scaled_bounds`): the gripper distance can reach a fixed fraction of the taut
-distance (``d_ub`` = 0.77 of half the loop), the step bound is the same fraction of
-the loop's size, and ``rot_radius`` scales too, so the largest yaw per step stays
-``eps / rot_radius`` = 0.3 rad. Collar: ``eps`` 0.0153, ``d_lb`` 0.0613, ``d_ub``
-0.184, ``rot_radius`` 0.0511; hem: 0.032, 0.128, 0.384, 0.1067.
-
-Limits
-------
-``n_links`` is a multiple of 4 (the tree splits into four chains) and at most 24:
-MJX's compile time grows with the depth of the kinematic tree (``n_links / 4``).
-
-No hanging fabric under the bag rim: the scene is contact-free (contacts are
-disabled, nothing would stop a fabric body from passing through the rim or the
-grippers) and MJX has no flex, so a fabric sheet would be a grid of capsules on
-ball joints — several times the bodies and a deeper tree, hence a much longer MJX
-compile and a slower step — for an effect on the rim that is, quasi-statically,
-mostly extra weight. That weight is lumped into the rim's mass instead.
+A knit's stretch is modelled as compliance in bending (more, softer links) at a fixed
+length, not as a soft closing ``connect``: that would put all the stretch into the two
+closing points and break the < 1 mm closing gap the data and the tests hold the scene to.
+No fabric hangs under the bag rim: the scene is contact-free and MJX has no flex, so a
+sheet would be a grid of capsules (a deeper tree, a longer compile) for what is,
+quasi-statically, mostly extra weight; that weight is in the rim's mass.
 """
 
 from __future__ import annotations
@@ -100,7 +22,7 @@ from typing import Dict
 import numpy as np
 
 from soijax.constraints import Bounds
-from soijax.sim.scene import LoopParams, SimParams
+from soijax.scene import LoopParams, SceneSpec, SimParams
 
 MAX_LINKS = 24  # MJX compile time grows with the tree depth (n_links / 4)
 GRAVITY = 9.81
@@ -113,11 +35,7 @@ def loop_length(loop: LoopParams) -> float:
 
 
 def gravity_bending_number(loop: LoopParams) -> float:
-    """``w·R³ / EI``: weight per length ``w`` × radius³ over the chain's bending rigidity.
-
-    The chain's rigidity is the joint stiffness times the link length (``EI = k·l``).
-    Above 1 the loop sags under its own weight, below 1 bending holds its shape.
-    """
+    """``w·R³ / EI`` (weight per length, radius, rigidity ``EI = k·l``): above 1 the loop sags, below 1 it holds."""
     length = loop_length(loop)
     w = loop.mass * GRAVITY / length
     ei = loop.bend_stiffness * length / loop.n_links
@@ -129,9 +47,10 @@ _BAG_BOUNDS = Bounds()
 
 
 def scaled_bounds(loop: LoopParams, reference: Bounds = _BAG_BOUNDS, reference_loop: LoopParams = _BAG_LOOP) -> Bounds:
-    """``reference`` scaled by the ratio of loop lengths (geometrically similar constraints).
+    """``reference`` scaled by the ratio of loop lengths, rounded to 0.1 mm (the bag's come back unchanged).
 
-    The bag's own bounds come back unchanged. Values are rounded to 0.1 mm.
+    Geometrically similar constraints: ``d_ub`` stays the same fraction of the taut
+    distance, and the largest yaw per step ``eps / rot_radius`` stays 0.3 rad.
     """
     s = loop_length(loop) / loop_length(reference_loop)
     if s == 1.0:
@@ -143,12 +62,11 @@ def scaled_bounds(loop: LoopParams, reference: Bounds = _BAG_BOUNDS, reference_l
 
 @dataclasses.dataclass(frozen=True)
 class ObjectPreset:
-    """One object: its scene parameters, its gripper constraints and what it stands for.
+    """One object: the scene's loop, integration settings and bounds, and what it stands for.
 
     Attributes:
       name: the preset's name (a key of :data:`PRESETS`).
-      loop: physical parameters of the loop.
-      sim: integration settings.
+      loop, sim: the :class:`~soijax.scene.SceneSpec` fields of the object.
       bounds: step / gripper-distance constraints for this object's size.
       description: what the object is, in one line.
     """
@@ -172,6 +90,10 @@ class ObjectPreset:
         """Loop length (rest polygon perimeter), m."""
         return loop_length(self.loop)
 
+    def scene(self, n_particles: int = SceneSpec.n_particles) -> SceneSpec:
+        """The scene record of this object with ``n_particles`` particles per frame."""
+        return SceneSpec(self.loop, self.sim, self.bounds, n_particles, self.name)
+
     def plant(self, backend: str = "mujoco"):
         """A stateful scene of this object (:func:`soijax.sim.plant.make_plant`), at rest."""
         from soijax.sim.plant import make_plant
@@ -183,20 +105,38 @@ def _make(name: str, loop: LoopParams, description: str, sim: SimParams = SimPar
     return ObjectPreset(name=name, loop=loop, sim=sim, bounds=scaled_bounds(loop), description=description)
 
 
+# Every preset keeps the default SimParams: the light and the stiff links are both
+# stable at its 2 ms step with the implicit integrator. Relaxation time damping/stiffness
+# stays near the bag's 0.2 s, so that an action settles alike on each object.
 PRESETS: Dict[str, ObjectPreset] = {
     p.name: p
     for p in (
+        # the library defaults, so that --object bag reproduces the datasets and the shipped
+        # models: 16 links, radius 0.15 m (a 0.94 m rim; tote openings are 0.8-1.0 m), 0.08 kg
+        # (the hemmed rim band plus the share of the wall that hangs from it), bending 0.02 N·m/rad
         _make("bag", LoopParams(), "opening rim of a fabric tote bag, 0.94 m (the library defaults)"),
         _make(
             "collar",
             LoopParams(
-                n_links=24, radius=0.0764, capsule_radius=0.005, mass=0.02, bend_stiffness=0.003, damping=0.0015
+                n_links=24,  # the most MJX compiles in reasonable time: more shape freedom per length
+                radius=0.0764,  # 0.48 m: adult neck openings are 0.45-0.5 m
+                capsule_radius=0.005,
+                mass=0.02,  # the rib band, the neckline seam and the jersey next to it
+                bend_stiffness=0.003,  # the lowest that still opens into a short oval (softer: a drooping cup)
+                damping=0.0015,  # relaxation 0.5 s
             ),
             "T-shirt collar (rib neckband), 0.48 m: light, floppy, many links",
         ),
         _make(
             "hem",
-            LoopParams(n_links=16, radius=0.16, capsule_radius=0.008, mass=0.12, bend_stiffness=0.12, damping=0.02),
+            LoopParams(
+                n_links=16,
+                radius=0.16,  # 1.0 m: a shirt 50 cm wide laid flat
+                capsule_radius=0.008,
+                mass=0.12,  # the hem band plus the shirt body that hangs from it
+                bend_stiffness=0.12,  # the fold and the stitching make a hem the stiffest line of a shirt
+                damping=0.02,  # relaxation 0.17 s
+            ),
             "T-shirt bottom hem, 1.0 m: folded and stitched, heavier and stiff",
         ),
     )
@@ -204,7 +144,7 @@ PRESETS: Dict[str, ObjectPreset] = {
 
 
 def preset(name: str) -> ObjectPreset:
-    """The preset called ``name`` (see the module docstring); ValueError lists the choices."""
+    """The preset called ``name``; ValueError lists the choices."""
     key = str(name).strip().lower()
     if key not in PRESETS:
         raise ValueError(f"unknown object {name!r}; choose one of: {', '.join(PRESETS)}")

@@ -14,9 +14,9 @@ from typing import Iterator, Protocol, runtime_checkable
 import jax
 import numpy as np
 
+from soijax.scene import LoopParams, SimParams
 from soijax.sim.env import MjxLoop
 from soijax.sim.host import HostLoop
-from soijax.sim.scene import LoopParams, SimParams
 
 
 @runtime_checkable

@@ -1,0 +1,126 @@
+"""The scene record: the loop, its integration settings, the action bounds, the particle count.
+
+:class:`SceneSpec` is what a dataset was made in and a model learned; the object presets
+(:mod:`soijax.sim.objects`) and a dataset run (:class:`soijax.data.GenerateConfig`) build
+on it. Plain values only, so that reading a record imports no simulator; the MJCF built
+from it is :mod:`soijax.sim.scene`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from soijax.config import from_dict
+from soijax.constraints import Bounds
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopParams:
+    """Physical parameters of one loop object (the bag rim by default).
+
+    Attributes:
+      n_links: capsule links around the loop; a multiple of 4 (the tree's four chains).
+      radius: radius of the rest circle, m (the loop length is ``2π·radius``).
+      capsule_radius: link thickness, m.
+      mass: mass of the whole loop, kg.
+      bend_stiffness: ball-joint spring stiffness, N·m/rad.
+      damping: ball-joint damping, N·m·s/rad.
+      height: height of the loop's rest plane above the floor, m.
+    """
+
+    n_links: int = 16
+    radius: float = 0.15
+    capsule_radius: float = 0.006
+    mass: float = 0.08
+    bend_stiffness: float = 0.02
+    damping: float = 0.004
+    height: float = 0.5
+
+    def __post_init__(self):
+        if self.n_links < 8 or self.n_links % 4:
+            raise ValueError(f"LoopParams.n_links must be a multiple of 4 and at least 8, got {self.n_links}")
+        for name in ("radius", "capsule_radius", "mass", "height"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LoopParams.{name} must be positive, got {getattr(self, name)}")
+        for name in ("bend_stiffness", "damping"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"LoopParams.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimParams:
+    """Integration settings (values stable for the loops in C MuJoCo and MJX).
+
+    Attributes:
+      timestep: physics step, s.
+      move_steps: physics steps over which one action is interpolated.
+      settle_steps: physics steps the scene settles after the motion.
+      iterations / ls_iterations: constraint-solver iterations.
+      closing_solref: time constant of the closing ``connect`` (small: a tight loop).
+      weld_solref: time constant of the gripper–handle welds.
+      rest_actions: zero actions (of ``move_steps + settle_steps`` each) settled on reset,
+        so that episodes start from the loop hanging at rest, not the flat circle it is built as.
+    """
+
+    timestep: float = 0.002
+    move_steps: int = 25
+    settle_steps: int = 25
+    iterations: int = 4
+    ls_iterations: int = 8
+    closing_solref: float = 0.004
+    weld_solref: float = 0.004
+    rest_actions: int = 20
+
+    def __post_init__(self):
+        for name in ("timestep", "closing_solref", "weld_solref"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SimParams.{name} must be positive, got {getattr(self, name)}")
+        for name in ("move_steps", "iterations", "ls_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"SimParams.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("settle_steps", "rest_actions"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"SimParams.{name} must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def action_period(self) -> float:
+        return self.timestep * (self.move_steps + self.settle_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSpec:
+    """Everything that fixes what a model sees.
+
+    A dataset's ``meta.json`` and a model file both carry one (``scene``), so a model can
+    be run on the scene it learned and refused on another.
+
+    Attributes:
+      loop, sim: the physical loop and its integration settings.
+      bounds: the step and gripper-distance constraints the actions obey.
+      n_particles: particles per frame (the model's input size).
+      object: the preset the scene came from (:mod:`soijax.sim.objects`), ``""`` if custom.
+    """
+
+    loop: LoopParams = LoopParams()
+    sim: SimParams = SimParams()
+    bounds: Bounds = Bounds()
+    n_particles: int = 64
+    object: str = ""
+
+    def __post_init__(self):
+        if int(self.n_particles) < 1:  # the class's name: a subclass's error names itself
+            raise ValueError(f"{type(self).__name__}.n_particles must be at least 1, got {self.n_particles}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneSpec":
+        return from_dict(cls, d)
+
+    def describe(self) -> str:
+        """One line for messages: the object (or "custom"), links, particles."""
+        return f"{self.object or 'custom'} loop ({self.loop.n_links} links, {self.n_particles} particles)"
+
+
+__all__ = ["LoopParams", "SceneSpec", "SimParams"]
