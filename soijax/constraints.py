@@ -1,12 +1,10 @@
 """The bimanual constraints: step bound ``‖a_t‖ ≤ ε`` and ``d_lb ≤ ‖R0 − R1‖ ≤ d_ub``.
 
-Both the data-collection policy and the planner honour them *by construction*:
-:func:`project` maps any proposed action to a feasible one, and every action that
-leaves this module feasible stays feasible in floating point (the bounds are
-tightened by a small margin inside).
-
-The action norm mixes metres and radians, so yaw is counted as the arc it sweeps at
-``rot_radius`` (10 cm by default): ``‖a‖² = Σ_arms ‖Δp‖² + (rot_radius·Δrz)²``.
+The data-collection policy and the planner honour them by construction: :func:`project`
+maps any action to a feasible one, and the bounds are tightened by a small margin inside
+so that float rounding never lands outside. The action norm counts yaw as the arc it
+sweeps at ``rot_radius``, so metres and radians mix: ``‖a‖² = Σ_arms ‖Δp‖² +
+(rot_radius·Δrz)²``.
 """
 
 from __future__ import annotations
@@ -22,7 +20,7 @@ from soijax.costs import safe_sqrt
 
 @dataclasses.dataclass(frozen=True)
 class Bounds:
-    """Constraint set.
+    """The constraint set.
 
     Attributes:
       eps: bound on the (weighted) norm of one bimanual action, m.
@@ -81,10 +79,9 @@ def distance_quadratic(r: jax.Array, v: jax.Array):
 def sample_step_ball(key: jax.Array, bounds: Bounds, shape: tuple, fraction: float, dtype=jnp.float32) -> jax.Array:
     """Uniform samples ``v = a·w`` (*shape, 8) of the weighted step ball ``‖a·w‖ ≤ fraction·ε``.
 
-    Returned in weighted coordinates (``v / bounds.weights`` are the actions): the
-    planner maps ``v`` to its unconstrained variable without a round trip through
-    ``a``. A direction uniform on the sphere (normalised Gaussian) times a radius
-    ``fraction·ε·U^(1/8)``, so that the density is uniform in 8 dimensions.
+    Weighted coordinates (``v / bounds.weights`` are the actions), so that the planner maps
+    ``v`` to its unconstrained variable directly. A uniform direction times a radius
+    ``fraction·ε·U^(1/8)``: uniform density in 8 dimensions.
     """
     shape = tuple(shape)
     k_dir, k_rad = jax.random.split(key)
@@ -119,11 +116,10 @@ _TINY_C2 = 1e-16
 def _exit_upper(c0, c1, c2, r2):
     """Smallest s in (0, 1] where q(s) = c0 + c1 s + c2 s² rises through r2 > c0, else 1.
 
-    That is the larger root of q = r2, written without cancellation for either sign
-    of ``c1`` (the textbook formula loses the root next to 0 in float32 when the
-    grippers sit right at the bound, which is where projected actions leave them).
-    Every division and square root is guarded on both sides of its ``where`` so that
-    the gradient stays finite on the branch that is not taken.
+    The larger root of q = r2 without cancellation for either sign of ``c1`` (the textbook
+    formula loses the root next to 0 in float32 when the grippers sit at the bound, where
+    projected actions leave them); divisions and roots are guarded on both sides of their
+    ``where`` so that the untaken branch's gradient stays finite.
     """
     sq = safe_sqrt(c1 * c1 + 4 * c2 * (r2 - c0))  # disc >= c1^2 since r2 > c0
     den = c1 + sq
@@ -143,10 +139,9 @@ def _exit_lower(c0, c1, c2, r2):
 def feasible_fraction(bounds: Bounds, grippers: jax.Array, action: jax.Array) -> jax.Array:
     """Largest ``s ∈ [0, 1]`` such that the motion ``s·a`` keeps the gripper distance in bounds.
 
-    The distance is a convex quadratic (under the square root) in ``s``, so the
-    feasible set around ``s = 0`` is an interval that ends at the first crossing of
-    ``d_ub`` or ``d_lb``. If the grippers start outside the bounds, translation is
-    only allowed in the direction that reduces the violation.
+    The squared distance is a convex quadratic in ``s``, so the feasible set around 0 is
+    an interval ending at the first crossing of ``d_ub`` or ``d_lb``. Grippers outside the
+    bounds may only move to reduce the violation.
     """
     c0, c1, c2 = distance_quadratic(*relative_motion(grippers, action))
     lb = (bounds.d_lb * (1 + MARGIN)) ** 2
@@ -166,9 +161,8 @@ def feasible_fraction(bounds: Bounds, grippers: jax.Array, action: jax.Array) ->
 def project(bounds: Bounds, grippers: jax.Array, action: jax.Array) -> jax.Array:
     """A feasible action near ``action`` (8,) for grippers at ``grippers`` (2, 4).
 
-    Clip to the step bound, then shorten the translations (both arms by the same
-    factor; yaw is untouched, it does not move the grippers apart) until the
-    gripper distance stays within ``[d_lb, d_ub]``.
+    Clip to the step bound, then shorten both arms' translations by one factor until the
+    gripper distance stays in ``[d_lb, d_ub]`` (yaw does not move the grippers apart).
     """
     a = clip_norm(bounds, action)
     s = feasible_fraction(bounds, grippers, a)

@@ -1,49 +1,20 @@
 """More than one device: meshes, sharded batches and multi-host start-up.
 
-Everything in soijax that runs on several devices does it the same way: a 1-D
-:class:`jax.sharding.Mesh` with one axis, ``"data"`` (:func:`make_mesh`), the batch axis
-of the work split over it (:func:`batch_sharding`, :func:`shard_batch`) and whatever
-every device needs whole replicated (:func:`replicate`). The three users:
+Everything that runs on several devices does it one way: a 1-D :class:`jax.sharding.Mesh`
+with one axis, ``"data"`` (:func:`make_mesh`), the batch axis split over it
+(:func:`shard_batch`, padded by :func:`pad_batch`) and the rest replicated
+(:func:`replicate`): MJX data generation (with several processes chunk ``c`` goes to process
+``c mod process_count``), data-parallel training (:mod:`soijax.models.parallel`) and batched
+planning (:class:`soijax.planning.ShardedController`). ``devices``: ``0`` is every device of
+every process, ``n > 0`` the first ``n``; one device runs the single-device code.
 
-* data generation (:func:`soijax.data.generate`, ``devices=``): on the MJX backend
-  the episodes of a chunk are split over the local devices with ``shard_map``, each
-  device running the single-device batch function on its share; with several
-  processes the chunks are dealt out over the processes (chunk ``c`` to process
-  ``c mod process_count``) and process 0 writes ``meta.json``. The C MuJoCo backend
-  steps on the host CPU: devices do not enter it, only processes do.
-* training (:func:`soijax.models.train`, ``TrainConfig.devices``): data parallel,
-  the global batch of ``TrainConfig.batch_size`` windows split over the devices
-  (padded with zero-weight windows to a multiple of the device count), parameters and
-  optimiser state replicated, the gradient summed across devices by XLA (``psum``
-  inside ``shard_map``, see :func:`soijax.models.parallel.make_sharded_steps`).
-* batched planning (:class:`soijax.planning.ShardedController`): the scenes of
-  :meth:`Controller.solve_batch` split over the devices, the batch padded to a multiple
-  of the device count and the padding stripped from the result.
-
-``devices`` everywhere: ``0`` means every device (all local devices of every
-process), ``n > 0`` the first ``n``; with one device the single-device code runs
-unchanged.
-
-Several hosts. Call :func:`initialize` (it wraps :func:`jax.distributed.initialize`)
-in every process before any other JAX call; the ``soijax`` command does it when
-``SOIJAX_COORDINATOR`` (or JAX's own ``JAX_COORDINATOR_ADDRESS``) is set. Every
-process then sees ``jax.devices()`` of all hosts and ``jax.local_devices()`` of its
-own; meshes span all of them. A two-host run, 8 GPUs each::
-
-    # host A (10.0.0.1), process 0
-    SOIJAX_COORDINATOR=10.0.0.1:8476 SOIJAX_NUM_PROCESSES=2 SOIJAX_PROCESS_ID=0 soijax train data/ --out m.msgpack
-    # host B, process 1: the same command, same data, same options
-    SOIJAX_COORDINATOR=10.0.0.1:8476 SOIJAX_NUM_PROCESSES=2 SOIJAX_PROCESS_ID=1 soijax train data/ --out m.msgpack
-
-Every process must run the same program on the same inputs (the same dataset, seed
-and options): each builds the same global batch and contributes its devices' shards
-(:func:`shard_batch` uses :func:`jax.make_array_from_callback`, which takes from a
-host array only the rows of the local devices). Files are written by process 0
-alone. On a CPU the same runs as several local processes (``SOIJAX_COORDINATOR=
-localhost:8476``), and ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` makes
-one process see ``N`` CPU devices, which is how the tests check sharded against
-single-device results (the N devices share the machine's cores: it tests
-correctness, not speed).
+Several hosts: every process calls :func:`initialize` first (the ``soijax`` command does
+when ``SOIJAX_COORDINATOR`` or ``JAX_COORDINATOR_ADDRESS`` is set) and runs the same program
+on the same inputs, e.g. ``SOIJAX_COORDINATOR=10.0.0.1:8476 SOIJAX_NUM_PROCESSES=2
+SOIJAX_PROCESS_ID=0 soijax train data/ --out m.msgpack`` on one host and ``..._ID=1`` on the
+other. Each builds the same global batch, :func:`shard_batch` takes only its local rows, and
+process 0 alone writes files. ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` gives
+one CPU process ``N`` devices: how the tests check sharded against single-device results.
 """
 
 from __future__ import annotations
@@ -74,15 +45,10 @@ def initialize(
     """Join a multi-process JAX run (:func:`jax.distributed.initialize`); call before any other JAX work.
 
     Arguments left ``None`` come from ``SOIJAX_COORDINATOR`` (``host:port`` of process 0),
-    ``SOIJAX_NUM_PROCESSES`` and ``SOIJAX_PROCESS_ID``, then from JAX's own
-    ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``. Without a
-    coordinator address nothing happens (a single-process run), unless ``auto``: then
-    JAX's cluster detection (SLURM, Open MPI, Kubernetes, TPU pods) is asked. Calling it
-    again after a successful start does nothing. On the CPU backend the processes talk
-    through gloo (``jax_cpu_collectives_implementation``).
-
-    Returns:
-      True when this process is part of a multi-process run.
+    ``SOIJAX_NUM_PROCESSES``, ``SOIJAX_PROCESS_ID``, then JAX's ``JAX_*`` equivalents. Without
+    a coordinator nothing happens, unless ``auto`` asks JAX's cluster detection (SLURM, Open
+    MPI, Kubernetes, TPU pods); a second call does nothing. CPU processes talk through gloo.
+    Returns whether this process is part of a multi-process run.
     """
     from jax._src import distributed as _dist  # the only record of an earlier initialize
 
@@ -119,11 +85,8 @@ def initialize(
 def resolve_devices(n_devices: Optional[int] = 0, local: bool = False) -> list:
     """The devices a ``devices`` setting means: ``0``/``None`` all, ``n`` the first ``n``.
 
-    ``local``: only this process's devices (what per-process work such as data
-    generation uses); otherwise all devices of all processes.
-
-    Raises:
-      ValueError: more devices asked for than exist, or a negative count.
+    ``local``: only this process's devices (per-process work, e.g. data generation), else
+    all processes'. ValueError for more devices than exist, or a negative count.
     """
     avail = jax.local_devices() if local else jax.devices()
     n = len(avail) if not n_devices else int(n_devices)

@@ -1,12 +1,11 @@
 """Deterministic fault injection: a kill at a named point of the work, for the kill tests.
 
-The library calls :func:`checkpoint` at the points of :data:`POINTS`, each right after a
-unit of work is durably on disk, or in the middle of a write. With the environment variable
-``SOIJAX_KILL_AT="POINT:N"`` (e.g. ``evaluate.chunk:1``) the process SIGKILLs itself the
-``N``-th time (1-based) it reaches ``POINT``: a test kills a run at an exact place instead
-of racing it by polling its output. Unset, :func:`checkpoint` does nothing (the variable is
-read once, at import). A malformed value is a ``ValueError`` naming the variable, raised at
-the first point reached.
+The library calls :func:`checkpoint` at the points of :data:`POINTS` (right after a unit of
+work is durably on disk, or mid-write). With ``SOIJAX_KILL_AT="POINT:N"`` (e.g.
+``evaluate.chunk:1``) the process SIGKILLs itself the ``N``-th time (1-based) it reaches
+``POINT``, so a test kills a run at an exact place instead of racing it. Unset (read once, at
+import), :func:`checkpoint` does nothing; a malformed value is a ``ValueError`` naming the
+variable, at the first point reached.
 """
 
 from __future__ import annotations

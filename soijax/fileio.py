@@ -1,23 +1,14 @@
 """Atomic file writes, and the one versioned msgpack container soijax's binary files use.
 
-A file is written to a temporary sibling ``.<name>.<random>.tmp`` in the same
-directory, flushed to disk, then renamed over ``path``: a reader sees the old file or
-the new one, never a part of it. A kill mid-write leaves only the temporary file,
-which :mod:`soijax.data` recognises and removes when it resumes (the kill tests kill
-there: :mod:`soijax.faults`' ``fileio.write``).
-
-Output locations are checked before a command starts its work
-(:func:`check_writable`): a directory it cannot write into, or a file system without
-room for what it will write, is an :class:`OutputError` naming the path and the fix,
-raised before minutes of compute are spent. A write that fails anyway (the disk filled
-up meanwhile, the file system went read-only) is the same error: :func:`atomic_write`
-turns ``ENOSPC``, ``EDQUOT``, ``EROFS`` and ``EACCES`` into it, leaving the old file in
-place and no temporary file behind.
-
-Checkpoints and the training-resume state are msgpack maps ``{"format": kind,
-"version": n, "payload": ...}`` (:func:`write_msgpack` / :func:`read_msgpack`): arrays
-in the payload (any pytree of dicts, lists, strings, numbers and NumPy arrays) are
-restored bit-exactly, and a reader names what is wrong with a file it refuses.
+A file is written to a temporary sibling ``.<name>.<random>.tmp``, flushed, then renamed
+over ``path``: a reader sees the old file or the new one, never part of one, and a kill
+mid-write leaves only the temporary file, which :mod:`soijax.data` removes on resume.
+:func:`check_writable` checks output locations before a command starts its work, so an
+unwritable or full location is an :class:`OutputError` naming the path and the fix before
+minutes of compute are spent; :func:`atomic_write` turns ``ENOSPC``, ``EDQUOT``, ``EROFS``
+and ``EACCES`` into the same error, leaving the old file and no temporary behind.
+Checkpoints and the training-resume state are msgpack maps ``{"format": kind, "version":
+n, "payload": ...}`` whose arrays are restored bit-exactly.
 """
 
 from __future__ import annotations
@@ -35,8 +26,8 @@ from soijax import faults
 class OutputError(OSError, ValueError):
     """An output location soijax cannot write: read-only, not a directory, or out of space.
 
-    Both an ``OSError`` (what it is) and a ``ValueError`` (so that the command line prints
-    its one-line message and exits 2, as for any other bad argument).
+    An ``OSError`` (what it is) and a ``ValueError`` (so the command line prints its one-line
+    message and exits 2, as for any bad argument).
     """
 
 
@@ -69,17 +60,11 @@ def _existing_dir(path: Path) -> Path:
 def check_writable(path, need_bytes: int = 0, what: str = "output") -> Path:
     """Check, before any work, that ``path`` (a directory, made if missing) can take ``need_bytes``.
 
-    ``path`` need not exist: its nearest existing ancestor is checked (that is where it
-    will be made). The check creates and removes a small probe file there, since
-    permission bits say nothing for root and nothing about read-only mounts, then asks
-    :func:`shutil.disk_usage` for the free space, which must exceed ``need_bytes`` plus
-    :data:`MARGIN_BYTES`. ``what`` names the output in messages (e.g. ``"dataset"``).
-    Returns the directory checked.
-
-    Raises:
-      OutputError: (an ``OSError`` and a ``ValueError``) the location is not a directory,
-        cannot be written, or has too little free space; the message names the path and
-        what to do.
+    ``path`` need not exist: its nearest existing ancestor is checked. A probe file is
+    created and removed there (permission bits say nothing for root or read-only mounts),
+    and the free space must exceed ``need_bytes`` plus :data:`MARGIN_BYTES`. ``what``
+    names the output in messages. Returns the directory checked; raises
+    :class:`OutputError`.
     """
     path = Path(path)
     base = _existing_dir(path)
@@ -171,10 +156,7 @@ def atomic_write_bytes(path, data: bytes) -> None:
 class UnsupportedVersion(ValueError):
     """A file of the right kind in a version this soijax does not read.
 
-    Attributes:
-      path, kind: the file and its format name.
-      found: the version in the file.
-      supported: the versions this soijax reads.
+    Attributes: ``path``, ``kind`` (format name), ``found`` (its version), ``supported``.
     """
 
     def __init__(self, path, kind: str, found, supported: Sequence[int], what: str):
@@ -203,11 +185,7 @@ _MAGIC = (
 
 
 def looks_like(data: bytes) -> str:
-    """What a file of other format seems to be, from its first bytes (``""``: can't tell).
-
-    For messages that name the mistake: an image or an array passed where soijax wants
-    one of its own files.
-    """
+    """What a file of another format seems to be from its first bytes (``""``: can't tell), for messages."""
     if not data:
         return "empty (0 bytes)"
     for magic, name in _MAGIC:
@@ -241,13 +219,9 @@ def write_msgpack(path, kind: str, version: int, payload: Any) -> Path:
 def read_msgpack(path, kind: str, versions: Sequence[int], what: str = "", fix: str = "") -> Any:
     """The payload of the ``kind`` file at ``path`` written by :func:`write_msgpack`.
 
-    ``what`` names the file in messages (default ``kind``); ``fix``, if given, ends the
-    message of a file that is not one (what to pass instead). Arrays come back as NumPy.
-
-    Raises:
-      FileNotFoundError: no file at ``path``.
-      ValueError: a truncated or corrupted file, or one of another kind.
-      UnsupportedVersion: (a ValueError) the file's version is not in ``versions``.
+    ``what`` names the file in messages (default ``kind``); ``fix`` ends the message of a
+    file that is not one. Arrays come back as NumPy. Raises FileNotFoundError, ValueError
+    (truncated, corrupted or another kind) and :class:`UnsupportedVersion` (not in ``versions``).
     """
     from flax import serialization
 

@@ -1,9 +1,8 @@
 """Particle graphs of the loop: attributes and a fixed-capacity radius graph.
 
-Shapes stay static under ``jit``: every particle keeps exactly ``max_neighbors``
-edge slots, filled with its nearest neighbours inside the radius and masked beyond
-them. A particle with more neighbours in range than slots sets the ``overflow``
-flag instead of silently losing edges without a trace.
+Shapes stay static under ``jit``: every particle has ``max_neighbors`` edge slots, its
+nearest neighbours in the radius, masked beyond them; more neighbours than slots set the
+``overflow`` flag rather than losing edges without a trace.
 """
 
 from __future__ import annotations
@@ -40,14 +39,9 @@ class Graph(NamedTuple):
 def particle_attributes(points: jax.Array, handles: jax.Array, radius: float) -> jax.Array:
     """One-hot attributes ``(n, 3)``: rim, handle of arm 0, handle of arm 1.
 
-    A particle is a handle particle of arm ``k`` when it lies in the open ball of
-    ``radius`` around handle ``k`` (the paper's ``B_r(x_handle)``); if it lies in
-    both balls the nearer handle wins.
-
-    Args:
-      points: (n, 3) particles.
-      handles: (2, 3) handle positions.
-      radius: ball radius ``r``, m.
+    A particle of ``points`` (n, 3) is a handle particle of arm ``k`` inside the open ball
+    of ``radius`` (m) around ``handles[k]`` (2, 3) (the paper's ``B_r(x_handle)``); in both
+    balls the nearer handle wins.
     """
     d = jnp.linalg.norm(points[:, None, :] - handles[None, :, :], axis=-1)  # (n, 2)
     inside = d < radius

@@ -1,108 +1,29 @@
 """Model-free visual servoing with an online deformation Jacobian (after Lagneau, Krupa & Marchal, ICRA 2020).
 
-The controller knows no model of the loop, learned or physical. It servoes a feature
-vector ``s`` of the observed loop to the target's ``s*`` through a *deformation
-Jacobian* ``J`` (F × 8) that maps a gripper motion ``Δa`` to the feature motion it
-causes, ``Δs ≈ J Δa``, and it estimates ``J`` online from the motions it observes.
-This is the ADVISEd scheme of Lagneau et al. (Active Deformation through VIsual
-SErvoing), as recalled here from the paper (the text was not at hand; what follows
-states each assumption):
+The controller knows no model of the loop: it servoes features ``s`` of the observed loop
+to the target's ``s*`` through a deformation Jacobian ``J`` (F × 8), ``Δs ≈ J Δa``,
+estimated online from the motions it observes (the ADVISEd scheme, as recalled from the
+paper). Pure functions of arrays; :class:`VisualServo` wraps them, jitted, in the protocol
+of :class:`soijax.planning.closed_loop.ClosedLoopController`.
 
-Features
-  ``s`` (3K,): K keypoints of the loop, flattened. The observed particles are
-  unordered and have no correspondence between frames, so a keypoint is defined by a
-  direction, not by a particle: keypoint ``j`` is the point of the closed polygon
-  through the particles (sorted by angle about their centroid) at angle
-  ``-π + 2πj/K``, interpolated linearly in angle, exactly as
-  :func:`soijax.models.ring.ring_nodes` samples the ring. The same rule applied to
-  the target gives ``s*``, so ``e = s − s*`` compares the loop with the target
-  direction by direction (a polar description of shape and position at once; the
-  centroid is the keypoints' mean and is not added again). Lagneau et al. servo the 3D
-  positions of tracked points of the object; a loop seen as an unordered cloud has no
-  tracked points, and these keypoints are the nearest correspondence-free equivalent.
-
-  The angles are measured, by default (``frame="vertical"``), about the *vertical*
-  axis through the centroid, from world ``+x``. Every loop of the three presets is an
-  opening held up at two points: over the bag, collar and hem datasets the best-fit
-  plane's normal has a vertical component of at least 0.64 (median 0.99), so the
-  horizontal projection of the ring is star-shaped about its centroid whenever the
-  ring is. :func:`~soijax.models.ring.plane_frame`'s origin rule (the world axis
-  least aligned with the normal) is discontinuous for such near-horizontal loops:
-  the normal's ``x`` and ``y`` components are both near zero, the chosen axis flips
-  between ``x`` and ``y`` from one frame to the next (measured: 825 vs 1275 of 2100
-  bag frames), and the keypoints rotate by a quarter turn. A Jacobian estimated from
-  frame-to-frame feature motion cannot survive that, so the vertical frame is the
-  default; ``frame="plane"`` uses ``ring_nodes`` unchanged.
-
-Jacobian estimate
-  ``estimator="window"`` (default; what ADVISEd does, as recalled): a weighted
-  least-squares fit of ``J`` to the last ``window`` observed motions
-  ``(Δs_i, Δa_i)``, older ones down-weighted by ``forget^age``, with an
-  *eigenvalue-based confidence criterion*: the fit is taken only along the
-  eigen-directions of the motions' weighted Gram matrix ``G = Σ ω_i Δa_i Δa_iᵀ``
-  whose eigenvalue exceeds ``confidence²`` (directions the recent motion has explored
-  well enough to be above observation noise); along the others ``J`` keeps its
-  previous value. With ``C = Σ ω_i Δs_i Δa_iᵀ`` and ``P`` the pseudo-inverse of ``G``
-  restricted to the confident eigen-directions, ``J ← J + rate · (C − J G) P``; on the
-  confident subspace this is the least-squares solution, off it ``J`` is unchanged.
-  ``estimator="broyden"``: the classic rank-one secant update
-  ``J ← J + rate · (Δs − J Δa) Δaᵀ / (Δaᵀ Δa)`` on the latest motion only.
-  Both work in *weighted* action coordinates ``v = Δa · w`` (:attr:`Bounds.weights`:
-  yaw counted as the arc it sweeps at ``rot_radius``), the metric of the step bound,
-  so that metres and radians are not mixed in ``Δaᵀ Δa``. ``Δa`` is the grippers'
-  *measured* displacement between two observations, not the commanded action, so the
-  estimate stays right if the executed motion differs from the returned one.
-
-Safeguards
-  A motion whose weighted norm is below ``min_motion`` is not learned from (its
-  ``Δs`` would be mostly noise over a tiny denominator). The Frobenius norm of one
-  update (in weighted coordinates) is capped at ``max_update·√K`` (a rigid motion has
-  per-keypoint gain ~1, so this bounds how much one observation may change each
-  keypoint's rows). ``J`` is reset to the prior below, and the window emptied, when it
-  becomes ill-conditioned (``σ_min/σ_max`` of the weighted ``J`` below
-  ``min_condition``), not finite, or when ``‖e‖`` has not fallen by at least
-  ``progress`` (a fraction) for ``patience`` consecutive steps while the RMS keypoint
-  error is above ``tol``. Stalling counts, not only growth: a wrong estimate can
-  believe it sits at a minimum (``J_wᵀ e ≈ 0``) where the true gradient is not zero,
-  and the tiny motions it then commands teach it nothing (no persistent excitation);
-  the reset starts it again from the prior. That helps only when the prior is better
-  than the stuck estimate: with ``prior_yaw`` 1.0 (below) the bag stays 1.7 cm
-  (hybrid distance) from a target turned by 0.35 rad, with the reset or without.
-
-Initial Jacobian (no learned model, no exploratory motions)
-  A rigid prior from the current observation: keypoint ``k`` follows the grippers
-  with weights ``w_0 = d_1/(d_0 + d_1)``, ``w_1 = 1 − w_0`` (``d_i`` its distance to
-  gripper ``i``), so a motion of both grippers together translates every keypoint
-  with them, and a point next to one gripper follows that gripper; a gripper's yaw
-  turns the keypoint about the gripper's vertical axis, scaled by the same weight and
-  ``prior_yaw``. It is built at the first step (and at every reset), so no episode
-  step is spent on exploration. Measured against central finite-difference Jacobians
-  of the simulated bag (at rest and at three trial starts): the translation columns
-  point the right way (cosine 0.85 to 0.97 for most columns, down to 0.3 on the most
-  deformed start), the common-mode gain is 0.85 to 1.03 per axis, while a gripper's
-  yaw moves the keypoints only 0.16 to 0.27 times as far as a rigid turn about it
-  would (the loop twists near the handle rather than swinging), hence ``prior_yaw``
-  0.25 (at 1.0 the estimate gets stuck, see above: 1.7 cm from that turned target,
-  where 0.25 ends 0.1 cm from it); a zero yaw prior would never excite yaw at all, and
-  its singular ``J`` would be reset at every step.
-
-Control law
-  Damped least squares in weighted coordinates,
-  ``v = −gain · (J_wᵀ J_w + μ I)⁻¹ J_wᵀ e`` with ``J_w = J W⁻¹``, ``a = W⁻¹ v``, and
-  ``μ = damping · tr(J_wᵀ J_w)/8`` (relative to the mean squared singular value, so
-  the damping means the same for any number of keypoints). Lagneau et al. control the
-  velocity ``v = −λ J⁺ e``; here an action is one quasi-static step, the discrete
-  equivalent, and the damping keeps the step bounded where ``J`` is poorly known.
-  The action is then made feasible with the MPC's bounds: scaled into the weighted
-  step ball (:func:`soijax.constraints.clip_norm`) and shortened to keep the gripper
-  distance in bounds (:func:`soijax.constraints.project_sequence`). Their paper moves
-  one arm; here the action is the bimanual (8,) of the rest of the library.
-
-The core is pure functions of arrays (:func:`features`, :func:`rigid_prior`,
-:func:`broyden_update`, :func:`window_update`, :func:`control`,
-:func:`feature_step`, :func:`servo_step`); :class:`VisualServo` is a thin jitted
-wrapper with the closed-loop controller protocol of
-:class:`soijax.planning.closed_loop.ClosedLoopController`.
+* Features: K keypoints, each defined by a direction, since the particles are unordered:
+  keypoint ``j`` is the point at angle ``-π + 2πj/K`` of the closed polygon through the
+  particles sorted by angle about their centroid (the correspondence-free stand-in for
+  the paper's tracked points). Angles are about the vertical by default: the presets'
+  loops are near horizontal, where :func:`~soijax.models.ring.plane_frame`'s origin axis
+  flips between frames and would turn the keypoints by a quarter turn.
+* Estimate: weighted least squares over a window of motions along its confident
+  eigen-directions only (the paper's eigenvalue criterion; :func:`window_update`), or
+  Broyden's secant update, both in the step bound's weighted coordinates (metres and
+  radians not mixed) and on the grippers' measured motion. Motions under ``min_motion``
+  (mostly noise) are skipped; ``J`` is reset to the prior when ill-conditioned, not finite
+  or stalled (a wrong estimate can believe it sits at a minimum, where its tiny motions
+  teach it nothing).
+* Prior: rigid, from the current observation, so no step is spent exploring; its yaw is
+  scaled by ``prior_yaw`` since the loop twists near the handle rather than swinging
+  (``benchmarks/RESULTS.md``).
+* Control: damped least squares (:func:`control`), the one-step form of the paper's
+  ``v = −λ J⁺ e``, made feasible with the MPC's bounds; the action is bimanual (8,).
 """
 
 from __future__ import annotations
@@ -125,28 +46,24 @@ FRAMES = ("vertical", "plane")
 
 @dataclasses.dataclass(frozen=True)
 class VSConfig:
-    """Visual-servoing settings (lengths in metres; see the module docstring for each role).
+    """Visual-servoing settings (lengths in metres; the module docstring gives each role).
 
     Attributes:
       keypoints: ``K``, keypoints of the feature vector (``F = 3K``).
-      frame: ``"vertical"`` (angles about the vertical through the centroid, from ``+x``)
-        or ``"plane"`` (:func:`~soijax.models.ring.ring_nodes`' best-fit plane frame).
+      frame: ``"vertical"`` (angles about the vertical, from ``+x``) or ``"plane"``.
       gain: ``λ`` of the control law, the fraction of the Gauss-Newton step taken.
       damping: ``μ`` relative to the mean eigenvalue of ``J_wᵀ J_w``.
-      estimator: ``"window"`` (sliding-window weighted least squares with the
-        eigenvalue confidence criterion) or ``"broyden"`` (rank-one secant updates).
+      estimator: ``"window"`` or ``"broyden"``.
       rate: ``α``, the fraction of each estimate update applied.
       window: motions the least-squares window holds.
       forget: weight of a motion one step older than the next (``ω_i = forget^i``).
-      confidence: an eigen-direction of the window counts once its weighted motion
-        ``√λ`` exceeds this, m.
+      confidence: an eigen-direction counts once its weighted motion ``√λ`` exceeds this, m.
       min_motion: motions shorter than this (weighted norm) are not learned from, m.
-      max_update: one update changes the weighted ``J`` by at most ``max_update·√K``
-        (Frobenius).
+      max_update: one update changes the weighted ``J`` by at most ``max_update·√K``.
       min_condition: reset below this ``σ_min/σ_max`` of the weighted ``J``.
       patience: reset after the error has not improved this many consecutive steps.
       progress: an error that fell by less than this fraction did not improve.
-      prior_yaw: scale of the rigid prior's yaw columns (measured, see the module docstring).
+      prior_yaw: scale of the rigid prior's yaw columns.
       tol: converged when the RMS keypoint error is below this, m.
     """
 
@@ -282,9 +199,9 @@ def features(config: VSConfig, particles: jax.Array) -> jax.Array:
 def rigid_prior(config: VSConfig, particles: jax.Array, grippers: jax.Array) -> jax.Array:
     """(F, 8) prior Jacobian at ``particles`` (n, 3) held by ``grippers`` (2, 4).
 
-    Keypoint ``k`` moves with gripper ``i``'s translation times ``w_i`` (inverse-distance
-    split, ``w_0 + w_1 = 1``) and turns about gripper ``i``'s vertical axis with its yaw,
-    times ``w_i · prior_yaw``.
+    Keypoint ``k`` moves with gripper ``i``'s translation times ``w_i`` (``w_0 = d_1/(d_0 +
+    d_1)``, ``d_i`` its distance to gripper ``i``) and turns about the gripper's vertical
+    axis with its yaw, times ``w_i · prior_yaw``.
     """
     nodes = keypoints(config, particles)
     g = grippers[:, :3]
@@ -373,8 +290,9 @@ def condition(bounds: cons.Bounds, J: jax.Array) -> jax.Array:
 def control(config: VSConfig, bounds: cons.Bounds, J: jax.Array, e: jax.Array, grippers: jax.Array):
     """Feasible action for error ``e`` (F,) under ``J`` (F, 8) from ``grippers`` (2, 4).
 
-    ``v = −gain·(J_wᵀJ_w + μI)⁻¹ J_wᵀ e``, ``a = v / w``, clipped into the step ball and
-    projected onto the gripper-distance bounds. Returns ``(action (8,), grippers after (2, 4))``.
+    ``v = −gain·(J_wᵀJ_w + μI)⁻¹ J_wᵀ e`` with ``μ = damping·tr(J_wᵀJ_w)/8``, ``a = v / w``,
+    clipped into the step ball and projected onto the gripper-distance bounds. Returns
+    ``(action (8,), grippers after (2, 4))``.
     """
     w = _weights(bounds, J.dtype)
     Jw = J / w

@@ -1,17 +1,10 @@
-"""Point-set distances between particle clouds.
+"""Point-set distances between particle clouds: Chamfer, Sinkhorn EMD, the hybrid cost, host metrics.
 
-The JAX functions take ONE scene (``x: (n, d)``, ``y: (m, d)``) and are pure: vmap them
-at the call site, jit them and differentiate them w.r.t. ``x`` (and ``y``). The host-side
-metrics take NumPy arrays, validate them and serve evaluation and reports, not gradients.
-
-* :mod:`~soijax.costs.chamfer`: ``chamfer`` (the paper's CD: summed squared
-  nearest-neighbour distances, or Euclidean ones), ``chamfer_mean`` (per point), ``safe_sqrt``.
-* :mod:`~soijax.costs.sinkhorn`: ``sinkhorn_plan`` (annealed, over-relaxed Sinkhorn; ott-jax
-  or the same updates fused), ``sinkhorn_emd`` (EMD with the plan held constant).
-* :mod:`~soijax.costs.hybrid`: ``CostConfig`` (the one cost of training, planning and
-  evaluation) and ``hybrid``, ``alpha * CD + beta * EMD``.
-* :mod:`~soijax.costs.metrics`: ``exact_emd`` / ``exact_assignment`` (Hungarian algorithm),
-  ``hybrid_metric`` (the reporting metric, metres) and ``geodesic_distance`` (GD).
+The JAX functions (:mod:`~soijax.costs.chamfer`, :mod:`~soijax.costs.sinkhorn`,
+:mod:`~soijax.costs.hybrid`) take ONE scene (``x: (n, d)``, ``y: (m, d)``) and are pure:
+vmap them at the call site, jit them, differentiate them. The host-side metrics
+(:mod:`~soijax.costs.metrics`: exact EMD, ``hybrid_metric``, geodesic distance) take NumPy
+arrays, validate them and serve evaluation and reports, not gradients.
 """
 
 from soijax.costs.chamfer import _dists as _dists  # the tests' reference distances

@@ -8,19 +8,15 @@ import jax.numpy as jnp
 def _sq_dists(x, y):
     """Pairwise squared distances, (n, d), (m, d) -> (n, m).
 
-    Explicit differences rather than ``|x|^2 + |y|^2 - 2 x.y``: never negative, and exact
-    for coincident points (the sets are small).
+    Explicit differences, not ``|x|^2 + |y|^2 - 2 x.y``: never negative, exact for
+    coincident points (the sets are small).
     """
     diff = x[:, None, :] - y[None, :, :]
     return jnp.sum(diff * diff, axis=-1)
 
 
 def safe_sqrt(d2):
-    """sqrt with a finite (zero) gradient at 0.
-
-    The double ``where`` keeps the value exact and stops the untaken branch's
-    1/(2 sqrt(0)) from turning into NaN in the backward pass.
-    """
+    """sqrt with a zero gradient at 0: the inner ``where`` keeps 1/(2 sqrt(0)) out of the backward pass."""
     positive = d2 > 0.0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)
 
@@ -33,13 +29,8 @@ def _dists(x, y):
 def chamfer(x, y, squared=True):
     """Summed Chamfer distance ``sum_x min_y D(x, y) + sum_y min_x D(x, y)``.
 
-    Args:
-      x: (n, d) points.
-      y: (m, d) points; m may differ from n.
-      squared: ``D = |x - y|^2`` if True (the paper's CD), else ``|x - y|`` (a Python bool).
-
-    Returns:
-      Scalar, in squared length units (``squared=True``) or length units.
+    ``x`` (n, d), ``y`` (m, d) -> scalar; ``D = |x - y|^2`` if ``squared`` (a Python bool;
+    the paper's CD), else ``|x - y|``.
     """
     d = _sq_dists(x, y)
     if not squared:  # Python bool, fixed at trace time
@@ -48,17 +39,9 @@ def chamfer(x, y, squared=True):
 
 
 def chamfer_mean(x, y, squared=True):
-    """Per-point mean Chamfer ``0.5 * (mean_x min_y D + mean_y min_x D)``, ``D`` as in :func:`chamfer`.
+    """Per-point mean Chamfer ``0.5 * (mean_x min_y D + mean_y min_x D)``; arguments as :func:`chamfer`.
 
     Independent of the number of points, so it can be mixed with a per-point EMD.
-
-    Args:
-      x: (n, d) points.
-      y: (m, d) points.
-      squared: see :func:`chamfer`.
-
-    Returns:
-      Scalar.
     """
     d = _sq_dists(x, y)
     if not squared:  # Python bool, fixed at trace time

@@ -1,11 +1,10 @@
 """The hybrid cost ``alpha * CD + beta * EMD``: its configuration and its value for one scene.
 
-With the defaults (``chamfer="euclidean"``, ``reduction="mean"``) both terms are per-point
-Euclidean lengths, so the cost is in metres like :func:`~soijax.costs.hybrid_metric` and
-``alpha`` / ``beta`` weigh terms of the same size. The paper's CD is a sum of SQUARED
-distances added to a summed EMD (m² + m): at centimetre errors its Chamfer term is
-negligible and ``alpha`` hardly matters (the ratios are in ``benchmarks/RESULTS.md``). That
-literal form is ``CostConfig.paper_literal()``.
+By default both terms are per-point Euclidean lengths, so the cost is in metres like
+:func:`~soijax.costs.hybrid_metric` and ``alpha`` / ``beta`` weigh terms of the same size.
+The paper's CD sums SQUARED distances (m² + m with its summed EMD): at centimetre errors
+that Chamfer term is negligible, so ``alpha`` hardly matters (``benchmarks/RESULTS.md``).
+That literal form is ``CostConfig.paper_literal()``.
 """
 
 from __future__ import annotations
@@ -28,25 +27,19 @@ CHAMFERS = ("euclidean", "squared")
 class CostConfig:
     """The hybrid cost ``alpha * CD + beta * EMD`` and how its terms are computed.
 
-    The one cost of training, planning and evaluation: ``TrainConfig.cost`` defaults to
-    ``CostConfig()``, a checkpoint records the cost its model was trained with and the
-    demo plans with it. The Sinkhorn defaults (``fused``, 30 iterations, epsilon 2e-3 m) are
-    the planner's, where every kernel on the solve's critical path counts.
-
-    ``reduction="mean"``: ``alpha * chamfer_mean + beta * EMD_mean``, independent of the
-    number of points. ``reduction="sum"``: ``alpha * CD_sum + beta * n * EMD_mean`` with
-    ``CD_sum`` summed over both sets (with ``chamfer="squared"`` the paper's ``chamfer``).
-    With squared distances the balance of the terms shifts by an order of magnitude with
-    the size of the error; with Euclidean ones it stays near ``beta / alpha``.
+    The one cost of training, planning and evaluation (a checkpoint records the cost its
+    model was trained with). The Sinkhorn defaults are the planner's, where every kernel on
+    the solve's critical path counts. ``reduction="mean"``: ``alpha * chamfer_mean + beta *
+    EMD_mean``; ``"sum"``: ``alpha * chamfer + beta * n * EMD_mean``. With squared distances
+    the terms' balance shifts tenfold with the size of the error; with Euclidean ones it
+    stays near ``beta / alpha``.
 
     Attributes:
       alpha, beta: weights of the Chamfer and EMD terms (>= 0, not both 0).
-      sinkhorn_epsilon: entropic regularisation, absolute, metres (> 0); see
-        :mod:`soijax.costs.sinkhorn`.
+      sinkhorn_epsilon: entropic regularisation, absolute, metres (> 0).
       sinkhorn_iterations: Sinkhorn iterations (>= 1), run exactly.
       sinkhorn_solver: ``"ott"``, ``"log"`` or ``"fused"`` (same plan to float rounding).
-      sinkhorn_unroll: (``"fused"``, ``"log"``) unroll the iterations; ``None``: on
-        accelerators only (``resolve_unroll``).
+      sinkhorn_unroll: unroll the iterations; ``None``: on accelerators (``resolve_unroll``).
       reduction: ``"mean"`` (per point: the training loss and planning cost) or ``"sum"``.
       chamfer: ``"euclidean"`` (metres; finite gradient at coincident points) or
         ``"squared"`` (the paper's CD).
@@ -107,13 +100,7 @@ class CostConfig:
 def hybrid(x, y, config: CostConfig = CostConfig()):
     """Hybrid distance ``alpha * CD + beta * EMD`` as ``config`` defines it (see :class:`CostConfig`).
 
-    Args:
-      x: (n, d) points.
-      y: (m, d) points.
-      config: weights, Chamfer kind, Sinkhorn settings and reduction.
-
-    Returns:
-      Scalar (metres with the default ``CostConfig()``).
+    ``x`` (n, d), ``y`` (m, d) -> scalar (metres with the default ``CostConfig()``).
     """
     c = config
     squared = c.chamfer == "squared"  # a Python bool, fixed at trace time

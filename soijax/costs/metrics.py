@@ -103,13 +103,7 @@ def geodesic_distance(x, y, k=8):
     pair in different components counts its Euclidean distance. Every path is at least its
     straight segment, so GD >= the exact per-point EMD.
 
-    Args:
-      x: (n, d) array.
-      y: (n, d) array (same n).
-      k: neighbours per point (clipped to 2n - 1; >= 1).
-
-    Returns:
-      Python float, length units.
+    ``x``, ``y``: (n, d) arrays; ``k`` >= 1 neighbours per point (clipped to 2n - 1). A float.
     """
     x, y = _check_pair(x, y, same_size=True)
     if int(k) < 1:

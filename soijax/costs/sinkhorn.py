@@ -6,15 +6,13 @@ ott's per-iteration bookkeeping, which under ``vmap`` computes the marginal erro
 iteration) and ``"fused"`` (those updates as matrix scalings of one kernel, with fewer
 ``n × m`` exponentials: the planner's).
 
-``epsilon`` is ABSOLUTE, in metres (the ground cost is the Euclidean distance, not its
-square). Plain Sinkhorn needs on the order of ``cost_scale / epsilon`` iterations, far more
-than a fixed budget at ``epsilon=1e-3`` m, so epsilon is annealed geometrically from
-``anneal * epsilon`` down to ``epsilon`` over the first 70 % of the iterations, and the dual
-updates are over-relaxed (``relaxation``, ott's constant ``Momentum``). A larger epsilon adds
-a positive entropic bias; a much smaller one does not converge in the budget. The problem
-is scale-equivariant (points and epsilon times s give the EMD times s): scale epsilon with
-the scene. The defaults' accuracy against the exact EMD, and why ``relaxation`` is 1.7, are
-in ``benchmarks/RESULTS.md``.
+``epsilon`` is ABSOLUTE, in metres (the ground cost is the Euclidean distance). Plain
+Sinkhorn needs ~``cost_scale / epsilon`` iterations, far beyond a fixed budget at 1e-3 m,
+so epsilon is annealed geometrically from ``anneal * epsilon`` over the first 70 % of the
+iterations and the dual updates are over-relaxed (ott's constant ``Momentum``). A larger
+epsilon adds a positive entropic bias, a much smaller one does not converge in the budget;
+the problem is scale-equivariant, so scale epsilon with the scene. The defaults' accuracy
+against the exact EMD is in ``benchmarks/RESULTS.md``.
 """
 
 from __future__ import annotations
@@ -175,28 +173,17 @@ def sinkhorn_plan(
 ):
     """Entropic optimal-transport plan between uniform point clouds, (n, d), (m, d) -> (n, m).
 
-    The ground cost is ``|x_i - y_j|`` and ``epsilon`` is absolute: ott 0.6 rescales it only
-    with ``relative_epsilon`` (left at None), which it ignores anyway given an ``Epsilon``
-    scheduler. ``epsilon`` may be traced; ``iterations``, ``anneal`` and ``relaxation`` must
-    be Python numbers. Exactly ``iterations`` iterations run: with ``min_iterations ==
-    max_iterations`` ott scans blocks of ``inner_iterations`` steps, so that is 1 (with its
-    default of 10, 25 iterations would run 20); ``threshold=0`` says no early stop is wanted.
-    Inputs go through ``stop_gradient``: the plan is a constant for autodiff (see
-    :func:`sinkhorn_emd`), which also avoids ott's implicit differentiation.
-
-    Args:
-      x: (n, d) points, weights 1/n.
-      y: (m, d) points, weights 1/m.
-      epsilon: target entropic regularisation, metres (the plan uses it).
-      iterations: Sinkhorn iterations.
-      anneal: initial epsilon multiplier (<= 1 disables annealing).
-      relaxation: over-relaxation weight of the dual updates, in [1, 1.8] (1: plain Sinkhorn).
-      solver: ``"ott"``, ``"log"`` or ``"fused"`` (see the module docstring).
-      unroll: (``"fused"``, ``"log"``) unroll the iterations: on a GPU a rolled loop pays a
-        device-to-host check of its counter per iteration.
-
-    Returns:
-      (n, m) plan; rows sum to 1/n exactly (a final plain half-step), columns to ~1/m.
+    ``x`` (n, d) and ``y`` (m, d) have weights 1/n and 1/m; the ground cost is ``|x_i -
+    y_j|``. ``epsilon`` (metres, may be traced) is the target regularisation, the plan's;
+    ``anneal`` the initial multiplier (<= 1: none); ``relaxation`` in [1, 1.8] (1: plain
+    Sinkhorn); ``solver`` ``"ott"``, ``"log"`` or ``"fused"``; ``unroll`` (not ``"ott"``)
+    unrolls the loop, since on a GPU a rolled loop checks its counter on the host every
+    iteration. ott 0.6 rescales epsilon only with ``relative_epsilon`` (left at None).
+    Exactly ``iterations`` run: with ``min_iterations == max_iterations`` ott scans blocks of
+    ``inner_iterations``, hence 1 (its default 10 would run 25 as 20). The inputs go
+    through ``stop_gradient``: the plan is a constant for autodiff (:func:`sinkhorn_emd`),
+    which also avoids ott's implicit differentiation. Rows of the plan sum to 1/n exactly
+    (a final plain half-step), columns to ~1/m.
     """
     x = jax.lax.stop_gradient(x)
     y = jax.lax.stop_gradient(y)
@@ -246,15 +233,9 @@ def sinkhorn_emd(
     differentiating through ott is ill-conditioned at small epsilon. It is the primal cost,
     without the entropy term of ott's ``reg_ot_cost``.
 
-    Args:
-      x: (n, d) points.
-      y: (m, d) points (n == m for the paper's bijection meaning).
-      epsilon, iterations, anneal, relaxation, solver, unroll: see :func:`sinkhorn_plan`.
-      reduction: "mean" (per-point transport distance: with weights 1/n, <P, C> is the
-        mean) or "sum" (mean * n, the paper's ``sum_x |x - lambda(x)|``).
-
-    Returns:
-      Scalar, in length units.
+    ``x`` (n, d), ``y`` (m, d) and the solver's arguments as :func:`sinkhorn_plan`;
+    ``reduction`` "mean" (per point: with weights 1/n, <P, C> is the mean) or "sum" (mean
+    * n, the paper's ``sum_x |x - lambda(x)|``). Returns a scalar, in length units.
     """
     if reduction not in ("sum", "mean"):
         raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")

@@ -1,16 +1,11 @@
 """Perception: SOI particles from four RGB-D views, host-side numpy + Open3D.
 
-* :func:`global_particle_sampling` — GPS, the paper's Algorithm 1
-  (:mod:`soijax.perception.gps`; its stages, one function each, in
-  :mod:`soijax.perception.stages`);
-* :func:`local_particle_sampling` — LPS, the convex-hull baseline
-  (:mod:`soijax.perception.lps`);
-* :func:`perceive` — either, by name (:mod:`soijax.perception.methods`); :func:`observer` — a ``plant -> particles``
-  function for :func:`soijax.planning.run_closed_loop` (:mod:`soijax.perception.observe`);
-* :func:`load_frames` / :func:`save_frames` — RGB-D views in one ``.npz`` (:mod:`soijax.perception.methods`).
-
-Both samplers take the views and a :class:`PerceptionConfig` and return a
-:class:`Perception`; bad input raises :class:`PerceptionError` (a ``ValueError``).
+GPS, the paper's Algorithm 1 (:mod:`~soijax.perception.gps`, its stages in
+:mod:`~soijax.perception.stages`); LPS, the convex-hull baseline (:mod:`~soijax.perception.lps`);
+:func:`perceive` and frames files (:mod:`~soijax.perception.methods`); :func:`observer` for the
+closed loop (:mod:`~soijax.perception.observe`). Both samplers take the views and a
+:class:`PerceptionConfig` and return a :class:`Perception`; bad input raises
+:class:`PerceptionError` (a ``ValueError``).
 """
 
 from soijax.perception.gps import (

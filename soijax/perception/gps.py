@@ -3,29 +3,18 @@
     register views → HSV filter (SOI) → voxel grid (v_s) → SOR (k) → normals
     → ball pivoting → remove non-manifold edges / vertices → resample to N particles
 
-plus the handles (HSV filter of the handle colour, two clusters) and the handle
-particles (those in the open ball of radius ``r`` around a handle). Each stage is a
-function of :mod:`soijax.perception.stages`; :func:`global_particle_sampling` runs
-them in order, times each one and returns a :class:`Perception`.
+plus the handles (HSV filter of their colour, two clusters) and the handle particles (those
+within ``r`` of a handle). Each stage is a function of :mod:`soijax.perception.stages`;
+:func:`global_particle_sampling` runs them in order and times each. A view holds ``rgb (H,
+W, 3) uint8``, ``depth (H, W)`` (metric z-depth, m; 0, NaN or negative: no return), ``K (3,
+3)`` and ``T_world_cam (4, 4)`` (OpenCV convention; :class:`soijax.sim.cameras.Frame`, or
+stacked arrays through :func:`as_views`).
 
-Input: a sequence of views, each with ``rgb (H, W, 3) uint8``, ``depth (H, W)``
-(metric z-depth, m; 0, NaN or negative = no return), ``K (3, 3)`` and
-``T_world_cam (4, 4)`` (OpenCV convention, see :mod:`soijax.sim.cameras`):
-:class:`soijax.sim.cameras.Frame` objects, or stacked arrays through :func:`as_views`.
-
-Bad input
----------
-* a view whose depth is all missing (or NaN) is skipped, and the result's ``notes``
-  say so (a documented fallback: the other views still see the loop); no view with
-  any depth raises :class:`PerceptionError`;
-* no SOI-coloured pixel with depth: :class:`PerceptionError`;
-* too few points left for outlier removal / ball pivoting (``min_points``), or ball
-  pivoting finding no triangle: :class:`PerceptionError`;
-* a reconstruction that mesh cleanup cannot make manifold (or cleans away entirely):
-  :class:`PerceptionError`, unless ``mesh_fallback="points"``, which samples the
-  particles from the cleaned point cloud instead and says so in ``notes``;
-* handles not found (occluded): with ``grippers`` given, the gripper positions are used
-  (the handles are welded to them) and ``notes`` says so; without, :class:`PerceptionError`.
+Bad input raises :class:`PerceptionError` saying why (no view with depth, no SOI pixel,
+too few points, no triangle, a mesh that cannot be made manifold), with three documented
+fallbacks recorded in the result's ``notes``: a view without depth is skipped; with
+``mesh_fallback="points"`` the particles are sampled from the cleaned cloud instead of the
+mesh; hidden handles are taken at the ``grippers`` given (they are welded to them).
 """
 
 from __future__ import annotations
@@ -63,75 +52,51 @@ PAPER_MS = {
 class PerceptionConfig:
     """Parameters of GPS (and LPS), with the reason for each default.
 
-    The paper names ``v_s``, ``k``, ``r`` and ``N`` but gives no values; these are
-    chosen for this scene (a 0.94 m rim of 6 mm capsules seen from ~0.94 m by
-    640×480 D435-like cameras, a pixel ≈ 2.2 mm there).
+    The paper names ``v_s``, ``k``, ``r`` and ``N`` but gives no values; these are chosen
+    for this scene (a 0.94 m rim of 6 mm capsules seen from ~0.94 m by 640×480 D435-like
+    cameras, a pixel ≈ 2.2 mm there). The measurements behind them are in
+    ``benchmarks/RESULTS.md``.
 
     Attributes:
-      n_particles: ``N``, particles out: 64, the ground-truth particle count of the
-        datasets (``GenerateConfig.n_particles``), so that perceived and simulated
+      n_particles: ``N``: 64, the datasets' particle count, so that perceived and simulated
         states are interchangeable for the dynamics model.
-      rim_hsv: HSV box of the SOI colour, flat ``(hue_min, hue_max, sat_min, val_min,
-        sat_max, val_max)`` (hue in degrees, ``hue_min > hue_max`` wraps through 0; more
-        boxes: 6 numbers more each; flat so that ``soijax.config`` can set it from the
-        command line; :attr:`rim_boxes` gives :class:`HSVRange` s). The rim material
-        is RGB (0.9, 0.15, 0.1), hue 3.75°: 340–20°, saturation ≥ 0.5 (the grey floor
-        has ~0, washed-out highlights less) and value ≥ 0.1 (the black background).
-      handle_hsv: HSV box of the handle colour, same layout: the handle material
-        (0.1, 0.3, 0.95) has hue 226°; 205–250°, same saturation/value bounds. The
-        green grippers (120°) and the rim fall outside. Empty: no handle colour.
-      soi_includes_handles: the handle links are part of the loop in this scene, so
-        their pixels belong to the SOI too (without them the SOI has two 6 cm gaps).
-      filter_in_image: apply the HSV filter to the image pixels and back-project only
-        the matches. The points are the same as Algorithm 1's order (register the
-        full clouds, then filter their colours; ``False``), because a point's colour
-        is its pixel's, at a fraction of the cost (no full-scene cloud).
-      icp_max_distance: ICP correspondence distance for refining the extrinsics, m; 0
-        (off) because simulated extrinsics are exact and ICP here adds error: with the
-        four corner views it moved an exact view by ~4.5 mm RMS (each camera sees
-        another side of the 12 mm tube, so the partial clouds do not coincide). Where
-        views overlap it works: two views 15° apart, one 5 mm off, come back to < 1.5
-        mm (``tests/test_perception.py``). ~0.01 for a real, hand-calibrated rig.
-      icp_iterations, icp_max_correction: ICP iterations per view; an ICP correction
-        moving any point by more than this (m) is rejected (extrinsics kept).
-      icp_voxel: ICP runs on the clouds down-sampled to this voxel (m): 4 mm, half of
-        ``v_s``, keeps ICP to a few ms per view.
-      voxel_size: ``v_s``, m: 8 mm, two thirds of the bag rim's 12 mm tube and ~3.6
-        pixels at the rig's range (well above the 1.3 mm depth noise). It leaves ~650
-        points on the rim, near the paper's "typically around 500 points" for the
-        reconstruction. Measured on noisy bag frames (``experiments/sampling_table.py``
-        machinery, GPS against the true surface): 5, 6 and 8 mm give the same CD and
-        EMD within the frame-to-frame spread (EMD 1.42 / 1.36 / 1.46 ± 0.06 cm s.e. over
-        15 frames), 10 mm is worse (EMD +0.1 cm on 12 frames), and 8 mm is the fastest
-        of those (ball pivoting 2.5× faster than at 5 mm).
-      sor_k: ``k`` neighbours of SOR: 20 (Open3D's and PCL's customary value), which
-        spans ~6 cm of rim at 8 mm voxels: enough to judge an outlier, local enough for
-        a curve (k = 10 and 40 gave the same CD / EMD within the spread).
-      sor_std_ratio: SOR threshold, standard deviations: 2.0 (the customary value).
-      normal_radius: normal-estimation search radius as a multiple of ``voxel_size``:
-        3 (24 mm), twice the tube's width, so the PCA sees a stretch of rim as a strip
-        (2 gave the same results).
-      normal_max_nn: at most this many neighbours per normal: 30.
-      bpa_radii: ball radii as multiples of the mean nearest-neighbour spacing:
-        (1.5, 3.0), the pair measured in ``NOTES.md`` (the smaller closes dense patches,
-        the larger bridges a missing voxel); (2,), (1, 2) and (1.5, 3, 6) gave the same
-        CD / EMD within the spread on the same 15 frames.
+      rim_hsv: HSV boxes of the SOI colour, flat ``(hue_min, hue_max, sat_min, val_min,
+        sat_max, val_max)`` per box so that ``soijax.config`` can set it (:attr:`rim_boxes`).
+        The rim's hue is 3.75°: 340–20°, saturation ≥ 0.5 (not the grey floor or
+        highlights), value ≥ 0.1 (not the black background).
+      handle_hsv: the handle colour's boxes, same layout: hue 226°, 205–250° (the green
+        grippers and the rim fall outside). Empty: no handle colour.
+      soi_includes_handles: the handle links are part of the loop in this scene (without
+        them the SOI has two 6 cm gaps).
+      filter_in_image: HSV-filter the pixels and back-project the matches: the points of
+        Algorithm 1's order (``False``), without building the full-scene cloud.
+      icp_max_distance: ICP correspondence distance refining the extrinsics, m; 0 (off):
+        simulated extrinsics are exact and each corner view sees another side of the tube,
+        so ICP adds error. ~0.01 for a hand-calibrated rig.
+      icp_iterations, icp_max_correction: ICP iterations per view; a correction moving any
+        point by more than this (m) is rejected.
+      icp_voxel: ICP runs on clouds down-sampled to this voxel, m (half ``v_s``: fast).
+      voxel_size: ``v_s``, m: 8 mm, two thirds of the rim's 12 mm tube and well above the
+        depth noise; it leaves about the paper's ~500 points, and was the fastest of the
+        equally accurate sizes.
+      sor_k: ``k`` neighbours of SOR: 20 (Open3D's and PCL's customary value; ~6 cm of rim).
+      sor_std_ratio: SOR threshold, standard deviations: 2.0 (customary).
+      normal_radius: normal search radius in ``voxel_size``: 3, twice the tube's width, so
+        the PCA sees a strip of rim.
+      normal_max_nn: at most this many neighbours per normal.
+      bpa_radii: ball radii in mean nearest-neighbour spacings: the smaller closes dense
+        patches, the larger bridges a missing voxel.
       cleanup_rounds: rounds of non-manifold removal before giving up.
-      sampling: ``"poisson"`` (uniform samples thinned by farthest-point sampling to an
-        even spread) or ``"uniform"`` (i.i.d. area-weighted). Poisson: EMD 1.46 cm
-        against 1.78 cm for uniform on the same 15 frames (CD 0.86 / 0.96 cm).
-      oversample: uniform samples per particle before the Poisson thinning: 5, as
-        Open3D's ``sample_points_poisson_disk`` ``init_factor``.
-      handle_radius: ``r`` of the handle ball, m: 0.03, half the 5.9 cm handle link (so
-        the handle particles are the particles on it), and the dynamics model's
-        ``ModelConfig.handle_radius``.
-      min_points: fewest points after SOR to attempt a reconstruction: 20.
-      handle_min_points: fewest handle points per handle (after down-sampling): 3.
+      sampling: ``"poisson"`` (farthest-point thinned; more accurate) or ``"uniform"``.
+      oversample: uniform samples per particle before the thinning (Open3D's ``init_factor``).
+      handle_radius: ``r`` of the handle ball, m: half the 5.9 cm handle link, and the
+        dynamics model's ``ModelConfig.handle_radius``.
+      min_points: fewest points after SOR to attempt a reconstruction.
+      handle_min_points: fewest handle points per handle (after down-sampling).
       mesh_fallback: ``"raise"`` or ``"points"`` when the mesh cannot be made manifold.
-      lps_cell: LPS only: edge of the grid cells that cut each view's partial cloud
-        into pieces for their convex hulls, m: 0.04, under one link (5.9 cm) of the
-        rim, so each piece is nearly straight and its hull hugs the tube.
-      seed: seed of the particle sampling (deterministic output for the same input).
+      lps_cell: LPS only: edge of the grid cells that cut each view's cloud into pieces for
+        their convex hulls, m: under one 5.9 cm link, so each piece is nearly straight.
+      seed: seed of the particle sampling (deterministic output).
     """
 
     n_particles: int = 64
@@ -364,17 +329,11 @@ def _handles(handle_points, config, grippers, notes, clock):
 def global_particle_sampling(
     views: Sequence, config: PerceptionConfig = PerceptionConfig(), grippers=None
 ) -> Perception:
-    """SOI particles from multi-view RGB-D (the paper's Algorithm 1); see the module docstring.
+    """SOI particles from multi-view RGB-D (the paper's Algorithm 1; see the module docstring).
 
-    Args:
-      views: the cameras' views (:class:`soijax.sim.cameras.Frame` or
-        ``(rgb, depth, K, T_world_cam)`` tuples; :func:`as_views` for stacked arrays).
-      config: the parameters.
-      grippers: optional (2, 3+) gripper positions (proprioception): orders the handles
-        as the arms and stands in for handles that cannot be seen.
-
-    Raises:
-      PerceptionError: the input cannot give particles (the message says why).
+    ``views``: :class:`soijax.sim.cameras.Frame` s or ``(rgb, depth, K, T_world_cam)``
+    tuples. ``grippers``: optional (2, 3+) gripper positions, which order the handles as the
+    arms and stand in for handles that cannot be seen. Raises :class:`PerceptionError`.
     """
     clock = _Clock()
     views, notes = checked_views(views)

@@ -1,20 +1,12 @@
 """Local Particle Sampling (LPS): the paper's baseline, behind the interface of GPS.
 
-The paper describes it in one sentence each: the SOI's partial point clouds are found
-by colour filtering, "encapsulated with different convex hulls", points are sampled
-on them, and the samples are combined into the particle set. Here:
-
-1. per camera, the SOI pixels (same HSV filter as GPS) back-projected into the world
-   frame: one partial cloud per view, never fused into one surface;
-2. each partial cloud voxel-down-sampled (``v_s``) and cut into local pieces by a
-   coarse grid of cell ``lps_cell`` (a single hull around a ring would fill its
-   inside); each piece with at least four non-coplanar points gets its convex hull,
-   smaller or flat pieces are kept as their points;
-3. ``N`` particles spread over all hulls of all views in proportion to hull area
-   (largest-remainder rounding, so exactly ``N``) and sampled uniformly on each;
-   flat pieces get their share as points.
-
-There is no global reconstruction, no outlier removal and no topology: the views'
+The paper's SOI partial clouds "encapsulated with different convex hulls", sampled and
+combined. Here: per camera, the SOI pixels (GPS's HSV filter) back-projected, one partial
+cloud per view, never fused; each cloud voxel-down-sampled and cut by a grid of cell
+``lps_cell`` into local pieces (one hull around a ring would fill its inside), each piece
+of at least four non-coplanar points replaced by its convex hull, smaller or flat ones kept
+as points; ``N`` particles spread over all hulls in proportion to area (largest-remainder
+rounding, so exactly ``N``). No global reconstruction, outlier removal or topology: the
 overlapping hulls are simply combined, which is what GPS is compared against.
 """
 
@@ -65,8 +57,7 @@ def convex_pieces(points: np.ndarray, cell: float):
 
 
 def local_particle_sampling(views, config: PerceptionConfig = PerceptionConfig(), grippers=None) -> Perception:
-    """SOI particles by the LPS baseline (see the module docstring); same inputs,
-    output and errors as :func:`soijax.perception.global_particle_sampling`.
+    """SOI particles by LPS; inputs, output and errors as :func:`soijax.perception.global_particle_sampling`.
 
     ``timings`` has ``soi_extraction``, ``registration`` (per-view back-projection),
     ``convex_hulls``, ``particle_sampling`` and ``handles``.

@@ -83,15 +83,11 @@ def _extra(data, path, name: str, shape: tuple):
 
 
 def load_frames(path) -> tuple[list[tuple], dict]:
-    """``(views, extras)`` of a frames ``.npz`` (the module docstring): the views as
-    ``(rgb, depth, K, T_world_cam)`` tuples, every one checked
-    (:func:`soijax.perception.gps.checked_views` checks them again, as any input), and
-    ``extras`` holding ``grippers`` and ``particles`` when the file has them.
+    """``(views, extras)`` of a frames ``.npz``: checked ``(rgb, depth, K, T_world_cam)`` tuples, and
+    ``grippers`` / ``particles`` when the file has them.
 
-    Raises:
-      FileNotFoundError: no file at ``path``.
-      PerceptionError: (a ValueError) not an ``.npz``, an array missing, of the wrong
-        shape or type, or not finite where it must be.
+    Raises FileNotFoundError, or :class:`PerceptionError` for a file that is not an ``.npz``
+    or an array missing, of the wrong shape or type, or not finite where it must be.
     """
     from soijax.fileio import looks_like
 

@@ -1,42 +1,20 @@
 """Perception in the closed loop: render the plant's cameras, perceive the particles.
 
-:func:`observer` makes the ``observe(plant) -> (N, 3)`` function that
-:func:`soijax.planning.run_closed_loop` calls before every control step (or pass
-``perception=PerceptionConfig()`` to ``run_closed_loop``, which builds one). Each call
-renders the four-camera rig (:func:`soijax.sim.cameras.render_plant`) on the current
-state of the plant (any :class:`soijax.sim.Plant`), adds D435-like depth noise on a
-fresh sub-stream, and runs GPS (or LPS), with the plant's gripper positions as the
-handles' ordering hint.
+:func:`observer` makes the ``observe(plant) -> (N, 3)`` that
+:func:`soijax.planning.run_closed_loop` calls before every control step: the four-camera
+rig rendered on the plant's state, D435-like depth noise on a fresh sub-stream, GPS (or
+LPS) with the gripper positions ordering the handles.
 
-Perception failures in the loop
--------------------------------
-A camera may stop returning depth, or the SOI may be hidden in a frame: perception then
-raises :class:`~soijax.perception.PerceptionError`, or returns a set that is no loop
-(too few points, NaN, or far from where the loop just was). :class:`ObservationGuard`
-(one per scene, used by :func:`soijax.planning.run_closed_loop` and
-:func:`soijax.tasks.evaluation.run_chunk`) checks every observation
-(:func:`check_observation`) and never hands a refused one to the planner. Its fallback,
-per scene:
-
-1. after a refused observation the planner is given the model's own prediction of the
-   current particles: the last planner state advanced by the dynamics model under the
-   action just executed (the controller's ``model`` and ``params``); a refused
-   observation in a row advances the prediction again;
-2. from ``hold_after`` refused observations in a row (:class:`ObservationCheck`), or at
-   once when there is nothing to predict from (a model-free controller, no good
-   observation yet, a prediction that is not finite), the loop *holds still*: it
-   executes the zero action (always feasible; the quasi-static loop stays where it is)
-   and does not call the controller, whose memory is kept;
-3. the first good observation ends it, and planning goes on from it.
-
-An observation is compared with where the loop is believed to be: the last good one, or
-the prediction made since. A model whose predictions drift farther than the jump limit
-from the real loop keeps refusing good observations; such a trial ends held still and is
-marked (``perception_recovered`` false in ``soijax evaluate``'s record).
-
-Each observation's verdict is recorded (``EpisodeLog.perception_ok`` and
-``perception_reason``, the held steps in ``EpisodeLog.held``; ``soijax evaluate``'s trial
-records count them, see :func:`soijax.tasks.evaluation.trial_record`).
+Perception may raise :class:`~soijax.perception.PerceptionError` (a camera without depth, a
+hidden SOI) or return a set that is no loop (too few points, NaN, far from where the loop
+is believed to be). :class:`ObservationGuard` checks every observation and never hands a
+refused one to the planner: the planner gets the model's prediction instead (the last
+planner state advanced under the executed action); from ``hold_after`` refusals in a row,
+or with nothing to predict from, the loop holds still (the zero action, always feasible;
+the controller not called); a good observation ends it. A model whose predictions drift
+beyond the jump limit keeps refusing good observations: such a trial ends held and is
+marked (``perception_recovered`` false). Verdicts are recorded in ``EpisodeLog``
+(``perception_ok``, ``perception_reason``, ``held``).
 """
 
 from __future__ import annotations
@@ -115,12 +93,8 @@ class ObservationCheck:
         where the loop is believed to be (the last good observation, or the model's
         prediction since) exceeds ``max_jump_eps · eps · k``: ``eps`` the step bound
         (:class:`soijax.constraints.Bounds`, scaled with each object), ``k`` the moving
-        steps since that belief (1, unless the model could not predict). Measured with GPS
-        (64 particles, 12 steps each arm moving 0.65 ``eps``, 640×480 views with noise):
-        consecutive good observations were at most 1.4 ``eps`` apart (bag 4.1 cm, collar 2.1,
-        hem 4.6), a loop with a quarter of it hidden at least 3.3 ``eps`` from the last
-        observation (bag 9.9 cm, collar 5.2, hem 11.3; half hidden: 15.9, 7.8, 17.9 cm).
-        2.5 by default, between the two.
+        steps since that belief (1, unless the model could not predict). 2.5: between
+        consecutive good observations and a partly hidden loop (``benchmarks/RESULTS.md``).
       hold_after: refused observations in a row from which the loop executes the zero
         action instead of planning on the model's prediction (0: hold at the first).
     """

@@ -1,16 +1,12 @@
 """The stages of Global Particle Sampling, one function each, numpy in and numpy out.
 
-Every function here takes and returns plain numpy arrays (points ``(M, 3)`` float64
-in metres, colours ``(M, 3)`` uint8, meshes as ``vertices (V, 3)`` + ``triangles
-(T, 3)`` int), validates what it is given and raises :class:`PerceptionError` (a
-``ValueError``) with a message naming what was wrong, rather than handing Open3D an
-input it would fail on deep inside or answer silently wrong. Open3D (legacy API:
-ball pivoting exists only there) is used for voxel down-sampling, statistical outlier
-removal, normals, ball pivoting, mesh cleanup and ICP; HSV filtering, back-projection
-and sampling are numpy.
-
-The pipeline that strings them together is :func:`soijax.perception.gps.global_particle_sampling`;
-the defaults of its parameters, and why, are in :class:`soijax.perception.gps.PerceptionConfig`.
+Points are ``(M, 3)`` float64 metres, colours ``(M, 3)`` uint8, meshes ``vertices (V, 3)``
++ ``triangles (T, 3)`` int. Each stage validates its input and raises
+:class:`PerceptionError` (a ``ValueError``) naming what was wrong, rather than handing
+Open3D an input it would fail on deep inside or answer silently wrong. Open3D's legacy API
+(the only one with ball pivoting) does down-sampling, outlier removal, normals, ball
+pivoting, mesh cleanup and ICP; HSV filtering, back-projection and sampling are numpy.
+:func:`soijax.perception.gps.global_particle_sampling` strings them together.
 """
 
 from __future__ import annotations
@@ -106,14 +102,11 @@ def _in_ranges(h, s, v, ranges) -> np.ndarray:
 
 
 def hsv_masks(rgb, *range_sets: Sequence[HSVRange]) -> tuple[np.ndarray, ...]:
-    """One boolean mask per set of HSV boxes: the pixels (or points) whose colour falls
-    in any box of the set.
+    """One ``(...)`` bool mask per set of HSV boxes for ``rgb`` ``(..., 3)`` uint8: colour in any box.
 
-    ``rgb``: ``(..., 3)`` uint8 (an image or per-point colours); each mask is ``(...)``
-    bool. HSV as :func:`colorsys.rgb_to_hsv` (hue in degrees, s and v in [0, 1]). A
-    conservative integer test (chroma ``max - min >= 255 · s_min · v_min``) picks the
-    candidates and HSV is computed for those only, once for all sets: under 1 ms for
-    a 640×480 image.
+    HSV as :func:`colorsys.rgb_to_hsv` (hue in degrees). A conservative integer test (chroma
+    ``max - min >= 255 · s_min · v_min``) picks the candidates, so HSV is computed for those
+    only, once for all sets.
     """
     rgb = np.asarray(rgb)
     if rgb.ndim < 1 or rgb.shape[-1] != 3:
@@ -151,9 +144,8 @@ def hsv_mask(rgb, ranges: Sequence[HSVRange]) -> np.ndarray:
 def check_frame(rgb, depth, K, T_world_cam, name: str = "view") -> tuple:
     """Validated ``(rgb uint8 (H, W, 3), depth float32 (H, W), K (3, 3), T (4, 4))``.
 
-    Depth that is NaN, infinite or not positive means "no return" (as the simulated
-    D435 writes 0): NaN and +inf are set to 0 here, and no stage makes a point of a
-    pixel whose depth is not > 0.
+    Depth that is NaN, infinite or not positive means "no return" (the simulated D435
+    writes 0): NaN and +inf become 0, and no stage makes a point of depth <= 0.
     """
     rgb, depth = np.asarray(rgb), np.asarray(depth)
     K, T = np.asarray(K, np.float64), np.asarray(T_world_cam, np.float64)
@@ -223,19 +215,15 @@ def register(
     """Back-project every view into the world frame and merge them (multi-view registration).
 
     Args:
-      views: ``(rgb, depth, K, T_world_cam)`` per camera, already checked by
-        :func:`check_frame`.
-      masks: optional ``(H, W)`` bool per view: only those pixels become points (the
-        HSV filter applied in image space; the same points as filtering the full cloud).
-      icp_max_distance: > 0 refines each view after the first by point-to-point ICP
-        (Open3D) onto the views before it, with this correspondence distance (m); 0
-        trusts the extrinsics (exact in simulation).
+      views: ``(rgb, depth, K, T_world_cam)`` per camera, checked by :func:`check_frame`.
+      masks: optional ``(H, W)`` bool per view: only those pixels become points.
+      icp_max_distance: > 0 refines each view after the first by point-to-point ICP onto
+        the views before it, with this correspondence distance (m); 0 trusts the extrinsics.
       icp_iterations: ICP iterations per view.
-      icp_max_correction: an ICP correction that moves any of the view's points by more
-        than this (m) is rejected and the extrinsics kept (a documented fallback: ICP
-        on a thin structure seen from one side can slide along it).
-      icp_voxel: ICP runs on copies of the clouds down-sampled to this voxel size (m;
-        0: full resolution), and the correction it finds is applied to every point.
+      icp_max_correction: a correction moving any point by more than this (m) is rejected
+        (ICP on a thin structure seen from one side can slide along it).
+      icp_voxel: ICP runs on clouds down-sampled to this voxel (m; 0: full resolution); its
+        correction is applied to every point.
     """
     pts, cols, vid, Ts = [], [], [], []
     for i, (rgb, depth, K, T) in enumerate(views):
@@ -299,12 +287,10 @@ def remove_outliers(points, k: int, std_ratio: float = 2.0) -> tuple[np.ndarray,
 
 
 def estimate_normals(points, radius: float, max_nn: int = 30, viewpoints=None) -> np.ndarray:
-    """Unit normals ``(M, 3)`` by PCA of each point's neighbourhood (KD-tree hybrid
-    search: at most ``max_nn`` neighbours within ``radius``).
+    """Unit normals ``(M, 3)`` by PCA of each point's neighbourhood (<= ``max_nn`` within ``radius``).
 
-    ``viewpoints`` (C, 3), e.g. the camera centres: each normal is flipped to face the
-    viewpoint it faces most squarely (the camera that most likely saw that surface), so
-    that ball pivoting sees a consistent orientation; without them, normals face +z.
+    Each is flipped to face the one of ``viewpoints`` (C, 3) (the camera centres) it faces
+    most squarely, so that ball pivoting sees a consistent orientation; without, +z.
     """
     o3d = _o3d()
     p = check_points(points, "normal-estimation input", min_points=3)
@@ -366,12 +352,10 @@ def is_manifold(vertices, triangles) -> bool:
 
 
 def clean_mesh(vertices, triangles, max_rounds: int = 5, min_triangles: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Remove non-manifold edges and vertices (and degenerate / duplicated triangles,
-    unreferenced vertices) until the mesh is manifold.
+    """Remove non-manifold edges and vertices (and degenerate, duplicated, unreferenced parts).
 
-    Removing a non-manifold vertex can leave a neighbour non-manifold, so the cleanup
-    repeats, up to ``max_rounds`` times. Raises :class:`PerceptionError` if the mesh is
-    still non-manifold after that, or if fewer than ``min_triangles`` triangles are left.
+    Removing a vertex can leave a neighbour non-manifold, so it repeats, up to ``max_rounds``
+    times; :class:`PerceptionError` if still non-manifold or under ``min_triangles`` left.
     """
     v, t = check_mesh(vertices, triangles)
     m = _mesh(v, t)
@@ -444,10 +428,9 @@ def farthest_point_sampling(points, n: int, start: int = 0) -> np.ndarray:
 def sample_mesh(vertices, triangles, n: int, method: str = "poisson", oversample: int = 5, seed=0) -> np.ndarray:
     """``n`` particles on a mesh: the fixed-size, uniform resampling of GPS.
 
-    ``"uniform"``: independent area-weighted samples (uniform in expectation, clumpy).
-    ``"poisson"``: ``oversample · n`` uniform samples thinned to ``n`` by farthest-point
-    sampling, a Poisson-disk-like even spread (as Open3D's ``sample_points_poisson_disk``
-    with its default ``init_factor`` 5, but seeded without touching global state).
+    ``"uniform"``: independent area-weighted samples (clumpy). ``"poisson"``: ``oversample ·
+    n`` of them thinned to ``n`` by farthest-point sampling, an even spread like Open3D's
+    ``sample_points_poisson_disk`` but seeded without touching global state.
     """
     n = int(n)
     if n < 1:
@@ -486,13 +469,10 @@ def two_clusters(points, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
 def locate_handles(points, min_points: int = 5, min_separation: float = 0.05, reference=None) -> np.ndarray:
     """The two handle positions ``(2, 3)`` from the handle-coloured points.
 
-    Two clusters (:func:`two_clusters`); each handle is the median of its cluster
-    (robust to a few stray points). Ordered to match ``reference`` (2, 3), e.g. the
-    gripper positions, when given (the assignment with the smaller total distance),
-    else by decreasing x (arm 0 holds the +x handle at rest).
-
-    Raises :class:`PerceptionError` when a cluster has fewer than ``min_points`` points
-    or the two are closer than ``min_separation`` (only one handle is visible).
+    Each handle is the median of one of :func:`two_clusters` (robust to stray points),
+    ordered as ``reference`` (2, 3) (e.g. the grippers) when given, else by decreasing x
+    (arm 0 holds the +x handle at rest). :class:`PerceptionError` when a cluster has under
+    ``min_points`` points or the two are closer than ``min_separation`` (one handle seen).
     """
     p = check_points(points, "handle points")
     if len(p) < 2 * min_points:

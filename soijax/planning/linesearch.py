@@ -1,20 +1,14 @@
 """A backtracking line search that differentiates once per step, for L-BFGS under ``vmap``.
 
 ``optax.scale_by_backtracking_linesearch(store_grad=True)`` linearises the objective at
-every trial step and keeps the gradient of the accepted one through a ``lax.cond``;
-under ``vmap`` (the planner refines several candidates at once) that ``cond`` becomes a
-``select``, so every trial pays a backward pass whether it is accepted or not.
-:func:`scale_by_backtracking` makes the same trials in the same order (Armijo's
-sufficient decrease with the same tolerances, the same first guess, decrease factor,
-trial count and fallbacks) and returns the same step, value and gradient (tested
-against optax), but a trial runs the forward pass alone, keeping its residuals
-(``jax.vjp``), and the one backward pass runs after the loop, for the accepted trial.
-An L-BFGS step that accepts its first trial, the usual case, then costs one forward and
-one backward pass: what a fixed step costs.
-
-Its state is optax's ``ScaleByBacktrackingLinesearchState``, so
-``optax.value_and_grad_from_state`` reads the stored value and gradient as it does
-optax's.
+every trial and keeps the accepted trial's gradient through a ``lax.cond``, which under
+``vmap`` (the planner refines several candidates at once) becomes a ``select``: every trial
+pays a backward pass. :func:`scale_by_backtracking` makes the same trials in the same order
+and returns the same step, value and gradient (tested against optax), but a trial runs the
+forward pass alone, keeping its residuals (``jax.vjp``), and one backward pass runs after
+the loop, for the accepted trial: a step accepted at its first trial costs what a fixed
+step costs. Its state is optax's ``ScaleByBacktrackingLinesearchState``, so
+``optax.value_and_grad_from_state`` reads it as it reads optax's.
 """
 
 from __future__ import annotations
@@ -115,21 +109,18 @@ def scale_by_parallel_backtracking(
 ) -> optax.GradientTransformationExtraArgs:
     """Backtracking with a fixed amount of work: all ``trials`` steps at once, the largest that passes.
 
-    The trial steps are those of :func:`scale_by_backtracking`,
-    ``η_k = decrease_factor^k · min(increase_factor · η_prev, max_learning_rate)`` for
-    ``k < trials``, but evaluated together in one batched forward pass (``vmap``, each
-    trial's residuals kept) instead of one after another until one passes. The accepted
-    step is the first (largest) one that meets Armijo's sufficient decrease, which is the
-    step the sequential search stops at, so with ``trials = max_backtracking_steps + 1``
-    both give the same step, value and gradient (tested). When none passes, the smallest
-    trial is taken, as the sequential search does once its trials are spent; a non-finite
-    value there makes the step 0. The one backward pass runs for the accepted trial.
+    The trials are :func:`scale_by_backtracking`'s, ``η_k = decrease_factor^k ·
+    min(increase_factor · η_prev, max_learning_rate)`` for ``k < trials``, evaluated in one
+    batched forward pass (each trial's residuals kept). The first (largest) that meets
+    Armijo's condition is the step the sequential search stops at, so with ``trials =
+    max_backtracking_steps + 1`` both give the same step, value and gradient (tested); when
+    none passes the smallest is taken, and a non-finite value there makes the step 0. One
+    backward pass runs, for the accepted trial.
 
     Why: a real-time solve is budgeted by its slowest step. The sequential search spends
     one to ``max_backtracking_steps + 1`` forward passes, so the solve's time follows the
-    data (the closed-loop soak measured its CPU time at 1.5x the median at p99 on two
-    cores); this one always spends ``trials``, batched, which an accelerator runs in
-    about the time of one.
+    data; this one always spends ``trials``, batched, which an accelerator runs in about
+    the time of one.
     """
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")

@@ -1,70 +1,23 @@
 """Shape categories of a held loop: long oval, round, short oval (``"LO"``, ``"RO"``, ``"SO"``).
 
-Descriptor
-----------
-:func:`descriptor` measures a loop's particles ``(n, 3)``:
+:func:`descriptor` measures a loop's particles (n, 3): the normal its opening faces, and
+the extents ``major`` >= ``minor`` of the points projected on the plane normal to it, along
+their in-plane principal axes. For ordered particles the normal is the vector area ``½ Σ pᵢ
+× pᵢ₊₁``, which a loop sagging into a cup or saddle keeps pointing through its opening,
+where the best-fit plane's normal can flip sideways; unordered points use the PCA normal.
 
-* ``normal``: the direction the loop's opening faces. For ordered particles (points
-  in order around the loop, as :func:`soijax.sim.particles` returns them) it is the
-  direction of the loop's *vector area* ``½ Σ pᵢ × pᵢ₊₁``: the plane onto which the
-  enclosed area projects largest. For a planar loop that is its plane's normal; for
-  a loop that sags into a cup or a saddle it is still the opening's axis, where the
-  least-variance PCA axis (the best-fit plane's normal) can flip sideways once the
-  sag is as deep as the loop is narrow (measured on the bag held 12 cm apart: its
-  two smaller PCA axes have the same RMS, 4.8 cm, so the best-fit plane is a coin
-  toss between horizontal and vertical; the vector area is vertical to 1°). Unordered points (``ordered=False``)
-  use the PCA normal. The sign is chosen so that ``normal_z >= 0``.
-* the points projected on the plane through their centroid normal to ``normal``; their
-  in-plane principal axes (PCA); ``major`` and ``minor``: the full extents, m, of the
-  projection along those axes (for an ellipse of semi-axes ``a >= b``: ``2a`` and
-  ``2b``, whatever the sampling); ``aspect = major / minor >= 1``.
+Round or oval is the shape's; long or short is relative to the grippers: ``"RO"`` when
+``major / minor < ROUND_ASPECT``, else ``"LO"`` when the major axis is within 45° of the
+gripper axis (stretched between the grippers), ``"SO"`` otherwise (squeezed along them).
+Without a gripper axis the chord from particle 0 to ``n // 2`` stands in: it joins the two
+handle links. :func:`elongation` ranks shapes: extent along the gripper axis over across.
 
-Categories
-----------
-Round or oval is a property of the shape alone; *long* or *short* is relative to the
-two grippers (the task frame of a bimanual grasp):
-
-* ``"RO"`` (round): ``aspect < ROUND_ASPECT`` (1.25: an ellipse squashed by less than
-  20 %);
-* ``"LO"`` (long oval): ``aspect >= ROUND_ASPECT`` and the major axis within 45° of the
-  gripper axis projected on the plane — the loop stretched between the grippers;
-* ``"SO"`` (short oval): ``aspect >= ROUND_ASPECT`` and the major axis more than 45°
-  from the gripper axis — the loop squeezed along the grippers, bulging across.
-
-:func:`classify` takes the gripper axis (e.g. ``gripper_axis(plant.gripper_pose())``);
-without one it uses the chord from particle 0 to particle ``n // 2``, which under the
-particle order of :func:`soijax.sim.particles` joins the starts of the two handle
-links: parallel to the gripper axis up to ``π / n_links`` (11° for 16 links).
-
-:func:`elongation` is the signed counterpart used to rank shapes: the extent along the
-gripper axis over the extent across it (> 1 long, < 1 short).
-
-Finding gripper poses for a category
-------------------------------------
-:func:`find_grippers` searches, on the C MuJoCo scene (fast, host side), a small grid
-of symmetric targets from the rest pose: gripper separation ``d`` in ``[d_lb, d_ub]``
-and a mirrored yaw ``(+θ, −θ)`` of the two grippers (the sign of ``θ`` only mirrors
-the shape). Each target is reached by equal straight-line actions that are
-feasible (step bound, distance bounds: checked with
-:func:`soijax.constraints.is_feasible`), followed by ``settle_actions`` zero actions.
-Of the candidates whose final shape classifies as the category with a margin (its
-aspect at least 10 % away from ``ROUND_ASPECT``), faces up (``normal`` within
-``max_tilt_deg`` of vertical) and keeps the loop closed, it returns the one whose
-elongation is nearest the category's nominal one (:data:`NOMINAL_ELONGATION`: 2, 1
-and 1/2; in log ratio, plus :data:`TILT_WEIGHT` per radian of tilt, so that of two
-shapes as typical the flatter one wins): the most typical shape of the category, not
-the most extreme.
-With the presets of :mod:`soijax.sim.objects`: long ovals are the grippers pulled
-apart, short ovals the grippers close together, round in between, for every object.
-What the default grid (36 targets, 0.5–1 s per object, cached) picks:
-
-======  ==================  ==================  ==================
-object  LO (d, θ, aspect)   RO (d, θ, aspect)   SO (d, θ, aspect)
-======  ==================  ==================  ==================
-bag     0.270, 0.75, 1.96   0.210, 0.25, 1.02   0.120, 0.00, 1.85
-collar  0.153, 0.50, 2.01   0.107, 0.00, 1.02   0.061, 0.00, 1.67
-hem     0.383, 0.25, 1.91   0.288, 0.25, 1.05   0.192, 0.00, 1.95
-======  ==================  ==================  ==================
+:func:`find_grippers` simulates (C MuJoCo) a small grid of symmetric targets from rest,
+separations in the bounds and mirrored yaws ``(+θ, −θ)``, and of the candidates of the
+category with a margin, facing up and closed, returns the one nearest the category's
+:data:`NOMINAL_ELONGATION` (log ratio, plus :data:`TILT_WEIGHT` per radian of tilt): the
+most typical shape of the category, not the most extreme. Its picks are in
+``benchmarks/RESULTS.md``.
 """
 
 from __future__ import annotations
@@ -350,19 +303,11 @@ def find_grippers(
 ) -> GripperPlan:
     """A feasible scripted action sequence from rest whose final shape is of ``category``.
 
-    Args:
-      obj: a preset name, an :class:`~soijax.sim.objects.ObjectPreset`, or a plant factory
-        (see :func:`survey`).
-      category: ``"LO"``, ``"RO"`` or ``"SO"``.
-      bounds: constraints to honour (default: the preset's; required with a factory).
-      separations, yaws: the search grid (default: 9 distances spanning the bounds,
-        yaw 0 to 0.75 rad).
-      settle_actions: zero actions appended so that the shape is settled.
-      n_particles: particles the shape is measured on.
-      max_tilt_deg: the opening must face up: its normal within this of vertical.
-      max_residual: largest closing gap allowed along the way, m.
-
-    Raises ValueError when no candidate qualifies (it lists the elongations reached).
+    ``obj`` and ``bounds`` as :func:`survey`; ``separations``, ``yaws``: the grid (default 9
+    distances spanning the bounds, yaw 0 to 0.75 rad); ``settle_actions`` zeros end each
+    motion; the opening's normal must lie within ``max_tilt_deg`` of vertical and the
+    closing gap stay under ``max_residual`` (m). ValueError when no candidate qualifies
+    (it lists the elongations reached).
     """
     if category not in CATEGORIES:
         raise ValueError(f"unknown category {category!r}; choose one of: {', '.join(CATEGORIES)}")

@@ -1,61 +1,26 @@
 """The paper's manipulation tasks as pure descriptions: start state, target, success test.
 
-A task (:class:`Task`) says what a trial asks of a controller; :func:`draw_trial` makes
-one trial of it, reproducibly from a seed, in the C MuJoCo scene of an object preset
-(:mod:`soijax.sim.objects`). Every start and every target is a state the simulator
-reached by feasible scripted actions from the rest pose, so each target is reachable
-by construction; the controller starts from the start state and finds its own way.
+A :class:`Task` says what a trial asks of a controller; :func:`draw_trial` draws one,
+reproducibly from a seed, in the C MuJoCo scene of an object preset. Starts and targets are
+states the simulator reached by feasible scripted actions (:func:`move_actions`) from rest,
+so every target is reachable; the controller finds its own way. ``servo:A-B`` (the paper's
+LO→SO, SO→RO, LO→RO) starts in category ``A`` (:mod:`soijax.tasks.shapes`) and targets
+category ``B`` at another pose; ``preserve:A`` (``any`` cycles the categories) targets the
+start shape carried by a rigid motion of both grippers, to be reached without deforming.
 
-Tasks
------
-``servo:A-B`` (shape servoing, the paper's LO→SO, SO→RO, LO→RO): start in category
-  ``A`` (long oval, round, short oval: :mod:`soijax.tasks.shapes`), reach a target of
-  category ``B`` at another pose.
-``preserve:A`` (shape preserving; ``A`` in LO / RO / SO, or ``any``: the category
-  cycles LO, RO, SO with the trial index): the target is the start shape carried by a
-  rigid motion of both grippers (a horizontal translation and a yaw about their
-  midpoint); the controller must bring the loop there without changing its shape on the
-  way. The paper: "keep the SOI shape consistent while moving the fabric bag from its
-  initial shape to a predefined target shape. Both the initial and target configurations
-  share the same shape but differ in their spatial transformations."
+A draw jitters the category's separation and mirrored yaw from
+:func:`~soijax.tasks.shapes.find_grippers`, starts at rest moved by a random rigid offset,
+and puts the target a further random rigid motion away (lengths the same for every object,
+as the 5 cm threshold is). A draw that starts within ``min_initial`` of its target, or
+whose start or target is not of its category, is redrawn from the same stream. The physics
+is not jittered: a model is trained on one preset, and other physics would test
+generalisation to unseen objects, which the paper's tables do not measure.
 
-How a trial is drawn (lengths in metres, the same for every object: the 5 cm threshold is)
------------------------------------------------------------------------------------------
-1. The category's gripper separation ``d`` and mirrored yaw ``θ`` come from
-   :func:`soijax.tasks.shapes.find_grippers` (the most typical shape of the category on
-   its search grid), jittered: ``d`` by ±``separation_jitter`` (relative), ``θ`` by
-   ±``yaw_jitter`` rad, kept inside the distance bounds.
-2. The start pose is the rest pose moved by a random rigid offset: a horizontal
-   translation of up to ``start_offset`` on each axis, a vertical one of up to half
-   that, a yaw of up to ±``start_turn`` rad about the grippers' midpoint.
-3. Servoing targets: the target category's jittered ``(d, θ)`` at the start pose moved by
-   a further horizontal translation of ``target_shift`` (a uniform range, random
-   direction) and a yaw of up to ±``target_turn``. Preserving targets: the start state
-   carried by a rigid motion of the grippers (translation ``carry_shift``, random
-   direction; yaw ``±carry_turn``, a uniform range of magnitude).
-4. Each pose is reached by :func:`move_actions`: equal steps along the straight path of
-   the midpoint, the separation, the axis heading and the yaws (so the gripper distance
-   moves monotonically and never leaves the bounds), then ``settle_actions`` zeros.
-5. A draw whose start is within ``min_initial`` (hybrid distance, default 1.2 × the 5 cm
-   threshold) of its target, or whose start or target does not classify as its
-   category, is redrawn from the same stream: no trial starts near success, and every
-   trial is what its name says.
-
-The object's physical parameters are not jittered: every model is trained on the
-datasets of one preset (its :class:`~soijax.sim.SceneSpec`, which ``soijax evaluate``
-checks), so varying the physics would test generalisation to unseen objects, which is
-not what the paper's tables measure.
-
-Success and errors
-------------------
-Every trial reports the hybrid distance (:func:`soijax.costs.hybrid_metric`, metres)
-between the loop and the target before the first and after the last control step;
-success is a final distance under ``threshold`` (the paper's 5 cm). Preserving trials
-also report the *shape error* at every step: the hybrid distance between the current
-loop and the start loop carried to the current gripper frame (:func:`carry`: the rigid
-motion that takes the start grippers' midpoint and heading to the current ones), so a
-loop that is merely somewhere else on its way has no shape error, and one that deforms
-has; its mean over the episode is the preserving table's "mean HD error".
+A trial reports the hybrid distance (:func:`soijax.costs.hybrid_metric`, m) to the target
+before the first and after the last step; success is a final distance under ``threshold``.
+Preserving trials also report the shape error of every step, the distance to the start
+loop carried to the current gripper frame (:func:`carry`): moving is no error, deforming
+is. Its episode mean is the preserving table's "mean HD error".
 """
 
 from __future__ import annotations
