@@ -6,9 +6,8 @@ The planner set-up (:data:`PRESETS`, :data:`VARIANTS`, :func:`scene`, :func:`mak
 ``bench_gnn.py`` measure, so one definition keeps their numbers about the same program.
 The bookkeeping (:func:`record_row`, :func:`finish`, :func:`add_output_args`,
 :func:`record_json`, :func:`device_name`) writes ``RESULTS.md`` the same way from every script.
-The closed-loop part (:func:`trial_episodes`, :func:`cpu_ticks`, :func:`timed_call`,
-:func:`solve_stats`, :func:`pin_to_one_core`, :func:`versions`) is what ``bench_soak.py`` and
-``bench_latency.py`` run and record alike.
+:func:`pin_to_one_core` restarts ``bench_soak.py`` or ``bench_latency.py`` on one core; what they
+time and record alike is :mod:`soijax.tasks.timing` (imported here for them).
 
 It imports jax: ``bench_scaling.py`` imports it only after setting ``XLA_FLAGS``.
 """
@@ -16,20 +15,29 @@ It imports jax: ``bench_scaling.py`` imports it only after setting ``XLA_FLAGS``
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from soijax.models import DynState, ModelConfig, init_params
 from soijax.planning import Controller, CostConfig, PlannerConfig
-from soijax.tasks import trials as trials_lib
+from soijax.tasks.tables import upsert_row
+from soijax.tasks.timing import (  # noqa: F401  (the benchmarks import these from here)
+    DEFAULT_TASKS,
+    ONE_THREAD_FLAGS,
+    Episode,
+    cpu_ticks,
+    device_name,
+    one_thread,
+    solve_stats,
+    timed_call,
+    trial_episodes,
+    versions,
+)
 
 
 def load_test_module(name: str):
@@ -44,25 +52,14 @@ def load_test_module(name: str):
     return module
 
 
-def device_name() -> str:
-    """The accelerator's kind, or the CPU count (what a CPU number depends on)."""
-    if jax.default_backend() == "cpu":
-        return f"{len(os.sched_getaffinity(0))}-core CPU"
-    return jax.devices()[0].device_kind
-
-
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS.md")
 
 
 def record_row(section: str, header: str, key: str, cells: str) -> None:
     """Put the table row ``key + cells`` under ``section`` of RESULTS.md, replacing a row with the same key."""
     text = open(RESULTS).read() if os.path.exists(RESULTS) else "# Benchmark results\n"
-    if section not in text:
-        text = text.rstrip("\n") + "\n\n" + section + header
-    text = "".join(ln for ln in text.splitlines(keepends=True) if not ln.startswith(key))
-    i = text.index(header, text.index(section)) + len(header)
     with open(RESULTS, "w") as f:
-        f.write(text[:i] + key + cells + text[i:])
+        f.write(upsert_row(text, section, header, key, cells))
 
 
 def finish(args, result: dict, describe, write_results, summary: str) -> None:
@@ -205,87 +202,7 @@ def config_from_args(args) -> tuple[dict, dict]:
     return cfg, variant
 
 
-# ----------------------------------------------------------------------------- closed loops on a small machine
-
-# the soak's tasks: servoing and preserving, as `soijax evaluate` names them
-DEFAULT_TASKS = ("servo:LO-SO", "servo:SO-RO", "servo:LO-RO", "preserve:LO", "preserve:RO", "preserve:SO")
-
-
-@dataclasses.dataclass(frozen=True)
-class Episode:
-    """What an episode starts from and servoes to: ``start_state`` (S,) or None (the rest pose),
-    ``target`` (n, 3) particles, and a label."""
-
-    start_state: np.ndarray | None
-    target: np.ndarray
-    label: str
-
-
-def trial_episodes(obj: str, tasks, per_task: int, n: int, seed: int = 0) -> list["Episode"]:
-    """The first ``per_task`` trials of each task, drawn as ``soijax evaluate`` draws them."""
-    out = []
-    for name in tasks:
-        task = trials_lib.Task(name)
-        for i in range(per_task):
-            t = trials_lib.draw_trial(task, obj, i, seed, n)
-            out.append(Episode(t.start_state, np.asarray(t.target_particles), f"{name}#{i}"))
-    return out
-
-
-def cpu_ticks() -> tuple[float, float]:
-    """(busy, stolen) CPU time of the whole machine so far, ms: ``/proc/stat``'s first line.
-
-    busy is user + nice + system + irq + softirq of every process; stolen is the time a
-    hypervisor ran something else while this machine wanted its cores (a virtual
-    machine's neighbours, which no process here can see)."""
-    with open("/proc/stat") as f:
-        v = [int(x) for x in f.readline().split()[1:9]]
-    tick = 1e3 / os.sysconf("SC_CLK_TCK")
-    return tick * (v[0] + v[1] + v[2] + v[5] + v[6]), tick * v[7]
-
-
-def timed_call(fn, *args):
-    """``fn(*args)`` blocked until ready, and what it cost: ``(result, {"solve_ms", "cpu_ms",
-    "steal_ms", "others_ms"})``: wall and this process's CPU time, and from :func:`cpu_ticks`
-    the hypervisor's steal and other processes' CPU time meanwhile (clock ticks: 10 ms)."""
-    busy0, steal0 = cpu_ticks()
-    t0, c0 = time.perf_counter(), time.process_time()
-    out = jax.block_until_ready(fn(*args))
-    wall, cpu = 1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)
-    busy1, steal1 = cpu_ticks()
-    return out, {
-        "solve_ms": wall,
-        "cpu_ms": cpu,
-        "steal_ms": steal1 - steal0,
-        "others_ms": max(0.0, busy1 - busy0 - cpu),
-    }
-
-
-def solve_stats(solve_ms, skip: int = 1) -> dict:
-    """Median, p90, p99, max (ms) and p99/median of the solves after the first ``skip`` (by default
-    the first, which compiles)."""
-    t = np.asarray(solve_ms, np.float64)[skip:]
-    if t.size == 0:
-        return {
-            "median_ms": float("nan"),
-            "p90_ms": float("nan"),
-            "p99_ms": float("nan"),
-            "max_ms": float("nan"),
-            "p99_over_median": float("nan"),
-        }
-    med = float(np.median(t))
-    p99 = float(np.percentile(t, 99))
-    return {
-        "median_ms": med,
-        "p90_ms": float(np.percentile(t, 90)),
-        "p99_ms": p99,
-        "max_ms": float(t.max()),
-        "p99_over_median": p99 / med,
-    }
-
-
 ONE_CORE_ENV = "SOIJAX_SOAK_ONE_CORE"
-ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
 def pin_to_one_core(argv, script: str) -> None:
@@ -297,21 +214,3 @@ def pin_to_one_core(argv, script: str) -> None:
     os.environ[ONE_CORE_ENV] = "1"
     os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
     os.execv(sys.executable, [sys.executable, str(Path(script).resolve()), *argv])
-
-
-def one_thread(r: dict) -> bool:
-    """Whether a result was measured with XLA on one thread (its recorded ``xla_flags``)."""
-    return "intra_op_parallelism_threads=1" in r.get("xla_flags", "")
-
-
-def versions() -> str:
-    """jax, flax, optax, ott and mujoco's versions, as a RESULTS row gives them."""
-    import flax
-    import mujoco
-    import optax
-    import ott
-
-    return (
-        f"jax {jax.__version__}, flax {flax.__version__}, optax {optax.__version__}, ott {ott.__version__}, "
-        f"mujoco {mujoco.__version__}"
-    )

@@ -1,10 +1,11 @@
-"""experiments/manipulation_tables.py and mpc_heatmap.py end to end on a CPU: tiny random models of
-the bag, collar and hem, 2 trials of 1 step a case, a tiny planner; the files, the tables against
-the JSONL logs, the figures, resuming."""
+"""experiments/manipulation_tables.py and mpc_heatmap.py end to end on a CPU, each run as a command:
+tiny random models of the bag, collar and hem, 2 trials of 1 step a case, a tiny planner; the
+files, the tables (:mod:`soijax.tasks.tables`) against the JSONL logs, the figures, resuming."""
 
 import csv
-import importlib.util
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -13,11 +14,11 @@ import numpy as np
 import pytest
 
 from soijax.costs import CostConfig
-from soijax.models import ModelConfig
-from soijax.models.checkpoint import save_checkpoint
+from soijax.models import GNN, ModelConfig, save_model
 from soijax.models.gnn import init_params
 from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
+from soijax.tasks import tables as mt
 from soijax.tasks.evaluation import file_digest, read_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,11 +35,11 @@ TINY = [
     "2",
     "--backend",
     "mujoco",
-    "--samples",
+    "--planner.samples",
     "4",
-    "--refine",
+    "--planner.refine",
     "1",
-    "--linesearch",
+    "--planner.linesearch",
     "none",
     "--threshold",
     "0.08",
@@ -46,14 +47,13 @@ TINY = [
 ]
 
 
-def _script(name: str):
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+def _run(name: str, args, status: int = 0) -> subprocess.CompletedProcess:
+    """``python experiments/<name>.py args``, with the tests' compile cache; its exit status checked."""
+    env = dict(os.environ, SOIJAX_JAX_CACHE=os.environ.get("SOIJAX_JAX_CACHE", "/tmp/soijax_jax_cache"))
+    cmd = [sys.executable, str(ROOT / "experiments" / f"{name}.py"), *args]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+    assert p.returncode == status, p.stdout[-4000:] + p.stderr[-4000:]
+    return p
 
 
 def _models(d: Path) -> Path:
@@ -63,7 +63,7 @@ def _models(d: Path) -> Path:
     for obj in ("bag", "collar", "hem"):
         p = preset(obj)
         scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object=obj)
-        save_checkpoint(d / f"{obj}.msgpack", params, mcfg, scene=scene, cost=CostConfig(sinkhorn_iterations=5))
+        save_model(d / f"{obj}.msgpack", GNN(mcfg, N), params, scene=scene, cost=CostConfig(sinkhorn_iterations=5))
     return d
 
 
@@ -71,7 +71,6 @@ def _models(d: Path) -> Path:
 def tables(tmp_path_factory):
     d = tmp_path_factory.mktemp("tables")
     models = _models(d / "models")
-    mt = _script("manipulation_tables")
     args = [
         "--table",
         "all",
@@ -79,20 +78,19 @@ def tables(tmp_path_factory):
         str(models),
         "--out",
         str(d / "out"),
-        "--horizon",
+        "--planner.horizon",
         "1",
-        "--lbfgs-steps",
+        "--planner.lbfgs_steps",
         "1",
     ] + TINY
-    assert mt.main(args) == 0
-    return mt, d / "out", models, args
+    _run("manipulation_tables", args)
+    return d / "out", models, args
 
 
 @pytest.fixture(scope="module")
 def heatmap(tmp_path_factory):
     d = tmp_path_factory.mktemp("heatmap")
     models = _models(d / "models")
-    hm = _script("mpc_heatmap")
     args = [
         "--model",
         str(models / "bag.msgpack"),
@@ -105,8 +103,8 @@ def heatmap(tmp_path_factory):
         "--repeats",
         "2",
     ] + TINY
-    assert hm.main(args) == 0
-    return hm, d / "out", models, args
+    _run("mpc_heatmap", args)
+    return d / "out", models, args
 
 
 def _csv(path: Path):
@@ -120,7 +118,7 @@ def _records(log) -> list:
 
 
 def test_tables_files_and_csv_match_the_logs(tables):
-    mt, out, models, _ = tables
+    out, models, _ = tables
     for table in ("preserve-bag", "preserve-objects", "servo"):
         for ext in ("md", "csv", "json", "png"):
             assert (out / f"{table}.{ext}").stat().st_size > 0, f"{table}.{ext}"
@@ -155,7 +153,7 @@ def test_tables_files_and_csv_match_the_logs(tables):
 
 
 def test_tables_markdown_and_json(tables):
-    mt, out, models, _ = tables
+    out, models, _ = tables
     md = (out / "servo.md").read_text()
     assert "| GNN (ours) | bag servo:LO-SO | 2 |" in md and "| Ours | 2.27 ± 0.24 | 96.67 % |" in md
     assert "Bag (6 trials): mean HD error" in md and "median" in md.lower()
@@ -175,16 +173,16 @@ def test_tables_markdown_and_json(tables):
 
 
 def test_tables_resume_runs_nothing(tables):
-    mt, out, models, args = tables
+    out, models, args = tables
     before = (out / "logs" / "gnn" / "bag_preserve_LO.jsonl").read_bytes()
-    assert mt.main(["--table", "preserve-bag"] + args[2:]) == 0
+    _run("manipulation_tables", ["--table", "preserve-bag"] + args[2:])
     assert (out / "logs" / "gnn" / "bag_preserve_LO.jsonl").read_bytes() == before
     info = json.loads((out / "preserve-bag.json").read_text())
     assert [c["ran_this_call"] for c in info["methods"]["gnn"]["cases"]] == [0, 0, 0]
 
 
 def test_heatmap(heatmap):
-    hm, out, models, args = heatmap
+    out, models, args = heatmap
     for ext in ("md", "csv", "json", "png"):
         assert (out / f"mpc_heatmap.{ext}").stat().st_size > 0
     assert (out / "mpc_heatmap.png").read_bytes()[:8] == PNG
@@ -205,18 +203,19 @@ def test_heatmap(heatmap):
 
 
 def test_heatmap_resumes_and_refuses_other_settings(heatmap):
-    hm, out, models, args = heatmap
+    out, models, args = heatmap
     before = json.loads((out / "mpc_heatmap.json").read_text())
-    assert hm.main(args + ["--time-only"]) == 0  # every cell timed already: nothing runs
+    _run("mpc_heatmap", args + ["--time-only"])  # every cell timed already: nothing runs
     after = json.loads((out / "mpc_heatmap.json").read_text())
     assert after["cells"] == before["cells"] and len(after["calls"]) == len(before["calls"]) + 1
-    with pytest.raises(SystemExit, match="other settings"):
-        hm.main(args + ["--seed", "1"])
+    assert "other settings" in _run("mpc_heatmap", args + ["--seed", "1"], status=1).stderr
+    # the swept fields are the grid's, not the planner options'
+    assert "dimension of the grid" in _run("mpc_heatmap", args + ["--planner.horizon", "2"], status=2).stderr
 
 
 def test_tables_from_logs_alone(tables, tmp_path):
     """--from-logs tables the logs as they are (e.g. a GPU host's), running nothing: same numbers."""
-    mt, out, models, args = tables
+    out, models, args = tables
     logs = out / "logs"
     again = tmp_path / "again"
     cli = [
@@ -235,9 +234,8 @@ def test_tables_from_logs_alone(tables, tmp_path):
         "0.08",
         "--quiet",
     ]
-    assert mt.main(cli) == 0
+    _run("manipulation_tables", cli)
     timing = {"solve_ms", "scenes_per_s", "wall_s"}
     strip = lambda rows: [{k: v for k, v in r.items() if k not in timing} for r in rows]  # noqa: E731
     assert strip(_csv(again / "servo.csv")[1]) == strip(_csv(out / "servo.csv")[1])
-    with pytest.raises(SystemExit, match="holds 2 of the 3 trials"):
-        mt.main(cli[:-5] + ["--trials", "3", "--quiet"])
+    assert "holds 2 of the 3 trials" in _run("manipulation_tables", cli[:-5] + ["--trials", "3", "--quiet"], 1).stderr

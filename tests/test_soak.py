@@ -1,4 +1,4 @@
-"""The soak benchmark (``benchmarks/bench_soak.py``), short: three episodes of a few steps.
+"""The soak (:mod:`soijax.tasks.soak`, ``benchmarks/bench_soak.py``), short: three episodes of a few steps.
 
 A tiny model (16 particles, hidden 16) planned by the smallest planner keeps the compile
 short; the episodes re-reset the plant to drawn trials' starts and change the target
@@ -11,6 +11,7 @@ compile counter against a function made to recompile.
 import importlib
 import json
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -20,11 +21,13 @@ import numpy as np
 import pytest
 
 from soijax.costs import CostConfig
-from soijax.models import ModelConfig, init_params
-from soijax.models.checkpoint import save_checkpoint
+from soijax.models import GNN, ModelConfig, init_params, save_model
 from soijax.planning import PlannerConfig
 from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
+from soijax.tasks import soak as soak_lib
+from soijax.tasks.tables import upsert_row
+from soijax.tasks.timing import solve_stats
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -37,25 +40,20 @@ TASKS = ("servo:LO-SO", "preserve:RO")
 
 
 @pytest.fixture(scope="module")
-def bs():
-    return importlib.import_module("bench_soak")
-
-
-@pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
     p = preset("bag")
     mcfg = ModelConfig(hidden=16, propagation_steps=1)
     path = tmp_path_factory.mktemp("soak") / "bag.msgpack"
     scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object="bag")
-    save_checkpoint(path, init_params(mcfg, jax.random.PRNGKey(0), N), mcfg, scene=scene, cost=COST)
+    save_model(path, GNN(mcfg, N), init_params(mcfg, jax.random.PRNGKey(0), N), scene=scene, cost=COST)
     return path
 
 
 @pytest.fixture(scope="module")
-def run(bs, model_path):
+def run(model_path):
     path = model_path
     flushes = []
-    r = bs.soak(
+    r = soak_lib.soak(
         STEPS,
         EPISODE,
         PLANNER,
@@ -83,7 +81,7 @@ def test_the_loop_never_recompiles(run):
     assert r["series"]["compiles"][1:] == [r["compiles_total"]] * (STEPS - 1)
 
 
-def test_the_series_and_fields(bs, run):
+def test_the_series_and_fields(run):
     r, _ = run
     s = r["series"]
     for name in ("solve_ms", "cpu_ms", "rss_mb", "compiles", "compiles_before", "traces"):
@@ -124,35 +122,35 @@ def test_partial_results_are_flushed(run):
     assert flushes[-1] is r
 
 
-def test_statistics_against_numpy(bs):
+def test_statistics_against_numpy():
     rng = np.random.default_rng(0)
     t = np.concatenate([[40_000.0], rng.gamma(20, 10, 999)])  # the first solve compiles: left out
-    s = bs.solve_stats(t)
+    s = solve_stats(t)
     rest = t[1:]
     assert s["median_ms"] == pytest.approx(np.median(rest))
     assert s["p99_ms"] == pytest.approx(np.percentile(rest, 99))
     assert s["p99_over_median"] == pytest.approx(np.percentile(rest, 99) / np.median(rest))
     assert s["max_ms"] == rest.max() < 40_000
     rss = np.concatenate([np.linspace(800, 1000, 500), np.linspace(1000, 1060, 500)])
-    m = bs.rss_stats(rss)
+    m = soak_lib.rss_stats(rss)
     assert (m["rss_baseline_step"], m["rss_baseline_mb"], m["rss_end_mb"]) == (500, 1000.0, 1060.0)
     assert m["rss_growth_pct"] == pytest.approx(6.0)
     ok = {"compiles_after_first_solve": 0, "traces": 1, "p99_over_median": 1.4, "rss_growth_pct": 4.9}
-    assert all(bs.criteria(ok).values())
+    assert all(soak_lib.criteria(ok).values())
     for change, failed in (
         (dict(compiles_after_first_solve=1), "no_recompiles"),
         (dict(traces=2), "no_recompiles"),
         (dict(p99_over_median=1.6), "p99_within_1.5x_median"),
         (dict(rss_growth_pct=5.1), "rss_flat_5pct"),
     ):
-        c = bs.criteria({**ok, **change})
+        c = soak_lib.criteria({**ok, **change})
         assert [k for k, v in c.items() if not v] == [failed]
 
 
-def test_the_counter_sees_a_recompile(bs):
+def test_the_counter_sees_a_recompile():
     f = jax.jit(lambda x: jnp.sin(x) * 3.0)
     x3, x5, x7 = (jnp.asarray(np.ones(k, np.float32)) for k in (3, 5, 7))  # made outside: no eager op counted
-    with bs.CompileCounter() as counter:
+    with soak_lib.CompileCounter() as counter:
         f(x3).block_until_ready()
         assert counter.names == ["jit(<lambda>)"]
         f(x3).block_until_ready()
@@ -161,26 +159,21 @@ def test_the_counter_sees_a_recompile(bs):
     assert counter.names == ["jit(<lambda>)"] * 2
     f(x7).block_until_ready()
     assert counter.count == 2  # uninstalled
-    split = bs.compile_stats(["a", "b", "c", "d", "e"], compiles=[2, 3, 5], compiles_before=[0, 3, 3])
+    split = soak_lib.compile_stats(["a", "b", "c", "d", "e"], compiles=[2, 3, 5], compiles_before=[0, 3, 3])
     assert split["compiled_in_first_step_after_solve"] == {"c": 1}
     assert (split["compiles_after_first_solve"], split["compiled_after_first_solve"]) == (2, {"d": 1, "e": 1})
 
 
-def test_the_row_and_the_figure(bs, run, tmp_path, monkeypatch):
-    common = importlib.import_module("_common")
-    results = tmp_path / "RESULTS.md"
-    results.write_text("# Benchmark results\n")
-    monkeypatch.setattr(common, "RESULTS", str(results))
+def test_the_row_and_the_figure(run, tmp_path):
     r, flushes = run
-    bs.write_results(flushes[0])  # a partial run, then the whole one: two rows
-    bs.write_results(r)
-    bs.write_results(r)  # a rerun replaces its row
-    text = results.read_text()
-    assert bs.SECTION in text
+    text = "# Benchmark results\n"
+    for res in (flushes[0], r, r):  # a partial run, then the whole one: two rows; a rerun replaces its row
+        text = upsert_row(text, soak_lib.SECTION, soak_lib.HEADER, *soak_lib.results_row(res))
+    assert soak_lib.SECTION in text
     rows = [ln for ln in text.splitlines() if ln.startswith("| 7 steps")]
     assert len(rows) == 2 and sum("stopped at 3" in ln for ln in rows) == 1
     assert "8 samples, best 1 refined, T=2, 1 L-BFGS steps" in rows[0]
-    png = bs.plot(r, tmp_path / "soak.png")
+    png = soak_lib.plot(r, tmp_path / "soak.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -234,3 +227,11 @@ def test_the_fixed_step_divides_the_drift_out():
     assert back["x_none_median"] == pytest.approx(1.0) and back["x_none_p99"] == pytest.approx(1.7)
     assert bl.relative_to_fixed_step(series, "none") == {}
     assert bl.relative_to_fixed_step({"parallel": series["parallel"]}, "parallel") == {}
+
+
+def test_the_command_takes_the_planners_options():
+    """``bench_soak.py`` itself: a command over :mod:`soijax.tasks.soak`, the planner as ``--planner.FIELD``."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_soak.py"), "--help"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "--planner.horizon" in p.stdout and "--from-json" in p.stdout
