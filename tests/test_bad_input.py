@@ -16,7 +16,7 @@ import pytest
 
 import soijax
 from soijax import cli
-from soijax.models import load_checkpoint, save_checkpoint
+from soijax.models import load_model, save_model
 from soijax.tasks.servoing import DEMO_CHECKPOINT
 
 MODEL = str(DEMO_CHECKPOINT)  # the bag's small GNN: 64 particles
@@ -75,10 +75,8 @@ def files(tmp_path_factory):
     np.savez(f["frames_nanK"], rgb=rgb, depth=depth, K=np.full((2, 3, 3), np.nan), T_world_cam=T)
     f["frames_rgbfloat"] = d / "rgbfloat.npz"
     np.savez(f["frames_rgbfloat"], rgb=rgb.astype(np.float32), depth=depth, K=K, T_world_cam=T)
-    shipped = load_checkpoint(DEMO_CHECKPOINT)
-    f["sceneless"] = save_checkpoint(
-        d / "sceneless.msgpack", shipped.params, shipped.model_config, scene=None, cost=shipped.cost
-    )
+    shipped = load_model(DEMO_CHECKPOINT)
+    f["sceneless"] = save_model(d / "sceneless.msgpack", shipped.model, shipped.params, scene=None, cost=shipped.cost)
     return f
 
 
@@ -92,7 +90,8 @@ CASES = [
     (["demo", "--demo.planner.samples", "abc"], "argument --demo.planner.samples: expected an integer, got 'abc'"),
     (["train", "{emptydir}", "--model.hidden", "1.5"], "argument --model.hidden: expected an integer, got '1.5'"),
     (["demo", "--demo.threshold", "nan"], "argument --demo.threshold: expected a finite number, got 'nan'"),
-    (["demo", "--demo.perception", "maybe"], "expected true or false, got 'maybe'"),
+    (["demo", "--demo.planner.terminal_only", "maybe"], "expected true or false, got 'maybe'"),
+    (["demo", "--demo.perception", "maybe"], "DemoConfig.perception must be one of none, gps, lps, got 'maybe'"),
     (["train", "{emptydir}", "--model.action_scale", "1,x"], "expected comma-separated numbers, got '1,x'"),
     (["fit", "{emptydir}", "--kind", "spring"], "argument --kind: invalid choice: 'spring'"),
     (
@@ -121,7 +120,7 @@ CASES = [
     (["train", "{emptydir}", "--train.epochs", "0"], "TrainConfig.epochs must be >= 1, got 0"),
     (["train", "{emptydir}", "--train.split", "0.5,0.5,0.5"], "TrainConfig.split must be three positive"),
     (["train", "{emptydir}", "--model.radius", "0"], "ModelConfig.radius must be positive"),
-    (["fit", "{emptydir}", "--kind", "msm", "--fit.epochs", "0"], "FitConfig.epochs must be >= 1"),
+    (["fit", "{emptydir}", "--kind", "msm", "--fit.epochs", "0"], "TrainConfig.epochs must be >= 1"),
     (["evaluate", "--eval.task", "nope"], "unknown task 'nope'; choose one of: servo:LO-SO"),
     (["evaluate", "--eval.object", "sock"], "unknown object 'sock'"),
     (["evaluate", "--eval.trials", "0"], "EvaluateConfig.trials must be >= 1"),
@@ -298,9 +297,8 @@ def _configs():
     from soijax.control.vs import VSConfig
     from soijax.costs import CostConfig
     from soijax.data import GenerateConfig, PolicyConfig
-    from soijax.models import ModelConfig, TrainConfig
+    from soijax.models import FITTING, ModelConfig, TrainConfig
     from soijax.models.fem import FEMConfig
-    from soijax.models.fitting import FitConfig
     from soijax.models.gdoom import GDOOMConfig
     from soijax.models.msm import MSMConfig
     from soijax.perception import PerceptionConfig
@@ -328,7 +326,7 @@ def _configs():
         (lambda: TrainConfig(batch_size=0), "TrainConfig.batch_size must be >= 1"),
         (lambda: TrainConfig(learning_rate=-1e-3), "TrainConfig.learning_rate must be positive"),
         (lambda: TrainConfig(split=(0.9, 0.1, 0.0)), "TrainConfig.split must be three positive"),
-        (lambda: FitConfig(split=(0.7, 0.2)), "FitConfig.split must be three positive"),
+        (lambda: dataclasses.replace(FITTING, split=(0.7, 0.2)), "TrainConfig.split must be three positive"),
         (lambda: SimParams(move_steps=0), "SimParams.move_steps must be >= 1"),
         (lambda: SimParams(settle_steps=-1), "SimParams.settle_steps must be >= 0"),
         (lambda: LoopParams(mass=0.0), "LoopParams.mass must be positive"),
@@ -380,8 +378,9 @@ def test_every_configuration_dataclass_validates():
 
 @pytest.fixture(scope="module")
 def controller():
-    from soijax.models.base import load_model
-    from soijax.planning import Controller, PlannerConfig
+    from soijax.control import Controller
+    from soijax.models import load_model
+    from soijax.planning import PlannerConfig
 
     fitted = load_model(DEMO_CHECKPOINT)
     planner = PlannerConfig(horizon=1, samples=2, refine=1, lbfgs_steps=0)

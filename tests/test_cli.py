@@ -11,7 +11,7 @@ from soijax import cli
 from soijax.config import add_options, from_dict, from_options, to_dict
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.models import TrainConfig, load_checkpoint, save_checkpoint
+from soijax.models import TrainConfig, load_model, save_model
 from soijax.planning import PlannerConfig
 from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig, planning_cost
 
@@ -71,8 +71,8 @@ def test_train_writes_checkpoint_and_curve(dataset, tmp_path):
         ]
     )
     assert rc == 0
-    restored = load_checkpoint(ckpt)
-    assert restored.model_config.hidden == 16 and restored.model_config.propagation_steps == 1
+    restored = load_model(ckpt)
+    assert restored.model.config.hidden == 16 and restored.model.config.propagation_steps == 1
     assert restored.extra["train_config"]["epochs"] == 2
     assert restored.scene == load_dataset(dataset).scene  # the demo needs the scene it was trained on
     assert restored.cost == dataclasses.replace(TrainConfig().cost, sinkhorn_iterations=5)
@@ -117,14 +117,14 @@ def test_config_overrides_reach_nested_dataclasses():
                 "true",
                 "--demo.cost.sinkhorn_unroll",
                 "false",
-                "--demo.perception",
+                "--demo.planner.terminal_only",
                 "yes",
             ]
         ),
         "demo",
         DemoConfig(),
     )
-    assert on.planner.unroll_horizon is True and on.cost.sinkhorn_unroll is False and on.perception is True
+    assert on.planner.unroll_horizon is True and on.cost.sinkhorn_unroll is False and on.planner.terminal_only is True
     auto = from_options(parser.parse_args(["--demo.planner.unroll_horizon", "auto"]), "demo", DemoConfig())
     assert auto.planner.unroll_horizon is None
 
@@ -135,24 +135,22 @@ def test_demo_reports_a_missing_checkpoint(tmp_path, capsys):
 
 
 def test_demo_refuses_a_checkpoint_without_a_scene(tmp_path, capsys):
-    shipped = load_checkpoint(DEMO_CHECKPOINT)
-    path = save_checkpoint(
-        tmp_path / "sceneless.msgpack", shipped.params, shipped.model_config, scene=None, cost=shipped.cost
-    )
+    shipped = load_model(DEMO_CHECKPOINT)
+    path = save_model(tmp_path / "sceneless.msgpack", shipped.model, shipped.params, scene=None, cost=shipped.cost)
     assert cli.main(["--quiet", "demo", "--demo.checkpoint", str(path)]) == 2
     err = capsys.readouterr().err
     assert "sceneless.msgpack does not record the scene it was trained on" in err and "soijax train" in err
 
 
 def test_shipped_model_records_its_scene_and_training_cost():
-    ck = load_checkpoint(DEMO_CHECKPOINT)
+    ck = load_model(DEMO_CHECKPOINT)
     assert ck.scene.describe() == "bag loop (16 links, 64 particles)" and ck.scene.bounds.eps == 0.03
     # trained with the one cost training and planning share (tests/test_models.py checks the recipe)
     assert ck.cost == CostConfig()
 
 
 def test_demo_plans_with_the_checkpoints_cost_unless_given_one():
-    ck = load_checkpoint(DEMO_CHECKPOINT)
+    ck = load_model(DEMO_CHECKPOINT)
     assert planning_cost(DemoConfig(), ck) == ck.cost  # the loss the model learned, sinkhorn_unroll as recorded
     given = CostConfig(alpha=0.2)
     assert planning_cost(DemoConfig(cost=given), ck) is given
@@ -195,3 +193,33 @@ def test_demo_runs_an_objects_task_with_its_shipped_model(tmp_path, capsys):
     trial = draw_trial(Task("servo:LO-RO"), "hem", 0, 0, 64)
     assert float(out.split("initial ")[1].split(" cm")[0]) == pytest.approx(100 * trial.initial_distance, abs=0.006)
     assert png.stat().st_size > 10_000 and png.with_suffix(".gif").is_file()
+
+
+def test_top_level_help_imports_no_jax():
+    """``soijax --help`` lists the subcommands without importing JAX (which takes seconds)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import runpy, sys\n"
+        "sys.argv = ['soijax', '--help']\n"
+        "try:\n"
+        "    runpy.run_module('soijax.cli', run_name='__main__')\n"
+        "except SystemExit as e:\n"
+        "    assert e.code == 0, e.code\n"
+        "print('jax loaded' if 'jax' in sys.modules else 'no jax')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("no jax"), out.stdout[-500:]
+    for name in cli.COMMANDS:
+        assert name in out.stdout
+
+
+def test_the_help_table_is_the_parsers():
+    """``COMMANDS`` (what the top-level help shows) says what each subcommand's parser says."""
+    import argparse
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert {c.dest: c.help for c in sub._choices_actions} == cli.COMMANDS

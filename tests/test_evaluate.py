@@ -12,11 +12,11 @@ import jax
 import numpy as np
 import pytest
 
+from soijax.control import Controller, run_closed_loop, run_episodes
 from soijax.costs import CostConfig
-from soijax.models import ModelConfig
-from soijax.models.checkpoint import save_checkpoint
+from soijax.models import GNN, ModelConfig, save_model
 from soijax.models.gnn import init_params
-from soijax.planning import Controller, PlannerConfig, run_closed_loop
+from soijax.planning import PlannerConfig
 from soijax.scene import SceneSpec
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset
@@ -34,7 +34,7 @@ def _model(path: Path, obj: str = "bag") -> Path:
     mcfg = ModelConfig(hidden=16, propagation_steps=1)
     params = init_params(mcfg, jax.random.PRNGKey(0), N)
     scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object=obj)
-    save_checkpoint(path, params, mcfg, scene=scene, cost=COST)
+    save_model(path, GNN(mcfg, N), params, scene=scene, cost=COST)
     return path
 
 
@@ -42,10 +42,10 @@ def _model(path: Path, obj: str = "bag") -> Path:
 def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("evaluate")
     model = _model(d / "bag.msgpack")
-    from soijax.models.checkpoint import load_checkpoint
+    from soijax.models import load_model
 
-    ckpt = load_checkpoint(model)
-    controller = Controller(ckpt.model_config, ckpt.params, PLANNER, preset("bag").bounds, COST)
+    ckpt = load_model(model)
+    controller = Controller(ckpt.model.config, ckpt.params, PLANNER, preset("bag").bounds, COST)
     cfg = E.EvaluateConfig(
         task="servo:LO-SO",
         object="bag",
@@ -120,11 +120,18 @@ def test_each_solver_takes_the_batch_actions(setup):
     d, model, ckpt, controller, cfg, full = setup
     p = preset("bag")
     chunk = [T.draw_trial(cfg.task_spec, "bag", i, cfg.seed, N) for i in (0, 1)]
-    parts, grips, acts, solve_ms, resid = E.run_chunk(
-        HostBatch(p.loop, p.sim, 2), controller, chunk, STEPS, N, solver="each"
+    res = run_episodes(
+        controller,
+        HostBatch(p.loop, p.sim, 2),
+        np.stack([t.target_particles for t in chunk]),
+        [t.key for t in chunk],
+        STEPS,
+        N,
+        starts=np.stack([t.start_state for t in chunk]),
+        solver="each",
     )
     for j in (0, 1):
-        _close_actions(acts[j], full.records[j]["actions"])
+        _close_actions(res.actions[j], full.records[j]["actions"])
 
 
 def test_resume_after_sigkill_gives_the_same_table(setup):

@@ -1,6 +1,9 @@
-"""Model predictive control: random shooting refined by L-BFGS, and the closed loop."""
+"""Model predictive control: random shooting refined by L-BFGS (the controllers that run it
+in the closed loop are :mod:`soijax.control`'s)."""
 
+from soijax.costs import CostConfig  # the one cost definition, shared with training
 from soijax.planning.mpc import (
+    PRESETS,
     PlannerConfig,
     PlanResult,
     feasible_actions,
@@ -12,6 +15,8 @@ from soijax.planning.mpc import (
 )
 
 __all__ = [
+    "PRESETS",
+    "CostConfig",
     "PlanResult",
     "PlannerConfig",
     "feasible_actions",
@@ -21,10 +26,3 @@ __all__ = [
     "trajectory_cost",
     "unsquash",
 ]
-from soijax.costs import CostConfig  # noqa: E402  (the one cost definition, shared with training)
-from soijax.planning.closed_loop import Controller, EpisodeLog, StepView, particle_cost, run_closed_loop  # noqa: E402
-
-__all__ += ["Controller", "CostConfig", "EpisodeLog", "StepView", "particle_cost", "run_closed_loop"]
-from soijax.planning.sharded import ShardedController, solve_batch_sharded  # noqa: E402
-
-__all__ += ["ShardedController", "solve_batch_sharded"]

@@ -114,6 +114,25 @@ class PlannerConfig:
         if self.shooting_batch is not None and self.shooting_batch < 1:
             raise ValueError(f"PlannerConfig.shooting_batch must be >= 1 or None, got {self.shooting_batch}")
 
+    @classmethod
+    def preset(cls, name: str) -> "PlannerConfig":
+        """The named planner of :data:`PRESETS` (``paper``, ``demo``, ``cpu``)."""
+        if name not in PRESETS:
+            raise ValueError(f"PlannerConfig.preset: unknown preset {name!r}; known: {', '.join(PRESETS)}")
+        return PRESETS[name]
+
+
+# the named planners, defined once: the CLI, the experiments and the benchmarks take them by name
+PRESETS = {
+    # the paper's: 256 samples, the best 8 refined by 11 L-BFGS steps, horizon 6
+    "paper": PlannerConfig(),
+    # the demo's: lighter, so that the demo stays well under a minute on two CPU cores
+    "demo": PlannerConfig(samples=64, refine=2, lbfgs_steps=6),
+    # evaluate's on a CPU: the paper's solve of the paper-sized model takes tens of seconds
+    # on two cores, this one of the small model about half a second
+    "cpu": PlannerConfig(horizon=4, samples=32, refine=2, lbfgs_steps=3),
+}
+
 
 class PlanResult(NamedTuple):
     """What :func:`plan` returns.

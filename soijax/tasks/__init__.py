@@ -1,6 +1,7 @@
 """Manipulation tasks: the paper's servoing and preserving trials, batched evaluation, the demo."""
 
 from soijax.tasks.evaluation import EvaluateConfig, EvaluateResult, evaluate, read_log, summarize
+from soijax.tasks.run_config import RunConfig
 from soijax.tasks.servoing import DEMO_CHECKPOINT, DemoConfig, DemoResult, rollout_target, run_demo, squeeze_and_turn
 from soijax.tasks.trials import Task, Trial, carry, draw_trial, shape_error, task_names
 
@@ -10,6 +11,7 @@ __all__ = [
     "DemoResult",
     "EvaluateConfig",
     "EvaluateResult",
+    "RunConfig",
     "Task",
     "Trial",
     "carry",

@@ -1,16 +1,12 @@
-"""What the experiment scripts share: model lookup, planner overrides from the command line, JSON output.
+"""What the experiment scripts share: model lookup, the compile cache, JSON output.
 
-``experiments/manipulation_tables.py`` and ``experiments/mpc_heatmap.py`` both resolve
-models (``--model OBJ=PATH``, ``--models DIR``, else the shipped ones), planners (the
-default one of the device, with ``--horizon``/``--samples``/... overrides) and costs (the
-model's own, with ``--sinkhorn-iterations``) the same way; the scripts import only the
-library, so these live here.
+The tables and the heat map resolve models the same way (``--model OBJ=PATH``, ``--models
+DIR``, else the shipped ones); their planners and costs are ``--planner.FIELD`` and
+``--cost.FIELD`` options (:mod:`soijax.config`) over the device's preset and the model's cost.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import math
 from pathlib import Path
 from typing import Dict, Optional, Sequence
@@ -18,53 +14,13 @@ from typing import Dict, Optional, Sequence
 import jax
 import numpy as np
 
-from soijax.costs import CostConfig
-from soijax.planning.mpc import PlannerConfig
-from soijax.tasks.evaluation import CPU_PLANNER, default_model, on_accelerator
-
-
-def add_planner_args(ap: argparse.ArgumentParser, horizon: bool = True, lbfgs: bool = True) -> None:
-    """Planner and cost overrides: unset ones keep the default planner (the paper's on an
-    accelerator, evaluate's CPU_PLANNER on a CPU) and the cost the model was trained with."""
-    g = ap.add_argument_group("planner overrides")
-    if horizon:
-        g.add_argument("--horizon", type=int, default=None)
-    g.add_argument("--samples", type=int, default=None)
-    g.add_argument("--refine", type=int, default=None)
-    if lbfgs:
-        g.add_argument("--lbfgs-steps", type=int, default=None)
-    g.add_argument("--linesearch", choices=("backtracking", "parallel", "zoom", "none"), default=None)
-    g.add_argument("--sinkhorn-iterations", type=int, default=None, help="of the planning cost")
-
-
-def base_planner(args) -> PlannerConfig:
-    base = PlannerConfig() if on_accelerator() else CPU_PLANNER
-    over = {
-        k: getattr(args, a)
-        for k, a in (
-            ("horizon", "horizon"),
-            ("samples", "samples"),
-            ("refine", "refine"),
-            ("lbfgs_steps", "lbfgs_steps"),
-            ("linesearch", "linesearch"),
-        )
-        if getattr(args, a, None) is not None
-    }
-    return dataclasses.replace(base, **over)
-
-
-def planning_cost(args, ckpt) -> CostConfig:
-    """The model's own cost (``ckpt``: a checkpoint or model file; None: the default cost), with the overrides."""
-    cost = (ckpt.cost if ckpt is not None else None) or CostConfig()
-    if getattr(args, "sinkhorn_iterations", None) is not None:
-        cost = dataclasses.replace(cost, sinkhorn_iterations=args.sinkhorn_iterations)
-    return cost
+from soijax.device import defaults
+from soijax.tasks.evaluation import default_model
 
 
 def model_size(size: str) -> str:
-    if size == "auto":
-        return "paper" if on_accelerator() else "small"
-    return size
+    """``size``, or the device's (:func:`soijax.device.defaults`) for ``auto``."""
+    return defaults().model_size if size == "auto" else size
 
 
 def model_path(obj: str, explicit: Dict[str, str], models_dir: Optional[str], size: str) -> Path:
@@ -122,13 +78,10 @@ def clean(x):
 
 
 __all__ = [
-    "add_planner_args",
-    "base_planner",
     "clean",
     "device_kind",
     "enable_cache",
     "model_path",
     "model_size",
     "parse_models",
-    "planning_cost",
 ]

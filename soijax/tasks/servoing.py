@@ -17,9 +17,11 @@ import numpy as np
 
 from soijax import constraints as cons
 from soijax import sim as sim_lib
+from soijax.control.mpc import Controller
+from soijax.control.runner import EpisodeLog, run_episode
 from soijax.costs import CostConfig
-from soijax.planning.closed_loop import Controller, EpisodeLog, run_closed_loop
 from soijax.planning.mpc import PlannerConfig
+from soijax.tasks.run_config import RunConfig
 
 # the bag's small model (experiments/make_models.sh bag small): quick to plan with on a CPU
 DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "models" / "bag-small.msgpack"
@@ -49,68 +51,36 @@ def rollout_target(plant, actions: np.ndarray, n_particles: int):
 
 
 @dataclasses.dataclass(frozen=True)
-class DemoConfig:
-    """The closed-loop servoing demo.
+class DemoConfig(RunConfig):
+    """The closed-loop servoing demo: a :class:`~soijax.tasks.run_config.RunConfig` and these.
 
     Attributes:
-      checkpoint: model file (any kind); empty means the one shipped in the package for ``model``.
-        With ``object`` set, its scene must be that object's (a model only knows what it learned).
-      model: the dynamics model the MPC plans with when ``checkpoint`` is empty: ``gnn``
-        (the shipped small model of the object), or a baseline's shipped model, ``msm``,
-        ``fem`` or ``gdoom`` (:mod:`soijax.models`).
-      object: ``bag``, ``collar`` or ``hem`` (:mod:`soijax.sim.objects`); empty: the bag.
+      checkpoint: model file (any kind); empty: the one ``model`` names (a kind: the file
+        shipped for the object, the GNN's small one). With ``object`` set, its scene must be
+        that object's (a model only knows what it learned).
+      object: ``bag``, ``collar`` or ``hem`` (:mod:`soijax.sim.objects`); empty: the bag,
+        unchecked against the model's scene.
       task: a task of the evaluation (:func:`soijax.tasks.trials.task_names`, e.g.
         ``servo:LO-RO``): the episode starts and aims where that task's trial 0 of
         ``seed`` does (:func:`soijax.tasks.trials.draw_trial`); empty: from rest towards
         the scripted squeeze (:func:`squeeze_and_turn`, ``target_steps`` actions).
-      controller: ``mpc`` (the planner with the model) or ``vs`` (model-free visual servoing).
-      steps: control steps of the closed loop (10 per second of simulated time).
       target_steps: scripted actions that make the target shape.
-      threshold: success threshold on the hybrid distance, m.
       out: where the figure goes (PNG); an animation (GIF) and the recorded episode
         (``.episode.npz``, for ``soijax view``: :mod:`soijax.viewer`) go beside it.
-      seed: random-shooting seed.
-      backend: simulator, ``"auto"`` (MJX on an accelerator, C MuJoCo on a CPU),
-        ``"mujoco"`` or ``"mjx"``.
-      perception: plan on particles perceived (GPS, :mod:`soijax.perception`) from the
-        four simulated RGB-D cameras, with depth noise, instead of the simulator's
-        ground-truth particles; the distances reported stay against the ground truth.
-      planner: the MPC's settings.
-      cost: the planning cost; None (the default): the cost the checkpoint's model was
-        trained with (``Checkpoint.cost``), so that the planner minimises the loss the
-        model learned, or ``CostConfig()`` for a checkpoint that records none. A
-        ``--demo.cost.FIELD`` option on the command line starts from ``CostConfig()``.
+      planner: the MPC's settings (``PlannerConfig.preset("demo")``).
     """
 
     checkpoint: str = ""
-    model: str = "gnn"
     object: str = ""
     task: str = ""
-    controller: str = "mpc"
-    steps: int = 20
     target_steps: int = 10
-    threshold: float = 0.05
     out: str = "soijax_demo.png"
-    seed: int = 0
-    backend: str = "auto"
-    perception: bool = False
-    # lighter than the paper's solve (256 samples, 11 L-BFGS steps) so that the demo
-    # stays well under a minute on two CPU cores; the GPU benchmarks use the paper's
-    planner: PlannerConfig = PlannerConfig(samples=64, refine=2, lbfgs_steps=6)
-    cost: Optional[CostConfig] = None
+    planner: PlannerConfig = PlannerConfig.preset("demo")
+
+    _positive = ("target_steps",)
 
     def __post_init__(self):
-        if self.model not in ("gnn", "msm", "fem", "gdoom"):
-            raise ValueError(f"DemoConfig.model must be gnn, msm, fem or gdoom, got {self.model!r}")
-        if self.controller not in ("mpc", "vs"):
-            raise ValueError(f"DemoConfig.controller must be mpc or vs, got {self.controller!r}")
-        for name in ("steps", "target_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.threshold > 0:
-            raise ValueError(f"DemoConfig.threshold must be positive, got {self.threshold}")
-        if self.backend not in ("auto", "mujoco", "mjx"):
-            raise ValueError(f"DemoConfig.backend must be auto, mujoco or mjx, got {self.backend!r}")
+        super().__post_init__()
         if self.object:
             from soijax.sim.objects import PRESETS
 
@@ -131,14 +101,8 @@ class DemoConfig:
 
 
 def planning_cost(config: DemoConfig, ckpt) -> CostConfig:
-    """The cost the demo plans with: ``config.cost``, else the checkpoint's, else ``CostConfig()``.
-
-    The checkpoint's ``sinkhorn_unroll`` is kept as recorded: ``None`` resolves on the
-    device the demo runs on (``soijax.costs.resolve_unroll``).
-    """
-    if config.cost is not None:
-        return config.cost
-    return ckpt.cost if getattr(ckpt, "cost", None) is not None else CostConfig()
+    """The cost the demo plans with (:meth:`~soijax.tasks.run_config.RunConfig.planning_cost`)."""
+    return config.planning_cost(ckpt)
 
 
 class DemoResult(NamedTuple):
@@ -162,18 +126,19 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
     ``viewer``: a :class:`soijax.viewer.Viewer` to stream each step into (the start first, while
     the solve compiles); None: the episode is only recorded.
     """
-    from soijax.models.base import load_model
+    from soijax.models import load_model
     from soijax.tasks.evaluation import check_scene, default_model
     from soijax.viz import loops_gif, loops_png
 
     t0 = time.time()
     obj = config.object or "bag"
-    if config.checkpoint:
-        path = Path(config.checkpoint)
-    elif config.model == "gnn" or config.controller == "vs":  # vs: the GNN's file says the scene
+    kind = config.model_kind
+    if config.checkpoint or kind is None:
+        path = Path(config.checkpoint or config.model)
+    elif kind == "gnn" or config.controller == "vs":  # vs: the GNN's file says the scene
         path = DEMO_CHECKPOINT if obj == "bag" else default_model(obj, size="small")
     else:
-        path = default_model(obj, kind=config.model)
+        path = default_model(obj, kind=kind)
     ckpt = load_model(path)
     if ckpt.scene is None:  # a model only knows the scene it learned: no guessing
         raise ValueError(
@@ -221,12 +186,12 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         controller = VisualServo(VSConfig(), bounds, n)
     else:
         controller = Controller(ckpt.model, ckpt.params, config.planner, bounds, cost)
-    perception = None
-    if config.perception:
-        from soijax.perception import PerceptionConfig
+    observe = None
+    if config.perception != "none":
+        from soijax.perception import PerceptionConfig, observer
 
-        perception = PerceptionConfig(n_particles=n)
-    from soijax.viewer import Recorder, plan_predictor, save_episode
+        observe = observer(PerceptionConfig(n_particles=n), method=config.perception, n_particles=n)
+    from soijax.tasks.recording import Recorder, plan_predictor, save_episode
 
     recorder = Recorder(
         target,
@@ -238,17 +203,7 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
         on_update=None if viewer is None else viewer.show,
     )
     recorder.begin(plant.particles(n), plant.gripper_pose())
-    log = run_closed_loop(
-        plant,
-        controller,
-        target,
-        config.steps,
-        n,
-        config.seed,
-        progress=progress,
-        perception=perception,
-        on_step=recorder,
-    )
+    log = run_episode(plant, controller, target, config.steps, n, config.seed, observe, progress, on_step=recorder)
     initial_cm, final_cm = 100 * float(log.distance[0]), 100 * float(log.distance[-1])
     success = bool(log.distance[-1] < config.threshold)
     fig = loops_png(

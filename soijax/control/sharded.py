@@ -1,7 +1,7 @@
 """Batched planning over several devices (see :mod:`soijax.distributed`).
 
 :class:`ShardedController` solves many independent scenes at once, like
-:meth:`soijax.planning.Controller.solve_batch`, with the scenes split over a mesh's
+:meth:`soijax.control.Controller.solve_batch`, with the scenes split over a mesh's
 ``"data"`` axis: inside ``shard_map`` every device calls the controller's own
 ``solve_batch`` on its ``B / n_devices`` scenes, so whatever the controller does per
 batch, each device does on its share (the learned model's parameters go to every
@@ -20,8 +20,8 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from soijax import distributed as dist
+from soijax.control.mpc import Controller
 from soijax.models import gnn as model_lib
-from soijax.planning.closed_loop import Controller
 from soijax.planning.mpc import PlanResult
 
 
