@@ -21,9 +21,8 @@ of :class:`soijax.planning.closed_loop.ClosedLoopController`.
   teach it nothing).
 * Prior: rigid, from the current observation, so no step is spent exploring; its yaw is
   scaled by ``prior_yaw`` since the loop twists near the handle rather than swinging
-  (``benchmarks/RESULTS.md``).
-* Control: damped least squares (:func:`control`), the one-step form of the paper's
-  ``v = −λ J⁺ e``, made feasible with the MPC's bounds; the action is bimanual (8,).
+  (``benchmarks/RESULTS.md``). Control: damped least squares (:func:`control`), the
+  one-step form of the paper's ``v = −λ J⁺ e``, made feasible with the MPC's bounds.
 """
 
 from __future__ import annotations
@@ -124,14 +123,12 @@ class VSMemory(NamedTuple):
 
     Attributes:
       J: (F, 8) deformation Jacobian estimate, feature metres per action unit.
-      f_prev: (F,) features at the previous step.
-      g_prev: (2, 4) gripper poses at the previous step.
-      err_prev: () ``‖e‖`` at the previous step.
+      f_prev, g_prev, err_prev: (F,) features, (2, 4) gripper poses, () ``‖e‖`` of the
+        previous step.
       grow: () int32, consecutive steps the error has not improved.
       step: () int32, steps taken (0: nothing observed yet, the prior is built).
-      dS: (W, F) recent feature motions, newest first.
-      dV: (W, 8) the gripper motions that caused them, in weighted coordinates.
-      valid: (W,) 1 where the window slot holds a motion.
+      dS, dV, valid: the window, newest first: (W, F) feature motions, (W, 8) the weighted
+        gripper motions that caused them, (W,) 1 where a slot holds one.
     """
 
     J: jax.Array
