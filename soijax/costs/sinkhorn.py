@@ -96,17 +96,13 @@ def _sinkhorn_plan_fused(x, y, epsilon, iterations, anneal, relaxation, unroll=F
     """The iterations of :func:`_sinkhorn_plan_log` as matrix scalings of one kernel.
 
     With ``K = exp((f + g − C)/ε − c)`` (``c`` its largest exponent) both half-steps are
-    matrix-vector products on ``K``: its column sums give the ``g`` update, and its row sums
-    scaled by ``exp(Δg/ε)`` the ``f`` update that follows. While ε is annealed ``K`` is
-    formed once per iteration (one exponential instead of two); at the target ε it is formed
-    once, and every later half-step, the final one and the plan are scalings of it, the
-    potentials kept in the log domain so that the scalings never overflow. Same updates in
-    the same order, so the same plan to float rounding.
-
+    matrix-vector products on ``K``: column sums for ``g``, row sums scaled by ``exp(Δg/ε)``
+    for the ``f`` that follows. While ε is annealed ``K`` is formed once per iteration (one
+    exponential, not two); at the target ε once in all, every later half-step and the plan
+    being scalings of it (the potentials kept in the log domain, so they never overflow).
     One kernel holds both sides' sums only while the potentials are roughly consistent at
-    its ε (otherwise whole rows or columns underflow); annealing from ``anneal · ε`` keeps
-    them so. Without annealing, or with no iteration left at the target ε, the log-domain
-    iterations run instead.
+    its ε (else rows or columns underflow), which annealing keeps; without it, or with no
+    iteration left at the target ε, the log-domain loop runs instead.
     """
     n_anneal = _annealed_iterations(anneal, iterations)
     if n_anneal == 0 or n_anneal >= iterations:

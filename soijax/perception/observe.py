@@ -71,11 +71,9 @@ def observer(
 ) -> Observer:
     """A closed-loop ``observe`` function that perceives particles from rendered views.
 
-    Args:
-      config: perception parameters (``n_particles`` overrides its ``n_particles``).
-      cameras: a :class:`soijax.sim.cameras.CameraConfig` (default rig, 640×480).
-      method: ``"gps"`` or ``"lps"``.
-      noise: add depth noise (``cameras``' model), seeded by ``seed`` and the call count.
+    ``method``: ``"gps"`` or ``"lps"``; ``n_particles`` overrides ``config``'s; ``cameras``: a
+    :class:`soijax.sim.cameras.CameraConfig` (default rig); ``noise``: add its depth noise,
+    seeded by ``seed`` and the call count.
     """
     from soijax.sim.cameras import CameraConfig
 
@@ -90,11 +88,9 @@ class ObservationCheck:
 
     Attributes:
       max_jump_eps: a perceived set is refused when its symmetric Hausdorff distance to
-        where the loop is believed to be (the last good observation, or the model's
-        prediction since) exceeds ``max_jump_eps · eps · k``: ``eps`` the step bound
-        (:class:`soijax.constraints.Bounds`, scaled with each object), ``k`` the moving
-        steps since that belief (1, unless the model could not predict). 2.5: between
-        consecutive good observations and a partly hidden loop (``benchmarks/RESULTS.md``).
+        where the loop is believed to be exceeds ``max_jump_eps · eps · k``: ``eps`` the
+        step bound (scaled with each object), ``k`` the moving steps since that belief. 2.5:
+        between consecutive good observations and a partly hidden loop (RESULTS.md).
       hold_after: refused observations in a row from which the loop executes the zero
         action instead of planning on the model's prediction (0: hold at the first).
     """

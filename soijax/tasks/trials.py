@@ -50,8 +50,7 @@ class Task:
       steps: control steps a trial runs (10 per second of simulated time).
       threshold: success threshold on the final hybrid distance, m.
       min_initial: every trial starts at least this far from its target, m.
-      separation_jitter, yaw_jitter: jitter of the category's gripper separation
-        (relative) and mirrored yaw (rad).
+      separation_jitter, yaw_jitter: jitter of the separation (relative) and yaw (rad).
       start_offset, start_turn: the start pose's rigid offset from rest (m; rad).
       target_shift, target_turn: servoing: the target pose's offset from the start (m; rad).
       carry_shift, carry_turn: preserving: the rigid motion from start to target (m; rad).
@@ -135,8 +134,8 @@ class Trial(NamedTuple):
     Attributes:
       task, object: the task's name and the object preset's.
       index: the trial's number within its run; ``seed``: the run's seed.
-      key: the trial's own integer seed (random shooting, perception noise), a function
-        of (seed, object, task, index) only, so a trial is the same in any batch.
+      key: the trial's integer seed (shooting, perception noise) from (seed, object, task,
+        index) only, so a trial is the same in any batch.
       start_category, target_category: what the task asked for.
       start_state: (S,) the physics state to start from (``Plant.set_state``).
       start_particles: (n, 3), start_grippers: (2, 4) at the start.
