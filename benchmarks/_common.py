@@ -23,8 +23,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from soijax.control import Controller
 from soijax.models import DynState, ModelConfig, init_params
-from soijax.planning import Controller, CostConfig, PlannerConfig
+from soijax.planning import CostConfig, PlannerConfig
 from soijax.tasks.tables import upsert_row
 from soijax.tasks.timing import (  # noqa: F401  (the benchmarks import these from here)
     DEFAULT_TASKS,
@@ -95,10 +96,20 @@ def record_json(files, write_results, key=None) -> None:
 
 # ----------------------------------------------------------------------------- the planner's set-up
 
+
+def _planner_fields(planner: PlannerConfig, **over) -> dict:
+    """The planner fields a benchmark set-up varies, from a named planner (``PlannerConfig.preset``)."""
+    fields = {k: getattr(planner, k) for k in ("samples", "refine", "horizon", "lbfgs_steps")}
+    return {**fields, **over}
+
+
 PRESETS = {
-    # the paper: horizon 6, 11 L-BFGS steps, 300-unit GNN; 128 particles, 256 samples
-    "paper": dict(hidden=300, particles=128, samples=256, refine=8, horizon=6, lbfgs_steps=11, sinkhorn=30),
-    "demo": dict(hidden=64, particles=64, samples=128, refine=4, horizon=6, lbfgs_steps=11, sinkhorn=30),
+    # the paper: its planner (horizon 6, 256 samples, 8 refined by 11 L-BFGS steps), a 300-unit GNN, 128 particles
+    "paper": dict(hidden=300, particles=128, **_planner_fields(PlannerConfig.preset("paper")), sinkhorn=30),
+    # the demo's model size, with twice the demo's samples and refinement and the paper's L-BFGS steps
+    "demo": dict(
+        hidden=64, particles=64, **_planner_fields(PlannerConfig.preset("paper"), samples=128, refine=4), sinkhorn=30
+    ),
 }
 
 

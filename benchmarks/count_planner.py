@@ -20,9 +20,9 @@ import jax.numpy as jnp
 from _common import add_config_args, config_from_args, scene
 
 from soijax import constraints as cons
+from soijax.control.mpc import particle_cost
 from soijax.models import DynState, ModelConfig, init_params, step
 from soijax.planning import CostConfig, mpc
-from soijax.planning.closed_loop import particle_cost
 
 PEAKS = {  # dense tensor-core peaks, TFLOP/s (vendor figures: H100 SXM / H200)
     "tf32": 494.7,

@@ -38,8 +38,9 @@ from _common import load_test_module
 
 from soijax import costs
 from soijax import sim as sim_lib
+from soijax.control import Controller
 from soijax.models import gnn as model_lib
-from soijax.planning import Controller, mpc
+from soijax.planning import mpc
 
 t = load_test_module("test_closed_loop")
 
