@@ -5,7 +5,7 @@ with one axis, ``"data"`` (:func:`make_mesh`), the batch axis split over it
 (:func:`shard_batch`, padded by :func:`pad_batch`) and the rest replicated
 (:func:`replicate`): MJX data generation (with several processes chunk ``c`` goes to process
 ``c mod process_count``), data-parallel training (:mod:`soijax.models.parallel`) and batched
-planning (:class:`soijax.planning.ShardedController`). ``devices``: ``0`` is every device of
+planning (:class:`soijax.control.ShardedController`). ``devices``: ``0`` is every device of
 every process, ``n > 0`` the first ``n``; one device runs the single-device code.
 
 Several hosts: every process calls :func:`initialize` first (the ``soijax`` command does

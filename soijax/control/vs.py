@@ -4,7 +4,7 @@ The controller knows no model of the loop: it servoes features ``s`` of the obse
 to the target's ``s*`` through a deformation Jacobian ``J`` (F × 8), ``Δs ≈ J Δa``,
 estimated online from the motions it observes (the ADVISEd scheme, as recalled from the
 paper). Pure functions of arrays; :class:`VisualServo` wraps them, jitted, in the protocol
-of :class:`soijax.planning.closed_loop.ClosedLoopController`.
+of :class:`soijax.control.mpc.ClosedLoopController`.
 
 * Features: K keypoints, each defined by a direction, since the particles are unordered:
   keypoint ``j`` is the point at angle ``-π + 2πj/K`` of the closed polygon through the

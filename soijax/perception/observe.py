@@ -1,7 +1,7 @@
 """Perception in the closed loop: render the plant's cameras, perceive the particles.
 
 :func:`observer` makes the ``observe(plant) -> (N, 3)`` that
-:func:`soijax.planning.run_closed_loop` calls before every control step: the four-camera
+:func:`soijax.control.run_episodes` calls before every control step: the four-camera
 rig rendered on the plant's state, D435-like depth noise on a fresh sub-stream, GPS (or
 LPS) with the gripper positions ordering the handles.
 
