@@ -1,4 +1,4 @@
-"""The soak (:mod:`soijax.tasks.soak`, ``benchmarks/bench_soak.py``), short: three episodes of a few steps.
+"""The soak and the latency benchmark (:mod:`soijax.tasks.soak`, ``.latency``), short: episodes of a few steps.
 
 A tiny model (16 particles, hidden 16) planned by the smallest planner keeps the compile
 short; the episodes re-reset the plant to drawn trials' starts and change the target
@@ -8,7 +8,6 @@ noisy): the statistics are checked against numpy on synthetic series instead, an
 compile counter against a function made to recompile.
 """
 
-import importlib
 import json
 import os
 import subprocess
@@ -25,12 +24,12 @@ from soijax.models import GNN, ModelConfig, init_params, save_model
 from soijax.planning import PlannerConfig
 from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
+from soijax.tasks import latency as latency_lib
 from soijax.tasks import soak as soak_lib
 from soijax.tasks.tables import upsert_row
 from soijax.tasks.timing import solve_stats
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 N = 16
 PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1)
@@ -188,10 +187,9 @@ def test_the_machine_is_measured_during_each_solve(run):
     assert r["xla_flags"] == os.environ.get("XLA_FLAGS", "") and r["cpus"]
 
 
-def test_latency_by_line_search(model_path, tmp_path, monkeypatch):
-    """bench_latency: every recorded state solved by each line search, the summary against numpy, a row each."""
-    bl = importlib.import_module("bench_latency")
-    r = bl.latency(
+def test_latency_by_line_search(model_path):
+    """soijax.tasks.latency: every recorded state solved by each line search, the summary against numpy, a row each."""
+    r = latency_lib.latency(
         PLANNER, ["backtracking", "parallel"], episodes=2, episode_steps=2, model=model_path, cost=COST, progress=False
     )
     assert r["states"] == 4 and r["states_from"] == "backtracking"
@@ -202,19 +200,16 @@ def test_latency_by_line_search(model_path, tmp_path, monkeypatch):
         assert s["p99_over_median"] == pytest.approx(
             np.percentile(series["solve_ms"], 99) / np.median(series["solve_ms"])
         )
-    common = importlib.import_module("_common")
-    results = tmp_path / "RESULTS.md"
-    results.write_text("# Benchmark results\n")
-    monkeypatch.setattr(common, "RESULTS", str(results))
-    bl.write_results(json.loads(json.dumps(r)))
-    bl.write_results(r)  # a rerun replaces its rows
-    rows = [ln for ln in results.read_text().splitlines() if ln.startswith("| 8 samples")]
+    text = "# Benchmark results\n"
+    for res in (json.loads(json.dumps(r)), r):  # a rerun replaces its rows
+        for key, cells in latency_lib.results_rows(res):
+            text = upsert_row(text, latency_lib.SECTION, latency_lib.HEADER, key, cells)
+    rows = [ln for ln in text.splitlines() if ln.startswith("| 8 samples")]
     assert len(rows) == 2 and {ln.split(" | ")[1] for ln in rows} == {"backtracking", "parallel"}
 
 
 def test_the_fixed_step_divides_the_drift_out():
     """A machine twice as slow for the second half of the states: the ratio to the fixed step stays flat."""
-    bl = importlib.import_module("bench_latency")
     drift = np.repeat([1.0, 2.0], 50)
     trials = np.tile([1.0, 1.0, 1.0, 2.0], 25)  # a sequential search's one or two trials
     series = {
@@ -222,16 +217,20 @@ def test_the_fixed_step_divides_the_drift_out():
         "parallel": {"cpu_ms": list(180 * drift)},
         "backtracking": {"cpu_ms": list(100 * drift * (0.3 + 0.7 * trials))},
     }
-    par, back = bl.relative_to_fixed_step(series, "parallel"), bl.relative_to_fixed_step(series, "backtracking")
+    par, back = (
+        latency_lib.relative_to_fixed_step(series, "parallel"),
+        latency_lib.relative_to_fixed_step(series, "backtracking"),
+    )
     assert par["x_none_median"] == pytest.approx(1.8) and par["x_none_p99_over_median"] == pytest.approx(1.0)
     assert back["x_none_median"] == pytest.approx(1.0) and back["x_none_p99"] == pytest.approx(1.7)
-    assert bl.relative_to_fixed_step(series, "none") == {}
-    assert bl.relative_to_fixed_step({"parallel": series["parallel"]}, "parallel") == {}
+    assert latency_lib.relative_to_fixed_step(series, "none") == {}
+    assert latency_lib.relative_to_fixed_step({"parallel": series["parallel"]}, "parallel") == {}
 
 
-def test_the_command_takes_the_planners_options():
-    """``bench_soak.py`` itself: a command over :mod:`soijax.tasks.soak`, the planner as ``--planner.FIELD``."""
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_soak.py"), "--help"]
+@pytest.mark.parametrize("script", ["bench_soak.py", "bench_latency.py"])
+def test_the_command_takes_the_planners_options(script):
+    """The scripts themselves: commands over :mod:`soijax.tasks.soak` and ``.latency``, planner ``--planner.FIELD``."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / script), "--help"]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "--planner.horizon" in p.stdout and "--from-json" in p.stdout
