@@ -1,24 +1,15 @@
 """The perception methods by name, GPS (the paper's) and LPS (the baseline), and RGB-D frames on disk.
 
-A frames file is one ``.npz`` (:func:`save_frames`, :func:`load_frames`; what
-``soijax perceive`` reads and ``soijax perceive --save-frames`` writes):
+A frames file is one ``.npz`` (:func:`save_frames`, :func:`load_frames`; what ``soijax
+perceive`` reads and ``--save-frames`` writes), in the conventions of :mod:`soijax.sim.cameras`:
 
-===============  ============  ===================  ===========================================
-array            dtype         shape                meaning
-===============  ============  ===================  ===========================================
-``rgb``          uint8         (V, H, W, 3)         the V views' colour images
-``depth``        float         (V, H, W)            metric z-depth, m (0 or NaN: no return)
-``K``            float         (V, 3, 3) or (3, 3)  pinhole intrinsics (OpenCV: pixel centres
-                                                    at integers)
-``T_world_cam``  float         (V, 4, 4)            camera-to-world poses (OpenCV camera axes:
-                                                    x right, y down, z forward)
-``grippers``     float         (2, 4), optional     gripper poses (x, y, z, yaw): order the
-                                                    handles, stand in for unseen ones
-``particles``    float         (n, 3), optional     reference particles (the simulator's), to
-                                                    report the perceived ones' error
-===============  ============  ===================  ===========================================
-
-The conventions are those of :mod:`soijax.sim.cameras` (its :class:`~soijax.sim.cameras.Frame`).
+* ``rgb`` uint8 (V, H, W, 3): the V views' colour images;
+* ``depth`` float (V, H, W): metric z-depth, m (0 or NaN: no return);
+* ``K`` float (V, 3, 3) or (3, 3): pinhole intrinsics (OpenCV: pixel centres at integers);
+* ``T_world_cam`` float (V, 4, 4): camera-to-world poses (OpenCV axes: x right, y down, z forward);
+* ``grippers`` float (2, 4), optional: gripper poses (x, y, z, yaw), which order the handles
+  and stand in for unseen ones;
+* ``particles`` float (n, 3), optional: reference particles, to report the perceived ones' error.
 """
 
 from __future__ import annotations
