@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from soijax.constraints import Bounds, is_feasible
-from soijax.sim import cholesky_safe_width
 from soijax.data import (
     CHUNK_PATTERN,
     FORMAT_NAME,
@@ -31,6 +30,8 @@ from soijax.data import (
     sample_ball,
     split_episodes,
 )
+from soijax.scene import LoopParams, SceneSpec
+from soijax.sim import cholesky_safe_width
 from soijax.sim.cameras import CameraConfig, camera_rig
 from soijax.sim.host import HostLoop
 
@@ -177,6 +178,17 @@ def test_policy_config_validation():
         PolicyConfig(max_tries=0)
     with pytest.raises(ValueError):
         PolicyConfig(z_min=0.5, z_max=0.4)
+
+
+def test_generate_config_is_a_scene_and_a_run():
+    cfg = GenerateConfig(n_particles=16, object="bag", seed=3, loop=LoopParams(n_links=12))
+    assert type(cfg.scene) is SceneSpec
+    assert cfg.scene == SceneSpec(loop=LoopParams(n_links=12), n_particles=16, object="bag")
+    assert GenerateConfig().scene == SceneSpec()  # one default for every scene field (64 particles)
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    assert config_to_dict(cfg)["n_particles"] == 16 and config_to_dict(cfg)["loop"]["n_links"] == 12
+    with pytest.raises(ValueError, match="GenerateConfig.n_particles must be at least 1, got 0"):
+        GenerateConfig(n_particles=0)
 
 
 # ----------------------------------------------------------------------------- dataset

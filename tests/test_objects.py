@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from soijax.constraints import Bounds, is_feasible
+from soijax.scene import SceneSpec
 from soijax.sim import HostLoop, LoopParams, SimParams, build_mjcf, rest_vertices
 from soijax.sim.host import resample_closed_np
 from soijax.sim.objects import MAX_LINKS, PRESETS, ObjectPreset, gravity_bending_number, preset, scaled_bounds
@@ -64,6 +65,13 @@ def test_preset_lookup_and_limits():
         preset("sock")
     with pytest.raises(ValueError, match="n_links"):
         ObjectPreset("big", LoopParams(n_links=28), SimParams(), Bounds(), "too deep for MJX")
+
+
+def test_a_preset_builds_its_scene_record():
+    for n in NAMES:
+        p = preset(n)
+        assert p.scene(32) == SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=32, object=n)
+    assert preset("bag").scene() == SceneSpec(object="bag")
 
 
 def test_bag_is_the_default_scene_and_others_scale():

@@ -1,12 +1,7 @@
-"""Data collection: the random feasible policy and the episode dataset on disk.
+"""Data collection: the random feasible policy, episodes on either simulator, the dataset on disk.
 
-One concept per module: :mod:`~soijax.data.policy` (the random feasible policy),
-:mod:`~soijax.data.config` (:class:`GenerateConfig`), :mod:`~soijax.data.format` (the
-files, documented there), :mod:`~soijax.data.mjx_gen` and :mod:`~soijax.data.sharded`
-(episodes in JAX, on one device or several), :mod:`~soijax.data.host` (episodes in C
-MuJoCo), :mod:`~soijax.data.writer` (:func:`generate`, resumable),
-:mod:`~soijax.data.reader` (:func:`load_dataset`), :mod:`~soijax.data.splits`
-(train / val / test by episode, and training windows).
+:func:`generate` (resumable) writes what :class:`GenerateConfig` names in the format of
+:mod:`~soijax.data.format`; :func:`load_dataset` reads it back.
 """
 
 from soijax.data.config import GenerateConfig, config_from_dict, config_to_dict

@@ -1,25 +1,16 @@
 """Episodes on the C MuJoCo backend: the same policy and records as the MJX generator.
 
-The random policy stays the JAX function of :mod:`soijax.data.policy`, vmapped over
-the batch of episodes and jitted once (it has no loops, so it is safe from the XLA
-CPU wedge that long vmapped while-loops hit); only the physics runs in C. Episode
-``i`` draws its actions from ``fold_in(PRNGKey(seed), i)`` as on MJX, so the two
-backends see the same random streams; their trajectories differ only by the
-physics' float32 (MJX) against float64 (C) rounding.
+The policy stays the JAX function of :mod:`soijax.data.policy`, vmapped over the batch and
+jitted once (no loops, so safe from the XLA CPU wedge of long vmapped while-loops); only
+the physics runs in C. Episode ``i`` draws from ``fold_in(PRNGKey(seed), i)`` as on MJX,
+so that the two backends differ only by float32 against float64 physics.
 
-Each action's ``move_steps + settle_steps`` physics steps are split into
-``frames_per_action`` chunks (:func:`soijax.sim.env.frame_boundaries`), exactly as
-:meth:`HostLoop.step` runs them; a frame is recorded after each chunk. Before a frame
-is read the kinematics are recomputed from the new state (``mj_kinematics``: after
-``mj_step`` the body poses are those of the state before the integration), so every
-recorded array is a function of that frame's saved ``state`` (the
-:meth:`HostLoop.state` vector) and ``HostLoop.set_state(state)`` reproduces it. That
-extra read does not change the physics: a run with more frames per action passes
-through bit-identical states at the action boundaries.
-
-Camera observations (``config.camera_every > 0``) are rendered from the saved state on
-one shared render scene (:func:`render_frame`), the same function that
-:func:`soijax.data.reader.render_observations` regenerates them with.
+An action's physics steps are split into ``frames_per_action`` chunks as
+:meth:`HostLoop.step` runs them, a frame recorded after each with the kinematics
+recomputed from the new state: every recorded array is a function of that frame's
+``state``, which ``HostLoop.set_state`` reproduces, and more frames per action pass
+through bit-identical states at the action boundaries. Camera observations are rendered
+from the saved state (:func:`render_frame`, as :func:`soijax.data.render_observations` does).
 """
 
 from __future__ import annotations

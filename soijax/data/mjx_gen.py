@@ -1,15 +1,9 @@
 """Episodes of the random policy on the MJX loop, in pure JAX.
 
-:func:`generate_episode` rolls out ONE episode (a ``lax.scan`` over actions: read the
-gripper poses, draw a feasible random action with
-:func:`soijax.data.policy.random_action`, step the simulator with
-:func:`soijax.sim.env.step_frames`, recording ``frames_per_action`` frames).
-:func:`make_batch_fn` vmaps it under one ``jax.jit``, ``vmap_width`` episodes at a time
-(see :func:`soijax.sim.cholesky_safe_width` for why that width is capped on CPU);
-:mod:`soijax.data.sharded` splits a batch over devices and :mod:`soijax.data.writer`
-calls either per chunk. Episode ``i`` uses the key
-``jax.random.fold_in(jax.random.PRNGKey(seed), i)``, so a seed fixes the dataset
-whatever the batch size.
+:func:`generate_episode` rolls out one episode (a ``lax.scan`` over actions);
+:func:`make_batch_fn` vmaps it under one ``jit``, ``vmap_width`` episodes at a time (capped
+on CPU, :func:`soijax.sim.cholesky_safe_width`). Episode ``i``'s key is
+``fold_in(PRNGKey(seed), i)``, so that a seed fixes the dataset whatever the batch size.
 """
 
 from __future__ import annotations
@@ -52,23 +46,13 @@ def generate_episode(
     data0=None,
     frames_per_action: int = 1,
 ) -> Dict[str, jax.Array]:
-    """Roll out one random-policy episode. Pure JAX; the sizes are static.
+    """Roll out one random-policy episode of ``n_actions`` actions, ``frames_per_action`` frames each.
 
-    Args:
-      loop_model: the compiled scene (:func:`soijax.sim.make_loop`).
-      key: PRNG key of the episode.
-      n_actions: actions in the episode (frames = ``n_actions · frames_per_action + 1``).
-      n_particles: particles per frame.
-      bounds, policy: constraints and settings of :func:`random_action`.
-      data0: start state. :func:`soijax.data.generate` passes the settled rest pose
-        (:func:`rest_data`); ``None`` starts from :func:`soijax.sim.reset`, the flat
-        circle the scene is built as (traceable, but not where episodes start).
-      frames_per_action: frames per action (:func:`soijax.sim.env.step_frames`).
-
-    Returns:
-      dict of ``particles (F, N, 3)``, ``grippers (F, 2, 4)``, ``handles (F, 2, 3)``,
-      ``residual (F, 2)``, ``state (F, S)`` with frame 0 the start state, and
-      ``actions (A, 8)``, action ``k`` taking frame ``k·fpa`` to ``(k+1)·fpa``.
+    ``data0`` is the start state (:func:`rest_data`; ``None``: the flat built circle of
+    :func:`soijax.sim.reset`). Returns ``particles (F, N, 3)``, ``grippers (F, 2, 4)``,
+    ``handles (F, 2, 3)``, ``residual (F, 2)``, ``state (F, S)`` (frame 0 the start,
+    ``F = n_actions · fpa + 1``) and ``actions (A, 8)``, action ``k`` taking frame ``k·fpa``
+    to ``(k+1)·fpa``.
     """
     if data0 is None:
         data0 = sim_env.reset(loop_model)
@@ -101,13 +85,10 @@ def make_batch_fn(
 ):
     """A jitted ``f(loop, data0, base_key, indices (P,)) -> dict of (P, ...) arrays``.
 
-    ``P`` must be a multiple of ``vmap_width``: the episodes run ``vmap_width`` at a time
-    (``vmap``) in a ``lax.map`` over the groups, so every episode is computed at the
-    same vector width whatever ``P`` is (the same episode gives bit-identical arrays in
-    any batch) and the batched Cholesky stays ``vmap_width`` wide (see
-    :func:`soijax.sim.cholesky_safe_width`). Memoised, so :func:`soijax.data.generate` calls that
-    differ only in seed, episode count or batch size share one compiled function; the
-    loop model, start state and base key are arguments, not constants.
+    ``P`` is a multiple of ``vmap_width``: groups of ``vmap_width`` run in a ``lax.map``, so
+    that an episode is computed at the same vector width (bit-identical) in any batch and
+    the batched Cholesky stays narrow. Memoised, the scene and key being arguments: calls
+    that differ in seed, episode count or batch size share one compiled function.
     """
 
     def one(loop_model, data0, key):

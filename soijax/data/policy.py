@@ -1,32 +1,17 @@
 """The random data-collection policy: uniform in the step ball, feasible by rejection.
 
-:func:`random_action` draws ``max_tries`` candidate actions at once, uniformly in the
-weighted ball ``‖a·w‖ ≤ ε`` (``w = bounds.weights``: yaw counted as arc length at
-``rot_radius``), and returns the first candidate that passes every check below. If
-none passes it returns the zero action, which always passes from a feasible state.
-Candidates are *rejected*, never projected, so the accepted actions are uniform over
-the feasible part of the ball (up to the ``max_tries`` cap).
+:func:`random_action` draws ``max_tries`` candidates at once, uniformly in the weighted
+ball ``‖a·w‖ ≤ ε``, and returns the first that :func:`feasible_mask` accepts, else the
+zero action. Candidates are rejected, never projected, so that the accepted actions are
+uniform over the feasible part of the ball.
 
-Checks (all on the state *after* the action; see :func:`feasible_mask`):
-
-* step bound: ``‖a·w‖ ≤ ε`` (true by construction, re-checked in floating point);
-* gripper distance: ``d_lb ≤ ‖p0 − p1‖ ≤ d_ub`` after the action. The lower bound is
-  also checked along the straight-line motion (the distance is the root of a convex
-  quadratic in the interpolation fraction, so the maximum along the path is at an end
-  point but the minimum can lie inside it);
-* floor clearance (the collision hook of :class:`PolicyConfig`): both grippers stay at
-  or above ``z_min`` — and at or below ``z_max`` if that is set. The motion is linear,
-  so the end points bound the whole path;
-* an optional user ``check(grippers (2, 4), candidates (K, 8)) -> (K,) bool``, ANDed in
-  (for extra collision checks).
-
-Bounds are tightened by the same small relative margin (:data:`soijax.constraints.MARGIN`),
-so that float32 rounding never lands outside them. A state that already sits on (or,
-by rounding, just outside) a tightened bound only accepts actions that do not make that
-violation worse; so the zero action is always accepted, and from a gripper distance of
-exactly ``d_ub`` no action that increases the distance is ever chosen.
-
-Everything is pure JAX with static shapes: ``jit`` and ``vmap`` freely.
+The checks: the step bound; the gripper distance in ``[d_lb, d_ub]`` after the action,
+and above ``d_lb`` along the straight-line motion too (its minimum can lie inside the
+path, its maximum cannot); both grippers within ``[z_min, z_max]`` (a linear motion:
+the end points bound the path); an optional user ``check``. Bounds are tightened by
+:data:`soijax.constraints.MARGIN` against float32 rounding, and a state already on a
+bound accepts the actions that do not worsen it, so the zero action always passes.
+Pure JAX with static shapes.
 """
 
 from __future__ import annotations
@@ -79,11 +64,7 @@ def feasible_mask(
     candidates: jax.Array,
     check: Optional[Callable] = None,
 ) -> jax.Array:
-    """(K,) bool: which of ``candidates`` (K, 8) pass every check from ``grippers`` (2, 4).
-
-    See the module docstring for the checks. A check that the current state already
-    fails (at a bound, up to rounding) passes for candidates that do not worsen it.
-    """
+    """(K,) bool: which of ``candidates`` (K, 8) pass every check (the module's) from ``grippers`` (2, 4)."""
     g = grippers.astype(candidates.dtype)
     a = candidates.reshape(-1, 2, 4)
     w = jnp.asarray(bounds.weights, candidates.dtype)
@@ -122,19 +103,10 @@ def random_action(
     policy: PolicyConfig = PolicyConfig(),
     check: Optional[Callable] = None,
 ) -> jax.Array:
-    """A random feasible action (8,) for grippers at ``grippers`` (2, 4) ``(x, y, z, yaw)``.
+    """A random feasible action (8,) from ``grippers`` (2, 4) ``(x, y, z, yaw)``, zeros if none is found.
 
-    Draws ``max_tries`` (default ``policy.max_tries``) candidates uniformly in the
-    weighted step ball and returns the first one that :func:`feasible_mask` accepts,
-    or zeros if none does.
-
-    Args:
-      key: PRNG key.
-      bounds: the step and distance bounds.
-      grippers: (2, 4) current gripper poses.
-      max_tries: number of candidates; overrides ``policy.max_tries``.
-      policy: floor clearance ``z_min`` / ceiling ``z_max`` and the default ``max_tries``.
-      check: optional extra check ``(grippers, candidates (K, 8)) -> (K,) bool``.
+    ``max_tries`` overrides ``policy.max_tries``; ``check(grippers, candidates (K, 8)) -> (K,) bool``
+    is ANDed into :func:`feasible_mask`.
     """
     k = policy.max_tries if max_tries is None else int(max_tries)
     grippers = jnp.asarray(grippers)
@@ -147,9 +119,6 @@ def random_action(
 
 
 def episode_keys(seed, indices) -> jax.Array:
-    """Keys of episodes ``indices``: ``fold_in(PRNGKey(seed), i)`` each.
-
-    ``seed`` is an int or an already made base key (traceable then).
-    """
+    """Keys of episodes ``indices``: ``fold_in(PRNGKey(seed), i)``; ``seed`` an int or a base key."""
     base = jax.random.PRNGKey(seed) if isinstance(seed, (int, np.integer)) else seed
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))

@@ -177,22 +177,12 @@ def load_dataset(path: str) -> Dataset:
 
 
 def render_observations(dataset: Dataset, episode: int, frame: int, config: Optional[CameraConfig] = None):
-    """Render the camera views of one saved frame: the regenerate-from-state path.
+    """``rgb (V, H, W, 3)`` uint8 and ``depth (V, H, W)`` float16 (m) of one saved frame, rendered from its state.
 
-    Restores ``dataset.state[episode, frame]`` on a C MuJoCo scene of the dataset's
-    config (:func:`soijax.sim.cameras.render_state` on a :class:`HostLoop`) and renders
-    the rig of ``config`` (default: the dataset's ``config.cameras``), with the depth
-    noise of episode ``dataset.episode_index[episode]`` and ``frame``
-    (:func:`soijax.data.host.noise_stream`). Works for datasets of either backend; on a
-    dataset that stores images, the same camera config gives exactly the stored ones.
-
-    Args:
-      dataset: a loaded dataset (format version 2: it needs the states).
-      episode: position of the episode in ``dataset`` (its arrays' first axis).
-      frame: frame index, ``0 <= frame < n_frames``.
-
-    Returns:
-      dict of ``rgb (V, H, W, 3)`` uint8 and ``depth (V, H, W)`` float16, metres.
+    ``dataset.state[episode, frame]`` (format version 2) is restored in C MuJoCo and the
+    rig of ``config`` (default: the dataset's cameras) rendered with the frame's depth
+    noise (:func:`soijax.data.host.noise_stream`); on a dataset that stores images, the
+    same camera config gives exactly the stored ones. ``episode`` is a position in ``dataset``.
     """
     if dataset.state is None:
         raise ValueError("this dataset has no saved states (format version 1); regenerate it")

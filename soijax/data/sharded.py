@@ -1,13 +1,9 @@
 """MJX data generation over several devices (see :mod:`soijax.distributed`).
 
-:func:`make_sharded_batch_fn` wraps the single-device batch function of
-:func:`soijax.data.mjx_gen.make_batch_fn` in ``shard_map``: the ``P`` episode indices
-of a call are split over the mesh's ``"data"`` axis and every device runs the
-single-device function on its ``P / n_devices`` episodes (``vmap_width`` at a time,
-as on one device), the scene, start state and base key replicated. An episode's
-arrays depend only on its key and the vector width, so they are the same as on one
-device (bit-identical on the CPU; see the tests). :func:`soijax.data.generate` uses it
-when its ``devices`` resolve to more than one local device on the MJX backend.
+:func:`make_sharded_batch_fn` runs :func:`soijax.data.mjx_gen.make_batch_fn` in
+``shard_map``, the episode indices split over the mesh's ``"data"`` axis and the scene,
+start state and base key replicated. An episode's arrays depend only on its key and the
+vector width, so that they are those of one device (bit-identical on the CPU).
 """
 
 from __future__ import annotations

@@ -1,26 +1,12 @@
 """A batch of plants: many independent scenes of one loop, advanced together.
 
-Evaluation runs many closed-loop trials (seeds, goals, start states) that share a
-scene; a :class:`PlantBatch` holds ``size`` of them and steps them all with one call,
-one action per scene. The scenes are independent: nothing couples them, and scene
-``i`` behaves exactly as one :class:`soijax.sim.Plant` would from the same state under
-the same actions. Its state vectors are those of :meth:`Plant.state`
-(:func:`soijax.sim.scene.pack_state`), so a row of :meth:`PlantBatch.states` restores
-on a plant of either backend and a plant's state is a valid row of
-:meth:`PlantBatch.set_states`.
-
-Two backends, as for one plant (:mod:`soijax.sim.plant`), for the same reasons:
-
-- :class:`HostBatch`: ``size`` :class:`~soijax.sim.host.HostLoop` scenes in C MuJoCo,
-  stepped in turn; float64, the reference, and the fast one on a CPU. The scenes share
-  one compiled model and one settled rest state, so a batch costs one compile and one
-  settle whatever its size.
-- :class:`MjxBatch`: one ``mjx.Data`` with a leading batch axis, stepped by one jitted
-  ``vmap`` of :func:`soijax.sim.env.step`; float32, the one that pays off on an
-  accelerator, where the scenes of a batch run in parallel.
-
-:func:`make_batch` picks one by name. Every read-out is of the current states and
-comes back as a new float64 numpy array with a leading axis of length ``size``.
+Evaluation runs many closed-loop trials on one scene; a :class:`PlantBatch` steps
+``size`` of them with one call, one action each. Nothing couples the scenes: scene ``i``
+behaves as one :class:`soijax.sim.Plant` would, and its state vectors are a plant's, so
+that they restore on either. :class:`HostBatch` (C MuJoCo, float64, the reference and
+the fast one on a CPU) and :class:`MjxBatch` (one jitted ``vmap``, float32, for
+accelerators); :func:`make_batch` picks one by name. Read-outs are new float64 arrays,
+leading axis ``size``.
 """
 
 from __future__ import annotations
@@ -43,16 +29,11 @@ from soijax.sim.scene import STATE_PARTS, state_size
 
 @runtime_checkable
 class PlantBatch(Protocol):
-    """``size`` independent scenes of one loop, advanced in place together.
-
-    Actions are ``(size, 8)``, row ``i`` the action of scene ``i`` with the semantics of
-    :meth:`soijax.sim.Plant.step`. Read-outs are float64 numpy arrays, leading axis
-    ``size``.
+    """``size`` independent scenes of one loop, advanced in place together; actions ``(size, 8)``.
 
     Attributes:
       size: the number of scenes ``B``.
-      params: the loop's :class:`~soijax.sim.LoopParams` (every scene's).
-      sim: the integration settings, :class:`~soijax.sim.SimParams`.
+      params, sim: the loop and its integration settings, every scene's (:mod:`soijax.scene`).
       mj_model: the C ``mujoco.MjModel`` of the scene, for the cameras, with :meth:`mj_data`.
     """
 
@@ -65,8 +46,7 @@ class PlantBatch(Protocol):
         """Every scene back to the loop hanging at rest (:func:`soijax.sim.cphysics.rest_state`)."""
 
     def set_states(self, states) -> None:
-        """Go to state vectors ``(B, S)``, row ``i`` for scene ``i`` (:meth:`Plant.set_state`:
-        warm starts cleared, so a state from C MuJoCo replays exactly there)."""
+        """Go to state vectors ``(B, S)``, row ``i`` for scene ``i`` (:meth:`Plant.set_state`)."""
 
     def states(self) -> np.ndarray:
         """(B, S) physics states, row ``i`` that of scene ``i`` (:meth:`Plant.state`)."""
@@ -87,8 +67,7 @@ class PlantBatch(Protocol):
         """(B, 2) gap, in metres, at each scene's two closing connects (≈ 0)."""
 
     def mj_data(self, i: int):
-        """A C ``mujoco.MjData`` of scene ``i``, kinematics current, for :attr:`mj_model`
-        (:meth:`Plant.mj_data`): read it, never write to it."""
+        """A C ``mujoco.MjData`` of scene ``i``, kinematics current (:meth:`Plant.mj_data`): read only."""
 
 
 def _check_size(size, name: str = "size") -> int:
@@ -119,18 +98,11 @@ def _check_index(i, size: int) -> int:
 
 class HostBatch:
     """``size`` scenes in C MuJoCo, a :class:`PlantBatch`: :class:`~soijax.sim.host.HostLoop`
-    plants (``self.plants``) stepped one after another, float64.
+    plants (``self.plants``) sharing one ``MjModel`` and rest state, so that scene ``i`` is
+    a :class:`HostLoop` to the bit.
 
-    The plants share one ``MjModel`` and rest state (compiled and settled once), each
-    with its own ``MjData``, and every call goes through their methods, so scene ``i``
-    is a :class:`HostLoop` to the bit.
-
-    In turn, not in threads: ``mj_step`` releases the GIL, but an action is 50 of them
-    interleaved with Python (the gripper motion, under the GIL), and on a 2-core CPU a
-    pool of 2 threads was no faster (per batch step, sequential against threaded:
-    8 links, 4 scenes 22.0 / 19.2 ms, 16 scenes 107 / 108 ms; 16 links, 4 scenes
-    22.5 / 22.7 ms, 16 scenes 116 / 127 ms; differences within the noise of a shared
-    machine).
+    Stepped in turn, not in threads: an action interleaves its 50 ``mj_step`` calls with
+    Python under the GIL, and two threads were no faster (``benchmarks/RESULTS.md``).
     """
 
     def __init__(self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams(), size: int = 1):
@@ -306,14 +278,11 @@ class MjxBatch:
 
 @functools.lru_cache(maxsize=None)
 def _jit_step(width: int):
-    """``step(loop, data (B, ...), actions (B, 8))``: :func:`soijax.sim.env.step` of every
-    scene, then its kinematics (``mjx.step`` leaves those of the state before it).
+    """``step(loop, data (B, ...), actions (B, 8))``: :func:`soijax.sim.env.step` of every scene, then its kinematics.
 
-    The scenes run ``width`` per ``vmap``. A batch wider than that is padded with copies
-    of its last scene to a multiple of ``width`` and mapped group by group
-    (``lax.map``), as :func:`soijax.data.mjx_gen.make_batch_fn` does, so that no batched
-    Cholesky is wider than ``width`` (the CPU deadlock of
-    :func:`soijax.sim.env.cholesky_safe_width`); the copies are dropped after.
+    The scenes run ``width`` per ``vmap``; a wider batch is padded with copies of its last
+    scene and mapped group by group (``lax.map``), so that no batched Cholesky is wider
+    than ``width`` (:func:`soijax.sim.env.cholesky_safe_width`); the copies are dropped.
     """
     from mujoco import mjx
 

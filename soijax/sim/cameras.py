@@ -1,58 +1,31 @@
 """Four simulated RGB-D cameras (RealSense D435-like) looking at the loop.
 
-The rig
--------
-Four cameras stand at the corners of the workspace (azimuths 45°, 135°, 225°, 315°
-around the loop's centre), ``distance`` = 0.8 m out horizontally and
-``height_above_target`` = 0.5 m above the aim point ``target`` = (0, 0, 0.45) (the
-centroid of the loop hanging at rest; the grippers hold it at 0.5 m), so each camera
-is 0.94 m from the aim point and looks down at it 32° below the horizontal, with no
-roll (image x axis horizontal).
+The rig: four cameras at azimuths 45°, 135°, 225°, 315° around the loop, ``distance``
+0.8 m out and ``height_above_target`` 0.5 m above the aim point ``target`` (0, 0, 0.45),
+the centroid of the loop hanging at rest: 0.94 m away, 32° down, no roll. Images are
+640×480 with the D435 depth imager's vertical field of view, ``fovy`` 58° (its 87°
+across belongs to the 16:9 mode), so ``fx = fy = 240 / tan(29°) ≈ 433 px``.
 
-Images are 640×480 with square pixels and one vertical field of view, ``fovy`` = 58°:
-the D435 depth imager's vertical FOV. A 4:3 image with that fovy spans 73° across,
-narrower than the D435's 87° (which belongs to its 16:9 1280×720 mode), so
-``fx = fy = 240 / tan(29°) ≈ 433 px`` at 640×480.
+Conventions: ``K`` (3, 3) pinhole intrinsics with pixel centres at integer coordinates
+(OpenCV: ``cx = (W - 1) / 2``, pixel ``(u, v)`` is column ``u``, row ``v``, row 0 at the
+top); ``T_world_cam`` (4, 4) the camera-to-world pose, OpenCV axes (x right, y down, z
+forward), so ``p_w = R @ p_cam + t`` and a depth pixel back-projects to
+``p_cam = z · K⁻¹ [u, v, 1]``; ``depth`` metric z-depth, float32 m, 0 where there is no
+return.
 
-Conventions
------------
-* ``K`` (3, 3): pinhole intrinsics, pixel centres at integer coordinates (OpenCV), so
-  ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2``; pixel ``(u, v)`` is column ``u``, row ``v``
-  of the arrays, row 0 at the top.
-* ``T_world_cam`` (4, 4): camera-to-world pose in the OpenCV camera convention
-  (x right, y down, z forward), so a world point is ``p_w = R @ p_cam + t`` and a depth
-  pixel back-projects to ``p_cam = z · K⁻¹ [u, v, 1]``.
-* ``depth`` is metric z-depth (along the optical axis, not along the ray), float32
-  metres, 0 where there is no return (background, or out of range / dropped after
-  :func:`apply_depth_noise`).
+Rendering overwrites the free OpenGL camera's pose and frustum from ``K`` and
+``T_world_cam`` before each draw (RGB and depth from one draw), so that the model needs
+no ``<camera>`` elements and the stored calibration is what the rasteriser used.
 
-Rendering uses MuJoCo's free camera machinery with the scene's OpenGL camera (pose and
-frustum) overwritten from ``K`` and ``T_world_cam`` before each draw, so the model needs
-no ``<camera>`` elements and the stored calibration is by construction what the
-rasteriser used (tests back-project depth pixels onto ``mj_ray`` hits to < 1 mm and
-check the same image comes out of MuJoCo's own fixed cameras made by
-:func:`add_cameras`). RGB and depth come from one draw per camera.
+Depth noise (:func:`apply_depth_noise`), D435-like and seeded: Gaussian with
+``σ(z) = noise_a · z²`` (the stereo error ``z² · subpixel / (f · baseline)``: 50 mm
+baseline, f ≈ 674 px, 0.05 px), returns outside ``[min_depth, max_depth]`` invalid, a
+``dropout_rate`` of the pixels dropped to 0.
 
-Depth noise (:func:`apply_depth_noise`), D435-like:
-* Gaussian, std ``σ(z) = noise_a · z²`` with ``noise_a`` = 0.0015 /m (1.3 mm at the
-  rig's 0.94 m; the stereo RMS error ``z² · subpixel / (f · baseline)`` with the D435's
-  50 mm baseline, f ≈ 674 px at 1280×720 and 0.05 px subpixel accuracy);
-* returns outside ``[min_depth, max_depth]`` = [0.2, 4.0] m are invalid;
-* a fraction ``dropout_rate`` = 2% of the pixels, chosen uniformly, drops to 0;
-* pixels without a surface stay 0.
-It is seeded: the same seed (an int, a numpy ``Generator`` or a JAX PRNG key) gives the
-same noise.
-
-OpenGL
-------
-Rendering is headless through EGL or OSMesa (both Mesa's llvmpipe on a CPU-only
-machine). :func:`ensure_gl` picks the backend: if ``MUJOCO_GL`` is unset it tries EGL,
-then OSMesa (each in a throw-away subprocess) and sets ``MUJOCO_GL`` (and
-``PYOPENGL_PLATFORM``); it runs when this module is imported and again before the
-first renderer is made, and if ``mujoco`` was already imported with another backend it
-re-points ``mujoco``'s GL context class at the chosen one. System packages (Debian /
-Ubuntu): ``libegl1`` and ``libgl1`` for EGL, or ``libosmesa6`` and ``libgl1`` for OSMesa;
-Python: ``PyOpenGL`` (a dependency of ``mujoco``).
+Rendering is headless through EGL or OSMesa: :func:`ensure_gl` tries EGL, then OSMesa
+(each in a throw-away subprocess) unless ``MUJOCO_GL`` is set, and re-points an already
+imported ``mujoco`` at the chosen backend. System packages (Debian / Ubuntu): ``libegl1``
+and ``libgl1``, or ``libosmesa6`` and ``libgl1``.
 """
 
 from __future__ import annotations

@@ -1,9 +1,7 @@
-"""The scene in C MuJoCo: stepping and the rest state.
+"""The scene in C MuJoCo: stepping and the rest state, in place on an ``MjData``.
 
-The C primitives that both simulators need: :class:`soijax.sim.host.HostLoop` steps
-with them, and :class:`soijax.sim.env.MjxLoop` (and the MJX data generator) take their
-settled rest pose and their restored states from them, so that the two backends start
-from the same float64 state. Functions of an ``MjModel`` and an ``MjData``, in place.
+:class:`~soijax.sim.host.HostLoop` steps with these; the MJX side takes its rest pose and
+restored states from them, so that both backends start from the same float64 state.
 """
 
 from __future__ import annotations
@@ -18,12 +16,7 @@ from soijax.sim.scene import compile_model, frame_boundaries, pack_state, unpack
 
 
 def drive(model, data, start: np.ndarray, action, move_steps: int, first: int, last: int) -> None:
-    """Physics steps ``first .. last-1`` of one action, in place on ``data``.
-
-    The grippers move linearly from ``start`` (2, 4) by ``action`` (8,) over ``move_steps``
-    steps, then hold (:func:`soijax.sim.pose.interpolate`): the C MuJoCo twin of
-    :func:`soijax.sim.env.step`'s loop.
-    """
+    """Physics steps ``first .. last-1`` of an action (8,) from ``start`` (2, 4): :func:`soijax.sim.env.step`'s loop."""
     import mujoco
 
     action = np.asarray(action, np.float64).reshape(2, 4)
@@ -40,10 +33,9 @@ def gripper_pose(data) -> np.ndarray:
 
 
 def step_frames(model, data, action, sim: SimParams, frames: int = 1) -> Iterator[None]:
-    """Apply one action (8,) in ``frames`` chunks (:func:`frame_boundaries`); a generator.
+    """Apply one action (8,) in ``frames`` chunks (:func:`frame_boundaries`), yielding after each.
 
-    It yields after each chunk with the kinematics of the state just integrated
-    (``mj_step`` leaves those of the state before it), so read-outs see the new state.
+    Each yield has the kinematics of the state just integrated (``mj_step`` leaves those of the one before).
     """
     import mujoco
 
@@ -57,20 +49,12 @@ def step_frames(model, data, action, sim: SimParams, frames: int = 1) -> Iterato
 
 
 def step_reference(mj_model, mj_data, action, move_steps: int, settle_steps: int) -> None:
-    """:func:`soijax.sim.env.step` in C MuJoCo, in place on ``mj_data``: the reference for MJX.
-
-    Like :func:`soijax.sim.env.step`, it leaves the kinematics of the state before the
-    last physics step.
-    """
+    """:func:`soijax.sim.env.step` in C MuJoCo, in place, kinematics as MJX leaves them: the reference for MJX."""
     drive(mj_model, mj_data, gripper_pose(mj_data), action, move_steps, 0, move_steps + settle_steps)
 
 
 def load_state(model, data, loop: LoopParams, state) -> None:
-    """Restore a state vector (S,) (:func:`soijax.sim.scene.pack_state`) into ``data``.
-
-    ``data`` is reset first, which clears warm starts, forces and time, so a saved state
-    replays exactly; the kinematics are then computed (``mj_forward``).
-    """
+    """Restore a state vector (S,) into ``data``, reset first (warm starts, forces, time) so that it replays exactly."""
     import mujoco
 
     mujoco.mj_resetData(model, data)
@@ -89,11 +73,7 @@ def state_data(model, loop: LoopParams, state):
 
 
 def rest_state(model, sim: SimParams) -> np.ndarray:
-    """(S,) float64 state of the loop hanging at rest.
-
-    From the built pose (the flat circle) the scene settles for ``sim.rest_actions``
-    zero actions under gravity; episodes start there.
-    """
+    """(S,) float64 state of the loop at rest: the built circle settled for ``sim.rest_actions`` zero actions."""
     import mujoco
 
     data = mujoco.MjData(model)
@@ -105,8 +85,7 @@ def rest_state(model, sim: SimParams) -> np.ndarray:
 
 
 def rest_mjx_data(loop: LoopParams = LoopParams(), sim: SimParams = SimParams(), mj_model=None):
-    """``mjx.Data`` of the settled rest pose (:func:`rest_state`), computed in C MuJoCo
-    (no XLA compile), put on the device for ``mj_model`` (default: the scene's model)."""
+    """``mjx.Data`` of :func:`rest_state` for ``mj_model`` (default: the scene's), computed in C: no XLA compile."""
     from mujoco import mjx
 
     model = compile_model(loop, sim)[0]

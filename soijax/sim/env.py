@@ -43,11 +43,7 @@ class Loop(NamedTuple):
 
 
 def make_loop(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
-    """Compile the scene for MJX. Returns ``(Loop, mujoco.MjModel)``.
-
-    The C ``MjModel`` comes back too: it is the reference simulator in tests and the
-    source of renderings.
-    """
+    """``(Loop, mujoco.MjModel)``: the scene compiled for MJX, and in C (the reference and the renderer's)."""
     from mujoco import mjx
 
     mj_model, layout = compile_model(loop, sim)
@@ -129,15 +125,12 @@ def step(loop: Loop, data, action: jax.Array):
 
 
 def step_frames(loop: Loop, data, action: jax.Array, frames: int, observe=None):
-    """:func:`step`, stopping ``frames`` times on the way (``frames`` static).
+    """:func:`step` in ``frames`` (static) chunks ending at :func:`frame_boundaries`.
 
-    The same physics steps as :func:`step`, split into ``frames`` chunks ending at
-    :func:`frame_boundaries`; the last chunk ends where :func:`step` does. Returns
-    ``(data, per_frame)``: the data after the action and ``observe(d)`` of the data ``d``
-    after each chunk, stacked on a leading axis of length ``frames`` (``observe=None``:
-    the ``mjx.Data`` itself). Note that after ``mjx.step`` the kinematics (``xpos``,
-    ``xmat``, ...) are those of the state *before* its integration; ``observe`` may call
-    ``mjx.kinematics`` first to read positions of the state it is given.
+    Returns ``(data, per_frame)``: the data after the action and ``observe(d)`` after each
+    chunk, stacked on a leading axis ``frames`` (``observe=None``: the ``mjx.Data``). After
+    ``mjx.step`` the kinematics are those of the state before it, so that ``observe``
+    reading positions calls ``mjx.kinematics`` first.
     """
     physics = _action_physics(loop, data, action)
     ends = jnp.asarray((0,) + frame_boundaries(loop.move_steps + loop.settle_steps, frames), jnp.int32)
@@ -224,15 +217,11 @@ def cholesky_safe_width(nv: int) -> int:
 
 
 class MjxLoop:
-    """One scene in MJX, a :class:`soijax.sim.Plant` (the interface of
-    :class:`soijax.sim.host.HostLoop`).
+    """One scene in MJX, a :class:`soijax.sim.Plant`: ``self.data`` (float32, kinematics current),
+    ``self.loop`` and the C ``self.model``.
 
-    It keeps an ``mjx.Data`` (``self.data``, float32, kinematics current after each
-    method), the compiled :class:`Loop` (``self.loop``) and the C ``MjModel``
-    (``self.model``). Its rest pose and the states it is set to are computed in C
-    MuJoCo (:mod:`soijax.sim.cphysics`) and put on the device, so they cost no XLA
-    compile; :meth:`step` and :meth:`step_frames` are jitted, compiled once per
-    process for a given scene.
+    Its rest pose and set states are computed in C MuJoCo and put on the device, so that
+    they cost no XLA compile; :meth:`step` is compiled once per process for a scene.
     """
 
     def __init__(self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
@@ -277,11 +266,7 @@ class MjxLoop:
         self.data = self._step(self.loop, self.data, jnp.asarray(action, jnp.float32))
 
     def step_frames(self, action, frames: int = 1):
-        """Apply one action (8,) in ``frames`` chunks (:func:`frame_boundaries`); a generator.
-
-        It yields after each chunk, ``self.data`` then holding the state just integrated
-        with its kinematics; after the last chunk the scene is where :meth:`step` takes it.
-        """
+        """Apply one action (8,) in ``frames`` chunks (:func:`frame_boundaries`), yielding after each."""
         action = jnp.asarray(action, jnp.float32)
         start = gripper_pose(self.loop, self.data)
         first = 0

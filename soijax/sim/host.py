@@ -1,14 +1,10 @@
 """The same loop simulator in C MuJoCo, host side: the CPU backend and the reference.
 
-MJX pays off on a GPU (batches) and for gradients; on a CPU, C MuJoCo steps these
-rings many times faster, and it also sidesteps a deadlock of jaxlib 0.10's CPU
-runtime: MJX vmapped over more than a few scenes factorises batched matrices with
-LAPACK's Cholesky split over the 2-thread pool, and both pool threads can end up
-waiting on each other (seen here, every thread asleep, the result never ready; the
-MJX generator maps over groups narrow enough to avoid it).
-:class:`HostLoop` mirrors :mod:`soijax.sim.env` function for function — same scene,
-same action semantics, same particle read-out — so data and closed loops can run on
-either backend, and tests hold the two to each other.
+MJX pays off on an accelerator (batches) and for gradients; on a CPU, C MuJoCo steps
+these loops faster and has no batched-Cholesky deadlock
+(:func:`soijax.sim.env.cholesky_safe_width`). :class:`HostLoop` mirrors
+:mod:`soijax.sim.env` (same scene, actions and read-outs), so that data and closed loops
+run on either backend and the tests hold the two to each other.
 """
 
 from __future__ import annotations
@@ -32,9 +28,7 @@ def resample_closed_np(vertices: np.ndarray, n: int) -> np.ndarray:
 
 
 class HostLoop:
-    """One scene in C MuJoCo, a :class:`soijax.sim.Plant`. Mutable: :meth:`step`
-    advances ``self.data`` (the ``MjData``, kinematics current after each method) in place;
-    ``self.model`` is its ``MjModel``."""
+    """One scene in C MuJoCo, a :class:`soijax.sim.Plant`, advancing ``self.data`` (kinematics current) in place."""
 
     def __init__(self, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()):
         import mujoco
@@ -101,8 +95,7 @@ class HostLoop:
         return np.linalg.norm(anchors[:, 0] - anchors[:, 1], axis=-1)
 
     def state(self) -> np.ndarray:
-        """(S,) float64 physics state (:func:`soijax.sim.scene.pack_state`), enough to
-        restore the scene exactly."""
+        """(S,) float64 physics state (:func:`~soijax.sim.scene.pack_state`), enough to restore it exactly."""
         return pack_state(self.data)
 
     def set_state(self, state) -> None:

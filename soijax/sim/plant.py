@@ -1,10 +1,8 @@
 """The plant: the stateful scene that closed loops, tasks and data generation drive.
 
-Two simulators implement :class:`Plant`: :class:`soijax.sim.host.HostLoop` (C MuJoCo,
-float64, the CPU backend and the reference) and :class:`soijax.sim.env.MjxLoop` (MJX,
-float32, jitted). Code that takes a plant uses only what the protocol names, so
-either runs it; :func:`make_plant` picks one by name. ``tests/test_plant.py`` holds
-both to the protocol and to each other.
+Two simulators implement :class:`Plant`, :class:`~soijax.sim.host.HostLoop` (C MuJoCo,
+float64, the reference) and :class:`~soijax.sim.env.MjxLoop` (MJX, float32, jitted);
+code that takes a plant uses only what the protocol names, so either runs it.
 """
 
 from __future__ import annotations
@@ -23,15 +21,12 @@ from soijax.sim.host import HostLoop
 class Plant(Protocol):
     """One scene of the loop held by two grippers, advanced in place.
 
-    Actions are ``(8,)``: per arm ``(dx, dy, dz, dyaw)`` in the world frame (see
-    :mod:`soijax.sim.env`). Every read-out is of the current state and comes back as a
-    new float64 numpy array.
+    Actions are ``(8,)``: per arm ``(dx, dy, dz, dyaw)`` in the world frame. Every
+    read-out is of the current state, a new float64 numpy array.
 
     Attributes:
-      params: the loop's :class:`~soijax.sim.LoopParams`.
-      sim: the integration settings, :class:`~soijax.sim.SimParams`.
-      mj_model: the C ``mujoco.MjModel`` of the scene, what the cameras render
-        (:func:`soijax.sim.cameras.render_plant`) along with :meth:`mj_data`.
+      params, sim: the loop and its integration settings (:mod:`soijax.scene`).
+      mj_model: the C ``mujoco.MjModel`` of the scene, what the cameras render with :meth:`mj_data`.
     """
 
     params: LoopParams
@@ -42,13 +37,10 @@ class Plant(Protocol):
         """Go back to the loop hanging at rest (:func:`soijax.sim.cphysics.rest_state`)."""
 
     def step(self, action) -> None:
-        """Apply one action (8,): the grippers move by it over ``sim.move_steps`` physics
-        steps, then hold for ``sim.settle_steps`` while the loop settles."""
+        """Apply one action (8,): move over ``sim.move_steps`` physics steps, hold for ``sim.settle_steps``."""
 
     def step_frames(self, action, frames: int = 1) -> Iterator[None]:
-        """:meth:`step` in ``frames`` chunks (:func:`soijax.sim.scene.frame_boundaries`), a
-        generator yielding after each chunk with the state just integrated readable; after
-        the last one the plant is where :meth:`step` takes it."""
+        """:meth:`step` in ``frames`` chunks (:func:`~soijax.sim.scene.frame_boundaries`), yielding after each."""
 
     def particles(self, n: int = 64) -> np.ndarray:
         """(n, 3) ground-truth particles, evenly spaced along the loop's centre line."""
@@ -63,22 +55,17 @@ class Plant(Protocol):
         """(2,) gap, in metres, at each of the loop's two closing connects (≈ 0)."""
 
     def state(self) -> np.ndarray:
-        """(S,) the physics state (:func:`soijax.sim.scene.pack_state`;
-        ``S = state_size(params)``), which :meth:`set_state` restores."""
+        """(S,) the physics state (:func:`~soijax.sim.scene.pack_state`), which :meth:`set_state` restores."""
 
     def set_state(self, state) -> None:
-        """Go to a :meth:`state` vector (S,) of this scene (of either backend). Warm starts
-        are cleared, so a state from C MuJoCo replays exactly there."""
+        """Go to a :meth:`state` (S,) of either backend; warm starts are cleared, so C MuJoCo replays it exactly."""
 
     def mj_data(self):
-        """A C ``mujoco.MjData`` of the current state with its kinematics current, for
-        :attr:`mj_model`. It may be the plant's own data (C MuJoCo) or a copy (MJX):
-        read it, never write to it."""
+        """A C ``mujoco.MjData`` of the current state, kinematics current: the plant's own or a copy, read only."""
 
 
 def make_plant(backend: str, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) -> Plant:
-    """A :class:`Plant` at rest: ``"mujoco"`` (C, host), ``"mjx"``, or ``"auto"`` (MJX on an
-    accelerator, else C)."""
+    """A :class:`Plant` at rest: ``"mujoco"`` (C, host), ``"mjx"``, or ``"auto"`` (MJX on an accelerator)."""
     if backend == "auto":
         backend = "mujoco" if jax.default_backend() == "cpu" else "mjx"
     if backend == "mujoco":

@@ -1,9 +1,7 @@
 """Gripper poses: ``(x, y, z, yaw)`` and the mocap quaternions that hold them.
 
-The grippers only ever turn about the world z axis, so a pose is a position and a yaw,
-and its quaternion is ``(cos(yaw/2), 0, 0, sin(yaw/2))``. Both simulators (C MuJoCo on
-numpy, MJX on ``jax.numpy``) read and write poses through these functions, with the
-array module passed as ``xp``, so that they agree to the bit on the same inputs.
+The grippers turn only about world z, so a pose is a position and a yaw. Both simulators
+use these functions, with their array module as ``xp``, so that they agree to the bit.
 """
 
 from __future__ import annotations
@@ -29,11 +27,9 @@ def pose_of(mocap_pos, mocap_quat, xp=np):
 
 
 def interpolate(start, action, i, move_steps: int, xp=np):
-    """(2, 4) gripper poses at physics step ``i`` of an action.
+    """(2, 4) poses at physics step ``i`` (traced or int) of a linear move from ``start`` by ``action``.
 
-    The grippers move linearly from ``start`` (2, 4) by ``action`` (2, 4) over
-    ``move_steps`` steps, reaching ``start + action`` after step ``move_steps - 1``, then
-    hold there. ``i`` may be traced (MJX's ``fori_loop``) or a Python int (C MuJoCo).
+    ``start + action`` is reached after step ``move_steps - 1`` and held.
     """
     return start + xp.minimum((i + 1) / move_steps, 1.0) * action
 

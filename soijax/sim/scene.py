@@ -1,4 +1,5 @@
-"""The MJCF scene: a closed loop of capsule links held at two handles by two mocap grippers.
+"""The MJCF scene of a :class:`~soijax.scene.LoopParams`: a closed loop of capsule links held at
+two handles by two mocap grippers, and the layout of its state vector.
 
 MJX's JAX backend has no flex objects, so the loop is rigid capsules joined by ball
 joints. MJX unrolls its per-level work over the depth of the kinematic tree and XLA's
