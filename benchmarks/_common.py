@@ -30,7 +30,6 @@ from soijax.tasks.tables import upsert_row
 from soijax.tasks.timing import (  # noqa: F401  (the benchmarks import these from here)
     DEFAULT_TASKS,
     ONE_THREAD_FLAGS,
-    Episode,
     cpu_ticks,
     device_name,
     one_thread,

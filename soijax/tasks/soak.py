@@ -36,7 +36,7 @@ from soijax.planning import PlannerConfig
 from soijax.tasks import servoing
 from soijax.tasks.timing import (
     DEFAULT_TASKS,
-    Episode,
+    EpisodeSpec,
     device_name,
     one_thread,
     solve_stats,
@@ -160,7 +160,7 @@ class Probe:
 # ----------------------------------------------------------------------------- targets
 
 
-def demo_episodes(plant, bounds, n: int, lengths=(4, 6, 8, 10, 12)) -> list[Episode]:
+def demo_episodes(plant, bounds, n: int, lengths=(4, 6, 8, 10, 12)) -> list[EpisodeSpec]:
     """The demo's scripted targets (``squeeze_and_turn``) of several lengths, from the rest pose."""
     out = []
     for k in lengths:
@@ -169,7 +169,7 @@ def demo_episodes(plant, bounds, n: int, lengths=(4, 6, 8, 10, 12)) -> list[Epis
         if not cons.is_feasible(bounds, plant.gripper_pose(), actions):
             raise ValueError(f"the demo's target of {k} steps breaks the constraint set; use shorter lengths")
         target, _ = servoing.rollout_target(plant, actions, n)
-        out.append(Episode(None, np.asarray(target), f"demo-{k}"))
+        out.append(EpisodeSpec(None, np.asarray(target), f"demo-{k}"))
     return out
 
 

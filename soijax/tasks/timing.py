@@ -23,7 +23,7 @@ DEFAULT_TASKS = ("servo:LO-SO", "servo:SO-RO", "servo:LO-RO", "preserve:LO", "pr
 
 
 @dataclasses.dataclass(frozen=True)
-class Episode:
+class EpisodeSpec:
     """What an episode starts from and servoes to: ``start_state`` (S,) or None (the rest pose),
     ``target`` (n, 3) particles, and a label."""
 
@@ -32,14 +32,14 @@ class Episode:
     label: str
 
 
-def trial_episodes(obj: str, tasks, per_task: int, n: int, seed: int = 0) -> list["Episode"]:
+def trial_episodes(obj: str, tasks, per_task: int, n: int, seed: int = 0) -> list["EpisodeSpec"]:
     """The first ``per_task`` trials of each task, drawn as ``soijax evaluate`` draws them."""
     out = []
     for name in tasks:
         task = trials_lib.Task(name)
         for i in range(per_task):
             t = trials_lib.draw_trial(task, obj, i, seed, n)
-            out.append(Episode(t.start_state, np.asarray(t.target_particles), f"{name}#{i}"))
+            out.append(EpisodeSpec(t.start_state, np.asarray(t.target_particles), f"{name}#{i}"))
     return out
 
 
