@@ -252,7 +252,7 @@ def test_other_failures_are_one_line_too(error, status, fragment, files, monkeyp
     def fail(args):
         raise error
 
-    monkeypatch.setattr(cli, "_inspect", fail)  # build_parser binds the function when main runs
+    monkeypatch.setattr(cli, "run_inspect", fail)  # build_parser binds the function when main runs
     assert cli.main(["inspect", str(files["emptydir"])]) == status
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err
