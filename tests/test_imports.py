@@ -1,4 +1,4 @@
-"""The package has no import cycles, function-level imports included.
+"""The package has no import cycles and no import that runs up a layer, function-level imports included.
 
 Read from the source with ``ast``, nothing imported: every module of ``soijax`` (a
 package's ``__init__`` is the package's module) and the ``soijax`` modules it imports
@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import ast
 import os
-from typing import Dict, List, Set
+from typing import Dict, List, Set, Tuple
+
+import pytest
 
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "soijax")
 
@@ -98,6 +100,39 @@ def cycles(edges: Dict[str, Set[str]]) -> List[List[str]]:
     return sorted(out)
 
 
+# The layers, bottom first: a module imports from its own layer and those below, never from
+# one above. A top-level module or package (with all its modules) sits in one layer. The
+# root ``soijax`` imports nothing at module level (its names load on first use), so it is
+# at the bottom, and any module may read ``soijax.__version__``; so is ``viz``, plain
+# matplotlib that the tasks' figures use.
+LAYERS = (
+    ("soijax", "config", "fileio", "faults", "device", "graph", "costs", "constraints", "distributed", "scene", "viz"),
+    ("sim",),
+    ("data", "perception"),
+    ("models",),
+    ("planning",),
+    ("control",),
+    ("tasks",),
+    ("viewer",),
+    ("cli", "cli_tools"),
+)
+
+
+def layer_of(module: str, layers=LAYERS) -> int:
+    """Index in ``layers`` of ``module``'s top-level module or package (``soijax.a.b`` → ``a``)."""
+    parts = module.split(".")
+    name = parts[1] if len(parts) > 1 else parts[0]
+    for i, names in enumerate(layers):
+        if name in names:
+            return i
+    raise KeyError(f"{module} is in no layer: add {name!r} to LAYERS in tests/test_imports.py")
+
+
+def upward(edges: Dict[str, Set[str]], layers=LAYERS) -> List[Tuple[str, str]]:
+    """The edges ``(a, b)`` of ``edges`` where ``b`` is in a higher layer than ``a``, sorted."""
+    return sorted((a, b) for a in edges for b in edges[a] if layer_of(b, layers) > layer_of(a, layers))
+
+
 def describe(edges: Dict[str, Set[str]], comp: List[str]) -> str:
     return (
         "cycle: " + ", ".join(comp) + "".join(f"\n    {a} -> {sorted(e for e in edges[a] if e in comp)}" for a in comp)
@@ -125,3 +160,41 @@ def test_no_import_cycles():
     for comp in found:
         print(describe(edges, comp))
     assert not found, "\n".join(describe(edges, c) for c in found)
+
+
+def test_layer_check_finds_an_upward_import():
+    sources = {
+        "soijax": "",
+        "soijax.config": "",
+        "soijax.sim": "from soijax import config\n",
+        "soijax.sim.env": "from soijax.sim import scene\n",
+        "soijax.sim.scene": "def f():\n    from soijax.data import writer\n",  # function-level, up a layer
+        "soijax.data": "",
+        "soijax.data.writer": "from soijax.sim import env\nimport soijax\n",
+    }
+    packages = {"soijax", "soijax.sim", "soijax.data"}
+    edges = {m: imports_of(m, src, m in packages, sources) for m, src in sources.items()}
+    assert upward(edges) == [("soijax.sim.scene", "soijax.data.writer")]
+    edges["soijax.sim.scene"].discard("soijax.data.writer")
+    assert upward(edges) == []
+    edges["soijax.config"].add("soijax")  # the root is in the bottom layer: not an upward edge
+    assert upward(edges) == []
+    edges["soijax"].add("soijax.sim")
+    assert upward(edges) == [("soijax", "soijax.sim")]
+    with pytest.raises(KeyError, match="'newthing'"):
+        layer_of("soijax.newthing.a")
+
+
+def test_every_module_has_a_layer():
+    names = [n for layer in LAYERS for n in layer]
+    assert len(names) == len(set(names))
+    for m in modules():
+        layer_of(m)
+
+
+def test_no_import_runs_up_a_layer():
+    found = upward(import_graph(modules()))
+    names = {i: "/".join(layer) for i, layer in enumerate(LAYERS)}
+    assert not found, "imports that run up a layer:\n" + "\n".join(
+        f"    {a} ({names[layer_of(a)]}) -> {b} ({names[layer_of(b)]})" for a, b in found
+    )
