@@ -47,10 +47,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episode-steps", type=int, default=20, help="control steps an episode (a demo's, a trial's)")
     ap.add_argument("--model", default=None, help="model file (default: the demo's, bag-small)")
     ap.add_argument(
-        "--targets",
-        choices=("trials", "demo"),
-        default="trials",
-        help="trials: the object's task trials, as evaluate draws them; demo: the demo's scripted targets",
+        "--targets", choices=("trials", "demo"), default="trials", help="the object's task trials or the demo's targets"
     )
     ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="trials' tasks, comma-separated")
     ap.add_argument("--trials-per-task", type=int, default=2)
@@ -59,16 +56,14 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--figure",
         default=None,
-        help=f"RSS and solve time against step (default {FIGURE.name} beside "
-        "this script, unless --no-write); '' for none",
+        help=f"RSS and solve time against step ('' for none; default {FIGURE.name}, or none with --no-write)",
     )
     ap.add_argument("--strict", action="store_true", help="exit 1 when a criterion fails")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument(
         "--one-core",
         action="store_true",
-        help="run XLA on one thread pinned to one CPU (the last): on a small virtual machine, "
-        "the solves then leave a core to the rest and the hypervisor steals far less",
+        help="XLA on one thread pinned to the last CPU (on a small VM: far less steal)",
     )
     config_lib.add_options(ap, "planner", servoing.DemoConfig().planner, "; default: the demo's")
     add_output_args(ap)
@@ -79,9 +74,7 @@ def main(argv=None) -> int:
             print(f"figure: {plot(json.loads(Path(args.from_json[-1]).read_text()), args.figure)}")
         return 0
     if args.one_core and os.environ.get(ONE_CORE_ENV) != "1":
-        pin_to_one_core(
-            sys.argv[1:] if argv is None else argv, __file__
-        )  # does not return: the process starts again, pinned, with XLA's flags set
+        pin_to_one_core(sys.argv[1:] if argv is None else argv, __file__)  # restarts the process: no return
     signal.signal(signal.SIGTERM, _interrupt)  # a plain kill ends the run as Ctrl-C does: numbers kept
     planner = config_lib.from_options(args, "planner", servoing.DemoConfig().planner)
     enable_cache()
