@@ -350,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_fit)
 
     from soijax.tasks.evaluation import EvaluateConfig
+    from soijax.tasks.run_config import model_kinds
     from soijax.tasks.trials import task_names
 
     p = sub.add_parser(
@@ -361,8 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
         + ". Objects: "
         + ", ".join(PRESETS)
         + ". Example: soijax evaluate --eval.task servo:LO-SO --eval.object bag "
-        "--eval.trials 60 --eval.model PATH. Methods: --eval.model gnn|msm|fem|gdoom (the model "
-        "shipped for the object, or a model file's path) with the MPC, or --eval.controller vs "
+        "--eval.trials 60 --eval.model PATH. Methods: --eval.model "
+        + "|".join(model_kinds())
+        + " (the model shipped for the object, or a model file's path) with the MPC, or --eval.controller vs "
         "(model-free visual servoing).",
     )
     p.add_argument("--fresh", action="store_true", help="start the log over instead of resuming it")
