@@ -83,28 +83,22 @@ name               dtype      shape                 meaning
 =================  =========  ====================  ==============================================
 
 Camera observations. ``GenerateConfig.camera_every = k > 0`` renders the V views of
-``GenerateConfig.cameras`` (:mod:`soijax.sim.cameras`) at every k-th frame, on the C
-MuJoCo backend only (``"auto"`` then picks it; ``"mjx"`` is refused). The depth is the
-sensor's: :func:`soijax.sim.cameras.apply_depth_noise` with seed ``cameras.seed`` on the
-sub-stream ``(seed, episode, frame, view)`` (:func:`soijax.data.host.noise_stream`), so
-it is reproducible; it is stored as float16 (spacing 0.5 mm below 1 m and 1 mm to 2 m,
-under the 1.3 mm noise). The default is ``camera_every = 0``, no images, because they
-dwarf everything else: at 640×480, four views of RGB (3 B) and depth (2 B) are
-6.1 MB per frame, so every frame of the paper's 600 × 121 frames would be ≈ 450 GB,
-the 21 action boundaries per episode (``camera_every = fpa``) still ≈ 77 GB, against
-≈ 140 MB for all the rest. The saved states make images unnecessary to store:
-:func:`soijax.data.render_observations` renders any frame of any dataset (either
-backend) from its state, bit-identical to what ``camera_every`` would have stored (same
-renderer, same noise stream). With images, a chunk of ``batch_size`` episodes is built
-in memory: keep ``batch_size`` small.
+``GenerateConfig.cameras`` at every k-th frame, on the C MuJoCo backend only. The depth
+is the sensor's (:func:`soijax.sim.cameras.apply_depth_noise` on the sub-stream
+:func:`soijax.data.host.noise_stream`, reproducible), stored as float16 (its spacing,
+0.5 mm below 1 m and 1 mm to 2 m, is under the noise). The default is no images: they
+dwarf everything else (sizes in ``benchmarks/RESULTS.md``), and
+:func:`soijax.data.render_observations` renders any frame from its saved state,
+bit-identical to what ``camera_every`` would have stored. With images, a chunk of
+``batch_size`` episodes is built in memory: keep ``batch_size`` small.
 
 Each chunk is written to a temporary file in the same directory and moved into place
 with ``os.replace`` (:func:`soijax.fileio.atomic_write`), so a killed run never leaves
 a partial ``episodes_*.npz``; :mod:`soijax.data.writer` resumes such a run.
 
-This module holds the names, the schema, building and reading ``meta.json`` and
-reading (with every check above), and writing one chunk. :mod:`soijax.data.writer`
-and :mod:`soijax.data.reader` are built on it.
+This module holds the names, the schema, ``meta.json``, reading a chunk (with every
+check above) and writing one; :mod:`soijax.data.writer` and :mod:`soijax.data.reader`
+build on it.
 """
 
 from __future__ import annotations
