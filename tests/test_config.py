@@ -1,4 +1,5 @@
-"""soijax.config: ``--section.field`` overrides of an ``Optional[dataclass]`` field that defaults to None."""
+"""soijax.config (``--section.field`` overrides; an ``Optional[dataclass]`` field that defaults to
+None) and the configurations on it: the run configuration, the planner presets, the device defaults."""
 
 import argparse
 import dataclasses
@@ -91,3 +92,50 @@ def test_help_shows_each_fields_first_sentence_without_markup():
     add_options(parser, "d", _Documented())
     text = " ".join(parser.format_help().split())
     assert "--d.count INT how many, at least one (default: 2)" in text and "leaves out" not in text
+
+
+def test_planner_presets_are_named_once():
+    """``PlannerConfig.preset`` gives the paper's, the demo's and the CPU's planner; the demo and
+    evaluation take theirs from it, and an unknown name is refused with the known ones."""
+    from soijax.planning import PlannerConfig
+    from soijax.tasks.evaluation import CPU_PLANNER, EvaluateConfig
+
+    assert PlannerConfig.preset("paper") == PlannerConfig()
+    assert PlannerConfig.preset("demo") == PlannerConfig(samples=64, refine=2, lbfgs_steps=6) == DemoConfig().planner
+    assert PlannerConfig.preset("cpu") == PlannerConfig(horizon=4, samples=32, refine=2, lbfgs_steps=3) == CPU_PLANNER
+    assert EvaluateConfig().planner is None  # the device's preset, chosen when the run starts
+    with pytest.raises(ValueError, match="unknown preset 'fast'; known: paper, demo, cpu"):
+        PlannerConfig.preset("fast")
+
+
+def test_the_device_defaults_are_decided_in_one_place():
+    """On this machine's backend: what ``auto`` means, and the one line a command prints."""
+    import jax
+
+    from soijax.device import defaults, describe
+
+    d = defaults()
+    fast = jax.default_backend() != "cpu"
+    assert d.accelerator == fast
+    assert (d.backend, d.solver, d.planner, d.model_size) == (
+        ("mjx", "batch", "paper", "paper") if fast else ("mujoco", "each", "cpu", "small")
+    )
+    assert d.chunk == (0 if fast else 4)
+    line = describe(d)
+    assert line.startswith("device: ") and f"backend {d.backend}" in line and f"planner {d.planner}" in line
+
+
+def test_the_run_configuration_is_shared():
+    """Every field the demo and evaluation share is RunConfig's, validated there with the class's name."""
+    from soijax.tasks.evaluation import EvaluateConfig
+    from soijax.tasks.run_config import RunConfig
+
+    shared = {f.name for f in dataclasses.fields(RunConfig)}
+    assert shared == {"model", "controller", "steps", "threshold", "seed", "backend", "perception", "cost"}
+    for cls in (DemoConfig, EvaluateConfig):
+        assert issubclass(cls, RunConfig)
+        with pytest.raises(ValueError, match=f"{cls.__name__}.perception must be one of none, gps, lps"):
+            cls(perception="true")
+        with pytest.raises(ValueError, match=f"{cls.__name__}.model must be gnn, msm, fem or gdoom"):
+            cls(model="spring")
+    assert DemoConfig(model="runs/x.msgpack").model_kind is None and DemoConfig().model_kind == "gnn"
