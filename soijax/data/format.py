@@ -8,21 +8,16 @@ A directory holding::
     ...
 
 Frames and actions. An episode has ``A = actions_per_episode`` actions and
-``F = A · fpa + 1`` frames, ``fpa = frames_per_action``. Each action moves the grippers
-over ``move_steps`` physics steps and holds them for ``settle_steps``
-(:func:`soijax.sim.step`); its ``T = move_steps + settle_steps`` steps are split into
-``fpa`` chunks and a frame is recorded after each, at physics steps
-``floor(j · T / fpa)``, ``j = 1 .. fpa`` (:func:`soijax.sim.scene.frame_boundaries`), so
-the last frame of each action is at its end. Action ``k`` starts at frame
-``action_frame[k] = k · fpa`` and ends at frame ``(k + 1) · fpa``; frame 0 is the rest
-state (the loop hanging settled under gravity, ``SimParams.rest_actions`` zero
-actions from the flat circle it is built as). With ``fpa = 1`` (the default) every
-frame is an action boundary, as in version 1. The paper's data is 600 episodes of 20
-actions at 6 frames per action (121 frames with the rest frame).
-:meth:`soijax.data.Dataset.action_frames` gives the action-boundary frames that dynamics
-training uses. Every array of a frame is read from the kinematics of that frame's saved
-``state`` (recomputed after the physics step, whose own body poses lag the
-integration by one step), so ``HostLoop.set_state(state)`` reproduces the frame.
+``F = A · fpa + 1`` frames, ``fpa = frames_per_action``: an action's
+``T = move_steps + settle_steps`` physics steps are split into ``fpa`` chunks, a frame
+recorded after each at step ``floor(j · T / fpa)``, ``j = 1 .. fpa``
+(:func:`soijax.sim.scene.frame_boundaries`). Action ``k`` takes frame
+``action_frame[k] = k · fpa`` to ``(k + 1) · fpa``; frame 0 is the rest state. With
+``fpa = 1`` (the default) every frame is an action boundary, as in version 1; the
+paper's data is 600 episodes of 20 actions at 6 frames per action (121 frames).
+:meth:`soijax.data.Dataset.action_frames` gives the action boundaries that dynamics
+training uses. Every array of a frame is read from that frame's saved ``state``, so
+that ``HostLoop.set_state(state)`` reproduces the frame.
 
 ``meta.json`` (UTF-8 JSON object):
 

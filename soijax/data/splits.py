@@ -26,11 +26,10 @@ def split_episodes(
     fractions: Sequence[float] = (0.7, 0.15, 0.15),
     seed: int = 0,
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Split episode indices ``0 .. n_episodes-1`` into (train, val, test), by episode.
+    """Split episode indices ``0 .. n_episodes-1`` into sorted, disjoint (train, val, test).
 
-    The three index arrays are disjoint, cover every episode, are sorted, and depend
-    only on ``(n_episodes, fractions, seed)``. Sizes follow ``fractions`` (largest
-    remainder rounding) with every split holding at least one episode.
+    Sizes follow ``fractions`` (largest remainder rounding), each at least one episode;
+    the split depends only on ``(n_episodes, fractions, seed)``.
 
     Raises:
       ValueError: ``n_episodes < 3``, or ``fractions`` not three positive numbers summing to 1.

@@ -1,22 +1,11 @@
 """Writing a dataset: :func:`generate` runs the episodes chunk by chunk, resumably, on
 either physics backend and over several devices or processes.
 
-``GenerateConfig.backend`` picks the physics: ``"mjx"`` runs the jitted batch function of
-:mod:`soijax.data.mjx_gen` (compiled once and reused for every chunk; the last chunk is
-padded, not recompiled; over several devices with :mod:`soijax.data.sharded`),
-``"mujoco"`` steps C MuJoCo on the host with the same jitted policy
-(:mod:`soijax.data.host`). The files are those of :mod:`soijax.data.format`.
-
-Resuming. A rerun into the same directory with the same config keeps the chunks that
-already exist and load cleanly and only computes the rest (resuming a killed run;
-temporary files a killed run left are removed); a directory holding a different config
-is refused unless ``overwrite=True``.
-
-Before any episode is computed, the output directory is checked (:func:`soijax.fileio.check_writable`):
-it must be writable, and its file system must have room for the chunks still to write
-(:func:`dataset_bytes`, less the chunks already there); otherwise an
-:class:`~soijax.fileio.OutputError` names the path and the fix. A rerun after a kill
-keeps ``meta.json``'s ``created`` time: the dataset is the one the first run started.
+A rerun into the same directory with the same config keeps the chunks that load cleanly
+(a killed run's temporary files removed, its ``created`` time kept) and computes the
+rest; a directory of another config is refused unless ``overwrite=True``. Before any
+episode, the directory is checked writable with room for the chunks still to write
+(:func:`dataset_bytes`), else an :class:`~soijax.fileio.OutputError` names the fix.
 """
 
 from __future__ import annotations
@@ -175,26 +164,19 @@ def generate(
 ) -> str:
     """Generate ``config.n_episodes`` episodes into ``out_dir`` (:mod:`soijax.data.format`).
 
-    One chunk per ``batch_size`` episodes. On the MJX backend one jitted batch function
-    (memoised, :func:`soijax.data.make_batch_fn`) is compiled once and called per chunk,
-    the last chunk padded rather than recompiled; on the C MuJoCo backend only the policy
-    is jitted (:func:`soijax.data.host.generate_batch_host`). Chunks already present and
-    valid from an earlier run with the same config are kept. Returns ``out_dir``.
+    One chunk per ``batch_size`` episodes. On MJX one memoised jitted batch function
+    (:func:`soijax.data.make_batch_fn`) serves every chunk, the last one padded rather than
+    recompiled; on C MuJoCo only the policy is jitted. Returns ``out_dir``.
 
-    More than one device (:mod:`soijax.distributed`): on the MJX backend the episodes of
-    a chunk are split over ``devices`` local devices (``0``: all, the default; ``1``: the
-    single-device path) with :func:`soijax.data.sharded.make_sharded_batch_fn`, each
-    device running ``vmap_width`` episodes at a time; ``meta.json`` records
-    ``devices``. On an accelerator an unset ``vmap_width`` becomes the per-device share
-    of the batch. The C MuJoCo backend runs on the host and ignores ``devices``. In a
-    multi-process run (:func:`soijax.distributed.initialize`) chunk ``c`` is computed by
-    process ``c mod process_count``, and process 0 writes ``meta.json``.
+    On MJX the episodes of a chunk are split over ``devices`` local devices (``0``: all;
+    ``1``: the single-device path; :func:`soijax.data.sharded.make_sharded_batch_fn`), and
+    on an accelerator an unset ``vmap_width`` becomes the per-device share of the batch;
+    C MuJoCo ignores ``devices``. In a multi-process run chunk ``c`` is computed by process
+    ``c mod process_count`` and process 0 writes ``meta.json``.
 
     Args:
       on_chunk: ``on_chunk(c, episodes_done)``, called after chunk ``c`` is written (not
-        for chunks kept from an earlier run), ``episodes_done`` the episodes of chunks
-        ``0 .. c``; e.g. progress reporting (a test kills the run between chunks with
-        :mod:`soijax.faults`' ``generate.chunk``).
+        for chunks kept from an earlier run), ``episodes_done`` the episodes of chunks ``0 .. c``.
 
     Raises:
       ValueError: ``out_dir`` holds a dataset with another config and not ``overwrite``;
