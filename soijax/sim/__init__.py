@@ -11,7 +11,7 @@ try:
 except ImportError:  # mujoco missing: the planner and costs still work
     pass
 
-from soijax.scene import LoopParams, SceneSpec, SimParams
+from soijax.scene import LoopParams, SimParams  # what the simulators take
 from soijax.sim.batch import HostBatch, MjxBatch, PlantBatch, make_batch
 from soijax.sim.cphysics import rest_mjx_data, step_reference
 from soijax.sim.env import (
@@ -46,7 +46,6 @@ __all__ = [
     "MjxLoop",
     "Plant",
     "PlantBatch",
-    "SceneSpec",
     "SimParams",
     "build_mjcf",
     "cholesky_safe_width",
