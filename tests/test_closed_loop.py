@@ -16,8 +16,9 @@ import pytest
 from soijax import costs
 from soijax import sim as sim_lib
 from soijax.constraints import Bounds, is_feasible
+from soijax.control import Controller, run_closed_loop
 from soijax.models import gnn as model_lib
-from soijax.planning import Controller, CostConfig, PlannerConfig, run_closed_loop
+from soijax.planning import CostConfig, PlannerConfig
 
 STEPS = 20
 N_PARTICLES = 32
@@ -203,7 +204,7 @@ def test_chunked_solves_match_one_vmap(episode):
 
 def test_the_planning_cost_is_the_one_cost_definition():
     import soijax
-    from soijax.planning import particle_cost
+    from soijax.control import particle_cost
 
     assert CostConfig is costs.CostConfig and soijax.CostConfig is costs.CostConfig
     rng = np.random.default_rng(1)
