@@ -9,6 +9,7 @@ here once.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Optional
 
 from soijax.costs import CostConfig
@@ -20,6 +21,11 @@ BACKENDS = ("auto", "mujoco", "mjx")
 
 def _either(names) -> str:
     return ", ".join(names[:-1]) + f" or {names[-1]}"
+
+
+def _looks_like_path(model: str) -> bool:
+    """A kind's name has no directory and no suffix; anything else names a file."""
+    return "/" in model or "." in model or Path(model).exists()
 
 
 def model_kinds() -> tuple:
@@ -69,7 +75,7 @@ class RunConfig:
                 raise ValueError(f"{name}.{field} must be {_either(known)}, got {getattr(self, field)!r}")
         if self.perception not in PERCEPTION:
             raise ValueError(f"{name}.perception must be one of {', '.join(PERCEPTION)}, got {self.perception!r}")
-        if self.model and "/" not in self.model and not self.model.endswith(".msgpack"):
+        if self.model and not _looks_like_path(self.model):
             kinds = model_kinds()
             if self.model not in kinds:
                 raise ValueError(
