@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from _common import add_output_args, device_name, finish, record_json, record_row
 
-from soijax.models.base import load_model
+from soijax.models import load_model
 from soijax.models.gnn import DynState
 from soijax.planning.mpc import PlannerConfig
 from soijax.tasks import trials as trials_lib

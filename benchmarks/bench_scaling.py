@@ -151,10 +151,10 @@ def bench_train(n: int, a) -> dict:
     data = T.device_data(particles, grippers, actions, mcfg.history)
     if n > 1:
         mesh = dist.make_mesh(n)
-        step, _ = make_sharded_steps(mcfg, tcfg, opt, mesh)
+        step, _ = make_sharded_steps(M.GNN(mcfg, N), tcfg, opt, mesh)
         data, state[0], state[1] = dist.replicate((data, state[0], state[1]), mesh)
     else:
-        step, _ = T.make_steps(mcfg, tcfg, opt)
+        step, _ = T.make_steps(M.GNN(mcfg, N), tcfg, opt)
     w = windows(np.arange(E), F, 1)
     batches = [w[np.random.default_rng(i).choice(len(w), a.train_batch)] for i in range(a.train_steps + 1)]
 

@@ -28,10 +28,10 @@ HEADER = (
 
 
 def summary(ckpt: str) -> dict:
-    from soijax.models import load_checkpoint
-    from soijax.models.training import read_resume, resume_path
+    from soijax.models import load_model
+    from soijax.models.resume import read_resume, resume_path
 
-    extra = load_checkpoint(ckpt).extra
+    extra = load_model(ckpt).extra
     history, complete = extra["history"], False
     resume, full = resume_path(ckpt), Path(ckpt).with_suffix(".history.json")
     if full.exists():

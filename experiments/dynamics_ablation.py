@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from soijax.data import GenerateConfig, generate, load_dataset
-from soijax.models import ModelConfig, TrainConfig, load_checkpoint, train
+from soijax.models import GNN, ModelConfig, TrainConfig, load_model, train
 from soijax.models import evaluation as ev
 from soijax.models.training import resume_path
 from soijax.sim.objects import preset
@@ -98,27 +98,27 @@ def main(argv=None) -> int:
         ckpt = out / f"{args.study}_{name}.msgpack"
         done = ckpt.exists() and not resume_path(ckpt).exists()
         if done:  # a finished run of the same settings is reused, not retrained
-            ck = load_checkpoint(ckpt)
+            ck = load_model(ckpt)
             same = (
                 ck.extra.get("train_config") == json.loads(json.dumps(dataclasses.asdict(tcfg)))
-                and ck.model_config == mcfg
+                and ck.model.config == mcfg
             )
             done = same and ck.extra.get("dataset") == str(data_dir)
         if not done:
             print(f"[{args.study}] training {label}", file=sys.stderr)
             # the dataset's scene goes into the checkpoint, so that a variant can run the demo
             train(
+                GNN(mcfg, particles.shape[2]),
                 particles,
                 grippers,
                 actions,
-                mcfg,
                 tcfg,
                 checkpoint=ckpt,
                 progress=not args.quiet,
                 extra={"dataset": str(data_dir)},
                 scene=ds.scene,
             )
-        ck = load_checkpoint(ckpt)
+        ck = load_model(ckpt)
         m = ev.evaluate_model(mcfg, ck.params, particles, grippers, actions, pairs, args.horizon)
         results[label] = {
             "metrics": m.tolist(),

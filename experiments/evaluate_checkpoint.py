@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from soijax.data import load_dataset
-from soijax.models import ModelConfig, load_checkpoint
+from soijax.models import ModelConfig, load_model
 from soijax.models import evaluation as ev
 
 
@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     ev.add_evaluation_args(ap)
     ap.add_argument("--label", default="model")
     args = ap.parse_args(argv)
-    ck = load_checkpoint(args.checkpoint)
+    ck = load_model(args.checkpoint)
     ds = load_dataset(args.dataset)
     particles, grippers, actions = (np.asarray(a) for a in ds.action_frames())
     split = tuple(ck.extra.get("train_config", {}).get("split", (0.7, 0.15, 0.15)))
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
         np.random.default_rng(args.seed),
     )
     results = {}
-    m = ev.evaluate_model(ck.model_config, ck.params, particles, grippers, actions, pairs, args.horizon)
+    m = ev.evaluate_model(ck.model.config, ck.params, particles, grippers, actions, pairs, args.horizon)
     results[args.label] = {
         "metrics": m.tolist(),
         "best_epoch": ck.extra.get("epoch", "-"),
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     }
     ref = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
     results["no motion (reference)"] = {"metrics": ref.tolist(), "best_epoch": "-", "val_loss": None}
-    c = ck.model_config
+    c = ck.model.config
     md = (
         f"# {args.label}\n\nCheckpoint `{args.checkpoint}` (hidden {c.hidden}, {c.propagation_steps} "
         f"message-passing steps, h={c.history}; trained on `{ck.extra.get('dataset', '?')}`), evaluated on the "

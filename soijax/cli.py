@@ -105,18 +105,18 @@ def _train(args) -> int:
     from soijax.config import from_options
     from soijax.data import load_dataset
     from soijax.fileio import atomic_write_bytes
-    from soijax.models import ModelConfig, TrainConfig, loss_curve_png, train
+    from soijax.models import GNN, ModelConfig, TrainConfig, loss_curve_png, train
 
     mcfg = from_options(args, "model", ModelConfig())  # the options first: a typo fails before the data load
-    tcfg = from_options(args, "train", TrainConfig())
+    tcfg = from_options(args, "train", TrainConfig.for_kind("gnn"))
     ds = load_dataset(args.dataset)
     out = Path(args.out)
     particles, grippers, actions = ds.action_frames()  # the action boundaries, whatever frames_per_action
     result = train(
+        GNN(mcfg, int(particles.shape[2])),
         particles,
         grippers,
         actions,
-        mcfg,
         tcfg,
         checkpoint=out,
         progress=not args.quiet,
@@ -137,20 +137,18 @@ def _train(args) -> int:
 
 def _fit(args) -> int:
     import importlib
-    import inspect
 
     from soijax.config import from_options
     from soijax.fileio import atomic_write_bytes
-    from soijax.models.base import KINDS
+    from soijax.models import KINDS, TrainConfig
 
     if args.kind == "gnn":
         raise ValueError(
             "the GNN is trained with `soijax train DATASET --out PATH`; `soijax fit` fits the "
             "baselines (--kind msm, fem or gdoom)"
         )
-    module = importlib.import_module(KINDS[args.kind].split(":")[0])
-    fit_default = inspect.signature(module.fit_dataset).parameters["fit"].default  # the kind's own budget
-    fcfg = from_options(args, "fit", fit_default)
+    module = importlib.import_module(KINDS[args.kind].__module__)
+    fcfg = from_options(args, "fit", TrainConfig.for_kind(args.kind))  # the kind's own budget, then the options
     out = Path(args.out or f"{args.kind}.msgpack")
     result = module.fit_dataset(args.dataset, out, fit=fcfg, progress=not args.quiet)
     history = out.with_suffix(".history.json")
@@ -333,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(p, "train", TrainConfig())
     p.set_defaults(func=_train)
 
-    from soijax.models.fitting import FitConfig
+    from soijax.models import FITTING, KINDS
 
     p = sub.add_parser(
         "fit",
@@ -341,12 +339,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fit a baseline model of soijax.models to a dataset's training split, on the "
         "GNN's split and loss; writes a model file `soijax evaluate --eval.model PATH` "
         "plans with. The --fit.* defaults shown are the generic ones; each kind starts "
-        "from its own budget (its fit_dataset's), and options given replace its fields.",
+        "from its own budget (TrainConfig.for_kind), and options given replace its fields.",
     )
     p.add_argument("dataset", help="dataset directory (from `soijax generate`)")
-    p.add_argument("--kind", required=True, choices=("msm", "fem", "gdoom"), help="which baseline")
+    p.add_argument("--kind", required=True, choices=tuple(k for k in KINDS if k != "gnn"), help="which baseline")
     p.add_argument("--out", default="", help="model file (default KIND.msgpack); its history goes beside it")
-    add_options(p, "fit", FitConfig())
+    add_options(p, "fit", FITTING)
     p.set_defaults(func=_fit)
 
     from soijax.tasks.evaluation import EvaluateConfig

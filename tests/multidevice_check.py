@@ -92,8 +92,8 @@ def check_train() -> dict:
         devices=1,
         cost=dataclasses.replace(T.TrainConfig().cost, sinkhorn_iterations=5),
     )
-    r1 = T.train(particles, grippers, actions, mcfg, tcfg, progress=False)
-    r4 = T.train(particles, grippers, actions, mcfg, dataclasses.replace(tcfg, devices=0), progress=False)
+    r1 = T.train(M.GNN(mcfg, N), particles, grippers, actions, tcfg, progress=False)
+    r4 = T.train(M.GNN(mcfg, N), particles, grippers, actions, dataclasses.replace(tcfg, devices=0), progress=False)
 
     # one loss and gradient, sharded against single-device
     import optax
@@ -106,9 +106,9 @@ def check_train() -> dict:
     data = T.device_data(particles, grippers, actions, mcfg.history)
     idx = windows(np.arange(E), F, 1)[:7]
     w = np.ones(7, np.float32)
-    _, ev1 = T.make_steps(mcfg, tcfg, optax.adam(1e-3))
+    _, ev1 = T.make_steps(M.GNN(mcfg, N), tcfg, optax.adam(1e-3))
     mesh = dist.make_mesh(0)
-    _, ev4 = make_sharded_steps(mcfg, tcfg, optax.adam(1e-3), mesh)
+    _, ev4 = make_sharded_steps(M.GNN(mcfg, N), tcfg, optax.adam(1e-3), mesh)
     l1 = float(ev1(params, data, jnp.asarray(idx), jnp.asarray(w)))
     l4 = float(ev4(dist.replicate(params, mesh), dist.replicate(data, mesh), idx, w))
     return {

@@ -64,7 +64,7 @@ def worker(out_dir):
     from soijax.planning import ShardedController
 
     (particles, grippers, actions, mcfg, tcfg), ctrl, scenes = _problem()
-    r = T.train(particles, grippers, actions, mcfg, tcfg, progress=False)
+    r = T.train(GNN(mcfg, particles.shape[2]), particles, grippers, actions, tcfg, progress=False)
     plan = dist.to_host(ShardedController(ctrl(r.params)).solve_batch(*scenes))
     if jax.process_index() == 0:
         with open(os.path.join(out_dir, "multihost.json"), "w") as f:
@@ -87,10 +87,18 @@ def reference():
     import jax
     import numpy as np
 
+    from soijax.models import GNN
     from soijax.models import training as T
 
     (particles, grippers, actions, mcfg, tcfg), ctrl, scenes = _problem()
-    r = T.train(particles, grippers, actions, mcfg, dataclasses.replace(tcfg, devices=1), progress=False)
+    r = T.train(
+        GNN(mcfg, particles.shape[2]),
+        particles,
+        grippers,
+        actions,
+        dataclasses.replace(tcfg, devices=1),
+        progress=False,
+    )
     plan = jax.device_get(ctrl(r.params).solve_batch(*scenes))
     return {
         "val": [h["val"] for h in r.history],

@@ -16,8 +16,7 @@ import pytest
 
 from soijax import cli
 from soijax.costs import CostConfig
-from soijax.models import ModelConfig
-from soijax.models.checkpoint import save_checkpoint
+from soijax.models import GNN, ModelConfig, save_model
 from soijax.models.gnn import init_params
 from soijax.scene import SceneSpec
 from soijax.sim.objects import preset
@@ -76,8 +75,12 @@ def model(tmp_path_factory):
     p = preset("bag")
     mcfg = ModelConfig(hidden=16, propagation_steps=1)
     scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object="bag")
-    save_checkpoint(
-        path, init_params(mcfg, jax.random.PRNGKey(0), N), mcfg, scene=scene, cost=CostConfig(sinkhorn_iterations=5)
+    save_model(
+        path,
+        GNN(mcfg, N),
+        init_params(mcfg, jax.random.PRNGKey(0), N),
+        scene=scene,
+        cost=CostConfig(sinkhorn_iterations=5),
     )
     return path
 

@@ -20,7 +20,7 @@ import pytest
 from soijax import costs
 from soijax.data import split_episodes, windows
 from soijax.fileio import write_msgpack
-from soijax.models import checkpoint as ckpt_lib
+from soijax.models import files as files_lib
 from soijax.models import gnn as M
 from soijax.scene import LoopParams, SceneSpec
 
@@ -301,9 +301,7 @@ def dataset():
 @pytest.fixture(scope="module")
 def trained(dataset, tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "dyn.msgpack"
-    result = T.train(
-        *dataset, model_config=CFG, config=TCFG, checkpoint=path, progress=False, extra={"note": "t"}, scene=SCENE
-    )
+    result = T.train(M.GNN(CFG, N), *dataset, TCFG, checkpoint=path, progress=False, extra={"note": "t"}, scene=SCENE)
     return result, path
 
 
@@ -378,8 +376,8 @@ def test_train_result_holds_best_epoch_weights(trained, dataset):
 
 def test_train_checkpoint_holds_best_weights_and_fingerprint(trained, dataset):
     result, path = trained
-    ck = ckpt_lib.load_checkpoint(path)
-    assert ck.model_config == CFG
+    ck = files_lib.load_model(path)
+    assert ck.model == M.GNN(CFG, N)
     assert jax.tree.structure(ck.params) == jax.tree.structure(result.params)
     for a, b in zip(jax.tree.leaves(ck.params), jax.tree.leaves(result.params)):
         assert a.dtype == b.dtype
@@ -406,13 +404,13 @@ def json_roundtrip(d):
 def test_train_rejects_bad_datasets(dataset):
     particles, grippers, actions = dataset
     with pytest.raises(ValueError, match="inconsistent"):
-        T.train(particles, grippers, actions[:, :-1], model_config=CFG, config=TCFG, progress=False)
+        T.train(M.GNN(CFG, N), particles, grippers, actions[:, :-1], TCFG, progress=False)
     bad = particles.copy()
     bad[1, 2, 3, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        T.train(bad, grippers, actions, model_config=CFG, config=TCFG, progress=False)
+        T.train(M.GNN(CFG, N), bad, grippers, actions, TCFG, progress=False)
     with pytest.raises(ValueError, match="at least 3 episodes"):
-        T.train(particles[:2], grippers[:2], actions[:2], model_config=CFG, config=TCFG, progress=False)
+        T.train(M.GNN(CFG, N), particles[:2], grippers[:2], actions[:2], TCFG, progress=False)
 
 
 # ---------------------------------------------------------------------------
@@ -513,14 +511,14 @@ def test_checkpoint_roundtrip_bit_exact(params, state, action, tmp_path):
         treedef, [x + 1e-3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, jax.random.split(key, len(leaves)))]
     )
     extra = {"epoch": 3, "val_loss": 0.125, "nested": {"a": [1, 2]}}
-    path = ckpt_lib.save_checkpoint(
-        tmp_path / "sub" / "c.msgpack", noisy, _CKPT_CFG, scene=SCENE, cost=_CKPT_COST, extra=extra
+    path = files_lib.save_model(
+        tmp_path / "sub" / "c.msgpack", M.GNN(_CKPT_CFG, N), noisy, scene=SCENE, cost=_CKPT_COST, extra=extra
     )
     assert path.is_file() and not list(path.parent.glob("*.tmp"))  # no temporary file left, dotted or not
-    ck = ckpt_lib.load_checkpoint(path)
+    ck = files_lib.load_model(path)
     _assert_trees_bit_equal(ck.params, noisy)
-    assert ck.model_config == _CKPT_CFG and ck.model_config != CFG
-    assert isinstance(ck.model_config.action_scale, tuple)
+    assert ck.model.config == _CKPT_CFG and ck.model.config != CFG and ck.model.n_particles == N
+    assert isinstance(ck.model.config.action_scale, tuple)
     assert ck.extra == extra
     assert ck.scene == SCENE and ck.cost == _CKPT_COST
     assert isinstance(ck.scene.bounds, type(SCENE.bounds)) and ck.scene.loop.n_links == 12
@@ -533,23 +531,23 @@ def test_checkpoint_roundtrip_bit_exact(params, state, action, tmp_path):
 
 def test_checkpoint_missing(tmp_path):
     with pytest.raises(FileNotFoundError):
-        ckpt_lib.load_checkpoint(tmp_path / "nope.msgpack")
+        files_lib.load_model(tmp_path / "nope.msgpack")
 
 
 def test_checkpoint_truncated(params, tmp_path):
-    path = ckpt_lib.save_checkpoint(
-        tmp_path / "c.msgpack", params, CFG, scene=SCENE, cost=TCFG.cost, extra={"epoch": 1}
+    path = files_lib.save_model(
+        tmp_path / "c.msgpack", M.GNN(CFG, N), params, scene=SCENE, cost=TCFG.cost, extra={"epoch": 1}
     )
     data = path.read_bytes()
     for cut in (len(data) - 1, len(data) // 2, 40, 1):
         bad = tmp_path / f"cut{cut}.msgpack"
         bad.write_bytes(data[:cut])
         with pytest.raises(ValueError, match="truncated or corrupted"):
-            ckpt_lib.load_checkpoint(bad)
+            files_lib.load_model(bad)
     empty = tmp_path / "empty.msgpack"
     empty.write_bytes(b"")
     with pytest.raises(ValueError):
-        ckpt_lib.load_checkpoint(empty)
+        files_lib.load_model(empty)
 
 
 def test_checkpoint_foreign_msgpack(params, tmp_path):
@@ -563,42 +561,73 @@ def test_checkpoint_foreign_msgpack(params, tmp_path):
         p = tmp_path / f"{name}.msgpack"
         p.write_bytes(blob)
         with pytest.raises(ValueError):
-            ckpt_lib.load_checkpoint(p)
-    # right format tag, wrong version / missing fields / non-finite weights
-    path = ckpt_lib.save_checkpoint(tmp_path / "ok.msgpack", params, CFG, scene=None, cost=TCFG.cost)
-    state = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
-    v9 = dict(state, version=9)
-    (tmp_path / "v9.msgpack").write_bytes(msgpack.packb(v9))
-    with pytest.raises(ValueError, match="version 9 is not supported"):
-        ckpt_lib.load_checkpoint(tmp_path / "v9.msgpack")
-    # version 3 is a baseline's model file (soijax.models.base.save_model): said so, not "unsupported"
-    (tmp_path / "v3.msgpack").write_bytes(msgpack.packb(dict(state, version=3)))
-    with pytest.raises(ValueError, match="baseline's model file"):
-        ckpt_lib.load_checkpoint(tmp_path / "v3.msgpack")
-    for field in ("model_config", "scene", "cost"):
-        damaged = dict(state, payload={k: v for k, v in state["payload"].items() if k != field})
-        (tmp_path / "damaged.msgpack").write_bytes(msgpack.packb(damaged))
-        with pytest.raises(ValueError, match="damaged"):
-            ckpt_lib.load_checkpoint(tmp_path / "damaged.msgpack")
-    bad_cost = dict(state, payload=dict(state["payload"], cost=json.dumps(dict(TCFG.cost.to_dict(), reduction="max"))))
-    (tmp_path / "badcost.msgpack").write_bytes(msgpack.packb(bad_cost))
-    with pytest.raises(ValueError, match="damaged.*reduction"):
-        ckpt_lib.load_checkpoint(tmp_path / "badcost.msgpack")
+            files_lib.load_model(p)
+    # right format tag, wrong version / missing fields / non-finite weights: in the format written
+    # now (4) and in a GNN checkpoint of version 2, which the one reader also reads
+    path = files_lib.save_model(tmp_path / "ok.msgpack", M.GNN(CFG, N), params, scene=None, cost=TCFG.cost)
+    v2 = _write_v2(tmp_path / "ok2.msgpack", params, CFG, scene=None, cost=TCFG.cost)
+    for ok, fields in ((path, ("kind", "model", "scene", "cost")), (v2, ("model_config", "scene", "cost"))):
+        state = msgpack.unpackb(ok.read_bytes(), raw=False, strict_map_key=False)
+        v9 = dict(state, version=9)
+        (tmp_path / "v9.msgpack").write_bytes(msgpack.packb(v9))
+        with pytest.raises(ValueError, match="version 9 is not supported"):
+            files_lib.load_model(tmp_path / "v9.msgpack")
+        for field in fields:
+            damaged = dict(state, payload={k: v for k, v in state["payload"].items() if k != field})
+            (tmp_path / "damaged.msgpack").write_bytes(msgpack.packb(damaged))
+            with pytest.raises(ValueError, match="damaged"):
+                files_lib.load_model(tmp_path / "damaged.msgpack")
+        bad = json.dumps(dict(TCFG.cost.to_dict(), reduction="max"))
+        bad_cost = dict(state, payload=dict(state["payload"], cost=bad))
+        (tmp_path / "badcost.msgpack").write_bytes(msgpack.packb(bad_cost))
+        with pytest.raises(ValueError, match="damaged.*reduction"):
+            files_lib.load_model(tmp_path / "badcost.msgpack")
+    # version 3 (the same payload, written for baselines only before the GNN shared the format) reads
+    (tmp_path / "v3.msgpack").write_bytes(msgpack.packb(dict(state_of(path), version=3)))
+    _assert_trees_bit_equal(files_lib.load_model(tmp_path / "v3.msgpack").params, params)
     nan_params = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), params)
-    ckpt_lib.save_checkpoint(tmp_path / "nan.msgpack", nan_params, CFG, scene=None, cost=TCFG.cost)
-    with pytest.raises(ValueError, match="not finite"):
-        ckpt_lib.load_checkpoint(tmp_path / "nan.msgpack")
+    files_lib.save_model(tmp_path / "nan.msgpack", M.GNN(CFG, N), nan_params, scene=None, cost=TCFG.cost)
+    _write_v2(tmp_path / "nan2.msgpack", nan_params, CFG, scene=None, cost=TCFG.cost)
+    for name in ("nan.msgpack", "nan2.msgpack"):
+        with pytest.raises(ValueError, match="not finite"):
+            files_lib.load_model(tmp_path / name)
+
+
+def state_of(path):
+    return msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
+
+
+def _write_v2(path, params, config, *, scene, cost, extra=None):
+    """A GNN checkpoint as soijax wrote it before every kind shared one format (version 2)."""
+    payload = {
+        "model_config": json.dumps(dataclasses.asdict(config)),
+        "scene": json.dumps(None if scene is None else scene.to_dict()),
+        "cost": json.dumps(cost.to_dict()),
+        "extra": json.dumps(extra or {}),
+        "params": jax.tree.map(np.asarray, params),
+    }
+    return write_msgpack(path, "soijax-checkpoint", 2, payload)
+
+
+def test_version_2_checkpoint_reads_as_the_gnn_bit_exactly(params, tmp_path):
+    path = _write_v2(tmp_path / "v2.msgpack", params, _CKPT_CFG, scene=SCENE, cost=_CKPT_COST, extra={"epoch": 3})
+    ck = files_lib.load_model(path)
+    _assert_trees_bit_equal(ck.params, params)
+    assert ck.model == M.GNN(_CKPT_CFG, SCENE.n_particles)  # the particle count from the scene
+    assert ck.scene == SCENE and ck.cost == _CKPT_COST and ck.extra == {"epoch": 3}
+    sceneless = files_lib.load_model(_write_v2(tmp_path / "s.msgpack", params, CFG, scene=None, cost=_CKPT_COST))
+    assert sceneless.scene is None and sceneless.model == M.GNN(CFG, 128)
 
 
 def test_checkpoint_cost_recorded_before_chamfer_reads_as_squared(params, tmp_path):
     # checkpoints written before CostConfig.chamfer existed were trained with the squared Chamfer
-    path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, scene=None, cost=TCFG.cost)
-    assert ckpt_lib.load_checkpoint(path).cost == TCFG.cost and TCFG.cost.chamfer == "euclidean"
+    path = files_lib.save_model(tmp_path / "c.msgpack", M.GNN(CFG, N), params, scene=None, cost=TCFG.cost)
+    assert files_lib.load_model(path).cost == TCFG.cost and TCFG.cost.chamfer == "euclidean"
     state = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
     old_cost = {k: v for k, v in TCFG.cost.to_dict().items() if k != "chamfer"}
     old = dict(state, payload=dict(state["payload"], cost=json.dumps(old_cost)))
     (tmp_path / "old.msgpack").write_bytes(msgpack.packb(old))
-    assert ckpt_lib.load_checkpoint(tmp_path / "old.msgpack").cost == dataclasses.replace(TCFG.cost, chamfer="squared")
+    assert files_lib.load_model(tmp_path / "old.msgpack").cost == dataclasses.replace(TCFG.cost, chamfer="squared")
 
 
 def test_train_config_cost_is_the_planners():
@@ -607,8 +636,8 @@ def test_train_config_cost_is_the_planners():
 
 
 def test_checkpoint_without_a_scene_round_trips_as_none(params, tmp_path):
-    path = ckpt_lib.save_checkpoint(tmp_path / "c.msgpack", params, CFG, scene=None, cost=TCFG.cost)
-    ck = ckpt_lib.load_checkpoint(path)
+    path = files_lib.save_model(tmp_path / "c.msgpack", M.GNN(CFG, N), params, scene=None, cost=TCFG.cost)
+    ck = files_lib.load_model(path)
     assert ck.scene is None and ck.cost == TCFG.cost
 
 
@@ -626,7 +655,7 @@ def test_version_1_checkpoint_is_refused_with_what_to_do(params, tmp_path):
 
     path.write_bytes(serialization.msgpack_serialize(v1))
     with pytest.raises(ValueError) as err:
-        ckpt_lib.load_checkpoint(path)
+        files_lib.load_model(path)
     msg = str(err.value)
     assert str(path) in msg and "version-1 soijax checkpoint" in msg  # what it is
     assert "scene" in msg and "cost" in msg and "not read" in msg  # why it is not read
@@ -636,7 +665,7 @@ def test_version_1_checkpoint_is_refused_with_what_to_do(params, tmp_path):
 def test_checkpoint_of_another_kind_names_both(params, tmp_path):
     path = write_msgpack(tmp_path / "state.msgpack", "soijax-train-state", 2, {"epoch": 0})
     with pytest.raises(ValueError, match="not a checkpoint.*'soijax-train-state'"):
-        ckpt_lib.load_checkpoint(path)
+        files_lib.load_model(path)
 
 
 def test_bfloat16_products_stay_close_to_float32(params, state, action):

@@ -36,9 +36,8 @@ from soijax.costs import CostConfig
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.data.writer import dataset_bytes
 from soijax.fileio import OutputError, check_writable
-from soijax.models import ModelConfig, TrainConfig, load_checkpoint, train, training
+from soijax.models import GNN, ModelConfig, TrainConfig, load_model, save_model, train, training
 from soijax.models import gnn as model_lib
-from soijax.models.checkpoint import save_checkpoint
 from soijax.models.training import read_resume, resume_path
 from soijax.perception import PerceptionError
 from soijax.perception.observe import ObservationCheck, ObservationGuard, check_observation
@@ -231,10 +230,10 @@ def test_full_disk_is_refused_before_the_work(tmp_path, monkeypatch):
     free["bytes"] = 1 << 20
     with pytest.raises(OutputError, match="checkpoint"):
         train(
+            GNN(MODEL, N),
             ds["particles"],
             ds["grippers"],
             ds["actions"],
-            MODEL,
             TRAIN,
             checkpoint=tmp_path / "m.msgpack",
             progress=False,
@@ -300,10 +299,10 @@ N_CHUNKS = -(-DATA.n_episodes // DATA.batch_size)
 def _model(path: Path) -> Path:
     p = preset("bag")
     params = model_lib.init_params(MODEL, jax.random.PRNGKey(0), N)
-    save_checkpoint(
+    save_model(
         path,
+        GNN(MODEL, N),
         params,
-        MODEL,
         scene=SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N, object="bag"),
         cost=COST,
     )
@@ -465,9 +464,9 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
     state = resume_path(out)
     ds = load_dataset(ref_dir)
     result = train(
-        *ds.action_frames(), MODEL, TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False, scene=ds.scene
+        GNN(MODEL, N), *ds.action_frames(), TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False, scene=ds.scene
     )
-    ref = load_checkpoint(tmp_path / "ref.msgpack")
+    ref = load_model(tmp_path / "ref.msgpack")
     point, n = killer.result()
     writes, best = [], np.inf  # the run's atomic writes in order: "checkpoint" when better, then the epoch's state
     for h in result.history:
@@ -488,7 +487,7 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
     )
     saved = read_resume(state)  # the kill left a readable state and a readable checkpoint
     assert k == saved["epoch"] + 1, (point, n, writes)
-    load_checkpoint(out)
+    load_model(out)
     torn = [] if point == "train.epoch" else ["." + (out.name if writes[n - 1] == "checkpoint" else state.name)]
     assert [t.rsplit(".", 2)[0] for t in _temps(out.parent)] == torn, (point, n, writes)
     history_before = json.loads(saved["history"])
@@ -503,7 +502,7 @@ def test_train_killed_at_a_random_point_resumes_to_the_same_weights(kills, tmp_p
     tr = splits.split_episodes(DATA.n_episodes, TRAIN.split, TRAIN.seed)[0]
     per_epoch = len(splits.windows(tr, DATA.n_frames, TRAIN.rollout_steps)) // TRAIN.batch_size
     assert len(steps) == (TRAIN.epochs - saved["epoch"] - 1) * per_epoch
-    got = load_checkpoint(out)
+    got = load_model(out)
     assert got.extra["epoch"] == ref.extra["epoch"] == result.best_epoch
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(ref.params)):  # bit for bit
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

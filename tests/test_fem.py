@@ -14,8 +14,7 @@ from soijax import constraints as cons
 from soijax import costs
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.models import FitConfig, fem
-from soijax.models.base import KINDS, PlanningModel, kind_class, load_model, save_model
+from soijax.models import FITTING, KINDS, PlanningModel, fem, kind_class, load_model, rod, save_model
 from soijax.models.fem import ElasticRod, FEMConfig, fit_dataset
 from soijax.models.gnn import DynState
 from soijax.planning import PlannerConfig, plan
@@ -28,7 +27,7 @@ MODEL = ElasticRod(CONFIG, N)
 PARAMS = MODEL.init_params(jax.random.PRNGKey(0))
 NO_GRAVITY = dict(PARAMS, log_weight=jnp.asarray(-40.0))  # a weight of 4e-18 N
 COST = CostConfig(sinkhorn_iterations=10)
-FIT = FitConfig(epochs=3, batch_size=4, learning_rate=0.2, eval_batch=8, cost=COST)
+FIT = dataclasses.replace(FITTING, epochs=3, batch_size=4, learning_rate=0.2, eval_batch=8, cost=COST)
 # a loop ten times too heavy for its stiffness: what the fit must correct
 MISFIT = dataclasses.replace(CONFIG, weight=10 * CONFIG.weight)
 ASSETS = Path(__file__).resolve().parents[1] / "soijax" / "assets" / "models"
@@ -42,7 +41,7 @@ predict = jax.jit(fem.predict)
 @jax.jit
 def energy(nodes, frames, rest):
     """Elastic energy (no pre-stress) of a rod against rest strains ``rest``."""
-    return fem.elastic_energy(fem.rigidities(PARAMS), nodes, frames, rest)
+    return rod.elastic_energy(rod.rigidities(PARAMS), nodes, frames, rest)
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +68,7 @@ def rest(obs):
 
 def test_is_a_planning_model_and_validates():
     assert isinstance(MODEL, PlanningModel) and MODEL.kind == "fem" and MODEL.history == 1
-    assert kind_class("fem") is ElasticRod and KINDS["fem"] == "soijax.models.fem:ElasticRod"
+    assert kind_class("fem") is ElasticRod and KINDS["fem"] is ElasticRod
     with pytest.raises(ValueError, match="FEMConfig.newton_steps"):
         FEMConfig(newton_steps=0)
     with pytest.raises(ValueError, match="FEMConfig.bend_rigidity"):
@@ -91,13 +90,13 @@ def test_strains_of_a_regular_polygon_and_a_twist_are_closed_form():
     m = 12
     phi = 2 * np.pi * np.arange(m) / m
     nodes = jnp.asarray(np.stack([0.2 * np.cos(phi), 0.2 * np.sin(phi), np.full(m, 0.5)], 1), jnp.float32)
-    frames = jnp.cross(jnp.asarray([0.0, 0.0, 1.0]), fem.tangents(nodes))
-    raw = fem.strains(fem.stencils(nodes, frames))
+    frames = jnp.cross(jnp.asarray([0.0, 0.0, 1.0]), rod.tangents(nodes))
+    raw = rod.strains(rod.stencils(nodes, frames))
     np.testing.assert_allclose(raw[:, 0], 2 * 0.2 * np.sin(np.pi / m), rtol=1e-6)
     np.testing.assert_allclose(raw[:, 1], 2 * np.tan(np.pi / m), rtol=1e-5)
     np.testing.assert_allclose(raw[:, 2:], 0.0, atol=1e-6)
     col = lambda *v: jnp.asarray(v, jnp.float32)  # noqa: E731
-    s = fem.stencil_strains(
+    s = rod.stencil_strains(
         col(0.0, 0, 0), col(0.1, 0, 0), col(0.2, 0, 0), col(0.0, 1, 0), col(0.0, np.cos(0.3), np.sin(0.3))
     )
     np.testing.assert_allclose(s, [0.1, 0.0, 0.0, 0.3], atol=1e-6)
@@ -109,13 +108,13 @@ def test_closed_form_jacobian_matches_finite_differences(rest):
     with jax.enable_x64(True):
         rng = np.random.default_rng(4)
         nodes = jnp.asarray(rest.nodes, jnp.float64) + 0.003 * jnp.asarray(rng.normal(size=rest.nodes.shape))
-        frames = fem.carry_frames(
-            jnp.asarray(fem.tangents(rest.nodes), jnp.float64),
-            fem.tangents(nodes),
+        frames = rod.carry_frames(
+            jnp.asarray(rod.tangents(rest.nodes), jnp.float64),
+            rod.tangents(nodes),
             jnp.asarray(rest.frames, jnp.float64),
         )
-        st = fem.stencils(nodes, frames)
-        jac = np.asarray(jax.jit(fem.stencil_jacobian)(st))
+        st = rod.stencils(nodes, frames)
+        jac = np.asarray(jax.jit(rod.stencil_jacobian)(st))
         h = 1e-6
         unit = lambda v: v / jnp.linalg.norm(v, axis=0)  # noqa: E731
         turn = lambda d, t, a: jnp.cos(a) * d + jnp.sin(a) * jnp.cross(t, d, axis=0)  # noqa: E731
@@ -126,9 +125,9 @@ def test_closed_form_jacobian_matches_finite_differences(rest):
                 dx = direction[:9].reshape(3, 3)[:, :, None]
                 xp, xc, xn = st.xp + dx[0], st.xc + dx[1], st.xn + dx[2]
                 t0, t1, u0, u1 = unit(st.xc - st.xp), unit(st.xn - st.xc), unit(xc - xp), unit(xn - xc)
-                d0 = fem.transport(t0, u0, turn(st.d0, t0, direction[9]))
-                d1 = fem.transport(t1, u1, turn(st.d1, t1, direction[10]))
-                return fem.stencil_strains(xp, xc, xn, d0, d1).T
+                d0 = rod.transport(t0, u0, turn(st.d0, t0, direction[9]))
+                d1 = rod.transport(t1, u1, turn(st.d1, t1, direction[10]))
+                return rod.stencil_strains(xp, xc, xn, d0, d1).T
 
             return (strains_at(direction) - strains_at(-direction)) / (2 * h)
 

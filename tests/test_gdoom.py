@@ -12,8 +12,7 @@ from soijax import constraints as cons
 from soijax import costs
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.models import FitConfig
-from soijax.models.base import PlanningModel, load_model
+from soijax.models import FITTING, PlanningModel, load_model
 from soijax.models.gdoom import GDOOMConfig, KeypointGraph, KeypointState, fit_dataset
 from soijax.models.gnn import DynState
 from soijax.planning import PlannerConfig, plan
@@ -22,7 +21,7 @@ from soijax.sim.objects import preset
 N = 16
 CONFIG = GDOOMConfig(keypoints=8, hidden=16, message_steps=2, history=2)
 COST = CostConfig(sinkhorn_iterations=5)
-FIT = FitConfig(epochs=4, batch_size=4, learning_rate=1e-2, eval_batch=8, cost=COST)
+FIT = dataclasses.replace(FITTING, epochs=4, batch_size=4, learning_rate=1e-2, eval_batch=8, cost=COST)
 
 
 @pytest.fixture(scope="module")

@@ -12,12 +12,23 @@ import numpy as np
 import pytest
 
 from soijax import constraints as cons
+from soijax.control import Controller, run_closed_loop
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
-from soijax.models import FitConfig, ModelConfig, fit, ring_nodes, ring_particles
-from soijax.models.base import GNN, PlanningModel, load_model, save_model
+from soijax.models import (
+    FITTING,
+    GNN,
+    ModelConfig,
+    PlanningModel,
+    TrainConfig,
+    load_model,
+    ring_nodes,
+    ring_particles,
+    save_model,
+    train,
+)
 from soijax.models.gnn import DynState, apply_action, init_params
-from soijax.planning import Controller, PlannerConfig, run_closed_loop
+from soijax.planning import PlannerConfig
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset
 
@@ -68,17 +79,33 @@ def test_models_satisfy_the_protocol():
 
 def test_fit_beats_the_initial_parameters_on_held_out_episodes(dataset):
     p, g, a = dataset.action_frames()
-    res = fit(Follow(), p, g, a, FitConfig(epochs=6, batch_size=4, learning_rate=0.2, cost=COST), progress=False)
+    fit = dataclasses.replace(FITTING, epochs=6, batch_size=4, learning_rate=0.2, cost=COST)
+    res = train(Follow(), p, g, a, fit, progress=False)
     assert res.test < res.initial["test"]
     assert res.best_epoch >= 1 and float(res.params["gain"]) > 0.2  # the loop does follow its grippers
     assert len(res.history) == 6 and all(np.isfinite(h["val"]) for h in res.history)
 
 
 def test_fit_config_validates():
-    with pytest.raises(ValueError, match="FitConfig.epochs"):
-        FitConfig(epochs=0)
-    with pytest.raises(ValueError, match="FitConfig.learning_rate"):
-        FitConfig(learning_rate=0.0)
+    with pytest.raises(ValueError, match="TrainConfig.epochs"):
+        dataclasses.replace(FITTING, epochs=0)
+    with pytest.raises(ValueError, match="TrainConfig.learning_rate"):
+        dataclasses.replace(FITTING, learning_rate=0.0)
+    with pytest.raises(ValueError, match="TrainConfig.nonfinite"):
+        TrainConfig(nonfinite="ignore")
+    with pytest.raises(ValueError, match="TrainConfig.eval_windows"):
+        TrainConfig(eval_windows=-1)
+
+
+def test_each_kind_has_its_training_defaults():
+    from soijax.models import KINDS, gdoom, msm
+
+    assert tuple(KINDS) == ("gnn", "msm", "fem", "gdoom")
+    assert TrainConfig.for_kind("gnn") == TrainConfig() and not TrainConfig().keep_initial
+    assert TrainConfig.for_kind("msm") == msm.FIT and msm.FIT.keep_initial and msm.FIT.nonfinite == "skip"
+    assert TrainConfig.for_kind("gdoom", epochs=2) == dataclasses.replace(gdoom.FIT, epochs=2)
+    with pytest.raises(ValueError, match="unknown model kind 'vs'; known: gnn, msm, fem, gdoom"):
+        TrainConfig.for_kind("vs")
 
 
 def test_controller_plans_any_model_in_the_closed_loop():

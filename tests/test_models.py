@@ -7,8 +7,7 @@ from pathlib import Path
 import pytest
 
 from soijax.costs import CostConfig
-from soijax.models import ModelConfig, TrainConfig
-from soijax.models.checkpoint import load_checkpoint
+from soijax.models import GNN, ModelConfig, TrainConfig, load_model
 from soijax.sim.objects import PRESETS
 from soijax.tasks.evaluation import MODELS, check_scene, default_model
 from soijax.tasks.servoing import DEMO_CHECKPOINT
@@ -47,13 +46,11 @@ def _losses(extra: dict):
 def test_shipped_baseline_is_fitted_on_its_objects_dataset(obj, kind):
     """Each baseline is shipped for each object, of its kind, on that object's scene, fitted on
     the dataset the object's GNN learned from, and better on held-out episodes than unfitted."""
-    from soijax.models.base import load_model
-
     path = default_model(obj, kind=kind)
     fitted = load_model(path)
     assert fitted.model.kind == kind
     check_scene(fitted, obj, path)
-    gnn = load_checkpoint(default_model(obj, "small"))
+    gnn = load_model(default_model(obj, "small"))
     assert fitted.extra["dataset_fingerprint"] == gnn.extra["dataset_fingerprint"]
     initial, test = _losses(fitted.extra)
     assert test < initial, f"{path}: held-out loss {test} not below the unfitted {initial}"
@@ -71,11 +68,11 @@ def test_every_object_has_its_small_model_and_the_demo_uses_the_bags():
 def test_shipped_model_is_what_its_recipe_makes(path):
     obj, size = path.stem.rsplit("-", 1)
     sizes, gen = _recipe_args()
-    ck = load_checkpoint(path)
+    ck = load_model(path)
     check_scene(ck, obj, path)  # the object's own scene and bounds
     assert ck.scene.object == obj and ck.scene.n_particles == 64
     want_m = ModelConfig(hidden=int(sizes[size].get("--model.hidden", ModelConfig().hidden)))
-    assert ck.model_config == want_m, "the model configuration the recipe gives"
+    assert ck.model == GNN(want_m, 64), "the model configuration the recipe gives"
     t = ck.extra["train_config"]
     want_t = TrainConfig(epochs=int(sizes[size].get("--train.epochs", TrainConfig().epochs)))
     assert t["epochs"] == want_t.epochs and t["batch_size"] == want_t.batch_size
@@ -96,7 +93,7 @@ def test_shipped_model_is_what_its_recipe_makes(path):
 
 
 def test_a_model_is_refused_on_another_object():
-    ck = load_checkpoint(DEMO_CHECKPOINT)
+    ck = load_model(DEMO_CHECKPOINT)
     with pytest.raises(ValueError, match="trained on bag .* not on the collar"):
         check_scene(ck, "collar", DEMO_CHECKPOINT)
     with pytest.raises(ValueError, match="records no scene"):

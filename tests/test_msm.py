@@ -10,8 +10,7 @@ import pytest
 from soijax import constraints as cons
 from soijax.costs import CostConfig, hybrid
 from soijax.data import GenerateConfig, generate, load_dataset
-from soijax.models import FitConfig, fit
-from soijax.models.base import load_model, save_model
+from soijax.models import FITTING, load_model, save_model, train
 from soijax.models.gnn import DynState
 from soijax.models.msm import Coefficients, MassSpring, MSMConfig, integrate, spring_accelerations, spring_energy
 from soijax.planning import PlannerConfig, plan
@@ -155,14 +154,15 @@ def test_gradients_match_finite_differences(frames):
 
 @pytest.fixture(scope="module")
 def fitted(frames):
-    config = FitConfig(
+    config = dataclasses.replace(
+        FITTING,
         epochs=3,
         batch_size=4,
         eval_batch=8,
         learning_rate=0.1,
         cost=dataclasses.replace(CostConfig(), sinkhorn_iterations=10),
     )
-    return fit(MODEL, *frames, config, progress=False)
+    return train(MODEL, *frames, config, progress=False)
 
 
 def test_fitted_model_beats_its_initial_parameters_on_held_out_data(fitted):

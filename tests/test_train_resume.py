@@ -18,8 +18,9 @@ import pytest
 
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.fileio import write_msgpack
-from soijax.models import ModelConfig, TrainConfig, load_checkpoint, train
-from soijax.models.training import TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, read_resume, resume_path
+from soijax.models import FITTING, GNN, ModelConfig, TrainConfig, load_model, train
+from soijax.models.msm import MassSpring, MSMConfig
+from soijax.models.resume import TRAIN_STATE_FORMAT, TRAIN_STATE_VERSION, read_resume, resume_path
 
 DATA = GenerateConfig(n_episodes=6, actions_per_episode=4, batch_size=6, backend="mujoco", n_particles=16, seed=5)
 MODEL = ModelConfig(hidden=16, propagation_steps=1)
@@ -38,11 +39,12 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from soijax.config import from_dict
 from soijax.data import load_dataset
-from soijax.models import ModelConfig, TrainConfig, train
+from soijax.models import GNN, ModelConfig, TrainConfig, train
 
 data, out, model, config = sys.argv[1:5]
 ds = load_dataset(data)
-train(*ds.action_frames(), from_dict(ModelConfig, json.loads(model)), from_dict(TrainConfig, json.loads(config)),
+model = GNN(from_dict(ModelConfig, json.loads(model)), 16)
+train(model, *ds.action_frames(), from_dict(TrainConfig, json.loads(config)),
       checkpoint=out, progress=False, scene=ds.scene)
 '''
 
@@ -81,12 +83,14 @@ def test_killed_training_resumes_to_the_uninterrupted_result(dataset_dir, tmp_pa
 
     assert _run(dataset_dir, out, tmp_path).wait(timeout=300) == 0, (tmp_path / "stderr.log").read_text()
     assert read_resume(state)["complete"]  # a completed run's state is kept, marked complete
-    resumed = load_checkpoint(out)
+    resumed = load_model(out)
     assert [h["epoch"] for h in resumed.extra["history"]][0] == 0  # one history across the two processes
 
     ds = load_dataset(str(dataset_dir))
     assert resumed.scene == ds.scene and resumed.cost == TRAIN.cost
-    ref = train(*ds.action_frames(), MODEL, TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False)
+    ref = train(
+        GNN(MODEL, DATA.n_particles), *ds.action_frames(), TRAIN, checkpoint=tmp_path / "ref.msgpack", progress=False
+    )
     assert resumed.extra["epoch"] == ref.best_epoch
     for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(ref.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -103,7 +107,7 @@ def test_resume_refuses_another_configuration(dataset_dir, tmp_path):
     ds = load_dataset(str(dataset_dir))
     other = dataclasses.replace(TRAIN, learning_rate=1e-3)
     with pytest.raises(ValueError, match="another run"):
-        train(*ds.action_frames(), MODEL, other, checkpoint=out, progress=False)
+        train(GNN(MODEL, DATA.n_particles), *ds.action_frames(), other, checkpoint=out, progress=False)
 
 
 def test_on_epoch_sees_every_epoch_after_its_state_is_saved(dataset_dir, tmp_path):
@@ -116,8 +120,8 @@ def test_on_epoch_sees_every_epoch_after_its_state_is_saved(dataset_dir, tmp_pat
         entry["val"] = None  # the callback's copy: the run's history is not touched
 
     result = train(
+        GNN(MODEL, DATA.n_particles),
         *ds.action_frames(),
-        MODEL,
         dataclasses.replace(TRAIN, epochs=2),
         checkpoint=out,
         progress=False,
@@ -132,7 +136,7 @@ def test_damaged_training_state_is_refused_with_what_to_do(dataset_dir, tmp_path
     out = tmp_path / "m.msgpack"
     resume_path(out).write_bytes(b"\x85\xa6format")  # truncated
     with pytest.raises(ValueError, match="not a readable training state.*delete it to start over"):
-        train(*ds.action_frames(), MODEL, TRAIN, checkpoint=out, progress=False)
+        train(GNN(MODEL, DATA.n_particles), *ds.action_frames(), TRAIN, checkpoint=out, progress=False)
 
 
 class _Stop(Exception):
@@ -150,7 +154,7 @@ def test_a_state_recorded_before_cost_chamfer_resumes_as_the_squared_chamfer(dat
         raise _Stop
 
     with pytest.raises(_Stop):  # killed after epoch 0, its state on disk
-        train(*ds.action_frames(), MODEL, squared, checkpoint=out, progress=False, on_epoch=stop)
+        train(GNN(MODEL, DATA.n_particles), *ds.action_frames(), squared, checkpoint=out, progress=False, on_epoch=stop)
     state = read_resume(resume_path(out))
     key = json.loads(state["key"])
     assert key["train"]["cost"].pop("chamfer") == "squared"
@@ -158,15 +162,38 @@ def test_a_state_recorded_before_cost_chamfer_resumes_as_the_squared_chamfer(dat
 
     euclidean = dataclasses.replace(squared, cost=dataclasses.replace(squared.cost, chamfer="euclidean"))
     with pytest.raises(ValueError, match="another run"):
-        train(*ds.action_frames(), MODEL, euclidean, checkpoint=out, progress=False)
+        train(GNN(MODEL, DATA.n_particles), *ds.action_frames(), euclidean, checkpoint=out, progress=False)
     seen = []
     result = train(
+        GNN(MODEL, DATA.n_particles),
         *ds.action_frames(),
-        MODEL,
         squared,
         checkpoint=out,
         progress=False,
         on_epoch=lambda epoch, entry: seen.append(epoch),
     )
     assert seen == [1] and [h["epoch"] for h in result.history] == [0, 1]  # resumed, not started over
-    assert load_checkpoint(out).cost == squared.cost
+    assert load_model(out).cost == squared.cost
+
+
+def test_a_fitted_baseline_resumes_to_the_uninterrupted_result(dataset_dir, tmp_path):
+    # one trainer for every kind: a mass-spring fit stopped after its first epoch goes on from it
+    ds = load_dataset(str(dataset_dir))
+    model = MassSpring(MSMConfig(), DATA.n_particles)
+    fit = dataclasses.replace(FITTING, epochs=3, batch_size=4, eval_batch=8, cost=TRAIN.cost)
+    out = tmp_path / "msm.msgpack"
+
+    def stop(epoch, entry):
+        raise _Stop
+
+    with pytest.raises(_Stop):
+        train(model, *ds.action_frames(), fit, checkpoint=out, progress=False, on_epoch=stop)
+    assert read_resume(resume_path(out))["epoch"] == 1  # the first epoch is 1: epoch 0 is the initial guess
+    seen = []
+    got = train(model, *ds.action_frames(), fit, checkpoint=out, progress=False, on_epoch=lambda e, h: seen.append(e))
+    ref = train(model, *ds.action_frames(), fit, progress=False)
+    assert seen == [2, 3] and [h["epoch"] for h in got.history] == [1, 2, 3]
+    assert got.best_epoch == ref.best_epoch and got.test == ref.test
+    for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(ref.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert load_model(out).model == model

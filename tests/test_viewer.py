@@ -24,8 +24,7 @@ from soijax import viewer as V
 from soijax.constraints import Bounds
 from soijax.costs import CostConfig
 from soijax.fileio import UnsupportedVersion
-from soijax.models import ModelConfig
-from soijax.models.checkpoint import save_checkpoint
+from soijax.models import GNN, ModelConfig, save_model
 from soijax.models.gnn import init_params
 from soijax.planning import PlannerConfig
 from soijax.scene import SceneSpec
@@ -521,7 +520,9 @@ def tiny_model(tmp_path_factory):
     # one jitted init (op by op, flax's init is hundreds of small uncached compiles)
     params = jax.jit(lambda key: init_params(mcfg, key, N_MODEL))(jax.random.PRNGKey(0))
     scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=N_MODEL, object="bag")
-    return save_checkpoint(tmp_path_factory.mktemp("viewer") / "bag.msgpack", params, mcfg, scene=scene, cost=COST)
+    return save_model(
+        tmp_path_factory.mktemp("viewer") / "bag.msgpack", GNN(mcfg, N_MODEL), params, scene=scene, cost=COST
+    )
 
 
 def _plan_cost_of_rollout(plan: np.ndarray, target: np.ndarray) -> float:

@@ -1,14 +1,13 @@
 """Dynamics models the planner plans with: the learned particle GNN and the paper's baselines.
 
-Every kind implements :class:`~soijax.models.base.PlanningModel` and is named in one
-registry, :data:`~soijax.models.base.KINDS`: :mod:`.gnn` (the learned particle-graph
-network), :mod:`.msm` (mass-spring), :mod:`.fem` (discrete elastic rod finite elements),
-:mod:`.gdoom` (graph dynamics on keypoints). :mod:`.ring` orders a loop's unordered
-particles into a ring, which the physics models and the keypoints start from.
+Every kind implements :class:`~soijax.models.base.PlanningModel`, is named once in
+:data:`~soijax.models.registry.KINDS` (:mod:`.gnn`, :mod:`.msm`, :mod:`.fem`,
+:mod:`.gdoom`), is written and read in one file format (:mod:`.files`) and trained by one
+trainer (:mod:`.training`). :mod:`.ring` orders a loop's particles into a ring, which the
+physics models and the keypoints start from.
 """
 
-from soijax.models.base import KINDS, FittedModel, PlanningModel, kind_class, load_model, save_model
-from soijax.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from soijax.models.base import PlanningModel
 from soijax.models.evaluation import (
     Summary,
     WindowOptions,
@@ -17,8 +16,9 @@ from soijax.models.evaluation import (
     metrics_table,
     sample_test_windows,
 )
-from soijax.models.fitting import FitConfig, FitResult, fit, window_loss
+from soijax.models.files import FittedModel, load_model, save_model
 from soijax.models.gnn import (
+    GNN,
     DynState,
     ModelConfig,
     ParticleGNN,
@@ -30,15 +30,16 @@ from soijax.models.gnn import (
     rollout,
     step,
 )
+from soijax.models.loss import window_loss
+from soijax.models.registry import KINDS, kind_class
 from soijax.models.ring import handle_nodes, plane_frame, ring_angles, ring_nodes, ring_order, ring_particles
-from soijax.models.training import TrainConfig, TrainResult, loss_curve_png, train
+from soijax.models.training import FITTING, TrainConfig, TrainResult, loss_curve_png, train, train_dataset
 
 __all__ = [
+    "FITTING",
+    "GNN",
     "KINDS",
-    "Checkpoint",
     "DynState",
-    "FitConfig",
-    "FitResult",
     "FittedModel",
     "ModelConfig",
     "ParticleGNN",
@@ -50,12 +51,10 @@ __all__ = [
     "apply_action",
     "evaluate_model",
     "features",
-    "fit",
     "handle_nodes",
     "init_params",
     "initial_state",
     "kind_class",
-    "load_checkpoint",
     "load_model",
     "loss_curve_png",
     "metrics_cm",
@@ -68,9 +67,9 @@ __all__ = [
     "ring_particles",
     "rollout",
     "sample_test_windows",
-    "save_checkpoint",
     "save_model",
     "step",
     "train",
+    "train_dataset",
     "window_loss",
 ]

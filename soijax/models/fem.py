@@ -1,98 +1,39 @@
 """Finite-element baseline: the loop as a closed discrete elastic rod, solved quasi-statically.
 
-The paper's finite-element baseline (after Zhang et al., 2017) models the deformable
-object as elements built from the observed shape and predicts its response to the
-grippers' motion by minimising elastic energy. For a loop, the natural elements are
-those of a *discrete elastic rod* (Bergou et al., 2008): ``m`` ring nodes joined by
-``m`` edges, each edge carrying a material frame, with three strains that an isotropic
-rod resists:
+The paper's finite-element baseline (after Zhang et al., 2017) predicts the object's
+response to the grippers by minimising elastic energy over elements built from the
+observed shape. For a loop those are a *discrete elastic rod*'s (:mod:`.rod`): a thin band
+whose length hardly changes and whose shape is set by bending, and which a gripper's weld
+can twist; a mass-spring net (:mod:`.msm`) sees only distances. Degrees of freedom: node
+positions (m, 3) and each edge's material-frame turn about its tangent (m,); between steps
+each frame follows its edge by parallel transport, so none is rebuilt and none jumps.
 
-- **stretch** of each edge, ``l - l̄`` (rigidity ``EA``, energy ``EA/(2 l̄) (l - l̄)²``);
-- **bending** at each node, the material curvature ``κ = (κb·m₂, -κb·m₁)``: the discrete
-  curvature binormal ``κb = 2 t₀×t₁ / (1 + t₀·t₁)`` of the two edges meeting there,
-  expressed in their averaged material frames (rigidity ``EI``, energy
-  ``EI/(2 ℓ̄) |κ - κ̄|²``, ``ℓ̄`` the node's Voronoi length);
-- **twist** at each node, the signed angle about the edge's tangent between one edge's
-  material frame parallel-transported onto the next edge and that edge's own (rigidity
-  ``GJ``, energy ``GJ/(2 ℓ̄) (τ - τ̄)²``).
+Rest state: the observed ring nodes (:func:`~soijax.models.ring.ring_nodes`), frames from
+the loop's best-fit plane. The observed loop hangs in equilibrium under its weight, so the
+rest strains are *pre-stressed* ("sag-free"): with scaled strains ``e(q)`` and gravity's
+gradient ``g`` the energy is ``½|e(q) - r₀|² + g·q``, ``r₀ = J (JᵀJ)⁻¹ g`` the least-energy
+pre-strain that balances the weight; the weight then shapes the response (pulling the
+grippers apart lifts the loop, closing them lets it drop).
 
-Why a rod and not beam elements or a mass-spring net: the loop is a thin band whose
-length hardly changes and whose shape is set by bending; a rod element measures bending
-as curvature in the material frame, so a curved rest shape (every observed loop is
-curved) bent out of its plane costs energy, while a mass-spring net (the other
-physics baseline, :mod:`soijax.models.msm`) only sees distances and has no notion of
-twist. The clamp is where twist enters: each gripper holds its handle by a weld, which
-imposes the handle edges' position, tangent *and* material frame; turning a gripper
-(its yaw) while the loop hangs out of the horizontal twists the free spans. Co-rotational
-beam elements would carry the same physics with a rotation per node; a rod's material
-frame needs one scalar per edge (its turn about the tangent), because the frame's other
-two degrees of freedom follow the tangent (parallel transport).
+Step: the grippers move by the action; the held nodes (each gripper's handle node and
+``clamp_neighbors`` neighbours a side) move rigidly with it; the free nodes start from a
+blend of the two grippers' rigid motions (a common rigid motion is exact), then
+``newton_steps`` Gauss-Newton iterations (plus the geometric stiffness of edges in
+tension, Jacobi-scaled, Cholesky, step length the best of 1, ½, ¼ by energy) minimise the
+total energy over the free degrees of freedom; a fixed count, so it jits and vmaps.
+``load_steps > 1`` applies the motion in increments. The datasets' frames are taken once
+an action has settled, so a quasi-static state from a frame is complete.
 
-Degrees of freedom: node positions (m, 3) and, per edge, the turn of its material frame
-about its tangent (m,): 4m, 128 for the default 32 nodes. The state carries each edge's
-material vector; in a step each frame turns by its solved angle and follows its edge by
-parallel transport (the "time-parallel" reference frame of Bergou et al., 2010), so no
-frame is ever rebuilt from scratch and none jumps.
+Derivatives (the planner's in the actions, the fit's in the parameters) are implicit
+(:func:`equilibrium`): one solve with the energy's Hessian (central differences of the
+closed-form stencil gradients) at the equilibrium, and the pre-stress's own closed form.
+Nothing in a step is differentiated automatically: XLA compiles the second-order graphs of
+a rod's strains far more slowly than this.
 
-Rest state: the observed configuration. Rest lengths, curvatures and twists are those of
-the ring nodes :func:`~soijax.models.ring.ring_nodes` recovers from the observed
-particles, with material frames whose first vector is the in-plane normal of the loop's
-best-fit plane (``normal × tangent``). But the observed loop hangs under its weight, in
-equilibrium; with gravity and a rest state equal to what was observed it would sag further
-at a zero action. The rest strains are therefore *pre-stressed* so that the observed
-configuration is an equilibrium under gravity ("sag-free" initialisation): with scaled
-strains ``e(q)`` (``E_el = ½|e|²``, ``e = 0`` at the observation) and gravity's constant
-gradient ``g``, the energy is ``½|e(q) - r₀|² + g·q`` with ``r₀ = J (JᵀJ)⁻¹ g`` (``J = ∂e/∂q``
-at the observation, free degrees of freedom): of all pre-strains that balance the weight,
-the one of least elastic energy. The weight then matters in the response, not only in
-the rest shape: moving the grippers apart lifts the loop against it, closing them lets it
-drop, as the tension it carries (its geometric stiffness) dictates.
-
-Step (quasi-static). The grippers move by the action (poses add, translation and yaw
-about each gripper's position). The held nodes (the node nearest each gripper,
-:func:`~soijax.models.ring.handle_nodes`, and ``clamp_neighbors`` ring neighbours on
-each side; with 32 nodes on the bag's rim that is the 6 cm handle link the simulator
-welds to the gripper) move rigidly with their gripper, their offsets and material frames
-fixed in its frame. The free nodes start from a predictor: each follows a blend of the
-two grippers' rigid motions, weighted by its ring distance to the two clamps (a common
-rigid motion of both grippers is therefore predicted exactly, and the loop moves rigidly
-with no solver error). Then ``newton_steps`` Newton iterations minimise the total energy
-over the free degrees of freedom. Each linearises about the current configuration, whose
-frames are then the reference, so the strains' Jacobian has a closed form
-(:func:`stencil_jacobian`, exact there) and the gradient ``Jᵀr`` is exact; the Newton
-matrix is the Gauss-Newton ``JᵀJ`` plus the geometric stiffness of the edges in tension
-(``T/l (I - ttᵀ)``, positive semi-definite, the term that makes a hanging cable stiff
-sideways), Jacobi-scaled and factored by Cholesky; the step length is the best of
-``1, ½, ¼`` by energy, or none (the energy never rises). The count is fixed
-(``lax.fori_loop``), so a step is jit/vmap friendly. ``load_steps > 1`` applies the
-gripper motion in increments (continuation) for large steps. The frames of the datasets
-are taken after each action has settled, so a quasi-static model has no velocities to
-guess and its state from a frame is complete.
-
-Derivatives (the planner's w.r.t. actions, the fit's w.r.t. parameters) are implicit
-(:func:`equilibrium`): at an equilibrium the gradient of the energy vanishes, so the
-implicit function theorem gives the response of the solution to the held nodes and
-frames, the rigidities and the weight through one solve with the energy's Hessian
-(central differences of the closed-form stencil gradients, all stencils at once), and
-the pre-stress has its own closed-form derivative. Nothing inside a step is
-differentiated automatically: on a CPU, XLA takes minutes to compile the second-order
-graphs that automatic differentiation of a rod's strains produces, and seconds for this;
-the backward pass costs about one Newton iteration. The derivative is the exact
-equilibrium's; the fixed iteration count's result matches it up to its residual
-(measured in ``tests/test_fem.py`` against finite differences).
-
-Parameters (``params``, log-space): ``log_stretch`` (``EA``, N), ``log_bend`` (``EI``,
-N·m²), ``log_twist`` (``GJ``, N·m²) and ``log_weight`` (the loop's weight ``m·g``, N,
-spread evenly over the nodes). Initial values come from the object's preset
-(:meth:`FEMConfig.from_loop`): ``EI`` = joint stiffness × link length (the simulator's
-chain), ``GJ = EI`` (its ball joints are equally stiff about every axis), ``EA =
-4 EI / r²`` (a solid rod of the capsule radius ``r``: the band is nearly inextensible),
-``m·g`` the preset's weight. A quasi-static equilibrium only depends on their ratios
-(scaling all four leaves it unchanged), so one direction of the four is free; the fit
-moves the ratios.
-
-Points: :func:`~soijax.models.ring.ring_particles` of the nodes (the dataset's
-particle count, evenly spaced along the ring), compared with the observed particles.
+Parameters (log-space): ``log_stretch`` (``EA``, N), ``log_bend`` (``EI``, N·m²),
+``log_twist`` (``GJ``, N·m²), ``log_weight`` (``m·g``, N, spread over the nodes), initially
+the preset's (:meth:`FEMConfig.from_loop`). An equilibrium depends only on their ratios,
+which the fit moves. Points: :func:`~soijax.models.ring.ring_particles` of the nodes.
 """
 
 from __future__ import annotations
@@ -106,18 +47,37 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from soijax.models import fitting
-from soijax.models.fitting import FitConfig, FitResult
+from soijax.models import training
 from soijax.models.gnn import DynState
 from soijax.models.ring import handle_nodes, plane_frame, ring_nodes, ring_particles
+from soijax.models.rod import (
+    STENCIL,
+    TINY,
+    Rigidities,
+    Stencils,
+    carry_frames,
+    cross,
+    dot,
+    rigidities,
+    rotate_z,
+    scaled_energy,
+    stencil_index,
+    stencil_jacobian,
+    stencils,
+    strain_difference,
+    strain_scales,
+    strains,
+    tangents,
+    transport,
+    unit,
+)
+from soijax.models.training import FITTING, TrainConfig, TrainResult
 
 GRAVITY = 9.81
-STENCIL = 11  # degrees of freedom a node's 4 strains depend on: 3 nodes x 3, 2 frame turns
-_TINY = 1e-12
 
 
 def _rigidities(loop) -> dict:
-    """``EA, EI, GJ, m·g`` of a :class:`~soijax.sim.scene.LoopParams` (see :meth:`FEMConfig.from_loop`)."""
+    """``EA, EI, GJ, m·g`` of a :class:`~soijax.scene.LoopParams` (see :meth:`FEMConfig.from_loop`)."""
     link = 2 * loop.radius * math.sin(math.pi / loop.n_links)
     ei = loop.bend_stiffness * link
     return {
@@ -179,27 +139,8 @@ class FEMConfig:
         return cls(**dict(_rigidities(loop), **overrides))
 
 
-class Rigidities(NamedTuple):
-    """``EA`` (N), ``EI``, ``GJ`` (N·m²) and the weight ``m·g`` (N) from the parameters."""
-
-    stretch: jax.Array
-    bend: jax.Array
-    twist: jax.Array
-    weight: jax.Array
-
-
-def rigidities(params: dict) -> Rigidities:
-    return Rigidities(
-        jnp.exp(params["log_stretch"]),
-        jnp.exp(params["log_bend"]),
-        jnp.exp(params["log_twist"]),
-        jnp.exp(params["log_weight"]),
-    )
-
-
 class RodState(NamedTuple):
-    """The rod between two steps, and what it was built from (m nodes, m edges; edge j runs
-    from node j to node j+1, node i joins edges i-1 and i).
+    """The rod between two steps, and what it was built from (m nodes, m edges, as in :mod:`.rod`).
 
     Attributes:
       nodes: (m, 3) node positions.
@@ -228,181 +169,6 @@ class RodState(NamedTuple):
     clamp_frames: jax.Array
     node_blend: jax.Array
     edge_blend: jax.Array
-
-
-# ----------------------------------------------------------------------------- geometry
-#
-# Node arrays are (m, 3). Inside a stencil, vectors are component-first, (3, ...): the
-# ring's m stencils are then a handful of elementwise operations on (m,) arrays per
-# component, which a CPU vectorises.
-
-
-def _unit(v):
-    """Unit vectors along the last axis of ``v`` (..., 3)."""
-    return v / jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True) + _TINY)
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross(a, b):
-    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def transport(t0: jax.Array, t1: jax.Array, u: jax.Array) -> jax.Array:
-    """Parallel transport of ``u`` (3, ...), normal to unit ``t0``, onto unit ``t1``: the
-    rotation about ``t0 × t1`` that takes ``t0`` to ``t1`` (identity when they coincide)."""
-    k = _cross(t0, t1)
-    c = _dot(t0, t1)
-    return c * u + _cross(k, u) + k * (_dot(k, u) / (1.0 + c))
-
-
-def signed_angle(u: jax.Array, v: jax.Array, axis: jax.Array) -> jax.Array:
-    """Angle from ``u`` to ``v`` (3, ...), both normal to unit ``axis``, about ``axis``, in (-π, π]."""
-    return jnp.arctan2(_dot(_cross(u, v), axis), _dot(u, v))
-
-
-def rotate_z(yaw: jax.Array, v: jax.Array) -> jax.Array:
-    """``v`` (..., 3) rotated by ``yaw`` (...,) about the world z axis."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], axis=-1)
-
-
-def tangents(nodes: jax.Array) -> jax.Array:
-    """(m, 3) unit tangents of the closed polygon's edges."""
-    return _unit(jnp.roll(nodes, -1, axis=0) - nodes)
-
-
-def carry_frames(t_from: jax.Array, t_to: jax.Array, frames: jax.Array, angle=None) -> jax.Array:
-    """(m, 3) material vectors ``frames`` (normal to ``t_from``, (m, 3)) turned by ``angle`` (m,)
-    about their tangent, then parallel-transported onto ``t_to``."""
-    if angle is not None:
-        frames = jnp.cos(angle)[:, None] * frames + jnp.sin(angle)[:, None] * jnp.cross(t_from, frames)
-    return _unit(transport(t_from.T, t_to.T, frames.T).T)
-
-
-class Stencils(NamedTuple):
-    """What the strains at node i depend on, for every node, component-first.
-
-    Attributes:
-      xp, xc, xn: (3, m) nodes i-1, i, i+1.
-      d0, d1: (3, m) material vectors (unit, normal to the edge) of edges i-1 and i.
-    """
-
-    xp: jax.Array
-    xc: jax.Array
-    xn: jax.Array
-    d0: jax.Array
-    d1: jax.Array
-
-
-def stencils(nodes, frames) -> Stencils:
-    """The ring's :class:`Stencils` from nodes (m, 3) and edge material vectors (m, 3)."""
-    prev = lambda v: jnp.roll(v, 1, axis=0)  # noqa: E731
-    return Stencils(prev(nodes).T, nodes.T, jnp.roll(nodes, -1, axis=0).T, prev(frames).T, frames.T)
-
-
-def stencil_strains(xp, xc, xn, d0, d1) -> jax.Array:
-    """Raw strains (4, ...) at a node (arguments as in :class:`Stencils`): ``[l_i, κ₁, κ₂, τ]``,
-    the length of edge i, the material curvature and the twist."""
-    e0, e1 = xc - xp, xn - xc
-    t0, t1 = e0 / jnp.sqrt(_dot(e0, e0)), e1 / jnp.sqrt(_dot(e1, e1))
-    kb = 2.0 * _cross(t0, t1) / (1.0 + _dot(t0, t1))
-    k1 = 0.5 * _dot(kb, _cross(t0, d0) + _cross(t1, d1))
-    k2 = -0.5 * _dot(kb, d0 + d1)
-    tw = signed_angle(transport(t0, t1, d0), d1, t1)
-    return jnp.stack([jnp.sqrt(_dot(e1, e1)), k1, k2, tw])
-
-
-def strains(st: Stencils) -> jax.Array:
-    """(m, 4) raw strains of every node."""
-    return stencil_strains(*st).T
-
-
-def stencil_jacobian(st: Stencils) -> jax.Array:
-    """(m, 4, 11) Jacobian of every node's raw strains w.r.t. its stencil's degrees of freedom:
-    nodes i-1, i, i+1 (3 each), then the turn of edge i-1's and edge i's material frame about
-    its tangent; a moving edge carries its frame by parallel transport.
-
-    Closed form (the discrete elastic rod's, derived for these strains and checked against
-    automatic differentiation): with ``χ = 1 + t₀·t₁``, ``t̃ = (t₀ + t₁)/χ``,
-    ``d̃ = (d₀ + d₁)/χ``, ``d̃₂ = (t₀×d₀ + t₁×d₁)/χ``: ``∂κ₁/∂e₀ = (-κ₁t̃ + t₁×d̃₂)/l₀``,
-    ``∂κ₁/∂e₁ = (-κ₁t̃ - t₀×d̃₂)/l₁``, ``∂κ₂/∂e₀ = (-κ₂t̃ - t₁×d̃)/l₀``, ``∂κ₂/∂e₁ =
-    (-κ₂t̃ + t₀×d̃)/l₁``, ``∂τ/∂eⱼ = κb/(2lⱼ)``, ``∂l/∂e₁ = t₁``. Automatic differentiation
-    of the strains costs XLA minutes to compile on a CPU; this costs seconds.
-    """
-    xp, xc, xn, d0, d1 = st
-    e0, e1 = xc - xp, xn - xc
-    l0, l1 = jnp.sqrt(_dot(e0, e0)), jnp.sqrt(_dot(e1, e1))
-    t0, t1 = e0 / l0, e1 / l1
-    chi = 1.0 + _dot(t0, t1)
-    kb = 2.0 * _cross(t0, t1) / chi
-    m20, m21 = _cross(t0, d0), _cross(t1, d1)
-    k1 = 0.5 * _dot(kb, m20 + m21)
-    k2 = -0.5 * _dot(kb, d0 + d1)
-    tl, dm1, dm2 = (t0 + t1) / chi, (d0 + d1) / chi, (m20 + m21) / chi
-    zero = jnp.zeros_like(t0)
-    de0 = [zero, (-k1 * tl + _cross(t1, dm2)) / l0, (-k2 * tl - _cross(t1, dm1)) / l0, kb / (2 * l0)]
-    de1 = [t1, (-k1 * tl - _cross(t0, dm2)) / l1, (-k2 * tl + _cross(t0, dm1)) / l1, kb / (2 * l1)]
-    pos = jnp.stack([jnp.concatenate([-a, a - b, b], axis=0) for a, b in zip(de0, de1)])  # (4, 9, m)
-    zs = jnp.zeros_like(l0)
-    turn = jnp.stack(
-        [
-            jnp.stack([zs, zs]),
-            jnp.stack([-0.5 * _dot(kb, d0), -0.5 * _dot(kb, d1)]),
-            jnp.stack([-0.5 * _dot(kb, m20), -0.5 * _dot(kb, m21)]),
-            jnp.stack([zs - 1.0, zs + 1.0]),
-        ]
-    )
-    return jnp.transpose(jnp.concatenate([pos, turn], axis=1), (2, 0, 1))
-
-
-def stencil_index(m: int) -> np.ndarray:
-    """(m, 11) positions in the flat degrees of freedom ``[x (3m), θ (m)]`` of each node's stencil."""
-    i = np.arange(m)
-    nodes = np.stack([(i - 1) % m, i, (i + 1) % m], axis=1)
-    xyz = (3 * nodes[:, :, None] + np.arange(3)).reshape(m, 9)
-    return np.concatenate([xyz, 3 * m + np.stack([(i - 1) % m, i], axis=1)], axis=1)
-
-
-def strain_difference(raw: jax.Array, rest: jax.Array) -> jax.Array:
-    """(..., 4) raw strains minus rest ones, twist wrapped into (-π, π]."""
-    d = raw - rest
-    tw = jnp.arctan2(jnp.sin(d[..., 3]), jnp.cos(d[..., 3]))
-    return jnp.concatenate([d[..., :3], tw[..., None]], axis=-1)
-
-
-def strain_scales(k: Rigidities, rest: jax.Array) -> jax.Array:
-    """(m, 4) ``s`` with elastic energy ``½ Σ (s·Δstrain)²``: ``√(EA/l̄)``, ``√(EI/ℓ̄)`` (×2), ``√(GJ/ℓ̄)``."""
-    l0 = rest[:, 0]
-    voronoi = 0.5 * (l0 + jnp.roll(l0, 1))
-    return jnp.stack(
-        [jnp.sqrt(k.stretch / l0), jnp.sqrt(k.bend / voronoi), jnp.sqrt(k.bend / voronoi), jnp.sqrt(k.twist / voronoi)],
-        axis=1,
-    )
-
-
-def elastic_energy(k: Rigidities, nodes, frames, rest: jax.Array, prestress=None) -> jax.Array:
-    """``½ Σ |s·Δstrain - r₀|²`` of the rod (nodes (m, 3), edge material vectors (m, 3))
-    against rest strains ``rest`` (m, 4) and scaled pre-strains ``prestress`` (m, 4)."""
-    return _elastic(strain_scales(k, rest), rest, prestress, nodes, frames)
-
-
-def _elastic(scale, rest, r0, nodes, frames):
-    e = scale * strain_difference(strains(stencils(nodes, frames)), rest)
-    if r0 is not None:
-        e = e - r0
-    return 0.5 * jnp.sum(e * e)
-
-
-def _total(scale, weight, rest, r0, nodes, frames):
-    return _elastic(scale, rest, r0, nodes, frames) + (weight / nodes.shape[0]) * jnp.sum(nodes[:, 2])
-
-
-def total_energy(k: Rigidities, r0, rest, nodes, frames) -> jax.Array:
-    """Elastic energy against the pre-stressed rest state plus the weight's potential."""
-    return _total(strain_scales(k, rest), k.weight, rest, r0, nodes, frames)
 
 
 # ----------------------------------------------------------------------------- the solver
@@ -438,7 +204,7 @@ def _factor_spd(h, free, levenberg=0.0):
     (identity elsewhere): ``(lower, scale)`` for :func:`_solve_factored`."""
     h = h * free[:, None] * free[None, :]
     d = jnp.diagonal(h)
-    scale = jnp.where(free > 0, 1.0 / jnp.sqrt(jnp.maximum(d, _TINY)), 1.0)
+    scale = jnp.where(free > 0, 1.0 / jnp.sqrt(jnp.maximum(d, TINY)), 1.0)
     hs = h * scale[:, None] * scale[None, :]
     # a floor of one rounding unit keeps the factorisation of a (numerically) singular matrix finite
     hs = hs + jnp.diag((1.0 - free) + free * (levenberg + float(jnp.finfo(h.dtype).eps)))
@@ -478,8 +244,7 @@ def _prestress_solve(scale, weight, rest_jac, free):
 @jax.custom_vjp
 def _prestress(scale, weight, rest_jac, free):
     """:func:`prestress` from the strain scales (m, 4), the weight, the rest Jacobian and the
-    free mask, differentiated in closed form (``dy = -H⁻¹ dH y + H⁻¹ dg``): automatic
-    differentiation of the factorisation costs ~20x the solve on a CPU."""
+    free mask, differentiated in closed form (``dy = -H⁻¹ dH y + H⁻¹ dg``), not through the factorisation."""
     return _prestress_solve(scale, weight, rest_jac, free)[0]
 
 
@@ -537,17 +302,12 @@ def _move(x, d, delta, s):
 
 
 def _newton(config: FEMConfig, scale, weight, r0, rest, free, x0, d0):
-    """``config.newton_steps`` Newton iterations from ``(x0, d0)`` on the free degrees of
-    freedom; held nodes and frames keep their values in ``x0``, ``d0``.
-
-    Each iteration linearises about the current configuration, whose frames are the
-    reference (so the closed-form Jacobian is exact there and the gradient ``Jᵀr`` exact),
-    and the step's frames turn by the solved angles and follow their edges.
-    """
+    """``config.newton_steps`` Newton iterations from ``(x0, d0)`` on the free degrees of freedom (held
+    ones keep their values), each linearised about the current frames, where the closed-form Jacobian is exact."""
     m = x0.shape[0]
     grav = _gravity(weight, m, free, x0.dtype)
     steps = jnp.asarray(STEP_LENGTHS, x0.dtype)
-    energy = lambda x, d: _total(scale, weight, rest, r0, x, d)  # noqa: E731
+    energy = lambda x, d: scaled_energy(scale, weight, rest, r0, x, d)  # noqa: E731
 
     def body(_, carry):
         x, d, e_now = carry
@@ -572,7 +332,7 @@ def _energy_hessian(st: Stencils, scale, rest, r0) -> jax.Array:
     (frames carried by the perturbed edges)."""
     dtype = st.xc.dtype
     h = float(np.finfo(dtype).eps) ** (1 / 3)  # central differences: truncation and rounding balanced
-    length = jnp.mean(jnp.sqrt(_dot(st.xn - st.xc, st.xn - st.xc)))
+    length = jnp.mean(jnp.sqrt(dot(st.xn - st.xc, st.xn - st.xc)))
     steps = jnp.concatenate([jnp.full(9, h * length), jnp.full(2, h)]).astype(dtype)
     eye = jnp.eye(STENCIL, dtype=dtype)
 
@@ -580,11 +340,11 @@ def _energy_hessian(st: Stencils, scale, rest, r0) -> jax.Array:
         dx = (direction[:9] * steps[:9]).reshape(3, 3)
         xp, xc, xn = st.xp + dx[0][:, None], st.xc + dx[1][:, None], st.xn + dx[2][:, None]
         turn = direction[9:] * steps[9:]
-        unit = lambda v: v / jnp.sqrt(_dot(v, v))  # noqa: E731
+        unit = lambda v: v / jnp.sqrt(dot(v, v))  # noqa: E731
         t0, t1 = unit(st.xc - st.xp), unit(st.xn - st.xc)
         u0, u1 = unit(xc - xp), unit(xn - xc)
-        d0 = transport(t0, u0, jnp.cos(turn[0]) * st.d0 + jnp.sin(turn[0]) * _cross(t0, st.d0))
-        d1 = transport(t1, u1, jnp.cos(turn[1]) * st.d1 + jnp.sin(turn[1]) * _cross(t1, st.d1))
+        d0 = transport(t0, u0, jnp.cos(turn[0]) * st.d0 + jnp.sin(turn[0]) * cross(t0, st.d0))
+        d1 = transport(t1, u1, jnp.cos(turn[1]) * st.d1 + jnp.sin(turn[1]) * cross(t1, st.d1))
         return _local_gradient(Stencils(xp, xc, xn, d0, d1), scale, rest, r0)[0]
 
     columns = jax.vmap(lambda e: (perturbed_gradient(e) - perturbed_gradient(-e)) / (2 * jnp.sum(e * steps)))(eye)
@@ -602,14 +362,9 @@ def equilibrium(config: FEMConfig, scale, weight, r0, rest, free, x0, d0):
       r0: (m, 4) scaled pre-strains; rest: (m, 4) rest strains; free: (4m,) free mask;
       x0, d0: (m, 3) initial guess with the held nodes and frames in place.
 
-    Differentiated implicitly (implicit function theorem at the equilibrium): the
-    derivative is the exact equilibrium's, which the fixed iteration count reaches up to
-    its residual; the backward pass costs one Hessian (central differences of the
-    closed-form stencil gradients) and one factorisation, and no automatic
-    differentiation of the solver. The held frames enter through their turn about the
-    held edge's tangent (their other motion follows the held nodes), and the initial guess
-    of the free degrees of freedom gets no gradient: a quasi-static equilibrium does not
-    depend on the path.
+    Differentiated implicitly at the equilibrium (one Hessian, one factorisation); held frames
+    enter through their turn about the held edge's tangent, and the initial guess gets no
+    gradient: a quasi-static equilibrium does not depend on the path.
     """
     return _newton(config, scale, weight, r0, rest, free, x0, d0)
 
@@ -664,13 +419,8 @@ def _clamp_targets(state: RodState, grippers: jax.Array):
 
 
 def predict(state: RodState, nodes, frames, g0, g1):
-    """Predicted nodes and frames (m, 3) for the grippers moving from ``g0`` to ``g1`` (2, 4).
-
-    Each free node follows the blend of the two grippers' rigid motions (translation plus
-    yaw about the gripper's position) weighted by ``node_blend``, each free frame turns
-    with its edge's blended yaw and follows the predicted edge; held nodes and frames are
-    placed exactly.
-    """
+    """Predicted nodes and frames (m, 3) for the grippers moving from ``g0`` to ``g1`` (2, 4): free ones
+    follow the ``node_blend`` of the grippers' rigid motions, held ones are placed exactly."""
     dyaw = g1[:, 3] - g0[:, 3]
     moved = [g1[k, :3] + rotate_z(dyaw[k], nodes - g0[k, :3]) for k in range(2)]
     w = state.node_blend[:, None]
@@ -740,7 +490,7 @@ def build_state(config: FEMConfig, obs: DynState) -> RodState:
 
     t = tangents(nodes)
     _, plane = plane_frame(nodes)
-    frames = _unit(jnp.cross(jnp.broadcast_to(plane[:, 2], t.shape), t))  # the in-plane normal
+    frames = unit(jnp.cross(jnp.broadcast_to(plane[:, 2], t.shape), t))  # the in-plane normal
     st = stencils(nodes, frames)
     offsets = sum(node_owner[:, k : k + 1] * rotate_z(-grippers[k, 3], nodes - grippers[k, :3]) for k in range(2))
     clamp_frames = sum(edge_owner[:, k : k + 1] * rotate_z(-grippers[k, 3], frames) for k in range(2))
@@ -761,13 +511,8 @@ def build_state(config: FEMConfig, obs: DynState) -> RodState:
 
 @dataclasses.dataclass(frozen=True)
 class ElasticRod:
-    """The loop as a quasi-static discrete elastic rod (see the module docstring): a
-    :class:`~soijax.models.base.PlanningModel`.
-
-    Attributes:
-      config: the rod's settings and initial rigidities.
-      n_particles: points the cost compares (the dataset's particle count).
-    """
+    """The loop as a quasi-static discrete elastic rod (module docstring) as a
+    :class:`~soijax.models.base.PlanningModel`; ``n_particles``: points the cost compares."""
 
     config: FEMConfig = FEMConfig()
     n_particles: int = 64
@@ -813,20 +558,14 @@ class ElasticRod:
 # the shipped models' fit (fit_dataset): four parameters, a flat loss near the ring
 # resampling floor, so a thousand windows an epoch settle them within a few epochs; every
 # validation and test window is scored
-FIT = FitConfig(epochs=15, batch_size=32, learning_rate=5e-2, windows_per_epoch=1024, eval_windows=0)
+FIT = dataclasses.replace(FITTING, epochs=15, batch_size=32, learning_rate=5e-2, windows_per_epoch=1024, eval_windows=0)
 
 
 def fit_dataset(
-    path_to_dataset, out_path, config: Optional[FEMConfig] = None, fit: FitConfig = FIT, progress: bool = True
-) -> FitResult:
-    """Fit :class:`ElasticRod` on a dataset's training split and write the model file.
-
-    ``config`` None: :meth:`FEMConfig.from_loop` of the dataset's loop (its preset's
-    rigidities). The model file ``out_path`` records the dataset's scene, the fit's cost,
-    and in ``extra`` the fit and rod configurations, the initial, best validation and test
-    losses (m), the best epoch, the wall time, the dataset's path and fingerprint and the
-    fitted rigidities; the full history goes beside it (``.history.json``).
-    """
+    path_to_dataset, out_path, config: Optional[FEMConfig] = None, fit: TrainConfig = FIT, progress: bool = True
+) -> TrainResult:
+    """Fit :class:`ElasticRod` on a dataset (:func:`~soijax.models.training.train_dataset`), recording the
+    fitted rigidities; ``config`` None: :meth:`FEMConfig.from_loop` of the dataset's loop."""
 
     def make_model(ds, n):
         return ElasticRod(FEMConfig.from_loop(ds.scene.loop) if config is None else config, n)
@@ -842,36 +581,19 @@ def fit_dataset(
             }
         }
 
-    return fitting.fit_and_save(make_model, path_to_dataset, out_path, fit, progress, extra_of)
+    return training.train_dataset(make_model, path_to_dataset, out_path, fit, progress, extra_of)
 
 
 __all__ = [
     "FEMConfig",
     "FIT",
     "ElasticRod",
-    "Rigidities",
     "RodState",
-    "Stencils",
     "build_state",
-    "carry_frames",
-    "elastic_energy",
     "equilibrium",
     "equilibrium_residual",
     "fit_dataset",
     "predict",
     "prestress",
-    "rigidities",
-    "rotate_z",
-    "signed_angle",
     "solve",
-    "stencil_index",
-    "stencil_jacobian",
-    "stencil_strains",
-    "stencils",
-    "strain_difference",
-    "strain_scales",
-    "strains",
-    "tangents",
-    "total_energy",
-    "transport",
 ]

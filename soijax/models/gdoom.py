@@ -1,66 +1,35 @@
 """Keypoint graph dynamics baseline, after G-DOOM (Ma, Hsu & Lee, ICRA 2022).
 
-G-DOOM ("Learning Latent Graph Dynamics for Visual Manipulation of Deformable Objects")
-describes a deformable object by a few keypoints found in images by a Transporter
-network, infers a graph over them, learns graph dynamics on the keypoints with a
-contrastive objective in latent space, and plans with MPC on a cost over keypoints.
-:class:`KeypointGraph` is that model for our loops, as a
-:class:`~soijax.models.base.PlanningModel`, planned by the same solver on the
-same hybrid cost as the GNN.
+G-DOOM describes a deformable object by a few keypoints found in images, infers a graph
+over them, learns graph dynamics on the keypoints and plans with MPC on a keypoint cost.
+:class:`KeypointGraph` is that model for our loops, planned by the same solver on the same
+hybrid cost as the GNN.
 
-Keypoints. We observe particles (from perception or the simulator), not images, so
-the keypoints are :func:`~soijax.models.ring.ring_nodes` of the particles: ``K``
-points at evenly spaced angles around the loop about its centroid in its best-fit
-plane, starting from a canonical direction. They play the Transporter keypoints'
-role: a sparse set of points, the same number in every frame, indexed consistently
-from frame to frame and from a state to its target, found from the observation alone.
-They differ in being geometric, not learned: there is no image encoder (particles
-exist, so nothing has to be learned from pixels) and a keypoint is a fixed angle on
-the ring, not a feature the network chose, so it slides along the material as the
-loop deforms. The network is permutation equivariant over the keypoints and its ring
-features are invariant to a cyclic shift or reversal of their order, so only the
-ring's cyclic order matters, not where it starts or which way it runs.
+Keypoints: we observe particles, not images, so they are
+:func:`~soijax.models.ring.ring_nodes` of the particles: ``K`` points at evenly spaced
+angles about the loop's centroid in its best-fit plane, indexed consistently between
+frames and between a state and its target. They are geometric, not learned (nothing has to
+be learned from pixels), so a keypoint slides along the material as the loop deforms. The
+network is permutation equivariant and its ring features invariant to a cyclic shift or
+reversal, so only the ring's cyclic order matters.
 
-Graph. The ``K`` keypoints and the two grippers are the nodes of a complete directed
-graph. Every edge carries the sender's position relative to the receiver (scaled by
-``length_scale``), its length, the two end types (keypoint, gripper 0, gripper 1)
-and, between keypoints, their ring separation (``cos 2πΔ/K`` and a ring-neighbour
-flag). G-DOOM infers which edges exist; here the connectivity is the complete graph
-with the ring as a fixed prior, and a learned soft adjacency (``learned_adjacency``):
-each message is weighed by ``σ(w·z_ij + b)`` of its encoded edge, a state-dependent
-gate trained end to end by the prediction loss, in place of G-DOOM's separately
-inferred graph. Nodes carry their type, the action (scaled by ``action_scale``), a
-gripper node its own arm's action, every node its offsets and distances to the two
-grippers and, for ``history > 1``, the keypoints' past displacements. No absolute
-position enters a feature, so the model is translation invariant, like the GNN.
+Graph: the ``K`` keypoints and two grippers, complete and directed. An edge carries the
+sender's position relative to the receiver (``length_scale``), its length, the end types
+and, between keypoints, their ring separation; in place of G-DOOM's separately inferred
+graph, each message is gated by a learned soft adjacency ``σ(w·z_ij + b)``
+(``learned_adjacency``). Nodes carry their type, the action (``action_scale``), offsets and
+distances to the grippers and, for ``history > 1``, past displacements; no absolute position
+enters, so the model is translation invariant like the GNN.
 
-Dynamics. An interaction network: node and edge encoders (2-layer MLPs), then
-``message_steps`` rounds of messages ``m_ij = relu(W [z_ij; h_i; h_j] + b)`` (the
-relation propagator of DPI-Net and of our GNN) gated and averaged over senders, and a
-residual node update ``h_i ← h_i + MLP(h_i, agg_i)``
-(weights shared between rounds), then a decoder that predicts each keypoint's
-displacement in units of ``motion_scale``. The grippers advance by the action (poses
-add). The state is the last ``history`` keypoint sets and the gripper poses.
+Dynamics: an interaction network (2-layer MLP encoders, ``message_steps`` rounds of
+``m_ij = relu(W [z_ij; h_i; h_j] + b)`` gated and averaged, residual node updates with
+shared weights) whose decoder predicts each keypoint's displacement (``motion_scale``).
 
-Objective. G-DOOM's contrastive latent objective is there to learn the keypoints and
-the dynamics together from images; our keypoints are given, so the dynamics are
-fitted by direct supervised keypoint prediction, with the same hybrid loss, windows
-and split as the GNN (:func:`~soijax.models.fitting.fit`): the loss compares the
-predicted keypoints with :func:`~soijax.models.ring.ring_nodes` of the next
-observed frame. The planner's cost is the same hybrid cost over keypoints
-(``points`` against ``target_points``). For an error comparable with the GNN's in
-centimetres, :func:`particle_error` resamples the predicted keypoints into particles
-(:func:`~soijax.models.ring.ring_particles`) and scores them against the true next
-particles; it also reports the floor of that comparison, the error of the true next
-frame's own keypoints resampled the same way, which no keypoint model can beat.
-
-Measured (the shipped models, :data:`FIT`, one step ahead, the 1,800 test windows of
-each object's 600-episode dataset). Keypoint loss before / after fitting: bag 1.49 /
-0.33 cm, hem 1.55 / 0.19 cm, collar 0.81 / 0.11 cm. Resampled into particles, exact
-hybrid distance to the true next particles: bag 0.69 cm (floor 0.61), hem 0.61 (0.59),
-collar 0.31 (0.30), where the small GNN (``<obj>-small``) is at 0.31, 0.23 and 0.12 cm on
-the same windows. The keypoints' motion is learned well; what a keypoint model loses
-is mostly the shape between its keypoints.
+Objective: our keypoints are given, so instead of G-DOOM's contrastive latent objective the
+dynamics are trained by direct keypoint prediction, with the GNN's trainer, loss, windows
+and split (:func:`~soijax.models.training.train`) against ``ring_nodes`` of the next frame.
+:func:`particle_error` resamples predicted keypoints into particles for an error comparable
+with the GNN's, with the floor no keypoint model can beat. Measurements: benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -74,10 +43,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from soijax import costs
-from soijax.models import fitting
-from soijax.models.fitting import FitConfig, FitResult
+from soijax.models import training
 from soijax.models.gnn import DynState, apply_action
 from soijax.models.ring import ring_nodes, ring_particles
+from soijax.models.training import FITTING, TrainConfig, TrainResult
 
 
 @dataclasses.dataclass(frozen=True)
@@ -304,7 +273,7 @@ def particle_error(
     particles: np.ndarray,
     grippers: np.ndarray,
     actions: np.ndarray,
-    fit: FitConfig = FitConfig(),
+    fit: TrainConfig = FITTING,
     which: str = "test",
     max_windows: int = 0,
     batch: int = 256,
@@ -357,28 +326,19 @@ def particle_error(
     return res
 
 
-# the shipped models' fit (see fit_dataset): a learned network wants a smaller Adam step
-# than the physical baselines' log-parameters (1e-3 reached 0.42 cm in 12 epochs on the
-# bag where 3e-3 reached 0.38). 40 epochs of 4096 windows, about 20 passes over the
-# 8,400 training windows: 8 minutes of CPU time an object (9.5-15 minutes' wall time on
-# two shared cores). The last ten epochs' best validation loss beat the first thirty's
-# by 4 % (bag), 9 % (hem) and 4 % (collar): levelling off, not flat; a longer fit would
-# gain a little more.
-FIT = FitConfig(epochs=40, batch_size=32, learning_rate=3e-3, windows_per_epoch=4096, eval_windows=1024)
+# the shipped models' fit: a learned network wants a smaller Adam step than the physical
+# baselines' log-parameters (the choice is measured in benchmarks/RESULTS.md)
+FIT = dataclasses.replace(
+    FITTING, epochs=40, batch_size=32, learning_rate=3e-3, windows_per_epoch=4096, eval_windows=1024
+)
 
 
 def fit_dataset(
-    path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), fit: FitConfig = FIT, progress: bool = True
-) -> FitResult:
-    """Train :class:`KeypointGraph` on a dataset's training split and write the model file.
-
-    The model file ``out_path`` (:func:`~soijax.models.base.save_model`) records the
-    dataset's scene, the fit's cost, and in ``extra`` the fit configuration, the initial,
-    best validation and test keypoint losses (m), the best epoch, the wall time, the
-    dataset's path and fingerprint, and the test particle error of :func:`particle_error`;
-    the full history goes beside it (``.history.json``).
-    """
-    return fitting.fit_and_save(
+    path_to_dataset, out_path, config: GDOOMConfig = GDOOMConfig(), fit: TrainConfig = FIT, progress: bool = True
+) -> TrainResult:
+    """Train :class:`KeypointGraph` on a dataset and write its model file
+    (:func:`~soijax.models.training.train_dataset`), recording the test :func:`particle_error`."""
+    return training.train_dataset(
         lambda ds, n: KeypointGraph(config, n),
         path_to_dataset,
         out_path,

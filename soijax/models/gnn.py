@@ -304,3 +304,35 @@ def rollout(config: ModelConfig, params, state: DynState, actions: jax.Array):
         return s, s.current
 
     return jax.lax.scan(body, state, actions)
+
+
+@dataclasses.dataclass(frozen=True)
+class GNN:
+    """The network as a :class:`~soijax.models.base.PlanningModel`: its state is the observation, its points
+    the particles."""
+
+    config: ModelConfig = ModelConfig()
+    n_particles: int = 128
+    kind = "gnn"
+
+    @property
+    def history(self) -> int:
+        return self.config.history
+
+    def init_params(self, key: jax.Array):
+        return init_params(self.config, key, self.n_particles)
+
+    def state(self, obs: DynState) -> DynState:
+        return obs
+
+    def step(self, params, state: DynState, action: jax.Array) -> DynState:
+        return step(self.config, params, state, action)
+
+    def points(self, state: DynState) -> jax.Array:
+        return state.current
+
+    def target_points(self, target: jax.Array) -> jax.Array:
+        return target
+
+    def grippers(self, state: DynState) -> jax.Array:
+        return state.grippers

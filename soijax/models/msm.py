@@ -1,79 +1,39 @@
 """Mass-spring baseline: a differentiable mass-spring model of the loop, after Makiyeh et al. (2022).
 
-Makiyeh et al. servo a soft object with a mass-spring model built from the object they
-observe: its nodes are the observed points, its springs' rest lengths the distances it
-sees, so the model's rest shape is the shape it starts from. This is that model for a
-loop, as a :class:`~soijax.models.base.PlanningModel`.
+As in Makiyeh et al., the model is built from the object observed: its nodes are the
+observed points, its springs' rest lengths the distances seen, so its rest shape is the
+shape it starts from.
 
-State. From an observation (unordered particles) :func:`~soijax.models.ring.ring_nodes`
-gives ``m`` ordered ring nodes; springs join ring neighbours (structural, span 1) and
-nodes two apart (bending, span 2; ``MSMConfig.spans`` may add longer ones, which share
-the bending stiffness), each with its rest length measured on the observed nodes.
-Velocities start at zero: the dataset's frames are taken after each action has settled.
-The node nearest each gripper (:func:`~soijax.models.ring.handle_nodes`) and the
-nodes within ``handle_reach`` mean spring lengths of it (by default its two ring
-neighbours) are held by that gripper, with their offsets in its frame: a gripper holds
-a short stretch of the loop rigidly, as the simulator welds a handle link to its
-gripper, and that stretch is what lets the gripper's yaw turn the loop. A reach in
-node spacings rather than metres holds the same share of the ring on every object.
+State. :func:`~soijax.models.ring.ring_nodes` orders the observed particles into ``m``
+ring nodes; springs join ring neighbours (structural, span 1) and nodes two apart
+(bending, span 2; ``MSMConfig.spans`` may add longer ones sharing the bending stiffness),
+rest lengths measured on the observation. Velocities start at zero (the dataset's frames
+are settled). Each gripper holds its handle node (:func:`~soijax.models.ring.handle_nodes`)
+and the nodes within ``handle_reach`` mean spring lengths of it rigidly, as the simulator
+welds a handle link: that stretch lets the gripper's yaw turn the loop, and a reach in node
+spacings holds the same share of the ring on every object.
 
-Step. The grippers move by the action (poses add). Over the first ``move_fraction`` of
-the ``substeps`` they are interpolated linearly from the old poses to the new (the
-simulator interpolates its mocap targets the same way), and each held node follows
-its gripper rigidly: translation plus the rotation by the gripper's yaw about its
-position. The free nodes feel Hookean springs on length, ``f = k (|d| - s·L0) d/|d|``,
-gravity ``-γ_g·g·e_z`` and viscous damping, per unit node mass (uniform masses: the
-mass only sets the units of the fitted coefficients). The remaining substeps are a
-settle phase with its own, fitted, damping: the frames are quasi-static, and a damping
-of its own lets the fit decide how far towards equilibrium one control period relaxes
-(it starts strongly damped; the fits below chose a heavily damped move and a lightly
-damped settle). Velocities are zeroed at the end of the step (``keep_velocity=False``)
-because the next observed frame is settled: a state stepped from an observation and
-a state built from the frame it predicts then have the same form.
+Step. The grippers move by the action (poses add), interpolated over the first
+``move_fraction`` of the ``substeps`` as the simulator interpolates its mocap targets; held
+nodes follow rigidly (translation and yaw). Free nodes feel Hookean springs
+``f = k (|d| - s·L0) d/|d|``, gravity ``-γ_g·g·e_z`` and viscous damping, per unit mass.
+The remaining substeps settle with a damping of their own, so the fit decides how far one
+control period relaxes; velocities are zeroed at the end (``keep_velocity=False``) so a
+stepped state and one built from the frame it predicts have the same form.
 
-Integrator. Semi-implicit (symplectic) Euler with implicit damping,
-``v ← (v + h·a(x)) / (1 + h·c)``, ``x ← x + h·v``. Symplectic Euler keeps the energy
-of an undamped spring system bounded (no drift over many substeps) and conserves
-linear momentum exactly, at one force evaluation per substep: cheap under the
-planner's ``vmap``, where an implicit step's linear solve per substep would dominate.
-The damping term is implicit, so any fitted damping is stable. The stiffness limit is
-``h²·λ_max < 4 + 2h·c``; a spring's Jacobian block has norm at most its ``k`` while it
-is longer than half its rest length (the transverse term ``k (1 - L0/|d|)`` lies in
-``(-k, k)``), so by Gershgorin ``λ_max ≤ 4 Σ_s k_s`` over the spring families, and the
-step is stable whenever ``h² Σ_s k_s < 1``. The parametrisation enforces it: each
-family's stiffness is ``k = 1 / (1/k_θ + 1/k_max)`` (the fitted spring in series with a
-limiting one), ``k_max = stability / (S·h²)`` for ``S`` families, ``stability = 0.9``,
-so ``h² Σ_s k_s < 0.9`` whatever the parameters. A real rim is much stiffer than that
-bound at a few dozen substeps; in a quasi-static step only the ratio of gravity to
-stiffness matters, so the fitted gravity scale absorbs the difference.
+Integrator: symplectic Euler with implicit damping, ``v ← (v + h·a(x)) / (1 + h·c)``,
+``x ← x + h·v``: bounded energy, exact momentum, one force evaluation a substep (cheap under
+the planner's ``vmap``), stable for any damping. It is stable while ``h² Σ_s k_s < 1``
+(Gershgorin on the springs' Jacobian blocks), which the parametrisation enforces: each
+family's ``k = 1 / (1/k_θ + 1/k_max)``, ``k_max = stability / (S·h²)`` for ``S`` families.
+A quasi-static step depends only on the ratio of gravity to stiffness, so the fitted
+gravity scale absorbs what the bound takes from a stiff rim.
 
-Parameters (``params``, log-space): ``log_stiffness`` and ``log_bending`` (``k_θ``,
-1/s²), ``log_damping`` and ``log_settle_damping`` (1/s), ``log_gravity`` (the scale
-``γ_g`` of ``MSMConfig.gravity``) and ``log_rest_scale`` (``s``, scales every rest
-length). Initial values are a stiff rim (structural 2·10⁴ /s², bending 2·10³ /s²),
-damping of a 0.1 s and a 0.025 s relaxation time, gravity and rest lengths as observed.
-
-The cost compares :func:`~soijax.models.ring.ring_particles` of the nodes (the
-dataset's particle count, evenly spaced along the ring) with the observed particles.
-
-Fitted (:func:`fit_dataset`, the shipped ``{bag,collar,hem}-msm.msgpack``). On every
-object the fit drives both stiffnesses to the stability bound and the gravity scale
-down to a few per cent (bag 0.033, collar 0.018, hem 0.027), with rest lengths 1.1-1.6 % longer
-than observed, a move damping of 42-56 /s and a settle damping of 1-6 /s: the loop
-the data show holds its shape (inextensible links, stiff joints) far better than
-springs that an explicit step of 3 ms can carry, and with springs this soft gravity
-only pulls the observed shape out of its equilibrium. Spans (1, 2) also leave the
-ring nearly floppy out of its plane: where the loop is close to planar, moving nodes
-out of that plane stretches no spring to first order (as in any planar spring
-network), and those are the modes gravity acts on. Held-out one-step hybrid loss
-(the test split): bag 2.03 → 0.99 cm, collar 1.69 → 0.56 cm, hem 2.23 → 1.05 cm
-from the initial parameters, against 1.40 / 0.78 / 1.48 cm for predicting no motion.
-Part of what remains is the resampling: the ring's particles of a frame against that
-frame's own particles already score 0.44 / 0.29 / 0.42 cm (24 nodes). More substeps
-(stiffer springs) and longer-range springs help: on the bag, 10-20 epochs of 512
-windows, 32 nodes, ``spans=(1, 2, 3, 4)`` and 64 substeps reached 0.80 cm validation
-against 0.99 for ``(1, 2)`` at 64 substeps, at about four times the shipped step's
-work (twice the substeps, twice the spring families, more nodes).
+Parameters (log-space): ``log_stiffness`` and ``log_bending`` (``k_θ``, 1/s²),
+``log_damping`` and ``log_settle_damping`` (1/s), ``log_gravity`` (the scale ``γ_g``) and
+``log_rest_scale`` (``s``); initially a stiff rim, gravity and rest lengths as observed.
+Points: :func:`~soijax.models.ring.ring_particles` of the nodes. What the shipped fits
+found is in benchmarks/RESULTS.md ("Baselines' fits").
 """
 
 from __future__ import annotations
@@ -85,10 +45,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from soijax.models import fitting
-from soijax.models.fitting import FitConfig, FitResult
+from soijax.models import training
 from soijax.models.gnn import DynState, apply_action
 from soijax.models.ring import handle_nodes, ring_nodes, ring_particles
+from soijax.models.training import FITTING, TrainConfig, TrainResult
 
 
 @dataclasses.dataclass(frozen=True)
@@ -367,20 +327,15 @@ class MassSpring:
 
 
 # the shipped models' fit: converged on each object's dataset (see fit_dataset)
-FIT = FitConfig(epochs=40, batch_size=32, learning_rate=0.1, windows_per_epoch=1024, eval_windows=0)
+FIT = dataclasses.replace(FITTING, epochs=40, batch_size=32, learning_rate=0.1, windows_per_epoch=1024, eval_windows=0)
 
 
 def fit_dataset(
-    path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit: FitConfig = FIT, progress: bool = True
-) -> FitResult:
-    """Fit :class:`MassSpring` on a dataset's training split and write the model file.
-
-    The model file ``out_path`` (:func:`~soijax.models.base.save_model`) records the
-    dataset's scene, the fit's cost, and in ``extra`` the fit configuration, the initial,
-    best validation and test losses (m), the best epoch, the wall time, the dataset's
-    path and fingerprint; the full history goes beside it (``.history.json``).
-    """
-    return fitting.fit_and_save(
+    path_to_dataset, out_path, config: MSMConfig = MSMConfig(), fit: TrainConfig = FIT, progress: bool = True
+) -> TrainResult:
+    """Fit :class:`MassSpring` on a dataset and write its model file
+    (:func:`~soijax.models.training.train_dataset`), recording the fitted coefficients."""
+    return training.train_dataset(
         lambda ds, n: MassSpring(config, n),
         path_to_dataset,
         out_path,

@@ -1,4 +1,4 @@
-"""Data-parallel training steps over a device mesh (see :mod:`soijax.distributed`).
+"""Data-parallel training steps over a device mesh (see :mod:`soijax.distributed`), for every kind.
 
 :func:`make_sharded_steps` returns the same two functions as
 :func:`soijax.models.training.make_steps`, with the same call signatures, for a mesh
@@ -22,11 +22,10 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from soijax import distributed as dist
-from soijax.models import gnn as model_lib
 from soijax.models.loss import batch_loss_sum
 
 
-def make_sharded_steps(mcfg: model_lib.ModelConfig, tcfg, optimizer, mesh: Mesh, axis: str = dist.AXIS):
+def make_sharded_steps(model, tcfg, optimizer, mesh: Mesh, axis: str = dist.AXIS):
     """``(train_step, eval_loss)`` like :func:`~soijax.models.training.make_steps`, sharded over ``mesh``.
 
     ``train_step(params, opt_state, data, idx (B, 2))`` and ``eval_loss(params, data,
@@ -39,7 +38,7 @@ def make_sharded_steps(mcfg: model_lib.ModelConfig, tcfg, optimizer, mesh: Mesh,
     bat = dist.batch_sharding(mesh, axis)
 
     def local_sum(params, data, idx, weight):  # this device's windows: sum of weighted losses
-        return batch_loss_sum(mcfg, tcfg.cost, tcfg.rollout_steps, params, data, idx, weight)
+        return batch_loss_sum(model, tcfg.cost, tcfg.rollout_steps, params, data, idx, weight)
 
     def local_grad(params, data, idx, weight):  # local sums and their gradient, then summed over devices
         total, grads = jax.value_and_grad(local_sum)(params, data, idx, weight)
@@ -61,6 +60,8 @@ def make_sharded_steps(mcfg: model_lib.ModelConfig, tcfg, optimizer, mesh: Mesh,
         total, grads, count = grad_sums(params, data, idx, weight)
         denom = jnp.maximum(count, 1.0)
         loss, grads = total / denom, jax.tree_util.tree_map(lambda g: g / denom, grads)
+        if tcfg.nonfinite == "skip":
+            grads = jax.tree.map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 

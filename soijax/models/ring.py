@@ -1,15 +1,11 @@
 """A loop's particles as an ordered ring: what the physics baselines and keypoints start from.
 
-The particles a model is given carry no order (perceived particles are Poisson-disk
-samples of a mesh; the learning code never uses the simulator's order), but a
-mass-spring or finite-element model needs a topology, and keypoints need an identity.
-:func:`ring_nodes` recovers both from the points alone: it fits the loop's plane,
-sorts the points by their angle about the centroid in that plane and samples the
-closed polygon they form at ``m`` evenly spaced angles, starting from a canonical
-direction. The same rule applied to a target gives keypoints that correspond to a
-state's, for shapes of the same kind. It assumes what the paper's loops are: a closed
-curve that is star-shaped about its centroid in its best-fit plane (a rim, a collar or
-a hem held at two points, open or collapsed into an oval).
+Observed particles carry no order, but a mass-spring or finite-element model needs a
+topology and keypoints an identity. :func:`ring_nodes` recovers both from the points
+alone (the loop's plane, the points' angles about the centroid in it, the closed polygon
+sampled at ``m`` evenly spaced angles from a canonical direction), so a target's nodes
+correspond to a state's. It assumes the paper's loops: closed curves star-shaped about
+their centroid in their best-fit plane.
 """
 
 from __future__ import annotations
@@ -23,13 +19,10 @@ from soijax.sim.env import resample_closed
 def plane_frame(points: jax.Array):
     """``(centroid (3,), frame (3, 3))`` of points (n, 3): columns ``u, v, normal``.
 
-    ``normal`` is the direction of least variance, turned upwards (``normal_z >= 0``: the
-    paper's loops are held roughly level, their normals at least 50° from horizontal in
-    every dataset frame), so that the ring runs the same way for the same shape. ``u``,
-    the angle origin, is world +x projected on the plane (world +y for a plane nearly
-    normal to x). Both rules are continuous for the loops met here; an earlier rule (the
-    world axis least aligned with the normal) switched between x and y for level loops
-    and turned the nodes a quarter turn between frames.
+    ``normal``: the least-variance direction, turned upwards (the loops are held roughly
+    level), so the ring runs the same way for the same shape; ``u``, the angle origin: world
+    +x projected on the plane (+y for a plane nearly normal to x). Both rules are continuous
+    for these loops, so the nodes do not jump between frames.
     """
     c = jnp.mean(points, axis=0)
     d = points - c
@@ -57,12 +50,8 @@ def ring_order(points: jax.Array) -> jax.Array:
 
 
 def ring_nodes(points: jax.Array, m: int) -> jax.Array:
-    """(m, 3) ordered nodes of the ring through ``points`` (n, 3), at angles ``-π + 2πj/m``.
-
-    Node ``j`` lies on the segment between the two sorted points whose angles bracket
-    ``-π + 2πj/m``, interpolated linearly in angle; the result is continuous in the
-    points except where two points swap their order.
-    """
+    """(m, 3) ordered nodes of the ring through ``points`` (n, 3), at angles ``-π + 2πj/m``, each
+    interpolated linearly in angle between the two sorted points that bracket it."""
     order = ring_order(points)
     a = ring_angles(points)[order]
     p = points[order]
