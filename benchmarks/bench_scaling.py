@@ -181,8 +181,9 @@ def bench_train(n: int, a) -> dict:
 
 
 def bench_plan(n: int, a) -> dict:
+    from soijax.control import Controller, ShardedController
     from soijax.models import gnn as M
-    from soijax.planning import Controller, CostConfig, PlannerConfig, ShardedController
+    from soijax.planning import CostConfig, PlannerConfig
 
     N, B = a.particles, a.plan_batch
     mcfg = M.ModelConfig(hidden=a.hidden)

@@ -121,9 +121,10 @@ def check_train() -> dict:
 
 
 def check_plan() -> dict:
+    from soijax.control import Controller
+    from soijax.control.sharded import ShardedController
     from soijax.models import gnn as M
-    from soijax.planning import Controller, CostConfig, PlannerConfig
-    from soijax.planning.sharded import ShardedController
+    from soijax.planning import CostConfig, PlannerConfig
 
     N, B = 16, 6  # 6 scenes over 4 devices: padded to 8, stripped back to 6
     mcfg = M.ModelConfig(hidden=16, propagation_steps=1, history=2)

@@ -25,9 +25,10 @@ def _problem():
     import numpy as np
     from multidevice_check import synthetic_episodes  # the same data as the single-host checks
 
+    from soijax.control import Controller
     from soijax.models import gnn as M
     from soijax.models import training as T
-    from soijax.planning import Controller, CostConfig, PlannerConfig
+    from soijax.planning import CostConfig, PlannerConfig
 
     particles, grippers, actions, ring = synthetic_episodes()
     N = particles.shape[2]

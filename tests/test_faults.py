@@ -32,6 +32,8 @@ import pytest
 
 from soijax import fileio
 from soijax.constraints import is_feasible
+from soijax.control import Controller, run_closed_loop
+from soijax.control.runner import model_predictor
 from soijax.costs import CostConfig
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.data.writer import dataset_bytes
@@ -41,8 +43,7 @@ from soijax.models import gnn as model_lib
 from soijax.models.training import read_resume, resume_path
 from soijax.perception import PerceptionError
 from soijax.perception.observe import ObservationCheck, ObservationGuard, check_observation
-from soijax.planning import Controller, PlannerConfig, run_closed_loop
-from soijax.planning.closed_loop import model_predictor
+from soijax.planning import PlannerConfig
 from soijax.scene import SceneSpec
 from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset

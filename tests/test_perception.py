@@ -441,8 +441,9 @@ def test_closed_loop_on_perceived_particles():
     import jax
 
     from soijax import costs
+    from soijax.control import Controller, run_closed_loop
     from soijax.models import gnn as model_lib
-    from soijax.planning import Controller, CostConfig, PlannerConfig, run_closed_loop
+    from soijax.planning import CostConfig, PlannerConfig
 
     n = 32
     model = model_lib.ModelConfig(hidden=32, propagation_steps=1, history=2)

@@ -208,7 +208,7 @@ class _FakePlan(NamedTuple):  # what the recorder reads of a PlanResult (a pytre
 
 def test_recorder_rebuilds_the_episode_from_its_steps():
     """StepViews cut from a known episode give that episode back (and each partial one on the way)."""
-    from soijax.planning import StepView
+    from soijax.control import StepView
 
     ep = V.check_episode(synthetic())
     shown = []
@@ -288,10 +288,10 @@ class _FakeController:
 
 @pytest.mark.parametrize("solver", ["batch", "each"])
 def test_evaluate_chunks_hand_their_first_trial_to_the_recorder(solver):
-    """run_chunk's ``view`` sees scene 0 of the chunk, step by step, as the chunk's own arrays hold it."""
+    """run_episodes' ``on_step`` sees scene 0 of the chunk, step by step, as the chunk's own arrays hold it."""
     from types import SimpleNamespace
 
-    from soijax.tasks.evaluation import run_chunk
+    from soijax.control.runner import run_episodes
 
     b, steps = 2, 3
     chunk = [
@@ -299,9 +299,18 @@ def test_evaluate_chunks_hand_their_first_trial_to_the_recorder(solver):
         for i in range(b)
     ]
     views = []
-    parts, grips, acts, solve_ms, _ = run_chunk(
-        _FakeBatch(b), _FakeController(), chunk, steps, N, solver=solver, view=views.append
+    res = run_episodes(
+        _FakeController(),
+        _FakeBatch(b),
+        np.stack([t.target_particles for t in chunk]),
+        [t.key for t in chunk],
+        steps,
+        N,
+        starts=np.stack([t.start_state for t in chunk]),
+        solver=solver,
+        on_step=views.append,
     )
+    parts, grips, acts, solve_ms = res.particles, res.grippers, res.actions, res.solve_ms
     assert [v.index for v in views] == list(range(steps))
     for k, v in enumerate(views):
         np.testing.assert_array_equal(v.particles, parts[0, k])
