@@ -30,28 +30,20 @@ class ModelConfig:
     Attributes:
       hidden: width of every MLP layer and of the propagation module (300).
       propagation_steps: message-passing steps per prediction.
-      history: number of past states ``h`` the model sees (current one included).
-        Default 1, measured (``experiments/dynamics_ablation.py --study history``,
-        bag, 80 episodes, hidden 64, 8 epochs, 60 test windows): one-step exact EMD
-        0.49 / 0.55 / 0.63 cm and 10-step mean 1.32 / 1.40 / 1.62 cm for h = 1 / 2 / 3.
-        Frames are taken after each action's settle phase, so the loop is nearly at
-        rest in every frame and past frames add inputs but little information; data
-        recorded mid-motion may want h > 1 (``--model.history``).
+      history: number of past states ``h`` the model sees (current one included). 1 (best
+        measured, benchmarks/RESULTS.md): frames are taken once an action has settled, so
+        past frames add little; data recorded mid-motion may want more.
       radius: graph connection distance ``d``, m (0.04).
       max_neighbors: edge slots per particle in the fixed-capacity graph.
       handle_radius: radius ``r`` of the open ball that makes a handle particle, m.
       action_scale: normalisation of ``(dx, dy, dz, drz)`` in the features.
       motion_scale: the predictor's output unit, m.
       compute_dtype: ``"float32"`` or ``"bfloat16"``: the dtype of the layers' matrix
-        products and activations (products summed in float32, then rounded; parameters,
-        features, the graph and the predicted motion stay float32). A speed setting for
-        accelerators, where the GNN's edge activations are most of the memory traffic,
-        not part of the architecture: a checkpoint trained in one runs in the other.
-      gather: how an edge reads its sender's features: ``"index"`` (an indexed gather,
-        whose gradient is a scatter-add) or ``"onehot"`` (the same gather forward, its
-        gradient a dense product with the one-hot sender matrix: no scatter in the
-        backward pass, which on a GPU runs as small serialised atomic kernels). Same
-        function and gradient to float rounding (tested); a speed setting.
+        products and activations (summed in float32; the rest stays float32): a speed
+        setting for accelerators, not the architecture (a model runs in either).
+      gather: how an edge reads its sender's features: ``"index"`` (gradient a scatter-add)
+        or ``"onehot"`` (gradient a dense product with the one-hot senders: no scatter,
+        which a GPU serialises); the same function to float rounding, a speed setting.
     """
 
     hidden: int = 300
