@@ -239,7 +239,7 @@ _split = jax.jit(jax.vmap(jax.random.split))
 
 
 @jax.jit
-def _scene(state, targets, keys, memory, i):
+def scene_inputs(state, targets, keys, memory, i):
     """Scene ``i`` of batched solve inputs; ``i`` traced, so one compile serves every scene."""
     return jax.tree.map(lambda x: x[i], (state, targets, keys, memory))
 
@@ -327,7 +327,7 @@ def run_episodes(
         else:
             outs = []
             for i in range(b):
-                scene = _scene(state, targets_j, sub, memory, i)
+                scene = scene_inputs(state, targets_j, sub, memory, i)
                 outs.append((None, scene[3]) if hold[i] else controller.act(*scene))
             results = [r for r, _ in outs]
             first = jnp.stack([jnp.zeros(8, jnp.float32) if r is None else r.actions[0] for r in results])
@@ -443,5 +443,6 @@ __all__ = [
     "run_closed_loop",
     "run_episode",
     "run_episodes",
+    "scene_inputs",
     "standstill",
 ]

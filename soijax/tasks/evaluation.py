@@ -439,7 +439,7 @@ def evaluate(
 
 def _warm_up(controller, chunk, n, batch, solver) -> None:
     from soijax.control.mpc import stack_memory
-    from soijax.control.runner import _scene
+    from soijax.control.runner import scene_inputs
     from soijax.models import gnn as model_lib
 
     h = controller.history
@@ -453,7 +453,7 @@ def _warm_up(controller, chunk, n, batch, solver) -> None:
     if solver == "batch":
         jax.block_until_ready(controller.act_batch(state, targets, keys, memory)[0].actions)
     else:  # the same calls as run_episodes', so that no compile is left for the timed steps
-        jax.block_until_ready(controller.act(*_scene(state, targets, keys, memory, 0))[0].actions)
+        jax.block_until_ready(controller.act(*scene_inputs(state, targets, keys, memory, 0))[0].actions)
 
 
 __all__ = [
