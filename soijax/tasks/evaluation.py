@@ -117,10 +117,6 @@ class EvaluateConfig(RunConfig):
         return load_model(self.model).model.kind
 
 
-def on_accelerator() -> bool:
-    return defaults().accelerator
-
-
 def default_model(obj: str, size: str = "auto", kind: str = "gnn") -> Path:
     """The model file shipped for object ``obj``.
 
