@@ -7,6 +7,8 @@ trainer (:mod:`.training`). :mod:`.ring` orders a loop's particles into a ring, 
 physics models and the keypoints start from.
 """
 
+# the kinds, in the order registry.KINDS lists them: each module registers its class when imported
+from soijax.models import gnn, msm, fem, gdoom  # noqa: I001, F401
 from soijax.models.base import PlanningModel
 from soijax.models.evaluation import (
     Summary,

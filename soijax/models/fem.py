@@ -49,6 +49,7 @@ import numpy as np
 
 from soijax.models import training
 from soijax.models.gnn import DynState
+from soijax.models.registry import register
 from soijax.models.ring import handle_nodes, plane_frame, ring_nodes, ring_particles
 from soijax.models.rod import (
     STENCIL,
@@ -509,6 +510,7 @@ def build_state(config: FEMConfig, obs: DynState) -> RodState:
     )
 
 
+@register
 @dataclasses.dataclass(frozen=True)
 class ElasticRod:
     """The loop as a quasi-static discrete elastic rod (module docstring) as a

@@ -45,6 +45,7 @@ import numpy as np
 from soijax import costs
 from soijax.models import training
 from soijax.models.gnn import DynState, apply_action
+from soijax.models.registry import register
 from soijax.models.ring import ring_nodes, ring_particles
 from soijax.models.training import FITTING, TrainConfig, TrainResult
 
@@ -210,6 +211,7 @@ def _dummy_state(config: GDOOMConfig) -> KeypointState:
     return KeypointState(jnp.broadcast_to(ring, (config.history,) + ring.shape), grip)
 
 
+@register
 @dataclasses.dataclass(frozen=True)
 class KeypointGraph:
     """Keypoint graph dynamics (module docstring) as a :class:`~soijax.models.base.PlanningModel`.

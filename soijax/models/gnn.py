@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from soijax import graph as graph_lib
+from soijax.models.registry import register
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,6 +299,7 @@ def rollout(config: ModelConfig, params, state: DynState, actions: jax.Array):
     return jax.lax.scan(body, state, actions)
 
 
+@register
 @dataclasses.dataclass(frozen=True)
 class GNN:
     """The network as a :class:`~soijax.models.base.PlanningModel`: its state is the observation, its points

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 
 from soijax.models import training
 from soijax.models.gnn import DynState, apply_action
+from soijax.models.registry import register
 from soijax.models.ring import handle_nodes, ring_nodes, ring_particles
 from soijax.models.training import FITTING, TrainConfig, TrainResult
 
@@ -243,6 +244,7 @@ def coefficients(config: MSMConfig, params) -> Coefficients:
     )
 
 
+@register
 @dataclasses.dataclass(frozen=True)
 class MassSpring:
     """The mass-spring model (module docstring) as a :class:`~soijax.models.base.PlanningModel`.

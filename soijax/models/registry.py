@@ -1,15 +1,23 @@
-"""The kinds of dynamics model, defined once: the CLI, evaluation, the demo, the tables and the help
-read their names from :data:`KINDS`, and :func:`~soijax.models.files.load_model` their classes."""
+"""The kinds of dynamics model, defined once: each kind's module registers its class here when it
+is imported (``soijax.models`` imports them all), and the CLI, evaluation, the demo, the tables and
+the help read the names from :data:`KINDS`, :func:`~soijax.models.files.load_model` the classes.
+
+The registry imports no model, so that the modules below it (files, training) can read it while
+the models' own modules use the trainer.
+"""
 
 from __future__ import annotations
 
-from soijax.models.fem import ElasticRod
-from soijax.models.gdoom import KeypointGraph
-from soijax.models.gnn import GNN
-from soijax.models.msm import MassSpring
+# name -> PlanningModel class (each class's ``kind``), in the order the kinds are listed
+KINDS: dict = {}
 
-# name -> PlanningModel class (each class's ``kind`` is its name here)
-KINDS = {cls.kind: cls for cls in (GNN, MassSpring, ElasticRod, KeypointGraph)}
+
+def register(cls):
+    """Add model class ``cls`` under its ``kind``; returns it (a class decorator)."""
+    if KINDS.get(cls.kind, cls) is not cls:
+        raise ValueError(f"model kind {cls.kind!r} is registered twice ({KINDS[cls.kind].__name__}, {cls.__name__})")
+    KINDS[cls.kind] = cls
+    return cls
 
 
 def kind_class(name: str):
@@ -19,4 +27,4 @@ def kind_class(name: str):
     return KINDS[name]
 
 
-__all__ = ["KINDS", "kind_class"]
+__all__ = ["KINDS", "kind_class", "register"]
