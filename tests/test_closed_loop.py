@@ -16,7 +16,7 @@ import pytest
 from soijax import costs
 from soijax import sim as sim_lib
 from soijax.constraints import Bounds, is_feasible
-from soijax.control import Controller, run_closed_loop
+from soijax.control import Controller, run_episode
 from soijax.models import gnn as model_lib
 from soijax.planning import CostConfig, PlannerConfig
 
@@ -47,7 +47,7 @@ def episode():
     jax.monitoring.register_event_duration_secs_listener(listen)
     t0 = time.perf_counter()
     try:
-        log = run_closed_loop(plant, controller, target, STEPS, N_PARTICLES, seed=0, on_step=lambda v: steps.append(1))
+        log = run_episode(plant, controller, target, STEPS, N_PARTICLES, seed=0, on_step=lambda v: steps.append(1))
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     wall = time.perf_counter() - t0

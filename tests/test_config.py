@@ -98,11 +98,11 @@ def test_planner_presets_are_named_once():
     """``PlannerConfig.preset`` gives the paper's, the demo's and the CPU's planner; the demo and
     evaluation take theirs from it, and an unknown name is refused with the known ones."""
     from soijax.planning import PlannerConfig
-    from soijax.tasks.evaluation import CPU_PLANNER, EvaluateConfig
+    from soijax.tasks.evaluation import EvaluateConfig
 
     assert PlannerConfig.preset("paper") == PlannerConfig()
     assert PlannerConfig.preset("demo") == PlannerConfig(samples=64, refine=2, lbfgs_steps=6) == DemoConfig().planner
-    assert PlannerConfig.preset("cpu") == PlannerConfig(horizon=4, samples=32, refine=2, lbfgs_steps=3) == CPU_PLANNER
+    assert PlannerConfig.preset("cpu") == PlannerConfig(horizon=4, samples=32, refine=2, lbfgs_steps=3)
     assert EvaluateConfig().planner is None  # the device's preset, chosen when the run starts
     with pytest.raises(ValueError, match="unknown preset 'fast'; known: paper, demo, cpu"):
         PlannerConfig.preset("fast")

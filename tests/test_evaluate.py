@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from soijax.control import Controller, run_closed_loop, run_episodes
+from soijax.control import Controller, run_episode, run_episodes
 from soijax.costs import CostConfig
 from soijax.models import GNN, ModelConfig, save_model
 from soijax.models.gnn import init_params
@@ -98,7 +98,7 @@ def test_log_records(setup):
 
 
 def test_batched_equals_one_by_one(setup):
-    """Each trial of the batch takes the actions it takes alone in run_closed_loop."""
+    """Each trial of the batch takes the actions it takes alone in run_episode."""
     d, model, ckpt, controller, cfg, full = setup
     task = cfg.task_spec
     p = preset("bag")
@@ -106,7 +106,7 @@ def test_batched_equals_one_by_one(setup):
         trial = T.draw_trial(task, "bag", rec["index"], cfg.seed, N)
         plant = HostLoop(p.loop, p.sim)
         plant.set_state(trial.start_state)
-        log = run_closed_loop(plant, controller, trial.target_particles, STEPS, N, seed=trial.key % 2**31)
+        log = run_episode(plant, controller, trial.target_particles, STEPS, N, seed=trial.key % 2**31)
         _close_actions(rec["actions"], log.actions)
         np.testing.assert_allclose(
             np.asarray(rec["distance_cm"]), 100 * log.distance, atol=100 * STEPS * ACTIONS_EPS * p.bounds.eps

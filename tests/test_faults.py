@@ -32,7 +32,7 @@ import pytest
 
 from soijax import fileio
 from soijax.constraints import is_feasible
-from soijax.control import Controller, run_closed_loop
+from soijax.control import Controller, run_episode
 from soijax.control.runner import model_predictor
 from soijax.costs import CostConfig
 from soijax.data import GenerateConfig, generate, load_dataset
@@ -555,7 +555,7 @@ def _episode(loop_setup, fail, steps, **kw):
     grip0 = plant.gripper_pose()
     target = plant.particles(N) + np.array([0.02, 0.0, 0.0])
     observe = FailingObserver(fail)
-    log = run_closed_loop(plant, controller, target, steps, N, seed=1, observe=observe, **kw)
+    log = run_episode(plant, controller, target, steps, N, seed=1, observe=observe, **kw)
     assert observe.calls == steps + 1
     assert np.all(np.isfinite(log.actions)) and is_feasible(p.bounds, grip0, log.actions)
     return log

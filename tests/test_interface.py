@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from soijax import constraints as cons
-from soijax.control import Controller, run_closed_loop
+from soijax.control import Controller, run_episode
 from soijax.costs import CostConfig
 from soijax.data import load_dataset
 from soijax.models import (
@@ -116,7 +116,7 @@ def test_controller_plans_any_model_in_the_closed_loop():
     target = start + np.array([0.03, 0.0, 0.0])
     model = Follow()
     ctrl = Controller(model, {"gain": jnp.ones(())}, PLANNER, obj.bounds, COST)
-    log = run_closed_loop(plant, ctrl, target, 3, N, seed=0)
+    log = run_episode(plant, ctrl, target, 3, N, seed=0)
     assert ctrl.traces == 1
     assert cons.is_feasible(obj.bounds, log.grippers[0], log.actions)
     # the grippers' mean motion, which is all the toy model sees, goes towards +x, where the target is

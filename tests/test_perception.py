@@ -436,12 +436,12 @@ def test_observer_renders_host_and_mjx_plants_alike(scene):
 
 
 def test_closed_loop_on_perceived_particles():
-    """run_closed_loop(perception=...) plans on perceived particles (tiny planner, 2 steps);
+    """run_episode(perception=...) plans on perceived particles (tiny planner, 2 steps);
     the configuration of tests/test_closed_loop.py, so the solve comes from the cache."""
     import jax
 
     from soijax import costs
-    from soijax.control import Controller, run_closed_loop
+    from soijax.control import Controller, run_episode
     from soijax.models import gnn as model_lib
     from soijax.planning import CostConfig, PlannerConfig
 
@@ -456,7 +456,7 @@ def test_closed_loop_on_perceived_particles():
     plant = HostLoop()
     truth0 = plant.particles(n)
     target = truth0 + [0.02, 0.0, 0.0]
-    log = run_closed_loop(plant, controller, target, 2, n, perception=PerceptionConfig())
+    log = run_episode(plant, controller, target, 2, n, perception=PerceptionConfig())
     assert log.observed.shape == (3, n, 3) and np.all(np.isfinite(log.observed))
     # the planner saw perceived particles: close to the ground truth, never equal
     assert not np.allclose(log.observed[0], truth0)

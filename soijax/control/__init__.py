@@ -7,7 +7,6 @@ from soijax.control.runner import (
     EpisodeResult,
     OnePlant,
     StepView,
-    run_closed_loop,
     run_episode,
     run_episodes,
 )
@@ -24,7 +23,6 @@ __all__ = [
     "StepView",
     "VisualServo",
     "particle_cost",
-    "run_closed_loop",
     "run_episode",
     "run_episodes",
     "solve_batch_sharded",

@@ -429,9 +429,6 @@ def run_episode(
     return result.episode(0)
 
 
-# the name this runner had when it drove one scene
-run_closed_loop = run_episode
-
 __all__ = [
     "EpisodeLog",
     "EpisodeResult",
@@ -440,7 +437,6 @@ __all__ = [
     "model_predictor",
     "observation_guard",
     "planner_frames",
-    "run_closed_loop",
     "run_episode",
     "run_episodes",
     "scene_inputs",

@@ -48,8 +48,6 @@ _append = append  # the name the fault tests arm
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 MODELS = ASSETS / "models"
 SOLVERS = ("auto", "batch", "each")
-# the CPU's planner preset, under the name scripts import it by
-CPU_PLANNER = PlannerConfig.preset("cpu")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -453,7 +451,6 @@ def _warm_up(controller, chunk, n, batch, solver) -> None:
 
 
 __all__ = [
-    "CPU_PLANNER",
     "Built",
     "EvaluateConfig",
     "EvaluateResult",

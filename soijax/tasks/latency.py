@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from soijax import sim as sim_lib
-from soijax.control import Controller, run_closed_loop
+from soijax.control import Controller, run_episode
 from soijax.planning import PlannerConfig
 from soijax.tasks import servoing
 from soijax.tasks.timing import (
@@ -54,7 +54,7 @@ def record_states(controller, plant, episodes, episode_steps: int, n: int, seed:
         plant.reset()
         if episode.start_state is not None:
             plant.set_state(episode.start_state)
-        run_closed_loop(
+        run_episode(
             plant,
             controller,
             episode.target,

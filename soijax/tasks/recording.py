@@ -211,7 +211,7 @@ def plan_predictor(controller) -> Optional[Callable]:
 
 
 class Recorder:
-    """An :class:`Episode` built from :func:`soijax.control.run_closed_loop`'s steps.
+    """An :class:`Episode` built from :func:`soijax.control.run_episode`'s steps.
 
     Pass it as ``on_step``; each :class:`~soijax.control.StepView` adds a step, and
     ``on_update(episode)`` (a :meth:`Viewer.show`) receives the episode so far after each.

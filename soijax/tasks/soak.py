@@ -1,6 +1,6 @@
 """The soak: a long closed loop of re-reset episodes, checked for recompiles, tail latency and memory.
 
-Episodes run one after another through :func:`soijax.control.run_closed_loop` on one C MuJoCo
+Episodes run one after another through :func:`soijax.control.run_episode` on one C MuJoCo
 plant, each from a re-reset simulator and a new target, as an evaluation runs them (the
 object's task trials, cycled; or the demo's scripted targets). Every control step records the
 solve's wall and CPU time (:func:`~soijax.tasks.timing.timed_call`), the resident memory, the
@@ -31,7 +31,7 @@ import numpy as np
 
 from soijax import constraints as cons
 from soijax import sim as sim_lib
-from soijax.control import Controller, run_closed_loop
+from soijax.control import Controller, run_episode
 from soijax.planning import PlannerConfig
 from soijax.tasks import servoing
 from soijax.tasks.timing import (
@@ -355,7 +355,7 @@ def soak(
                 plant.reset()  # re-reset as an evaluation does, then the trial's start
                 if episode.start_state is not None:
                     plant.set_state(episode.start_state)
-                log = run_closed_loop(
+                log = run_episode(
                     plant, probe, episode.target, min(episode_steps, steps - probe.done), n, seed=seed + e
                 )
                 initials.append(float(log.distance[0]))
