@@ -112,8 +112,9 @@ class TrainConfig:
         return dataclasses.replace(sys.modules[kind_class(kind).__module__].FIT, **changes)
 
 
-# what a fitted baseline starts from: few parameters, a physical initial guess, 20 epochs
-FITTING = TrainConfig(epochs=20, learning_rate=3e-2, keep_initial=True, nonfinite="skip", fill_batch=False)
+# what a fitted baseline starts from: few parameters, a physical initial guess, 20 epochs; one
+# device, as baselines were always fitted (``devices=0`` spreads a fit over all of them)
+FITTING = TrainConfig(epochs=20, learning_rate=3e-2, devices=1, keep_initial=True, nonfinite="skip", fill_batch=False)
 
 
 class TrainResult(NamedTuple):
