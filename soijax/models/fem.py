@@ -223,8 +223,7 @@ def _solve_spd(h, free, rhs, levenberg=0.0) -> jax.Array:
 
 
 def prestress(k: Rigidities, state: RodState) -> jax.Array:
-    """(m, 4) ``r₀ = J (JᵀJ)⁻¹ g``: the least-energy scaled pre-strain that holds the observed
-    rod in equilibrium under its weight (free degrees of freedom only)."""
+    """(m, 4) ``r₀ = J (JᵀJ)⁻¹ g``: the least-energy pre-strain holding the observed rod under its weight."""
     return _prestress(strain_scales(k, state.rest_strain), k.weight, state.rest_jac, _free_mask(state))
 
 
@@ -273,8 +272,7 @@ _prestress.defvjp(_prestress_fwd, _prestress_bwd)
 
 
 def _local_gradient(st: Stencils, scale, rest, r0):
-    """(m, 11) gradient of each stencil's elastic energy w.r.t. its degrees of freedom, and
-    the scaled residual strains (m, 4) and Jacobian (m, 4, 11)."""
+    """(m, 11) stencil gradients of the elastic energy, scaled residual strains (m, 4), Jacobian (m, 4, 11)."""
     resid = scale * strain_difference(strains(st), rest) - r0
     jac = scale[:, :, None] * stencil_jacobian(st)
     return jnp.einsum("mki,mk->mi", jac, resid), resid, jac
@@ -454,8 +452,7 @@ def solve(config: FEMConfig, params: dict, state: RodState, action: jax.Array) -
 
 
 def equilibrium_residual(params: dict, state: RodState) -> jax.Array:
-    """(4m,) gradient of the total energy w.r.t. the free degrees of freedom of ``state``
-    (node coordinates, N, and edge turns, N·m): zero at an equilibrium."""
+    """(4m,) gradient of the total energy in ``state``'s free degrees of freedom: zero at an equilibrium."""
     k = rigidities(params)
     scale = strain_scales(k, state.rest_strain)
     local, _, _ = _local_gradient(stencils(state.nodes, state.frames), scale, state.rest_strain, prestress(k, state))
