@@ -8,7 +8,7 @@ over ``--repeats``. The fitting time is the one recorded in the model file (wher
 when it was fitted). Rows land in ``benchmarks/RESULTS.md`` (``--no-write`` to skip).
 
     python benchmarks/bench_baselines.py                       # the paper's planner (256 samples, ...)
-    python benchmarks/bench_baselines.py --planner cpu         # evaluate's light CPU planner
+    python benchmarks/bench_baselines.py --preset cpu          # evaluate's light CPU planner
     python benchmarks/bench_baselines.py --methods msm fem --repeats 5
 """
 
@@ -25,11 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 from _common import add_output_args, device_name, finish, record_json, record_row
 
+from soijax.config import add_options, from_options
 from soijax.models import load_model
 from soijax.models.gnn import DynState
 from soijax.planning.mpc import PlannerConfig
 from soijax.tasks import trials as trials_lib
-from soijax.tasks.evaluation import CPU_PLANNER, EvaluateConfig, build_controller, default_model
+from soijax.tasks.evaluation import EvaluateConfig, build_controller, default_model
 
 SECTION = "## Baselines: one control step and fitting (`benchmarks/bench_baselines.py`)\n\n"
 HEADER = (
@@ -43,7 +44,7 @@ METHODS = {
     "gdoom": ("mpc", "gdoom"),
     "vs": ("vs", ""),
 }
-PLANNERS = {"paper": PlannerConfig(), "cpu": CPU_PLANNER}
+PLANNERS = {name: PlannerConfig.preset(name) for name in ("paper", "cpu")}
 
 
 def fitting_seconds(method: str, obj: str, size: str):
@@ -60,9 +61,8 @@ def fitting_seconds(method: str, obj: str, size: str):
     return seconds, extra.get("device") or "not recorded"
 
 
-def run(method: str, planner_name: str, obj: str, size: str, repeats: int) -> dict:
+def run(method: str, planner_name: str, planner: PlannerConfig, obj: str, size: str, repeats: int) -> dict:
     controller_kind, model = METHODS[method]
-    planner = PLANNERS[planner_name]
     cfg = EvaluateConfig(
         task="servo:LO-SO",
         object=obj,
@@ -133,7 +133,8 @@ def write_results(r: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(METHODS))
-    ap.add_argument("--planner", choices=sorted(PLANNERS), default="paper")
+    ap.add_argument("--preset", choices=sorted(PLANNERS), default="paper", help="the planner --planner.FIELD changes")
+    add_options(ap, "planner", PLANNERS["paper"], "; defaults shown: --preset paper's")
     ap.add_argument("--object", default="bag")
     ap.add_argument(
         "--gnn-size",
@@ -150,9 +151,10 @@ def main() -> None:
     from soijax.tasks.experiment import enable_cache
 
     enable_cache()
+    planner = from_options(args, "planner", PLANNERS[args.preset])
     results = []
     for m in args.methods:
-        r = run(m, args.planner, args.object, args.gnn_size, args.repeats)
+        r = run(m, args.preset, planner, args.object, args.gnn_size, args.repeats)
         results.append(r)
         print(
             f"{m:6s} median {r['median_ms']:8.1f} ms  p90 {r['p90_ms']:8.1f} ms  compile {r['compile_s']:6.1f} s  "

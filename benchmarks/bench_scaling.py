@@ -18,7 +18,7 @@ devices (the flag only adds host devices, which the script does not use)::
 
     python benchmarks/bench_scaling.py                          # 1 2 4 forced CPU devices
     python benchmarks/bench_scaling.py --devices 1 2 4 8 --gen-episodes 512 --gen-batch 512 \\
-        --train-batch 256 --plan-batch 256 --hidden 300 --particles 128 --samples 256   # a GPU host
+        --train-batch 256 --plan-batch 256 --hidden 300 --particles 128 --planner.samples 256   # a GPU host
 
 Rows go to ``benchmarks/RESULTS.md`` (one per workload, configuration, device count
 and device; replaced when rerun) and, with ``--json``, to a JSON file.
@@ -32,7 +32,11 @@ import sys
 
 
 def _parse(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        epilog="The planner: --planner.FIELD (every field of soijax.planning.PlannerConfig; "
+        "defaults: the library's, but samples 64, refine 4, lbfgs_steps 6).",
+    )
     ap.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--parts", nargs="+", default=["generate", "train", "plan"], choices=["generate", "train", "plan"])
     ap.add_argument("--gen-episodes", type=int, default=16)
@@ -44,16 +48,15 @@ def _parse(argv=None):
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--particles", type=int, default=64)
     ap.add_argument("--plan-batch", type=int, default=16, help="scenes per batched solve")
-    ap.add_argument("--samples", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     # (not _common.add_output_args: _common imports jax, which must wait for XLA_FLAGS)
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--from-json", nargs="+", default=None, help="only record results measured elsewhere")
-    return ap.parse_args(argv)
+    return ap.parse_known_args(argv)  # the --planner.FIELD rest: parsed once jax may start, below
 
 
-ARGS = _parse(sys.argv[1:] if __name__ == "__main__" else [])
+ARGS, PLANNER_ARGV = _parse(sys.argv[1:] if __name__ == "__main__" else [])
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={max(ARGS.devices)}"
@@ -180,14 +183,25 @@ def bench_train(n: int, a) -> dict:
     }
 
 
+def _planner(argv):
+    """The planner of the ``--planner.FIELD`` options (:func:`soijax.config.add_options`); others are an error."""
+    from soijax.config import add_options, from_options
+    from soijax.planning import PlannerConfig
+
+    base = PlannerConfig(samples=64, refine=4, lbfgs_steps=6)
+    ap = argparse.ArgumentParser(prog="bench_scaling.py")
+    add_options(ap, "planner", base)
+    return from_options(ap.parse_args(argv), "planner", base)
+
+
 def bench_plan(n: int, a) -> dict:
     from soijax.control import Controller, ShardedController
     from soijax.models import gnn as M
-    from soijax.planning import CostConfig, PlannerConfig
+    from soijax.planning import CostConfig
 
     N, B = a.particles, a.plan_batch
     mcfg = M.ModelConfig(hidden=a.hidden)
-    planner = PlannerConfig(samples=a.samples, refine=4, lbfgs_steps=6)
+    planner = _planner(PLANNER_ARGV)
     ctrl = Controller(mcfg, M.init_params(mcfg, jax.random.PRNGKey(0), N), planner, cost=CostConfig())
     p, _, grip = scene(N, jax.random.PRNGKey(1))  # the planner benchmarks' loop and grippers
     states = M.DynState(jnp.broadcast_to(p, (B, mcfg.history, N, 3)), jnp.broadcast_to(grip, (B, 2, 4)))
@@ -203,7 +217,8 @@ def bench_plan(n: int, a) -> dict:
         "unit": "scenes/s",
         "run_s": run,
         "compile_s": compile_s,
-        "config": f"batch of {B} scenes, hidden {a.hidden}, {N} particles, {a.samples} samples, best 4 refined, "
+        "config": f"batch of {B} scenes, hidden {a.hidden}, {N} particles, {planner.samples} samples, "
+        f"best {planner.refine} refined, "
         f"T={planner.horizon}, {planner.lbfgs_steps} L-BFGS steps ({planner.linesearch})",
     }
 
@@ -223,6 +238,7 @@ def write_results(r: dict) -> None:
 
 
 def main(a) -> None:
+    _planner(PLANNER_ARGV)  # an unknown option fails before any work
     if a.from_json:
         record_json(a.from_json, write_results, key="rows")
         return

@@ -7,7 +7,7 @@ dependent steps on the critical path. Together with a card's peak rate they give
 the lower bounds that ``benchmarks/RESULTS.md`` compares the measured solve with.
 
     python benchmarks/count_planner.py                  # the paper's configuration
-    python benchmarks/count_planner.py --samples 4096
+    python benchmarks/count_planner.py --planner.samples 4096
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def main(argv=None) -> None:
     add_config_args(ap, variants=False)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    cfg, _ = config_from_args(args)
+    cfg, _, _ = config_from_args(args)
     mcfg = ModelConfig(hidden=cfg["hidden"])
     n, T = cfg["particles"], cfg["horizon"]
     params = init_params(mcfg, jax.random.PRNGKey(0), n)

@@ -31,7 +31,9 @@ for g in $GROUPS_NEW; do PYTHONPATH=$NEW_PATH PRECOMPILE=0 bash benchmarks/run_p
 for f in "$R"/base/*.json "$R"/new/*.json; do
   python3 -c "import json; r=json.load(open('$f')); print('$f'.split('/')[-2], '$f'.split('/')[-1], round(r['median_ms'], 2), 'ms median,', round(r['compile_s'], 1), 's compile')"
 done
-# kernels per solve (the same program, from the cache)
-(cd benchmarks && PYTHONPATH=$NEW_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} --linesearch none --json "$R/new/trace_none.json" 2>&1 | tail -8)
-(cd "$BASE/benchmarks" && PYTHONPATH=$BASE_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} --linesearch none --json "$R/base/trace_none.json" 2>&1 | tail -8)
+# kernels per solve (the same program, from the cache); each tree's trace_planner.py takes the
+# line search in its own spelling (--planner.linesearch, or an older tree's --linesearch)
+ls_flag() { if grep -q -- '"planner"' "$1/benchmarks/_common.py"; then echo --planner.linesearch; else echo --linesearch; fi; }
+(cd benchmarks && PYTHONPATH=$NEW_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} $(ls_flag ..) none --json "$R/new/trace_none.json" 2>&1 | tail -8)
+(cd "$BASE/benchmarks" && PYTHONPATH=$BASE_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} $(ls_flag ..) none --json "$R/base/trace_none.json" 2>&1 | tail -8)
 echo "all in $((SECONDS - t)) s"

@@ -40,15 +40,15 @@ case $PART in
 2) timeout 540 bash benchmarks/run_planner_suite.sh "$RESULTS_DIR" 20 samples paper_backtracking variants ;;
 batch) PRECOMPILE=0 timeout 400 bash benchmarks/run_planner_suite.sh "$RESULTS_DIR" 20 batch ;;  # measured 2026-12-13
 3)
-  (cd benchmarks && timeout 200 python3 trace_planner.py --linesearch none --json "$RESULTS_DIR/trace_none.json" 2>&1 | tail -16)
+  (cd benchmarks && timeout 200 python3 trace_planner.py --planner.linesearch none --json "$RESULTS_DIR/trace_none.json" 2>&1 | tail -16)
   # the shooting alone: 28.6 ms on an H200 for 1.91 TFLOP, the larger of the two phases
-  (cd benchmarks && timeout 120 python3 trace_planner.py --linesearch none --lbfgs-steps 0 \
+  (cd benchmarks && timeout 120 python3 trace_planner.py --planner.linesearch none --planner.lbfgs_steps 0 \
     --json "$RESULTS_DIR/trace_shooting.json" 2>&1 | tail -14) ;;
 4) XLA_FLAGS=$CUDA_GRAPHS PRECOMPILE=0 timeout 300 bash benchmarks/run_planner_suite.sh "$RESULTS_DIR" 20 paper_none_graphs ;;
 scaling)  # the paper-sized workloads over 1, 2, ... devices (a one-GPU machine gives the baseline row)
   n=$(python3 -c "import jax; print(jax.device_count())"); d=""; for ((k = 1; k <= n; k *= 2)); do d="$d $k"; done
   timeout 570 python3 benchmarks/bench_scaling.py --devices $d \
-    --gen-episodes 512 --gen-batch 512 --gen-actions 20 --hidden 300 --particles 128 --plan-batch 8 --samples 256 \
+    --gen-episodes 512 --gen-batch 512 --gen-actions 20 --hidden 300 --particles 128 --plan-batch 8 --planner.samples 256 \
     --train-steps 50 --no-write --json "$RESULTS_DIR/scaling.json" 2>&1 | tail -8 ;;
 ablation)  # five trainings of 120 epochs (about 90 s each on an H200); a killed run resumes from RESULTS_DIR/ablation
   timeout 570 python3 experiments/dynamics_ablation.py --study loss --episodes 600 --epochs 120 --hidden 300 \
@@ -63,7 +63,7 @@ eval)  # the manipulation tables at 60 trials a case with RESULTS_DIR/models/OBJ
   timeout ${EVAL_TIMEOUT:-560} python3 experiments/manipulation_tables.py --table ${3:-all} --trials ${TRIALS:-60} \
     "${M[@]}" --models "$RESULTS_DIR/models" --model-size paper --out "$RESULTS_DIR/manipulation" --quiet 2>&1 | grep -vi warp ;;
 baselines)  # one control step of every method at the paper's planner, and the models' fitting times
-  timeout 560 python3 benchmarks/bench_baselines.py --planner paper --no-write --json "$RESULTS_DIR/baselines.json" \
+  timeout 560 python3 benchmarks/bench_baselines.py --preset paper --no-write --json "$RESULTS_DIR/baselines.json" \
     2>&1 | grep -vi warp | tail -8 ;;
 gen)
   timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \

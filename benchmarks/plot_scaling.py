@@ -31,7 +31,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("files", nargs="+")
     ap.add_argument("--out", default=str(Path(__file__).with_name("planner_scaling.png")))
-    ap.add_argument("--linesearch", default="none")
+    ap.add_argument("--planner.linesearch", dest="linesearch", default="none", help="the runs' line search")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="the configuration the sweeps vary")
     args = ap.parse_args(argv)
     BASE = {k: PRESETS[args.preset][k] for k in KEYS}

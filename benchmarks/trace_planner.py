@@ -6,7 +6,7 @@ durations. Kernel count × launch cost and the GPU-busy fraction of the wall tim
 are what bound a latency-critical solve made of many small kernels; this script
 gives the numbers behind the note in ``benchmarks/RESULTS.md``.
 
-    python benchmarks/trace_planner.py --linesearch none --json trace.json
+    python benchmarks/trace_planner.py --planner.linesearch none --json trace.json
 """
 
 from __future__ import annotations
@@ -68,13 +68,12 @@ def kernel_kind(name: str) -> str:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_config_args(ap)
-    ap.add_argument("--linesearch", default="none", choices=["backtracking", "parallel", "zoom", "none"])
+    add_config_args(ap, linesearch="none")
     ap.add_argument("--solves", type=int, default=3)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    cfg, variant = config_from_args(args)
-    solve, _, variant = make_solve(cfg, args.linesearch, 0, "optax", variant)
+    cfg, variant, planner = config_from_args(args)
+    solve, _, variant = make_solve(cfg, planner, 0, variant)
     ctx = precision(variant)
     ctx.__enter__()  # traced (and timed) under the variant's matmul precision
     jax.block_until_ready(solve(jax.random.PRNGKey(0)).actions)
@@ -88,7 +87,7 @@ def main(argv=None) -> None:
     files = glob.glob(os.path.join(d, "**", "*perfetto_trace.json.gz"), recursive=True)
     out = {
         "config": cfg,
-        "linesearch": args.linesearch,
+        "linesearch": planner.linesearch,
         "variant": variant,
         "wall_ms": walls,
         "device": jax.devices()[0].device_kind,

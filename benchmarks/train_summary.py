@@ -17,14 +17,9 @@ import sys
 from pathlib import Path
 
 import jax
-from _common import record_json, record_row
+from _common import record_json
 
-SECTION = "## Training at the paper's scale (`soijax train`; `benchmarks/train_summary.py`)\n\n"
-HEADER = (
-    "| configuration | device | epochs timed | seconds timed | first epoch s | later epochs, median s "
-    "| all epochs s | best val. loss (epoch) | jax | date |\n"
-    "|---|---|---|---|---|---|---|---|---|---|\n"
-)
+from soijax.tasks.results import write_training_row
 
 
 def summary(ckpt: str) -> dict:
@@ -58,34 +53,6 @@ def summary(ckpt: str) -> dict:
     }
 
 
-def sinkhorn_iterations(train_config: dict) -> int:
-    """The loss's Sinkhorn iterations: under ``cost`` now, a top-level field in summaries written
-    before the cost was its own configuration (``gpu_runs/train_summary.json``)."""
-    return (
-        train_config["cost"]["sinkhorn_iterations"] if "cost" in train_config else train_config["sinkhorn_iterations"]
-    )
-
-
-def write_results(r: dict) -> None:
-    t = r["train_config"]
-    text = (
-        f"{r.get('dataset_note', 'dataset')}; Adam {t['learning_rate']:g}, batch {t['batch_size']}, "
-        f"{t['epochs']} epochs, Sinkhorn {sinkhorn_iterations(t)} it., K={t['rollout_steps']}"
-    )
-    if r["complete"]:
-        total = f"{r['seconds']:.1f}"
-    else:  # the epochs not timed at the rate of the timed ones after the first
-        total = f"≈ {r['first_epoch_s'] + (r['epochs'] - 1) * r['epoch_s_median']:.0f} (est.)"
-    record_row(
-        SECTION,
-        HEADER,
-        f"| {text} | {r['device']} |",
-        f" {r['epochs_done']} of {r['epochs']} | {r['seconds']:.1f} | {r['first_epoch_s']:.1f} | "
-        f"{r['epoch_s_median']:.2f} | {total} | {r['best_val']:.3e} ({r['best_epoch']}) | {r['jax']} | "
-        f"{r.get('date', '')} |\n",
-    )
-
-
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", nargs="?")
@@ -95,7 +62,7 @@ def main(argv=None) -> None:
     ap.add_argument("--dataset-note", default=None, help="how the dataset was made, for the table")
     args = ap.parse_args(argv)
     if args.from_json:
-        record_json(args.from_json, write_results)
+        record_json(args.from_json, write_training_row)
         return
     if not args.checkpoint:
         ap.error("give a checkpoint or --from-json")
@@ -108,7 +75,7 @@ def main(argv=None) -> None:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
     if not args.no_write:
-        write_results(out)
+        write_training_row(out)
 
 
 if __name__ == "__main__":

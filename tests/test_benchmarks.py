@@ -2,28 +2,27 @@
 
 No timing here: these check that a rerun replaces its row, that an estimate is marked as
 one (the README's copy of the tables is checked in ``tests/test_readme.py``), that the planner's command-line
-configuration (``benchmarks/_common.py``) parses as the scripts expect, and that the
+configuration (:mod:`soijax.tasks.planner_setup`) parses as the scripts expect, and that the
 benchmarks and experiments import only ``soijax`` and ``benchmarks/_common.py``.
 """
 
 import argparse
 import ast
-import importlib
-import sys
 from pathlib import Path
 
 import pytest
 
+from soijax.tasks import planner_setup
+from soijax.tasks import results as results_lib
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
 @pytest.fixture
 def results(tmp_path, monkeypatch):
-    common = importlib.import_module("_common")
     path = tmp_path / "RESULTS.md"
     path.write_text("# Benchmark results\n")
-    monkeypatch.setattr(common, "RESULTS", str(path))
+    monkeypatch.setattr(results_lib, "RESULTS", str(path))
     return path
 
 
@@ -54,15 +53,13 @@ def _plan_result(median, rate):
 
 
 def test_a_rerun_replaces_its_planner_row(results):
-    bp = importlib.import_module("bench_planner")
-    bp.write_results(_plan_result(54000.0, 1.19))
-    bp.write_results(_plan_result(50000.0, 1.28))
+    results_lib.write_solve_row(_plan_result(54000.0, 1.19))
+    results_lib.write_solve_row(_plan_result(50000.0, 1.28))
     rows = [ln for ln in results.read_text().splitlines() if "batch of 64 scenes" in ln]
     assert len(rows) == 1 and "50000.0 (1.28 scenes/s)" in rows[0]
 
 
 def test_train_summary_marks_an_estimate(results):
-    ts = importlib.import_module("train_summary")
     base = {
         "train_config": {
             "learning_rate": 5e-4,
@@ -79,10 +76,10 @@ def test_train_summary_marks_an_estimate(results):
         "first_epoch_s": 18.7,
         "epoch_s_median": 0.57,
     }
-    ts.write_results({**base, "complete": False, "epochs_done": 31, "epochs": 120, "seconds": 35.2})
+    results_lib.write_training_row({**base, "complete": False, "epochs_done": 31, "epochs": 120, "seconds": 35.2})
     row = [ln for ln in results.read_text().splitlines() if "NVIDIA H200" in ln][0]
     assert "31 of 120" in row and "≈ 87 (est.)" in row
-    ts.write_results({**base, "complete": True, "epochs_done": 120, "epochs": 120, "seconds": 86.4})
+    results_lib.write_training_row({**base, "complete": True, "epochs_done": 120, "epochs": 120, "seconds": 86.4})
     rows = [ln for ln in results.read_text().splitlines() if "NVIDIA H200" in ln]
     assert len(rows) == 1 and "| 86.4 |" in rows[0] and "est." not in rows[0]
 
@@ -90,7 +87,6 @@ def test_train_summary_marks_an_estimate(results):
 def test_train_summary_reads_the_cost_nested_or_flat(results):
     """Summaries from before the cost was its own configuration (flat ``sinkhorn_iterations``)
     and after (under ``cost``) give the same row."""
-    ts = importlib.import_module("train_summary")
     flat = {"learning_rate": 5e-4, "batch_size": 32, "epochs": 120, "sinkhorn_iterations": 50, "rollout_steps": 1}
     nested = {**{k: v for k, v in flat.items() if k != "sinkhorn_iterations"}, "cost": {"sinkhorn_iterations": 50}}
     base = {
@@ -106,42 +102,52 @@ def test_train_summary_reads_the_cost_nested_or_flat(results):
         "epochs": 120,
         "seconds": 86.4,
     }
-    ts.write_results({**base, "train_config": flat})
+    results_lib.write_training_row({**base, "train_config": flat})
     before = results.read_text()
-    ts.write_results({**base, "train_config": nested})
+    results_lib.write_training_row({**base, "train_config": nested})
     assert results.read_text() == before and "Sinkhorn 50 it." in before
 
 
 def test_a_compile_time_measured_apart_is_taken_and_marked(results, tmp_path):
     import json
 
-    bp = importlib.import_module("bench_planner")
     r = _plan_result(54000.0, 1.19)
     apart = {k: r[k] for k in ("config", "linesearch", "batch", "optimizer", "variant")}
     path = tmp_path / "compile.json"
     path.write_text(json.dumps({**apart, "compile_s": 97.0}))
-    taken = bp.take_compile_time(r, str(path))
+    taken = results_lib.take_compile_time(r, str(path))
     assert (taken["compile_s"], taken["compile_cached_s"]) == (97.0, 1.0)
-    bp.write_results(taken)
+    results_lib.write_solve_row(taken)
     assert "| 97.0* |" in results.read_text()
-    assert bp.take_compile_time(r, str(tmp_path / "missing.json")) is r
+    assert results_lib.take_compile_time(r, str(tmp_path / "missing.json")) is r
     path.write_text(json.dumps({**apart, "linesearch": "zoom", "compile_s": 97.0}))
     with pytest.raises(ValueError, match="another configuration"):
-        bp.take_compile_time(r, str(path))
+        results_lib.take_compile_time(r, str(path))
 
 
 def test_the_planner_configuration_parses_from_the_command_line():
-    common = importlib.import_module("_common")
+    """The planner's fields are ``--planner.FIELD`` over the preset's; the configuration and the
+    variant record those they name, the planner is the one the solve gets."""
+    from soijax.planning import PlannerConfig
+
     ap = argparse.ArgumentParser()
-    common.add_config_args(ap)
-    cfg, variant = common.config_from_args(
-        ap.parse_args(["--preset", "demo", "--samples", "64", "--sinkhorn-solver", "ott", "--unroll-lbfgs", "1"])
+    planner_setup.add_config_args(ap)
+    cfg, variant, planner = planner_setup.config_from_args(
+        ap.parse_args(
+            ["--preset", "demo", "--planner.samples", "64", "--sinkhorn-solver", "ott", "--planner.unroll_lbfgs", "1"]
+        )
     )
-    assert cfg == {**common.PRESETS["demo"], "samples": 64}
+    assert cfg == {**planner_setup.PRESETS["demo"], "samples": 64}
     assert variant == {"sinkhorn_solver": "ott", "unroll_lbfgs": True}
+    assert planner == PlannerConfig(samples=64, refine=4, unroll_lbfgs=True)  # the demo set-up: 128 samples, 4 refined
     ap = argparse.ArgumentParser()
-    common.add_config_args(ap, variants=False)
-    assert common.config_from_args(ap.parse_args([])) == (common.PRESETS["paper"], {})
+    planner_setup.add_config_args(ap, variants=False)
+    assert planner_setup.config_from_args(ap.parse_args([])) == (planner_setup.PRESETS["paper"], {}, PlannerConfig())
+    ap = argparse.ArgumentParser()
+    planner_setup.add_config_args(ap, linesearch="none")
+    assert planner_setup.config_from_args(ap.parse_args([]))[2].linesearch == "none"
+    with pytest.raises(SystemExit):  # the old spelling is gone
+        ap.parse_args(["--samples", "64"])
 
 
 def _imported_modules(path: Path) -> set:

@@ -2,24 +2,17 @@
 table is what ``scripts/readme_tables.py`` makes from the committed results, and the versions
 it names are the lock's, which ``pyproject.toml``'s ranges admit."""
 
-import importlib.util
 import re
 from pathlib import Path
 
 import pytest
 
 from soijax import cli
+from soijax.tasks import readme as rt
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
 LOCKS = {v: ROOT / "requirements" / f"lock-py{v}.txt" for v in ("3.11", "3.12")}
-
-
-def _readme_tables():
-    spec = importlib.util.spec_from_file_location("readme_tables", ROOT / "scripts" / "readme_tables.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _locked(path: Path) -> dict:
@@ -50,7 +43,6 @@ def test_the_default_demo_prints_the_readmes_numbers(tmp_path, capsys):
 
 
 def test_every_results_table_is_made_from_the_committed_results():
-    rt = _readme_tables()
     stale = rt.differences(README, rt.render(README))
     assert not stale, f"README sections that differ from the results: {stale}; run python scripts/readme_tables.py"
 
@@ -60,7 +52,6 @@ def test_a_changed_result_is_a_stale_table(tmp_path):
     import json
     import shutil
 
-    rt = _readme_tables()
     root = tmp_path / "repo"
     shutil.copytree(
         ROOT / "experiments" / "results" / "manipulation", root / "experiments" / "results" / "manipulation"
@@ -77,7 +68,6 @@ def test_a_changed_result_is_a_stale_table(tmp_path):
 
 
 def test_a_sections_later_note_table_is_not_copied():
-    rt = _readme_tables()
     text = "## A\n\n| a |\n|---|\n| 1 |\n\n### note\n\n| bound |\n|---|\n| 2 |\n## B\n\n| b |\n"
     assert rt.tables(text) == [("A", "| a |\n|---|\n| 1 |"), ("B", "| b |")]
 
