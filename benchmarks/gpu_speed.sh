@@ -33,7 +33,7 @@ for f in "$R"/base/*.json "$R"/new/*.json; do
 done
 # kernels per solve (the same program, from the cache); each tree's trace_planner.py takes the
 # line search in its own spelling (--planner.linesearch, or an older tree's --linesearch)
-ls_flag() { if grep -q -- '"planner"' "$1/benchmarks/_common.py"; then echo --planner.linesearch; else echo --linesearch; fi; }
+ls_flag() { if grep -qs -- 'add_options(ap, "planner"' "$1/soijax/tasks/planner_setup.py" "$1/benchmarks/_common.py"; then echo --planner.linesearch; else echo --linesearch; fi; }
 (cd benchmarks && PYTHONPATH=$NEW_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} $(ls_flag ..) none --json "$R/new/trace_none.json" 2>&1 | tail -8)
 (cd "$BASE/benchmarks" && PYTHONPATH=$BASE_PATH timeout 150 python3 trace_planner.py --preset ${PRESET:-paper} $(ls_flag ..) none --json "$R/base/trace_none.json" 2>&1 | tail -8)
 echo "all in $((SECONDS - t)) s"
