@@ -98,3 +98,20 @@ def test_a_model_is_refused_on_another_object():
         check_scene(ck, "collar", DEMO_CHECKPOINT)
     with pytest.raises(ValueError, match="records no scene"):
         check_scene(ck._replace(scene=None), "bag", DEMO_CHECKPOINT)
+
+
+def test_shipped_gnn_files_read_bit_exactly_through_the_one_reader():
+    """The shipped GNNs stay version-2 checkpoints; load_model gives their stored parameters bit for bit."""
+    import jax
+    import numpy as np
+    from flax import serialization
+
+    for path in _shipped():
+        raw = serialization.msgpack_restore(path.read_bytes())
+        assert raw["format"] == "soijax-checkpoint" and raw["version"] == 2, path
+        fitted = load_model(path)
+        assert fitted.model.kind == "gnn" and fitted.model.n_particles == fitted.scene.n_particles
+        want, got = raw["payload"]["params"], fitted.params
+        assert jax.tree.structure(want) == jax.tree.structure(got)
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+            assert a.dtype == b.dtype and np.asarray(a).tobytes() == np.asarray(b).tobytes()
