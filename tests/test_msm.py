@@ -204,3 +204,39 @@ def test_model_file_round_trip(tmp_path, dataset, fitted):
     for k in fitted.params:
         np.testing.assert_array_equal(np.asarray(back.params[k]), np.asarray(fitted.params[k]))
         assert back.params[k].dtype == fitted.params[k].dtype
+
+
+DATA_PARALLEL = """
+import dataclasses, sys
+import jax, numpy as np
+from soijax.costs import CostConfig
+from soijax.models import FITTING, train
+from soijax.models.msm import MassSpring, MSMConfig
+d = np.load(sys.argv[1])
+cfg = dataclasses.replace(FITTING, epochs=2, batch_size=4, eval_batch=8, learning_rate=0.1,
+                          cost=dataclasses.replace(CostConfig(), sinkhorn_iterations=10))
+model = MassSpring(MSMConfig(nodes=10, substeps=6), 16)
+runs = [train(model, d["p"], d["g"], d["a"], dataclasses.replace(cfg, devices=n), progress=False) for n in (1, 2)]
+assert jax.device_count() == 2
+np.savez(sys.argv[2], **{f"{k}{i}": np.asarray(r.params[k]) for i, r in enumerate(runs) for k in r.params},
+         val=[r.best_val for r in runs], epoch=[r.best_epoch for r in runs])
+"""
+
+
+def test_a_baseline_trains_data_parallel_as_on_one_device(frames, tmp_path):
+    # the one trainer shards every kind: two (forced host) devices, the global batch split between them
+    import os
+    import subprocess
+    import sys
+
+    particles, grippers, actions = frames
+    np.savez(tmp_path / "d.npz", p=particles, g=grippers, a=actions)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    cmd = [sys.executable, "-c", DATA_PARALLEL, str(tmp_path / "d.npz"), str(tmp_path / "out.npz")]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = np.load(tmp_path / "out.npz")
+    assert out["epoch"][0] == out["epoch"][1]
+    np.testing.assert_allclose(out["val"][1], out["val"][0], rtol=1e-5)  # float32 summation order only
+    for k in PARAMS:
+        np.testing.assert_allclose(out[f"{k}1"], out[f"{k}0"], rtol=1e-5, atol=1e-6, err_msg=k)
