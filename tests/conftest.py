@@ -39,6 +39,30 @@ def bag16_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def readme_demo(tmp_path_factory):
+    """``soijax demo --strict`` exactly as the README runs it, once for the suite: (exit code,
+    stdout, the figure's path, ``run_demo``'s result). tests/test_readme.py checks its numbers;
+    tests/test_determinism.py compares another seed's run with it."""
+    import contextlib
+    import io
+
+    from soijax import cli
+    from soijax.tasks import servoing
+
+    results, real = [], servoing.run_demo
+
+    def capture(*args, **kwargs):
+        results.append(real(*args, **kwargs))
+        return results[-1]
+
+    png, out = tmp_path_factory.mktemp("readme_demo") / "demo.png", io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
+        mp.setattr(servoing, "run_demo", capture)
+        code = cli.main(["--quiet", "demo", "--demo.out", str(png), "--strict"])
+    return code, out.getvalue(), png, results[-1]
+
+
+@pytest.fixture(scope="session")
 def make_bag_dataset():
     """:func:`generate_bag`, for a test module that needs another size."""
     return generate_bag

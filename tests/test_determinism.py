@@ -54,14 +54,17 @@ def _demo(tmp_path, monkeypatch, name, seed=3, steps=4):
     return results[-1].log
 
 
-def test_demo_twice_takes_the_same_actions_bit_for_bit(tmp_path, monkeypatch, capsys):
+def test_demo_twice_takes_the_same_actions_bit_for_bit(tmp_path, monkeypatch, capsys, readme_demo):
     a = _demo(tmp_path, monkeypatch, "a")
     b = _demo(tmp_path, monkeypatch, "b")
     assert a.actions.shape == (4, 8) and np.abs(a.actions).sum() > 0
     for field in ("actions", "plan_cost", "distance", "particles", "grippers", "observed"):
         x, y = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
         assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), field
-    c = _demo(tmp_path, monkeypatch, "c", seed=4, steps=2)  # another seed plans otherwise: the check can fail
+    # another seed plans otherwise, so the check can fail: the README's demo (conftest.py's
+    # readme_demo, run once for the suite) starts from the same rest pose towards the same
+    # target, with seed 0
+    c = readme_demo[3].log
     assert c.actions[0].tobytes() != a.actions[0].tobytes()
 
 

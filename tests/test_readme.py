@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 
-from soijax import cli
 from soijax.tasks import readme as rt
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -19,7 +18,7 @@ def _locked(path: Path) -> dict:
     return dict(re.findall(r"(?m)^([A-Za-z0-9_.-]+)==([^ \\\n]+)", path.read_text()))
 
 
-def test_the_default_demo_prints_the_readmes_numbers(tmp_path, capsys):
+def test_the_default_demo_prints_the_readmes_numbers(readme_demo):
     """``soijax demo`` exactly as the README runs it (its embedded defaults), with the locked
     versions: the initial and final distances printed to 0.01 cm are the README's. The
     demo's actions are the same bit for bit from run to run (tests/test_determinism.py), so
@@ -27,9 +26,8 @@ def test_the_default_demo_prints_the_readmes_numbers(tmp_path, capsys):
     and update the README's sentence."""
     want = re.search(r"it servoes (\d+\.\d\d) cm → (\d+\.\d\d) cm", README)
     assert want, "the README no longer says what the demo servoes ('it servoes X cm → Y cm')"
-    png = tmp_path / "demo.png"
-    assert cli.main(["--quiet", "demo", "--demo.out", str(png), "--strict"]) == 0
-    out = capsys.readouterr().out
+    code, out, png, _ = readme_demo  # ``soijax demo --demo.out PNG --strict``, run once for the suite (conftest.py)
+    assert code == 0
     assert "SUCCESS" in out
     assert png.stat().st_size > 10_000
     assert png.with_suffix(".gif").stat().st_size > 10_000
