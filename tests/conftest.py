@@ -100,7 +100,31 @@ SLOW_TESTS = {
 }
 
 
+# Cheap tests of slow modules (no shared set-up, well under a second): the quick check keeps
+# them, so it touches every module it can.
+QUICK_IN_SLOW_MODULES = {
+    "test_batch_plant::test_make_batch",
+    "test_closed_loop::test_the_planning_cost_is_the_one_cost_definition",
+    "test_data::test_split_episodes",
+    "test_distributed::test_one_device_mesh_and_helpers",
+    "test_distributed::test_bad_device_counts",
+    "test_evaluate::test_summary_counts_only_successes",
+    "test_faults::test_observation_check_validates",
+    "test_fem::test_is_a_planning_model_and_validates",
+    "test_gdoom::test_is_a_planning_model_and_validates",
+    "test_interface::test_fit_config_validates",
+    "test_interface::test_models_satisfy_the_protocol",
+    "test_linesearch::test_parallel_search_refuses_bad_settings",
+    "test_msm::test_config_names_the_bad_field",
+    "test_planner::test_invalid_planner_config_raises",
+    "test_soak::test_statistics_against_numpy",
+    "test_viewer::test_episode_round_trip_is_exact_and_plain_numpy",
+}
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.module.__name__.rpartition(".")[2] in SLOW_MODULES or item.originalname in SLOW_TESTS:
+        module = item.module.__name__.rpartition(".")[2]
+        slow_module = module in SLOW_MODULES and f"{module}::{item.originalname}" not in QUICK_IN_SLOW_MODULES
+        if slow_module or item.originalname in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
