@@ -125,7 +125,8 @@ def test_controller_plans_any_model_in_the_closed_loop():
 
 def test_gnn_through_the_interface_plans_as_before():
     """Controller(ModelConfig) and Controller(GNN(ModelConfig)) are the same solve."""
-    mcfg = ModelConfig(hidden=8, propagation_steps=1)
+    # tests/test_evaluate.py's model, planner and cost: its one-scene solve, compiled once
+    mcfg = ModelConfig(hidden=16, propagation_steps=1)
     params = init_params(mcfg, jax.random.PRNGKey(0), N)
     obj = preset("bag")
     plant = HostLoop(obj.loop, obj.sim)
