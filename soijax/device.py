@@ -43,19 +43,34 @@ class DeviceDefaults(NamedTuple):
         return self.platform != "cpu"
 
 
+def accelerated() -> bool:
+    """Whether JAX's default backend is an accelerator (imports JAX)."""
+    import jax
+
+    return jax.default_backend() != "cpu"
+
+
+def simulator(backend: str, cameras: bool = False) -> str:
+    """A simulator backend with ``"auto"`` resolved: MJX on an accelerator; C MuJoCo on a CPU,
+    where it is faster for one scene, or when cameras render (MJX has no renderer)."""
+    if backend == "auto":
+        return "mjx" if accelerated() and not cameras else "mujoco"
+    return backend
+
+
 def defaults() -> DeviceDefaults:
     """The defaults of the machine this process runs on (imports JAX)."""
     import jax
 
     platform = jax.default_backend()
-    fast = platform != "cpu"
+    fast = accelerated()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return DeviceDefaults(
         platform=platform,
         device=jax.devices()[0].device_kind,
         count=jax.local_device_count(),
         cores=cores,
-        backend="mjx" if fast else "mujoco",
+        backend=simulator("auto"),
         solver="batch" if fast else "each",
         planner="paper" if fast else "cpu",
         model_size="paper" if fast else "small",
@@ -80,4 +95,4 @@ def announce(echo=print) -> DeviceDefaults:
     return d
 
 
-__all__ = ["DeviceDefaults", "announce", "defaults", "describe"]
+__all__ = ["DeviceDefaults", "accelerated", "announce", "defaults", "describe", "simulator"]

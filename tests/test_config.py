@@ -125,6 +125,20 @@ def test_the_device_defaults_are_decided_in_one_place():
     assert line.startswith("device: ") and f"backend {d.backend}" in line and f"planner {d.planner}" in line
 
 
+def test_auto_means_one_thing_on_each_device(monkeypatch):
+    """The simulator that ``auto`` picks is device.simulator's, for plants, batches and generation alike."""
+    from soijax import device
+    from soijax.sim import make_batch, make_plant
+
+    for fast, want in ((False, "mujoco"), (True, "mjx")):
+        monkeypatch.setattr(device, "accelerated", lambda fast=fast: fast)
+        assert device.simulator("auto") == want
+        assert device.simulator("auto", cameras=True) == "mujoco"  # MJX has no renderer
+        assert device.simulator("mjx") == "mjx" and device.simulator("mujoco") == "mujoco"
+    monkeypatch.setattr(device, "accelerated", lambda: False)
+    assert (type(make_plant("auto")).__name__, type(make_batch("auto")).__name__) == ("HostLoop", "HostBatch")
+
+
 def test_the_run_configuration_is_shared():
     """Every field the demo and evaluation share is RunConfig's, validated there with the class's name."""
     from soijax.tasks.evaluation import EvaluateConfig

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Dict, Optional
 
-import jax
 import numpy as np
 
 from soijax.config import from_dict
@@ -109,11 +108,4 @@ def config_from_dict(d: Dict[str, Any]) -> GenerateConfig:
     return from_dict(GenerateConfig, d)
 
 
-def resolve_backend(backend: str, cameras: bool = False) -> str:
-    """``"auto"`` becomes ``"mjx"`` with an accelerator, ``"mujoco"`` on a CPU or with ``cameras``."""
-    if backend == "auto":
-        return "mujoco" if cameras or jax.default_backend() == "cpu" else "mjx"
-    return backend
-
-
-__all__ = ["GenerateConfig", "config_from_dict", "config_to_dict", "obs_frames", "resolve_backend"]
+__all__ = ["GenerateConfig", "config_from_dict", "config_to_dict", "obs_frames"]

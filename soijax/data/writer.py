@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax import device, faults
 from soijax import distributed as dist
-from soijax import faults
 from soijax.data import format as fmt
-from soijax.data.config import GenerateConfig, resolve_backend
+from soijax.data.config import GenerateConfig
 from soijax.data.host import generate_batch_host
 from soijax.data.mjx_gen import make_batch_fn, rest_data
 from soijax.data.sharded import make_sharded_batch_fn
@@ -107,8 +107,8 @@ def _mjx_width(config: GenerateConfig, n_dev: int) -> Tuple[int, int]:
     bsz = config.batch_size
     safe = sim_env.cholesky_safe_width(dof(config.loop)[1])
     # the cap matters on a CPU only; an accelerator vectorises the whole batch
-    width = config.vmap_width or (safe if jax.default_backend() == "cpu" else -(-bsz // n_dev))
-    if width > safe and jax.default_backend() == "cpu":
+    width = config.vmap_width or (-(-bsz // n_dev) if device.accelerated() else safe)
+    if width > safe and not device.accelerated():
         warnings.warn(
             f"vmap_width={width} > {safe}: jaxlib 0.10's parallel batched Cholesky can deadlock "
             "on CPU at this width (see soijax.sim.cholesky_safe_width)",
@@ -184,7 +184,7 @@ def generate(
     """
     from tqdm.auto import tqdm
 
-    backend = resolve_backend(config.backend, cameras=bool(config.camera_every))
+    backend = device.simulator(config.backend, cameras=bool(config.camera_every))
     if backend == "mjx" and config.camera_every:
         raise ValueError("camera_every > 0 needs the C MuJoCo backend")
     main_process, n_proc, proc = jax.process_index() == 0, jax.process_count(), jax.process_index()

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from soijax import device
 from soijax.scene import LoopParams, SimParams
 from soijax.sim import cphysics
 from soijax.sim import env as sim_env
@@ -192,7 +193,7 @@ class MjxBatch:
         self.loop, self.model = sim_env.make_loop(loop, sim)
         if vmap_width is None:
             vmap_width = size
-            if jax.default_backend() == "cpu":
+            if not device.accelerated():
                 vmap_width = min(size, sim_env.cholesky_safe_width(self.model.nv))
         else:
             vmap_width = min(_check_size(vmap_width, "vmap_width"), size)
@@ -330,8 +331,7 @@ def make_batch(
     if backend not in ("auto", "mujoco", "mjx"):
         raise ValueError(f"unknown simulator backend {backend!r} (want 'auto', 'mujoco' or 'mjx')")
     size = _check_size(size)
-    if backend == "auto":
-        backend = "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    backend = device.simulator(backend)
     return HostBatch(loop, sim, size) if backend == "mujoco" else MjxBatch(loop, sim, size)
 
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from typing import Iterator, Protocol, runtime_checkable
 
-import jax
 import numpy as np
 
+from soijax import device
 from soijax.scene import LoopParams, SimParams
 from soijax.sim.env import MjxLoop
 from soijax.sim.host import HostLoop
@@ -66,8 +66,7 @@ class Plant(Protocol):
 
 def make_plant(backend: str, loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) -> Plant:
     """A :class:`Plant` at rest: ``"mujoco"`` (C, host), ``"mjx"``, or ``"auto"`` (MJX on an accelerator)."""
-    if backend == "auto":
-        backend = "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    backend = device.simulator(backend)
     if backend == "mujoco":
         return HostLoop(loop, sim)
     if backend == "mjx":
