@@ -27,6 +27,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from soijax.config import add_options, from_options
 from soijax.data import GenerateConfig, generate, load_dataset
 from soijax.models import GNN, ModelConfig, TrainConfig, load_model, train
 from soijax.models import evaluation as ev
@@ -63,9 +64,10 @@ def main(argv=None) -> int:
     ap.add_argument("--object", default="bag")
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--hidden", type=int, default=64)
-    ev.add_evaluation_args(ap)
+    add_options(ap, "test", ev.WindowOptions())
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    test = from_options(args, "test", ev.WindowOptions())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.data is None:
@@ -75,7 +77,7 @@ def main(argv=None) -> int:
             n_episodes=args.episodes,
             actions_per_episode=args.actions,
             n_particles=args.particles,
-            seed=args.seed,
+            seed=test.seed,
             loop=obj.loop,
             sim=obj.sim,
             bounds=obj.bounds,
@@ -86,10 +88,10 @@ def main(argv=None) -> int:
         data_dir = Path(args.data)
     ds = load_dataset(str(data_dir))
     particles, grippers, actions = (np.asarray(a) for a in ds.action_frames())
-    rng = np.random.default_rng(args.seed)
-    base_t = TrainConfig(epochs=args.epochs, seed=args.seed)
+    rng = np.random.default_rng(test.seed)
+    base_t = TrainConfig(epochs=args.epochs, seed=test.seed)
     pairs = ev.sample_test_windows(
-        particles.shape[0], particles.shape[1], args.horizon, base_t.split, args.seed, args.windows, rng
+        particles.shape[0], particles.shape[1], test.horizon, base_t.split, test.seed, test.windows, rng
     )
     results = {}
     for label, cost_over, m_over in STUDIES[args.study]:
@@ -119,7 +121,7 @@ def main(argv=None) -> int:
                 scene=ds.scene,
             )
         ck = load_model(ckpt)
-        m = ev.evaluate_model(mcfg, ck.params, particles, grippers, actions, pairs, args.horizon)
+        m = ev.evaluate_model(mcfg, ck.params, particles, grippers, actions, pairs, test.horizon)
         results[label] = {
             "metrics": m.tolist(),
             "best_epoch": ck.extra["epoch"],
@@ -132,13 +134,13 @@ def main(argv=None) -> int:
             f"GD {m[:, 0, 2].mean():.3f} cm",
             file=sys.stderr,
         )
-    m = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
+    m = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, test.horizon)
     results["no motion (reference)"] = {"metrics": m.tolist(), "best_epoch": "-", "val_loss": None}
     md = (
         f"# Dynamics study: {args.study}\n\n{args.episodes} episodes × {args.actions} actions ({args.object}), "
-        f"{args.particles} particles, hidden {args.hidden}, {args.epochs} epochs, seed {args.seed}, "
+        f"{args.particles} particles, hidden {args.hidden}, {args.epochs} epochs, seed {test.seed}, "
         f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, {datetime.date.today().isoformat()}; "
-        f"horizon {args.horizon}.\n\n" + ev.metrics_table(args.study, results, len(pairs))
+        f"horizon {test.horizon}.\n\n" + ev.metrics_table(args.study, results, len(pairs))
     )
     (out / f"{args.study}.md").write_text(md)
     (out / f"{args.study}.json").write_text(

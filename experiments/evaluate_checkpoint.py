@@ -21,6 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from soijax.config import add_options, from_options
 from soijax.data import load_dataset
 from soijax.models import ModelConfig, load_model
 from soijax.models import evaluation as ev
@@ -31,38 +32,39 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("dataset")
     ap.add_argument("--out", required=True, help="path prefix of the .md, .json and _horizon.png written")
-    ev.add_evaluation_args(ap)
+    add_options(ap, "test", ev.WindowOptions())
     ap.add_argument("--label", default="model")
     args = ap.parse_args(argv)
+    test = from_options(args, "test", ev.WindowOptions())
     ck = load_model(args.checkpoint)
     ds = load_dataset(args.dataset)
     particles, grippers, actions = (np.asarray(a) for a in ds.action_frames())
     split = tuple(ck.extra.get("train_config", {}).get("split", (0.7, 0.15, 0.15)))
-    seed = ck.extra.get("train_config", {}).get("seed", args.seed)
+    seed = ck.extra.get("train_config", {}).get("seed", test.seed)
     pairs = ev.sample_test_windows(
         particles.shape[0],
         particles.shape[1],
-        args.horizon,
+        test.horizon,
         split,
         seed,
-        args.windows,
-        np.random.default_rng(args.seed),
+        test.windows,
+        np.random.default_rng(test.seed),
     )
     results = {}
-    m = ev.evaluate_model(ck.model.config, ck.params, particles, grippers, actions, pairs, args.horizon)
+    m = ev.evaluate_model(ck.model.config, ck.params, particles, grippers, actions, pairs, test.horizon)
     results[args.label] = {
         "metrics": m.tolist(),
         "best_epoch": ck.extra.get("epoch", "-"),
         "val_loss": ck.extra.get("val_loss"),
     }
-    ref = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, args.horizon)
+    ref = ev.evaluate_model(ModelConfig(), None, particles, grippers, actions, pairs, test.horizon)
     results["no motion (reference)"] = {"metrics": ref.tolist(), "best_epoch": "-", "val_loss": None}
     c = ck.model.config
     md = (
         f"# {args.label}\n\nCheckpoint `{args.checkpoint}` (hidden {c.hidden}, {c.propagation_steps} "
         f"message-passing steps, h={c.history}; trained on `{ck.extra.get('dataset', '?')}`), evaluated on the "
         f"test split of `{args.dataset}` ({particles.shape[0]} episodes, {particles.shape[2]} particles); "
-        f"horizon {args.horizon}; device {jax.devices()[0].device_kind}, jax {jax.__version__}, "
+        f"horizon {test.horizon}; device {jax.devices()[0].device_kind}, jax {jax.__version__}, "
         f"{datetime.date.today().isoformat()}.\n\n" + ev.metrics_table("model", results, len(pairs))
     )
     out = Path(args.out)

@@ -21,6 +21,7 @@ Shapes: ``E`` episodes, ``F`` frames an episode (action boundaries, as
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Callable, Mapping, NamedTuple, Sequence
 
@@ -38,8 +39,10 @@ METRICS = ("CD", "EMD", "GD")
 Rollout = Callable[[model_lib.DynState, jax.Array], jax.Array]
 
 
-class WindowOptions(NamedTuple):
-    """Which test windows are evaluated, and how far.
+@dataclasses.dataclass(frozen=True)
+class WindowOptions:
+    """Which test windows are evaluated, and how far (the ``--test.*`` options of the scripts
+    that evaluate, the same in each so that their numbers compare).
 
     Attributes:
       horizon: ``T``, steps rolled out from each window.
@@ -50,6 +53,11 @@ class WindowOptions(NamedTuple):
     horizon: int = 10
     windows: int = 60
     seed: int = 0
+
+    def __post_init__(self):
+        for name in ("horizon", "windows"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"WindowOptions.{name} must be >= 1, got {getattr(self, name)}")
 
 
 class Summary(NamedTuple):
@@ -64,14 +72,6 @@ class Summary(NamedTuple):
     one_step_std: np.ndarray
     horizon_mean: np.ndarray
     horizon_std: np.ndarray
-
-
-def add_evaluation_args(ap, defaults: WindowOptions = WindowOptions()) -> None:
-    """``--horizon``, ``--windows``, ``--seed`` (:class:`WindowOptions`) on an argparse parser,
-    the same in every script that evaluates, so that their numbers compare."""
-    ap.add_argument("--horizon", type=int, default=defaults.horizon)
-    ap.add_argument("--windows", type=int, default=defaults.windows)
-    ap.add_argument("--seed", type=int, default=defaults.seed)
 
 
 def metrics_cm(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
@@ -252,7 +252,6 @@ __all__ = [
     "Rollout",
     "Summary",
     "WindowOptions",
-    "add_evaluation_args",
     "evaluate_model",
     "horizon_curves",
     "horizon_png",
