@@ -27,6 +27,7 @@ from ott.problems.linear import linear_problem
 from ott.solvers.linear import acceleration
 from ott.solvers.linear import sinkhorn as ott_sinkhorn
 
+from soijax import device
 from soijax.costs.chamfer import _dists
 
 SOLVERS = ("ott", "fused", "log")
@@ -248,4 +249,4 @@ def resolve_unroll(setting: Optional[bool]) -> bool:
     On a GPU a rolled loop pays a device-to-host check of its counter per
     iteration; on a CPU a rolled loop runs as fast and compiles faster.
     """
-    return jax.default_backend() != "cpu" if setting is None else setting
+    return device.accelerated() if setting is None else setting
