@@ -61,8 +61,9 @@ def worker(out_dir):
     import jax
     import numpy as np
 
+    from soijax.control import ShardedController
+    from soijax.models import GNN
     from soijax.models import training as T
-    from soijax.planning import ShardedController
 
     (particles, grippers, actions, mcfg, tcfg), ctrl, scenes = _problem()
     r = T.train(GNN(mcfg, particles.shape[2]), particles, grippers, actions, tcfg, progress=False)
