@@ -138,27 +138,12 @@ class Runner:
             )
             _calls_path(log).write_text(json.dumps(calls, indent=1))
         print(f"[{METHODS[method].label}] {format_summary(res.summary)}")
-        out = {
-            "method": method,
-            "object": obj,
-            "task": task,
-            "log": str(log),
-            "records": res.records,
-            "summary": res.summary,
-            "config": dataclasses.asdict(cfg),
-            "run_config": header["config"],
-            "model": {
-                "path": header["model"]["path"],
-                "sha256": header["model"]["sha256"],
-                "config": header["model"]["config"],
-            },
-            "log_runs": full["runs"],
-            "calls": calls,
-            "wall_s": round(sum(c["wall_s"] for c in calls), 2),
-            "ran_this_call": res.ran,
-            "wall_s_this_call": round(wall, 2),
-            "device": full["runs"][-1]["device"] if full["runs"] else device_kind(),
-        }
+        out = _case(method, obj, task, log, res.records, res.summary, dataclasses.asdict(cfg), full, calls)
+        out.update(
+            ran_this_call=res.ran,
+            wall_s_this_call=round(wall, 2),
+            device=full["runs"][-1]["device"] if full["runs"] else device_kind(),
+        )
         self.done[log] = out
         return out
 
@@ -175,29 +160,29 @@ class Runner:
                 f"run the table without --from-logs (where the log was made) to finish it"
             )
         calls = [c for c in _read_calls(log) if c.get("log_created") == header["created"]]
-        out = {
-            "method": method,
-            "object": obj,
-            "task": task,
-            "log": str(log),
-            "records": records,
-            "summary": summarize(records),
-            "config": header["config"],
-            "run_config": header["config"],
-            "model": {
-                "path": header["model"]["path"],
-                "sha256": header["model"]["sha256"],
-                "config": header["model"]["config"],
-            },
-            "log_runs": full["runs"],
-            "calls": calls,
-            "wall_s": round(sum(c["wall_s"] for c in calls), 2),
-            "ran_this_call": 0,
-            "wall_s_this_call": 0.0,
-            "device": full["runs"][-1]["device"] if full["runs"] else "?",
-        }
+        out = _case(method, obj, task, log, records, summarize(records), header["config"], full, calls)
+        out.update(ran_this_call=0, wall_s_this_call=0.0, device=full["runs"][-1]["device"] if full["runs"] else "?")
         self.done[log] = out
         return out
+
+
+def _case(method: str, obj: str, task: str, log: Path, records, summary, config, full: dict, calls: list) -> dict:
+    """A table case's record: its trials, the log's header and runs, and the calls that ran them."""
+    header = full["header"]
+    return {
+        "method": method,
+        "object": obj,
+        "task": task,
+        "log": str(log),
+        "records": records,
+        "summary": summary,
+        "config": config,
+        "run_config": header["config"],
+        "model": {k: header["model"][k] for k in ("path", "sha256", "config")},
+        "log_runs": full["runs"],
+        "calls": calls,
+        "wall_s": round(sum(c["wall_s"] for c in calls), 2),
+    }
 
 
 def figure(path: Path, cases: List[dict], title: str) -> List[dict]:
