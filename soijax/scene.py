@@ -25,7 +25,12 @@ class LoopParams:
       mass: mass of the whole loop, kg.
       bend_stiffness: ball-joint spring stiffness, N·m/rad.
       damping: ball-joint damping, N·m·s/rad.
-      height: height of the loop's rest plane above the floor, m.
+      height: height of the loop's rest plane (the grippers' start) above the floor, m.
+      bend_friction: dry friction in every bending joint, N·m (MuJoCo's ``frictionloss``):
+        a bend holds until the moment on it exceeds this, the hysteresis of fabric bending.
+      table_below: the top of a table this far below ``height``, m, on which the loop rests and
+        drags with friction; 0 for none (the scene is then contact-free).
+      table_friction: sliding friction coefficient between the loop and the table.
     """
 
     n_links: int = 16
@@ -35,6 +40,9 @@ class LoopParams:
     bend_stiffness: float = 0.02
     damping: float = 0.004
     height: float = 0.5
+    bend_friction: float = 0.0
+    table_below: float = 0.0
+    table_friction: float = 1.0
 
     def __post_init__(self):
         if self.n_links < 8 or self.n_links % 4:
@@ -42,9 +50,16 @@ class LoopParams:
         for name in ("radius", "capsule_radius", "mass", "height"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LoopParams.{name} must be positive, got {getattr(self, name)}")
-        for name in ("bend_stiffness", "damping"):
+        for name in ("bend_stiffness", "damping", "bend_friction", "table_below", "table_friction"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LoopParams.{name} must be >= 0, got {getattr(self, name)}")
+        if self.table_below >= self.height:
+            raise ValueError(f"LoopParams.table_below must be less than height {self.height}, got {self.table_below}")
+
+    @property
+    def table_height(self) -> float | None:
+        """World height of the table top, m, or None without a table."""
+        return self.height - self.table_below if self.table_below > 0 else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +70,10 @@ class SimParams:
       timestep: physics step, s.
       move_steps: physics steps over which one action is interpolated.
       settle_steps: physics steps the scene settles after the motion.
-      iterations / ls_iterations: constraint-solver iterations.
+      iterations / ls_iterations: constraint-solver iterations (a bound: Newton stops once
+        converged, and friction only holds in a converged solve).
+      friction_impedance: ``solimpfriction`` of the bending joints' dry friction (MuJoCo's
+        soft constraints creep under a steady load; close to 1, the friction holds).
       closing_solref: time constant of the closing ``connect`` (small: a tight loop).
       weld_solref: time constant of the gripper–handle welds.
       rest_actions: zero actions (of ``move_steps + settle_steps`` each) settled on reset,
@@ -70,6 +88,7 @@ class SimParams:
     closing_solref: float = 0.004
     weld_solref: float = 0.004
     rest_actions: int = 20
+    friction_impedance: float = 0.99
 
     def __post_init__(self):
         for name in ("timestep", "closing_solref", "weld_solref"):
@@ -81,6 +100,8 @@ class SimParams:
         for name in ("settle_steps", "rest_actions"):
             if getattr(self, name) < 0:
                 raise ValueError(f"SimParams.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.friction_impedance < 1:
+            raise ValueError(f"SimParams.friction_impedance must be in (0, 1), got {self.friction_impedance}")
 
     @property
     def action_period(self) -> float:

@@ -6,6 +6,18 @@ gripper bounds scaled to its length (:func:`scaled_bounds`). :func:`preset` retu
 :class:`ObjectPreset`, :meth:`ObjectPreset.scene` its :class:`~soijax.scene.SceneSpec`.
 How each sags and bends at rest is in ``benchmarks/RESULTS.md`` (Object presets).
 
+The same objects resting on a table, ``bag-table``, ``collar-table`` and ``hem-table``
+(:data:`ON_TABLE`), remember their path as fabric does: dry friction in the bending joints
+(``bend_friction``: a fifth of the largest moment the loop's own weight puts on a joint at
+rest; more holds the loop up against its weight instead of letting it sag) and a table top
+(``table_below`` under the handles, about 3 cm above the lowest point the loop hangs to
+without it) that the loop's lower part rests and drags on (``table_friction`` 1.0: canvas on
+a tablecloth or a rubber mat, whose static coefficients run 0.8-1.2), solved to convergence
+(20 solver iterations: friction only holds in a converged solve). How much the settled shape
+depends on the path is :func:`soijax.tasks.memory.path_memory`, in ``benchmarks/RESULTS.md``.
+They are not in :data:`PRESETS`, the objects the shipped datasets and models are made on,
+until those are remade on them.
+
 A knit's stretch is modelled as compliance in bending (more, softer links) at a fixed
 length, not as a soft closing ``connect``: that would put all the stretch into the two
 closing points and break the < 1 mm closing gap the data and the tests hold the scene to.
@@ -143,9 +155,46 @@ PRESETS: Dict[str, ObjectPreset] = {
 }
 
 
+def _on_table(base: ObjectPreset, description: str, **loop) -> ObjectPreset:
+    loop = dataclasses.replace(base.loop, **loop)
+    sim = dataclasses.replace(base.sim, iterations=20)
+    return ObjectPreset(f"{base.name}-table", loop, sim, scaled_bounds(loop), description)
+
+
+ON_TABLE: Dict[str, ObjectPreset] = {
+    p.name: p
+    for p in (
+        # bending 0.007 N·m/rad (EI = 4e-4 N·m², a 4 cm band of heavy canvas folded in a hem):
+        # the bag's 0.02 holds the rim so close to its circle that the table's friction cannot
+        # keep a dragged shape (measured in benchmarks/RESULTS.md); relaxation stays 0.2 s
+        _on_table(
+            PRESETS["bag"],
+            "the bag's rim, softer, its lower part resting on a table 7 cm under the handles",
+            bend_stiffness=0.007,
+            damping=0.0014,
+            bend_friction=0.002,
+            table_below=0.07,
+        ),
+        _on_table(
+            PRESETS["collar"],
+            "the collar of a shirt lying on a table, the neckline lifted by two points",
+            bend_friction=0.00025,
+            table_below=0.025,
+        ),
+        _on_table(
+            PRESETS["hem"],
+            "the hem of a shirt lying on a table, lifted by two points",
+            bend_friction=0.0048,
+            table_below=0.024,
+        ),
+    )
+}
+
+
 def preset(name: str) -> ObjectPreset:
-    """The preset called ``name``; ValueError lists the choices."""
+    """The preset called ``name`` (of :data:`PRESETS` or :data:`ON_TABLE`); ValueError lists the choices."""
     key = str(name).strip().lower()
-    if key not in PRESETS:
-        raise ValueError(f"unknown object {name!r}; choose one of: {', '.join(PRESETS)}")
-    return PRESETS[key]
+    found = PRESETS.get(key) or ON_TABLE.get(key)
+    if found is None:
+        raise ValueError(f"unknown object {name!r}; choose one of: {', '.join([*PRESETS, *ON_TABLE])}")
+    return found

@@ -9,7 +9,11 @@ one in each direction around the loop; the four chains meet in two closing ``con
 equalities. With ``n_links`` links the depth is about ``n_links / 4``.
 
 The loop starts as a horizontal circle. Ball-joint springs pull towards that rest shape,
-which is what the bending stiffness means here.
+which is what the bending stiffness means here; dry friction in the same joints
+(``frictionloss``) holds a bend until the moment on it exceeds ``bend_friction``, and a
+table under the loop (a plane; only loop–table contacts exist, the links never collide
+with each other) holds what rests on it by friction. Those two make the settled shape
+depend on the path that led to it.
 """
 
 from __future__ import annotations
@@ -125,13 +129,30 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
     q = n // 4  # links per chain (n/2 - 1 between handles, split between two chains)
     cr = loop.capsule_radius
 
-    def geom(L0, L1):
+    def geom(L0, L1, start):
+        # the capsule never collides; a massless sphere at the link's start vertex (local x =
+        # ``start``) touches the table: one contact a link, where a capsule on a plane makes two
+        # and doubles the solver's rows
         return (
             f'<geom type="capsule" fromto="{fmt_mjcf([L0, 0, 0])} {fmt_mjcf([L1, 0, 0])}" size="{cr}" '
-            f'mass="{link_mass:.9g}" material="rim"/>'
+            f'mass="{link_mass:.9g}" material="rim" contype="0" conaffinity="0"/>'
+            + (f'<geom type="sphere" pos="{fmt_mjcf([start, 0, 0])}" size="{cr}" mass="0" {touch}/>' if table else "")
         )
 
-    joint = f'<joint type="ball" stiffness="{loop.bend_stiffness:.9g}" damping="{loop.damping:.9g}" armature="1e-5"/>'
+    friction = ""
+    if loop.bend_friction > 0:
+        d = sim.friction_impedance
+        friction = f' frictionloss="{loop.bend_friction:.9g}" solimpfriction="{d:.9g} {1 - (1 - d) / 10:.9g} 0.001"'
+    joint = (
+        f'<joint type="ball" stiffness="{loop.bend_stiffness:.9g}" damping="{loop.damping:.9g}" armature="1e-5"'
+        f"{friction}/>"
+    )
+    table = loop.table_height
+    # only loop-table pairs collide: the contact spheres have contype 1 / conaffinity 0, the table the opposite
+    touch = (
+        f'contype="1" conaffinity="0" condim="3" friction="{loop.table_friction:.9g} 0.005 0.0001" '
+        'rgba="0 0 0 0" group="3"'
+    )
 
     def body(name, pos_w, rot_w, parent_pos, parent_rot, inner, extra=""):
         rel_p = parent_rot.T @ (pos_w - parent_pos)
@@ -148,7 +169,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
             pos, rot = a, _frame(b - a)
         else:  # frame at the end vertex, pointing back along the loop
             pos, rot = b, _frame(a - b)
-        inner = joint + geom(0.0, link_len) + chain(links[1:], forward, pos, rot)
+        inner = joint + geom(0.0, link_len, 0.0 if forward else link_len) + chain(links[1:], forward, pos, rot)
         return body(f"link{i}", pos, rot, parent_pos, parent_rot, inner)
 
     world_rot = np.eye(3)
@@ -160,7 +181,7 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
         bwd = [(h - 1 - j) % n for j in range(q - 1)]
         inner = (
             "<freejoint/>"
-            + geom(-link_len / 2, link_len / 2).replace('material="rim"', 'material="handle"')
+            + geom(-link_len / 2, link_len / 2, -link_len / 2).replace('material="rim"', 'material="handle"')
             + chain(fwd, True, pos, rot)
             + chain(bwd, False, pos, rot)
         )
@@ -183,10 +204,16 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
     for k, h in enumerate(handles):
         eqs.append(f'<weld name="hold{k}" body1="grip{k}" body2="link{h}" solref="{sim.weld_solref:.9g} 1"/>')
 
+    table_geom = (
+        ""
+        if table is None
+        else f'<geom name="table" type="plane" pos="0 0 {table:.9g}" size="0.8 0.8 0.01" material="table" '
+        f'contype="0" conaffinity="1" condim="3" friction="{loop.table_friction:.9g} 0.005 0.0001"/>'
+    )
     return f"""<mujoco model="soi_loop">
   <option timestep="{sim.timestep:.9g}" integrator="implicitfast" solver="Newton"
           iterations="{sim.iterations}" ls_iterations="{sim.ls_iterations}">
-    <flag contact="disable"/>
+    {"" if table is not None else '<flag contact="disable"/>'}
   </option>
   <visual><quality shadowsize="0" offsamples="0"/></visual>
   <asset>
@@ -194,10 +221,12 @@ def build_mjcf(loop: LoopParams = LoopParams(), sim: SimParams = SimParams()) ->
     <material name="handle" rgba="0.1 0.3 0.95 1"/>
     <material name="grip" rgba="0.2 0.8 0.2 1"/>
     <material name="floor" rgba="0.8 0.8 0.8 1"/>
+    <material name="table" rgba="0.55 0.45 0.35 1"/>
   </asset>
   <worldbody>
     <light pos="0 0 2" dir="0 0 -1"/>
     <geom name="floor" type="plane" size="1 1 0.01" material="floor" contype="0" conaffinity="0"/>
+    {table_geom}
     {"".join(bodies)}
   </worldbody>
   <equality>{"".join(eqs)}</equality>
