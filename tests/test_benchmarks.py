@@ -168,3 +168,107 @@ def test_benchmarks_and_experiments_import_only_soijax_and_the_common_module():
         allowed = {"_common"} if path.parent.name == "benchmarks" and path.stem != "_common" else set()
         assert _imported_modules(path) & local <= allowed, f"{path.name} imports another script"
         assert "sys.path" not in path.read_text(), f"{path.name} changes sys.path"
+
+
+@pytest.fixture
+def trace_planner(monkeypatch):
+    """benchmarks/trace_planner.py as a module (it imports its neighbour _common)."""
+    import importlib
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    return importlib.import_module("trace_planner")
+
+
+SYNTHETIC_HLO = """HloModule jit__solve, entry_computation_layout={()->f32[]}
+
+%body.1 (p: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %copy.3 = f32[4]{0} copy(%gte.1)
+  ROOT %fusion.2 = f32[4]{0} fusion(%copy.3), calls=%fc.2, metadata={op_name="jit(f)/refine/while/body/lbfgs/mul"}
+}
+
+ENTRY %main.9 () -> f32[] {
+  %fusion.1 = f32[8,4]{1,0} fusion(), kind=kLoop, metadata={op_name="jit(f)/shoot/vmap()/rollout/gnn/dot"}
+  %custom-call.4 = f32[8,4]{1,0} custom-call(), metadata={op_name="jit(f)/refine/transpose(jvp())/gnn/dot"}
+  %while.5 = (s32[], f32[4]) while(%t), condition=%c.1, body=%body.1, metadata={op_name="jit(f)/refine/while"}
+  ROOT %copy.6 = f32[] copy(%x)
+}
+"""
+
+
+def test_kernels_are_grouped_by_the_solve_phases_their_scopes_name(trace_planner):
+    """Events name their instruction (``hlo_op``, or a kernel's name); the program's text maps it
+    to its scopes; a copy without metadata takes its while body's; unknown and foreign ones apart."""
+    tp = trace_planner
+    names = tp.hlo_op_names(SYNTHETIC_HLO)
+    assert names["fusion.1"] == "jit(f)/shoot/vmap()/rollout/gnn/dot"
+    assert names["copy.3"] == names["while.5"]  # from the computation that holds it
+    assert "copy.6" not in names and tp.hlo_module_name(SYNTHETIC_HLO) == "jit__solve"
+    assert tp.phase_of(names["fusion.1"]) == "shoot/forward/gnn"
+    assert tp.phase_of(names["custom-call.4"]) == "refine/backward/gnn"
+    assert tp.phase_of(names["fusion.2"]) == "refine/lbfgs"
+    assert tp.phase_of("jit(_solve)/refine/vmap(jvp())/closed_call/actions/div") == "refine/forward/actions"
+    assert tp.phase_of("jit(_solve)/hoist/graph/top_k") == "hoist/forward/graph"
+    assert tp.phase_of("jit(_solve)/convert_element_type") == "other"
+
+    def ev(name, ts, dur, module="jit__solve", hlo_op=None):
+        return {"ph": "X", "pid": 1, "tid": 2, "name": name, "ts": ts, "dur": dur,
+                "args": {"hlo_module": module, **({"hlo_op": hlo_op} if hlo_op else {})}}  # fmt: skip
+
+    events = [
+        ev("fusion_1", 0, 10.0),  # a GPU kernel's spelling of fusion.1
+        ev("sm90_xmma_gemm", 10, 20.0, hlo_op="custom-call.4"),
+        ev("x", 30, 1.0, hlo_op="fusion.2"),
+        ev("x", 31, 1.0, hlo_op="fusion.2"),
+        ev("x", 32, 3.0, hlo_op="copy.3"),
+        ev("x", 35, 4.0, hlo_op="copy.6"),
+        ev("x", 39, 5.0, module="jit_stage", hlo_op="fusion.1"),
+    ]
+    rows = tp.phases(events, names, solves=1, module="jit__solve")
+    assert rows == {
+        "refine/backward/gnn": {"kernels": 1, "ms": 0.02},
+        "shoot/forward/gnn": {"kernels": 1, "ms": 0.01},
+        "other programs": {"kernels": 1, "ms": 0.005},
+        "unattributed": {"kernels": 1, "ms": 0.004},
+        "refine/forward/other": {"kernels": 1, "ms": 0.003},  # the while's copy: in refine, no part named
+        "refine/lbfgs": {"kernels": 2, "ms": 0.002},
+    }
+    assert list(rows)[0] == "refine/backward/gnn"  # the longest first
+    assert tp.rollup(rows, 1)["refine"] == {"kernels": 4, "ms": pytest.approx(0.025)}
+    # a thunk that holds others (a CPU while) is no kernel of its own
+    outer, inner, after = ev("w", 100, 10.0, hlo_op="while.5"), ev("f", 101, 2.0), ev("c", 110, 1.0)
+    assert tp.leaf_events([outer, inner, after]) == [inner, after]
+
+
+def test_a_cpu_trace_is_grouped_by_the_scopes_of_its_program(trace_planner, tmp_path):
+    """A real profile of a small jitted function on the CPU: its thunks carry ``hlo_op``, and the
+    grouping finds the scopes it was written with, forward and backward."""
+    import gzip
+    import json
+
+    import jax
+    import jax.numpy as jnp
+
+    tp = trace_planner
+
+    def f(x, y):
+        with jax.named_scope("shoot"):
+            a = jnp.sin(x) @ y
+
+        def objective(z):
+            with jax.named_scope("cost"):
+                return jnp.sum(jnp.tanh(z @ y) ** 2)
+
+        with jax.named_scope("refine"):
+            return jax.grad(objective)(a)
+
+    x = y = jnp.ones((64, 64))
+    compiled = jax.jit(f).lower(x, y).compile()
+    compiled(x, y).block_until_ready()
+    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
+        compiled(x, y).block_until_ready()
+    (path,) = tmp_path.glob("**/*perfetto_trace.json.gz")
+    with gzip.open(path, "rt") as fh:
+        out = tp.summarize(json.load(fh), compiled.as_text(), solves=1)
+    phases = out["phases"]
+    assert {"shoot/forward/other", "refine/forward/cost", "refine/backward/cost"} <= set(phases), phases
+    assert out["kernels_per_solve"] == sum(v["kernels"] for v in phases.values())

@@ -69,6 +69,12 @@ def test_compiled_once(episode):
     assert episode["compiles_after_first"] == 0, f"{episode['compiles_after_first']} compiles after the first solve"
 
 
+def test_the_loop_that_compiled_once_hoists_the_first_step(episode):
+    # test_compiled_once is about the default planner, which computes the first step's
+    # action-independent work once per solve (soijax/planning/hoist.py)
+    assert episode["controller"].planner.hoist
+
+
 def test_log_shapes(episode):
     log = episode["log"]
     assert log.particles.shape == (STEPS + 1, N_PARTICLES, 3)

@@ -407,6 +407,7 @@ def test_plan_is_deterministic_and_jit_matches_eager(grip_plan):
         dict(horizon=0),
         dict(lbfgs_steps=-1),
         dict(shoot_radius=1.0),
+        dict(hoist=1),
     ],
 )
 def test_invalid_planner_config_raises(kwargs):
@@ -429,3 +430,78 @@ def test_trajectory_cost_sums_stages_or_takes_the_last(unroll):
     last = trajectory_cost(dynamics, stage, x0, target, actions, True, unroll)
     np.testing.assert_allclose(float(total), sum(xs), rtol=1e-5)
     np.testing.assert_allclose(float(last), xs[-1], rtol=1e-5)
+
+
+# ---------------------------------------------------------------------------- the hoisted first step
+
+HOIST_MODEL = dict(hidden=16, propagation_steps=1, history=2)
+HOIST_PLANNER = PlannerConfig(horizon=2, samples=8, refine=2, lbfgs_steps=2, linesearch="none")
+
+
+@pytest.fixture(scope="module")
+def gnn_problem():
+    from soijax.models import gnn
+    from soijax.tasks.planner_setup import scene
+
+    model = gnn.ModelConfig(**HOIST_MODEL)
+    params = gnn.init_params(model, jax.random.PRNGKey(0), 16)
+    p, target, grippers = scene(16, jax.random.PRNGKey(1))
+    return model, params, gnn.initial_state(p, grippers, model.history), target
+
+
+def test_the_split_first_step_is_the_step_with_the_graph_taken_out(gnn_problem):
+    """``split_first_step`` computes what the step computes, for any action, and the part that
+    takes the action builds no graph (the graph's top-k is among the residuals' work)."""
+    from soijax.models import gnn
+    from soijax.planning.hoist import split_first_step
+
+    model, params, state, _ = gnn_problem
+    dynamics = lambda s, a: gnn.step(model, params, s, a)  # noqa: E731
+    spec = jax.ShapeDtypeStruct((8,), jnp.float32)
+
+    @jax.jit
+    def both(a):
+        first, residuals = split_first_step(dynamics, state, spec)
+        return first(a), dynamics(state, a)
+
+    for a in 0.01 * jax.random.normal(jax.random.PRNGKey(2), (3, 8)):
+        hoisted, direct = both(a)
+        # the same operations, compiled in one program: equal to float32 rounding
+        np.testing.assert_allclose(hoisted.particles, direct.particles, rtol=0, atol=1e-7)
+        np.testing.assert_array_equal(hoisted.grippers, direct.grippers)
+    first, residuals = split_first_step(dynamics, state, spec)
+    assert "top_k" in str(jax.make_jaxpr(lambda a: dynamics(state, a))(jnp.zeros(8)))
+    assert "top_k" not in str(jax.make_jaxpr(first)(jnp.zeros(8)))
+    assert any(r.shape[-1] == model.hidden for r in residuals)  # the edge encoder's output among them
+
+
+def test_the_hoisted_solve_is_the_unhoisted_one(gnn_problem):
+    """``hoist`` changes where the action-independent work runs, not the plan. Measured on 12
+    solves (two gathers, three line searches; jax 0.10.2, CPU): the actions and costs were equal
+    bit for bit, the refined costs within 2.7e-6 relative; the bounds are those of float32
+    rounding amplified by L-BFGS (test_plan_is_deterministic_and_jit_matches_eager)."""
+    import dataclasses
+
+    from soijax.control import Controller
+    from soijax.planning import CostConfig
+
+    model, params, state, target = gnn_problem
+    cost = CostConfig(sinkhorn_iterations=5)
+    solves = {
+        hoist: Controller(model, params, dataclasses.replace(HOIST_PLANNER, hoist=hoist), cost=cost).solve
+        for hoist in (False, True)
+    }
+    off, on = (solves[h](state, target, jax.random.PRNGKey(3)) for h in (False, True))
+    w = BOUNDS.weights
+
+    def assert_same_plan(a, b):
+        np.testing.assert_allclose(
+            np.asarray(a.actions) * w / BOUNDS.eps, np.asarray(b.actions) * w / BOUNDS.eps, rtol=0, atol=5e-4
+        )
+        np.testing.assert_allclose(float(a.cost), float(b.cost), rtol=1e-4)
+        np.testing.assert_allclose(float(a.shooting_cost), float(b.shooting_cost), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(a.refined_costs), np.asarray(b.refined_costs), rtol=1e-4)
+
+    assert_same_plan(on, off)
+    with pytest.raises(AssertionError):  # and it can fail: other samples, another plan
+        assert_same_plan(solves[True](state, target, jax.random.PRNGKey(4)), off)

@@ -276,8 +276,10 @@ def init_params(config: ModelConfig, key: jax.Array, n_particles: int):
 
 def predict_motion(config: ModelConfig, params, state: DynState, action: jax.Array):
     """(n, 3) predicted displacement of each particle, and the graph it used."""
-    node, edge, g = features(config, state, action)
-    out = ParticleGNN(config).apply({"params": params}, node, edge, g.senders, g.mask)
+    with jax.named_scope("graph"):  # the scopes name the phases in a profile (benchmarks/trace_planner.py)
+        node, edge, g = features(config, state, action)
+    with jax.named_scope("gnn"):
+        out = ParticleGNN(config).apply({"params": params}, node, edge, g.senders, g.mask)
     return out * config.motion_scale, g
 
 

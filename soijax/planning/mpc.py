@@ -28,6 +28,7 @@ import optax
 
 from soijax import constraints as cons
 from soijax.costs import resolve_unroll
+from soijax.planning.hoist import split_first_step
 from soijax.planning.linesearch import scale_by_backtracking, scale_by_parallel_backtracking
 
 Dynamics = Callable[[Any, jax.Array], Any]
@@ -69,6 +70,10 @@ class PlannerConfig:
         chunk. None: all at once. The paper's GNN holds about 1.8 MB of edge
         activations per sample and step in float32 (128 particles × 12 slots × 300),
         several of them live at once, so thousands of samples want chunks.
+      hoist: compute the first step's work that does not depend on the action (for the
+        GNN: the graph, edge features and edge encoder of the current state) once per
+        solve instead of once per sample and evaluation (:mod:`soijax.planning.hoist`);
+        the same function, False computes it where it is used.
     """
 
     horizon: int = 6
@@ -85,6 +90,7 @@ class PlannerConfig:
     unroll_horizon: Optional[bool] = None
     unroll_lbfgs: bool = False
     shooting_batch: Optional[int] = None
+    hoist: bool = True
 
     def __post_init__(self):
         if self.optimizer not in ("optax", "jaxopt"):
@@ -111,6 +117,8 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.learning_rate must be positive, got {self.learning_rate}")
         if not self.tol >= 0:
             raise ValueError(f"PlannerConfig.tol must be >= 0, got {self.tol}")
+        if not isinstance(self.hoist, bool):
+            raise ValueError(f"PlannerConfig.hoist must be True or False, got {self.hoist!r}")
         if self.shooting_batch is not None and self.shooting_batch < 1:
             raise ValueError(f"PlannerConfig.shooting_batch must be >= 1 or None, got {self.shooting_batch}")
 
@@ -187,22 +195,33 @@ def trajectory_cost(
     actions: jax.Array,
     terminal_only: bool = False,
     unroll: bool = False,
+    first_step: Optional[Callable[[jax.Array], Any]] = None,
 ) -> jax.Array:
     """``Σ_t L(x_t, x*)`` over the states that ``actions`` (T, 8) lead to from ``state``.
 
     The rollout is sequential, but the stage costs are not: they are evaluated on
     the stacked states at once (``vmap`` over ``t``), so an iterative cost such as
     Sinkhorn adds its iterations to the solve's critical path once, not ``T`` times.
+    ``first_step``: ``dynamics(state, ·)`` with its action-independent work done
+    (:func:`~soijax.planning.hoist.split_first_step`); it takes the first action, outside the scan.
     """
 
     def body(s, a):
         s = dynamics(s, a)
         return s, None if terminal_only else s
 
-    last, states = jax.lax.scan(body, state, actions, unroll=unroll)
-    if terminal_only:
-        return stage_cost(last, target)
-    return jnp.sum(jax.vmap(stage_cost, in_axes=(0, None))(states, target))
+    with jax.named_scope("rollout"):
+        if first_step is None:
+            last, states = jax.lax.scan(body, state, actions, unroll=unroll)
+        else:
+            first = first_step(actions[0])
+            last, rest = jax.lax.scan(body, first, actions[1:], unroll=unroll)
+            if not terminal_only:
+                states = jax.tree.map(lambda x, xs: jnp.concatenate([x[None], xs]), first, rest)
+    with jax.named_scope("cost"):
+        if terminal_only:
+            return stage_cost(last, target)
+        return jnp.sum(jax.vmap(stage_cost, in_axes=(0, None))(states, target))
 
 
 def _sample_u(key, bounds: cons.Bounds, config: PlannerConfig, dtype):
@@ -270,14 +289,17 @@ def _refine(objective, u0, config: PlannerConfig):
     def body(_, carry):
         u, state, best_u, best_v, best_g = carry
         v, g = value_and_grad(u, state=state)
-        gn = optax.tree.norm(g)
-        better = v < best_v
-        best_u = jnp.where(better, u, best_u)
-        best_g = jnp.where(better, gn, best_g)
-        best_v = jnp.where(better, v, best_v)
-        updates, state = opt.update(g, state, u, value=v, grad=g, value_fn=objective)
-        u = optax.apply_updates(u, updates)
-        u = jnp.where(jnp.all(jnp.isfinite(u)), u, best_u)  # a bad step never poisons the search
+        # the optimiser's own work (the two-loop recursion, the line search's arithmetic;
+        # a line search's evaluations of the objective carry the objective's scopes inside this one)
+        with jax.named_scope("lbfgs"):
+            gn = optax.tree.norm(g)
+            better = v < best_v
+            best_u = jnp.where(better, u, best_u)
+            best_g = jnp.where(better, gn, best_g)
+            best_v = jnp.where(better, v, best_v)
+            updates, state = opt.update(g, state, u, value=v, grad=g, value_fn=objective)
+            u = optax.apply_updates(u, updates)
+            u = jnp.where(jnp.all(jnp.isfinite(u)), u, best_u)  # a bad step never poisons the search
         return u, state, best_u, best_v, best_g
 
     init = (u0, opt.init(u0), u0, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(jnp.inf, u0.dtype))
@@ -321,33 +343,47 @@ def plan(
     """
     dtype = grippers.dtype
     unroll = resolve_unroll(config.unroll_horizon)
+    first_step = None
+    if config.hoist:  # the action-independent work of the first step, once (hoist.py)
+        with jax.named_scope("hoist"):
+            first_step, _ = split_first_step(dynamics, state, jax.ShapeDtypeStruct((8,), dtype))
 
     def actions_of(u):
-        return feasible_actions(bounds, grippers, u)[0]
+        with jax.named_scope("actions"):
+            return feasible_actions(bounds, grippers, u)[0]
+
+    def cost_of(actions):
+        return trajectory_cost(
+            dynamics, stage_cost, state, target, actions, config.terminal_only, unroll, first_step=first_step
+        )
 
     def objective(u):
-        return trajectory_cost(dynamics, stage_cost, state, target, actions_of(u), config.terminal_only, unroll)
+        return cost_of(actions_of(u))
 
-    u_samples = _sample_u(key, bounds, config, dtype)
-    if warm_start is not None:
-        u_samples = u_samples.at[0].set(unsquash(bounds, warm_start.astype(dtype)))
-    if config.shooting_batch is None or config.shooting_batch >= config.samples:
-        costs = jax.vmap(objective)(u_samples)
-    else:
-        costs = jax.lax.map(objective, u_samples, batch_size=config.shooting_batch)
-    costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
-    neg_best, idx = jax.lax.top_k(-costs, config.refine)
-    shooting_cost = -neg_best[0]
-    u_best, v_best, g_best = jax.vmap(lambda u0: _refine(objective, u0, config))(u_samples[idx])
-    v_best = jnp.where(jnp.isfinite(v_best), v_best, jnp.inf)
-    i = jnp.argmin(v_best)
-    # refinement starts from each sample, so it can only match or improve on it;
-    # still guard against a NaN objective by falling back to the best sample
-    use_refined = v_best[i] <= shooting_cost
-    u = jnp.where(use_refined, u_best[i], u_samples[idx[0]])
-    actions, grips = feasible_actions(bounds, grippers, u)
-    cost = trajectory_cost(dynamics, stage_cost, state, target, actions, config.terminal_only, unroll)
-    grad_norm = jnp.where(use_refined, g_best[i], jnp.inf)
+    # the scopes name the solve's phases in a profile (benchmarks/trace_planner.py); names change no number
+    with jax.named_scope("shoot"):
+        u_samples = _sample_u(key, bounds, config, dtype)
+        if warm_start is not None:
+            u_samples = u_samples.at[0].set(unsquash(bounds, warm_start.astype(dtype)))
+        if config.shooting_batch is None or config.shooting_batch >= config.samples:
+            costs = jax.vmap(objective)(u_samples)
+        else:
+            costs = jax.lax.map(objective, u_samples, batch_size=config.shooting_batch)
+        costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+        neg_best, idx = jax.lax.top_k(-costs, config.refine)
+        shooting_cost = -neg_best[0]
+    with jax.named_scope("refine"):
+        u_best, v_best, g_best = jax.vmap(lambda u0: _refine(objective, u0, config))(u_samples[idx])
+    with jax.named_scope("final"):
+        v_best = jnp.where(jnp.isfinite(v_best), v_best, jnp.inf)
+        i = jnp.argmin(v_best)
+        # refinement starts from each sample, so it can only match or improve on it;
+        # still guard against a NaN objective by falling back to the best sample
+        use_refined = v_best[i] <= shooting_cost
+        u = jnp.where(use_refined, u_best[i], u_samples[idx[0]])
+        actions, grips = feasible_actions(bounds, grippers, u)
+        cost = cost_of(actions)
+        grad_norm = jnp.where(use_refined, g_best[i], jnp.inf)
     return PlanResult(
         actions=actions,
         cost=cost,
