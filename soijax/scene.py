@@ -9,6 +9,8 @@ from it is :mod:`soijax.sim.scene`.
 from __future__ import annotations
 
 import dataclasses
+import math
+from typing import Tuple
 
 from soijax.config import from_dict
 from soijax.constraints import Bounds
@@ -108,6 +110,69 @@ class SimParams:
         return self.timestep * (self.move_steps + self.settle_steps)
 
 
+Range = Tuple[float, float]
+FIXED: Range = (1.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsRanges:
+    """Factors on the scene's :class:`LoopParams` values that each episode draws its physics from.
+
+    Each field is a ``(low, high)`` pair of positive factors, drawn log-uniformly;
+    ``(1, 1)`` keeps that value fixed.
+
+    Attributes:
+      bend_stiffness: factor on ``LoopParams.bend_stiffness``.
+      damping: factor on ``LoopParams.damping``.
+      bend_friction: factor on ``LoopParams.bend_friction``.
+      mass: factor on ``LoopParams.mass``.
+      table_friction: factor on ``LoopParams.table_friction``.
+      table_below: factor on ``LoopParams.table_below`` (what rests on what: the table's height).
+    """
+
+    bend_stiffness: Range = FIXED
+    damping: Range = FIXED
+    bend_friction: Range = FIXED
+    mass: Range = FIXED
+    table_friction: Range = FIXED
+    table_below: Range = FIXED
+
+    def __post_init__(self):
+        for name in FACTOR_FIELDS:
+            r = getattr(self, name)
+            ok = isinstance(r, (tuple, list)) and len(r) == 2
+            if not (ok and all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in r) and r[0] <= r[1]):
+                raise ValueError(f"PhysicsRanges.{name} must be a (low, high) pair of factors 0 < low <= high, got {r}")
+            object.__setattr__(self, name, (float(r[0]), float(r[1])))
+
+    @property
+    def varied(self) -> bool:
+        """Whether any value is drawn rather than the scene's (a range other than ``(1, 1)``)."""
+        return any(getattr(self, name) != FIXED for name in FACTOR_FIELDS)
+
+    def draw(self, loop: LoopParams, rng, held_out: bool = False) -> LoopParams:
+        """``loop`` with each value times a factor drawn from its range (``rng``: a numpy Generator).
+
+        ``held_out``: each factor from just outside its range instead, ``[high, high·high/low]``
+        or ``[low·low/high, low]`` with equal odds (an unseen object). Two numbers a field are
+        drawn either way, so the stream does not depend on which fields vary. The table stays
+        below the handles (``table_below`` at most 0.99 ``height``).
+        """
+        u = rng.uniform(size=(len(FACTOR_FIELDS), 2))
+        changes = {}
+        for (side, where), name in zip(u, FACTOR_FIELDS):
+            lo, hi = (math.log(x) for x in getattr(self, name))
+            if held_out:
+                width = hi - lo
+                lo, hi = (hi, hi + width) if side < 0.5 else (lo - width, lo)
+            changes[name] = getattr(loop, name) * math.exp(lo + where * (hi - lo))
+        changes["table_below"] = min(changes["table_below"], 0.99 * loop.height)
+        return dataclasses.replace(loop, **changes)
+
+
+FACTOR_FIELDS = tuple(f.name for f in dataclasses.fields(PhysicsRanges))
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneSpec:
     """Everything that fixes what a model sees.
@@ -120,6 +185,7 @@ class SceneSpec:
       bounds: the step and gripper-distance constraints the actions obey.
       n_particles: particles per frame (the model's input size).
       object: the preset the scene came from (:mod:`soijax.sim.objects`), ``""`` if custom.
+      physics: the ranges each episode's physics is drawn from around ``loop``; fixed by default.
     """
 
     loop: LoopParams = LoopParams()
@@ -127,6 +193,7 @@ class SceneSpec:
     bounds: Bounds = Bounds()
     n_particles: int = 64
     object: str = ""
+    physics: PhysicsRanges = PhysicsRanges()
 
     def __post_init__(self):
         if int(self.n_particles) < 1:  # the class's name: a subclass's error names itself
@@ -144,4 +211,4 @@ class SceneSpec:
         return f"{self.object or 'custom'} loop ({self.loop.n_links} links, {self.n_particles} particles)"
 
 
-__all__ = ["LoopParams", "SceneSpec", "SimParams"]
+__all__ = ["FACTOR_FIELDS", "LoopParams", "PhysicsRanges", "SceneSpec", "SimParams"]

@@ -249,12 +249,22 @@ def test_generate_writes_the_format(generated):
         "residual": ((2, F, 2), np.float32),
         "state": ((2, F, S_CFG), np.float64),
         "episode_index": ((2,), np.int64),
+        "physics": ((2, 6), np.float64),  # fixed physics: every row the scene's
     }
+    assert meta["physics_fields"] == [
+        "bend_stiffness",
+        "damping",
+        "bend_friction",
+        "mass",
+        "table_friction",
+        "table_below",
+    ]
     with np.load(os.path.join(a, "episodes_00000.npz")) as z:
         assert sorted(z.files) == sorted(expected)
         for k, (shape, dtype) in expected.items():
             assert z[k].shape == shape and z[k].dtype == dtype, k
         np.testing.assert_array_equal(z["episode_index"], [0, 1])
+        np.testing.assert_array_equal(z["physics"], [[0.02, 0.004, 0.0, 0.08, 1.0, 0.0]] * 2)
     with np.load(os.path.join(a, "episodes_00001.npz")) as z:
         assert z["particles"].shape == (1, F, N, 3)
         np.testing.assert_array_equal(z["episode_index"], [2])
@@ -352,7 +362,7 @@ def test_more_frames_per_action_only_adds_frames(host_sets):
     assert (one.n_frames, three.n_frames) == (5, 13) and three.meta["frame_steps"] == [16, 33, 50]
     np.testing.assert_array_equal(three.action_frame, [0, 3, 6, 9])
     for k, v in one.arrays().items():
-        if k in ("actions", "episode_index"):
+        if k in ("actions", "episode_index", "physics"):
             np.testing.assert_array_equal(three.arrays()[k], v)
         else:  # the action boundaries
             np.testing.assert_array_equal(three.arrays()[k][:, ::3], v, err_msg=k)
@@ -488,14 +498,13 @@ def test_version1_dataset_loads_as_one_frame_per_action(host_sets, tmp_path):
         )
     }
     meta["version"] = 1
-    meta["config"] = {
-        k: v for k, v in src.meta["config"].items() if k not in ("frames_per_action", "camera_every", "cameras")
-    }
+    newer = ("frames_per_action", "camera_every", "cameras", "physics")
+    meta["config"] = {k: v for k, v in src.meta["config"].items() if k not in newer}
     (d / "meta.json").write_text(json.dumps(meta))
     for name in sorted(os.listdir(src.path)):
         if name.endswith(".npz"):
             with np.load(os.path.join(src.path, name)) as z:
-                np.savez(d / name, **{k: z[k] for k in z.files if k != "state"})
+                np.savez(d / name, **{k: z[k] for k in z.files if k not in ("state", "physics")})
     old = load_dataset(str(d))
     assert (
         old.state is None
@@ -503,6 +512,7 @@ def test_version1_dataset_loads_as_one_frame_per_action(host_sets, tmp_path):
         and old.config == dataclasses.replace(src.config, frames_per_action=1)
     )
     assert "state" not in old.arrays()
+    np.testing.assert_array_equal(old.physics, src.physics)  # the scene's, as recorded
     p, g, a = old.action_frames()
     np.testing.assert_array_equal(p, src.particles)
     np.testing.assert_array_equal(a, src.actions)

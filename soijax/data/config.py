@@ -3,15 +3,23 @@
 from __future__ import annotations
 
 import dataclasses
+import zlib
 from typing import Any, Dict, Optional
 
 import numpy as np
 
 from soijax.config import from_dict
 from soijax.data.policy import PolicyConfig
-from soijax.scene import SceneSpec
+from soijax.scene import LoopParams, SceneSpec
 from soijax.sim.cameras import CameraConfig
 from soijax.sim.scene import frame_boundaries
+
+PHYSICS_STREAM = zlib.crc32(b"physics")  # the third word of an episode's physics stream
+
+
+def physics_rng(seed: int, episode: int) -> np.random.Generator:
+    """The stream an episode draws its physics from: fixed by the dataset seed and the episode."""
+    return np.random.default_rng(np.random.SeedSequence((int(seed) & 0xFFFFFFFF, int(episode), PHYSICS_STREAM)))
 
 
 def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
@@ -25,7 +33,7 @@ def obs_frames(n_frames: int, camera_every: int) -> np.ndarray:
 class GenerateConfig(SceneSpec):
     """What :func:`soijax.data.generate` produces: a scene and the episodes made in it.
 
-    The scene's fields (``loop``, ``sim``, ``bounds``, ``n_particles``, ``object``) are
+    The scene's fields (``loop``, ``sim``, ``bounds``, ``n_particles``, ``object``, ``physics``) are
     :class:`~soijax.scene.SceneSpec`'s, inherited, so that they are defined once;
     :attr:`scene` is that record alone.
 
@@ -87,6 +95,13 @@ class GenerateConfig(SceneSpec):
         """The scene alone: what a model trained on these episodes learns."""
         return SceneSpec(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SceneSpec)})
 
+    def episode_loop(self, episode: int) -> LoopParams:
+        """The loop episode ``episode`` is simulated with: ``loop`` itself with fixed physics,
+        else drawn from ``physics`` on :func:`physics_rng` ``(seed, episode)``."""
+        if not self.physics.varied:
+            return self.loop
+        return self.physics.draw(self.loop, physics_rng(self.seed, episode))
+
     @property
     def action_frame(self) -> np.ndarray:
         """(A,) the frame each action starts at: ``k · frames_per_action``."""
@@ -108,4 +123,4 @@ def config_from_dict(d: Dict[str, Any]) -> GenerateConfig:
     return from_dict(GenerateConfig, d)
 
 
-__all__ = ["GenerateConfig", "config_from_dict", "config_to_dict", "obs_frames"]
+__all__ = ["GenerateConfig", "config_from_dict", "config_to_dict", "obs_frames", "physics_rng"]

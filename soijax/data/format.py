@@ -1,4 +1,4 @@
-"""The on-disk dataset format ("soijax-dataset", version 2): its files, metadata and chunks.
+"""The on-disk dataset format ("soijax-dataset", version 3): its files, metadata and chunks.
 
 A directory holding::
 
@@ -21,8 +21,11 @@ that ``HostLoop.set_state(state)`` reproduces the frame.
 
 ``meta.json`` (UTF-8 JSON object):
 
-* ``format``: ``"soijax-dataset"``; ``version``: ``2`` (version 1, without states,
-  frames per action or observations, still loads, as ``frames_per_action = 1``);
+* ``format``: ``"soijax-dataset"``; ``version``: ``3`` (version 2, without ``physics``,
+  loads with every episode in the scene's physics; version 1, without states, frames per
+  action or observations, as ``frames_per_action = 1``);
+* ``physics_fields``: the :class:`~soijax.scene.LoopParams` fields of a ``physics`` row
+  (:data:`PHYSICS_FIELDS`);
 * ``n_episodes`` (E_total), ``n_frames`` (F), ``n_particles`` (N), ``n_actions`` (A),
   ``frames_per_action`` (fpa), ``action_frame`` (A ints: ``k · fpa``),
   ``frame_steps`` (fpa ints: the physics step into its action of each frame);
@@ -70,6 +73,9 @@ name               dtype      shape                 meaning
                                                     mocap_quat), ``HostLoop.state()`` layout;
                                                     the MJX backend's float32 values widened
 ``episode_index``  int64      (E,)                  global index of each episode
+``physics``        float64    (E, P)                the :data:`PHYSICS_FIELDS` values each
+                                                    episode was simulated with (its
+                                                    ``LoopParams``, :meth:`GenerateConfig.episode_loop`)
 ``rgb``            uint8      (E, F_obs, V, H, W, 3) only with ``camera_every > 0``: the V = 4
                                                     views at frames ``obs_frame``
 ``depth``          float16    (E, F_obs, V, H, W)   noisy metric z-depth as the sensor gives it
@@ -98,6 +104,7 @@ build on it.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import os
@@ -114,15 +121,17 @@ from soijax.sim.cameras import CameraConfig, camera_rig
 from soijax.sim.scene import frame_boundaries, state_layout, state_size
 
 FORMAT_NAME = "soijax-dataset"
-FORMAT_VERSION = 2
-READ_VERSIONS = (1, 2)  # versions load_dataset reads
+FORMAT_VERSION = 3
+READ_VERSIONS = (1, 2, 3)  # versions load_dataset reads
 META_FILE = "meta.json"
 CHUNK_PATTERN = "episodes_{:05d}.npz"
 CHUNK_RE = re.compile(r"^episodes_(\d{5,})\.npz$")
 TMP_RE = re.compile(r"^\.episodes_(\d{5,})\.npz\..*\.tmp$")  # what soijax.fileio.atomic_write leaves if killed
 
-# arrays of every chunk (``state`` absent from version-1 datasets), loaded by load_dataset
-ARRAY_NAMES = ("particles", "grippers", "handles", "actions", "residual", "state", "episode_index")
+# arrays of every chunk (``state`` absent from version 1, ``physics`` from versions 1-2), loaded by load_dataset
+ARRAY_NAMES = ("particles", "grippers", "handles", "actions", "residual", "state", "episode_index", "physics")
+# the LoopParams fields of a ``physics`` row, in order (those PhysicsRanges varies)
+PHYSICS_FIELDS = ("bend_stiffness", "damping", "bend_friction", "mass", "table_friction", "table_below")
 # arrays of chunks with camera observations; rgb and depth are read on demand (Dataset.observations)
 OBS_ARRAY_NAMES = ("rgb", "depth", "obs_frame")
 LAZY_ARRAY_NAMES = ("rgb", "depth")
@@ -134,6 +143,7 @@ class ChunkLayout(NamedTuple):
     Attributes:
       F, A, N: frames, actions and particles per episode.
       S: state size, ``None`` for version-1 datasets (no states).
+      P: physics values per episode, ``None`` before version 3 (no ``physics``).
       obs: ``(obs_frame (F_obs,), V, H, W)`` when camera observations are stored, else ``None``.
     """
 
@@ -142,11 +152,13 @@ class ChunkLayout(NamedTuple):
     N: int
     S: Optional[int] = None
     obs: Optional[Tuple[np.ndarray, int, int, int]] = None
+    P: Optional[int] = None
 
     @property
     def names(self) -> Tuple[str, ...]:
         """The arrays of :data:`ARRAY_NAMES` a chunk of this layout holds."""
-        return tuple(k for k in ARRAY_NAMES if k != "state" or self.S is not None)
+        absent = {"state": self.S is None, "physics": self.P is None}
+        return tuple(k for k in ARRAY_NAMES if not absent.get(k, False))
 
 
 def array_schema(camera_every: int = 0) -> Dict[str, Dict[str, Any]]:
@@ -159,6 +171,7 @@ def array_schema(camera_every: int = 0) -> Dict[str, Dict[str, Any]]:
         "residual": {"dtype": "float32", "shape": ["E", "F", 2]},
         "state": {"dtype": "float64", "shape": ["E", "F", "S"]},
         "episode_index": {"dtype": "int64", "shape": ["E"]},
+        "physics": {"dtype": "float64", "shape": ["E", len(PHYSICS_FIELDS)]},
     }
     if camera_every:
         schema.update(
@@ -173,7 +186,7 @@ def array_schema(camera_every: int = 0) -> Dict[str, Dict[str, Any]]:
 
 def empty_arrays(layout: ChunkLayout) -> Dict[str, np.ndarray]:
     """Zero-episode arrays of ``layout`` (a dataset without chunks)."""
-    F, A, N, S = layout.F, layout.A, layout.N, layout.S
+    F, A, N, S, P = layout.F, layout.A, layout.N, layout.S, layout.P
     empty = {
         "particles": np.zeros((0, F, N, 3), np.float32),
         "grippers": np.zeros((0, F, 2, 4), np.float32),
@@ -182,8 +195,19 @@ def empty_arrays(layout: ChunkLayout) -> Dict[str, np.ndarray]:
         "residual": np.zeros((0, F, 2), np.float32),
         "state": np.zeros((0, F, S or 0), np.float64),
         "episode_index": np.zeros((0,), np.int64),
+        "physics": np.zeros((0, P or 0), np.float64),
     }
     return {k: empty[k] for k in layout.names}
+
+
+def physics_row(loop) -> np.ndarray:
+    """(P,) float64: the :data:`PHYSICS_FIELDS` values of a :class:`~soijax.scene.LoopParams`."""
+    return np.array([getattr(loop, k) for k in PHYSICS_FIELDS], np.float64)
+
+
+def physics_loop(loop, row):
+    """``loop`` with the :data:`PHYSICS_FIELDS` values of ``row`` (P,): an episode's :class:`LoopParams`."""
+    return dataclasses.replace(loop, **{k: float(v) for k, v in zip(PHYSICS_FIELDS, np.asarray(row))})
 
 
 def config_layout(config: GenerateConfig) -> ChunkLayout:
@@ -198,6 +222,7 @@ def config_layout(config: GenerateConfig) -> ChunkLayout:
         int(config.n_particles),
         int(state_size(config.loop)),
         obs,
+        len(PHYSICS_FIELDS),
     )
 
 
@@ -208,6 +233,7 @@ def meta_layout(meta: Dict[str, Any], meta_path: str) -> ChunkLayout:
         fpa = int(meta.get("frames_per_action", 1))
         A = int(meta.get("n_actions", (F - 1) // fpa))
         S = int(meta["state_size"]) if meta.get("version", 1) >= 2 else None
+        P = len(meta["physics_fields"]) if meta.get("version", 1) >= 3 else None
         obs = meta.get("observations")
         if obs:
             obs = (np.asarray(obs["obs_frame"], np.int64), int(obs["n_views"]), int(obs["height"]), int(obs["width"]))
@@ -215,7 +241,9 @@ def meta_layout(meta: Dict[str, Any], meta_path: str) -> ChunkLayout:
         raise ValueError(f"{meta_path}: missing or bad sizes ({type(e).__name__}: {e})") from e
     if F != A * fpa + 1:
         raise ValueError(f"{meta_path}: n_frames {F} != n_actions {A} · frames_per_action {fpa} + 1")
-    return ChunkLayout(F, A, N, S, obs or None)
+    if P is not None and list(meta["physics_fields"]) != list(PHYSICS_FIELDS):
+        raise ValueError(f"{meta_path}: physics_fields {meta['physics_fields']} != {list(PHYSICS_FIELDS)}")
+    return ChunkLayout(F, A, N, S, obs or None, P)
 
 
 def _soijax_version() -> Optional[str]:
@@ -267,6 +295,7 @@ def build_meta(config: GenerateConfig, backend: str) -> Dict[str, Any]:
         ),
         "state_size": state_size(config.loop),
         "state_layout": {k: list(v) for k, v in state_layout(config.loop).items()},
+        "physics_fields": list(PHYSICS_FIELDS),
         "cameras": _rig_meta(config.cameras),
         "observations": None
         if not config.camera_every
@@ -381,6 +410,8 @@ def read_chunk(path: str, layout: ChunkLayout, expected_index=None) -> Dict[str,
     }
     if S is not None:
         expected["state"] = (E, F, S)
+    if layout.P is not None:
+        expected["physics"] = (E, layout.P)
     for k, shape in expected.items():
         if arrays[k].shape != shape:
             raise ValueError(f"chunk {name}: array {k} has shape {arrays[k].shape}, expected {shape}")
@@ -419,6 +450,7 @@ __all__ = [
     "LAZY_ARRAY_NAMES",
     "META_FILE",
     "OBS_ARRAY_NAMES",
+    "PHYSICS_FIELDS",
     "READ_VERSIONS",
     "TMP_RE",
     "array_schema",
@@ -428,6 +460,8 @@ __all__ = [
     "empty_arrays",
     "json_config",
     "meta_layout",
+    "physics_loop",
+    "physics_row",
     "read_chunk",
     "read_meta",
     "write_chunk",

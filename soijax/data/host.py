@@ -3,7 +3,9 @@
 The policy stays the JAX function of :mod:`soijax.data.policy`, vmapped over the batch and
 jitted once (no loops, so safe from the XLA CPU wedge of long vmapped while-loops); only
 the physics runs in C. Episode ``i`` draws from ``fold_in(PRNGKey(seed), i)`` as on MJX,
-so that the two backends differ only by float32 against float64 physics.
+so that the two backends differ only by float32 against float64 physics. An episode whose
+config draws its physics (:meth:`~soijax.data.GenerateConfig.episode_loop`) runs on a
+:class:`HostLoop` of its own loop; with fixed physics the batch's loops are reused.
 
 An action's physics steps are split into ``frames_per_action`` chunks as
 :meth:`HostLoop.step` runs them, a frame recorded after each with the kinematics
@@ -61,7 +63,7 @@ def render_frame(config, state: np.ndarray, episode: int, frame: int, depth_dtyp
     from soijax.sim.cameras import apply_depth_noise, camera_rig, render_state
 
     cams = config.cameras
-    host = render_host(config.loop, config.sim)
+    host = render_host(config.episode_loop(episode), config.sim)
     frames = render_state(host, state, camera_rig(cams))
     rgb = np.stack([f.rgb for f in frames])
     depth = np.stack(
@@ -78,14 +80,17 @@ def generate_batch_host(config, indices: np.ndarray, loops: list[HostLoop] | Non
 
     Returns ``particles (B, F, N, 3)``, ``grippers (B, F, 2, 4)``, ``handles (B, F, 2, 3)``,
     ``residual (B, F, 2)`` (float32), ``state (B, F, S)`` float64, ``actions (B, A, 8)``
-    with ``F = A · frames_per_action + 1``; with ``config.camera_every > 0`` also
-    ``rgb (B, F_obs, V, H, W, 3)`` uint8 and ``depth (B, F_obs, V, H, W)`` float16 at the
-    frames :func:`obs_frames`.
+    with ``F = A · frames_per_action + 1``; ``loops``: the scenes to reuse (fixed physics
+    only: with varied physics each episode gets a :class:`HostLoop` of its own loop); with
+    ``config.camera_every > 0`` also ``rgb (B, F_obs, V, H, W, 3)`` uint8 and
+    ``depth (B, F_obs, V, H, W)`` float16 at the frames :func:`obs_frames`.
     """
     indices = np.asarray(indices)
     b, n_act, n = len(indices), config.actions_per_episode, config.n_particles
     fpa = int(getattr(config, "frames_per_action", 1))
     n_frames = n_act * fpa + 1
+    if config.physics.varied:
+        loops = [HostLoop(config.episode_loop(int(i)), config.sim) for i in indices]
     loops = loops or [HostLoop(config.loop, config.sim) for _ in range(b)]
     loops = loops[:b]
     policy = _batched_policy(config.bounds, config.policy)

@@ -12,7 +12,7 @@ import numpy as np
 from soijax.data import format as fmt
 from soijax.data.config import GenerateConfig, config_from_dict
 from soijax.data.host import render_frame
-from soijax.scene import SceneSpec
+from soijax.scene import LoopParams, SceneSpec
 from soijax.sim.cameras import CameraConfig
 
 
@@ -21,7 +21,9 @@ class Dataset:
     """A loaded dataset: numpy arrays stacked over all episodes, sorted by episode.
 
     Shapes as in :mod:`soijax.data.format` with ``E = n_episodes``; ``meta`` is the parsed
-    ``meta.json``. ``state`` is ``None`` for version-1 datasets. Camera images are not
+    ``meta.json``. ``state`` is ``None`` for version-1 datasets; ``physics`` (E, P) is each
+    episode's :data:`~soijax.data.format.PHYSICS_FIELDS` values (before version 3 the scene's,
+    repeated), :meth:`episode_loop` its ``LoopParams``. Camera images are not
     loaded (they can be tens of GB): :meth:`observations` reads one episode's from its
     chunk, :func:`render_observations` renders any frame from its state.
     """
@@ -34,6 +36,7 @@ class Dataset:
     episode_index: np.ndarray  # (E,)
     meta: Dict[str, Any]
     state: Optional[np.ndarray] = None  # (E, F, S) float64
+    physics: Optional[np.ndarray] = None  # (E, P) float64
     path: Optional[str] = None  # the dataset directory
     source_file: Optional[np.ndarray] = dataclasses.field(default=None, repr=False)  # (E,) chunk of each episode
     source_row: Optional[np.ndarray] = dataclasses.field(default=None, repr=False)  # (E,) its row there
@@ -80,6 +83,12 @@ class Dataset:
         if "scene" in self.meta:
             return SceneSpec.from_dict(self.meta["scene"])
         return self.config.scene
+
+    def episode_loop(self, episode: int) -> LoopParams:
+        """The :class:`~soijax.scene.LoopParams` the episode at position ``episode`` was simulated with."""
+        if self.physics is None:
+            return self.scene.loop
+        return fmt.physics_loop(self.scene.loop, self.physics[episode])
 
     def arrays(self) -> Dict[str, np.ndarray]:
         """The loaded arrays by name (``state`` left out when the dataset has none)."""
@@ -135,9 +144,9 @@ def _check_episodes(path: str, idx: np.ndarray, n_eps: int, complete: bool) -> N
 def load_dataset(path: str) -> Dataset:
     """Load and validate a dataset directory written by :func:`soijax.data.generate`.
 
-    Reads format versions 1 and 2 (a version-1 dataset has ``state = None`` and one frame
-    per action). Camera images stay on disk (:meth:`Dataset.observations`); their shapes
-    are checked.
+    Reads format versions 1 to 3 (a version-1 dataset has ``state = None`` and one frame
+    per action; before version 3 ``physics`` is the scene's). Camera images stay on disk
+    (:meth:`Dataset.observations`); their shapes are checked.
 
     Raises:
       FileNotFoundError: no such directory, or no ``meta.json`` in it.
@@ -167,6 +176,9 @@ def load_dataset(path: str) -> Dataset:
     order = np.argsort(idx, kind="stable")
     stacked = {k: v[order] for k, v in stacked.items()}
     stacked["episode_index"] = stacked["episode_index"].astype(np.int64)
+    if "physics" not in stacked:  # before version 3: every episode in the scene's physics
+        scene = SceneSpec.from_dict(meta["scene"]) if "scene" in meta else config_from_dict(meta["config"]).scene
+        stacked["physics"] = np.tile(fmt.physics_row(scene.loop), (n_eps, 1))
     return Dataset(
         **stacked,
         meta=meta,

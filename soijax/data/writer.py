@@ -25,7 +25,7 @@ from soijax import distributed as dist
 from soijax.data import format as fmt
 from soijax.data.config import GenerateConfig
 from soijax.data.host import generate_batch_host
-from soijax.data.mjx_gen import make_batch_fn, rest_data
+from soijax.data.mjx_gen import episode_scenes, make_batch_fn, rest_data, varying_leaves
 from soijax.data.sharded import make_sharded_batch_fn
 from soijax.fileio import check_writable
 from soijax.sim import env as sim_env
@@ -121,8 +121,8 @@ def _mjx_width(config: GenerateConfig, n_dev: int) -> Tuple[int, int]:
 def _mjx_runner(config: GenerateConfig, width: int, n_dev: int) -> Callable[[np.ndarray], Dict[str, Any]]:
     """``run(indices (P,)) -> dict of (P, ...) host arrays`` on MJX, ``P`` the padded batch."""
     loop_model, mj_model = sim_env.make_loop(config.loop, config.sim)
-    data0 = rest_data(mj_model, config)
     base_key = jax.random.PRNGKey(config.seed)
+    varying = varying_leaves(config) if config.physics.varied else ()
     sizes = (
         config.actions_per_episode,
         config.n_particles,
@@ -132,15 +132,24 @@ def _mjx_runner(config: GenerateConfig, width: int, n_dev: int) -> Callable[[np.
         config.frames_per_action,
     )
     if n_dev > 1:
-        batch_fn = make_sharded_batch_fn(*sizes, dist.make_mesh(n_dev, local=True))
+        batch_fn = make_sharded_batch_fn(*sizes, dist.make_mesh(n_dev, local=True), varying=varying)
     else:
-        batch_fn = make_batch_fn(*sizes)
-    return lambda idx: jax.device_get(batch_fn(loop_model, data0, base_key, jnp.asarray(idx, jnp.uint32)))
+        batch_fn = make_batch_fn(*sizes, varying=varying)
+    if not varying:  # one scene and rest state for every episode (what physics varies changes nothing here)
+        data0 = rest_data(mj_model, config)
+        return lambda idx: jax.device_get(batch_fn(loop_model, data0, base_key, jnp.asarray(idx, jnp.uint32)))
+
+    def run(idx):  # each episode's own scene values and rest state
+        leaves, data0 = episode_scenes(config, idx, varying)
+        return jax.device_get(batch_fn(loop_model, data0, base_key, jnp.asarray(idx, jnp.uint32), leaves))
+
+    return run
 
 
 def _host_runner(config: GenerateConfig) -> Callable[[np.ndarray], Dict[str, Any]]:
-    """``run(indices (B,)) -> dict of (B, ...) arrays`` on C MuJoCo, one scene per episode of a batch."""
-    loops = [HostLoop(config.loop, config.sim) for _ in range(config.batch_size)]
+    """``run(indices (B,)) -> dict of (B, ...) arrays`` on C MuJoCo, one scene per episode of a batch
+    (built for each episode when its physics is drawn, :func:`~soijax.data.host.generate_batch_host`)."""
+    loops = None if config.physics.varied else [HostLoop(config.loop, config.sim) for _ in range(config.batch_size)]
     return lambda idx: generate_batch_host(config, idx, loops=loops)
 
 
@@ -149,6 +158,7 @@ def _chunk_arrays(config: GenerateConfig, out: Dict[str, Any], first: int, count
     schema = fmt.array_schema(config.camera_every)
     arrays = {k: np.asarray(v[:count], dtype=schema[k]["dtype"]) for k, v in out.items()}
     arrays["episode_index"] = np.arange(first, first + count, dtype=np.int64)
+    arrays["physics"] = np.stack([fmt.physics_row(config.episode_loop(i)) for i in range(first, first + count)])
     if config.camera_every:
         arrays["obs_frame"] = config.obs_frame.astype(np.int64)
     return {k: arrays[k] for k in schema}

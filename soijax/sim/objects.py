@@ -16,7 +16,8 @@ a tablecloth or a rubber mat, whose static coefficients run 0.8-1.2), solved to 
 (20 solver iterations: friction only holds in a converged solve). How much the settled shape
 depends on the path is :func:`soijax.tasks.memory.path_memory`, in ``benchmarks/RESULTS.md``.
 They are not in :data:`PRESETS`, the objects the shipped datasets and models are made on,
-until those are remade on them.
+until those are remade on them. :data:`FABRIC_RANGES` are the ranges around a preset that
+an episode's physics is drawn from; no preset's default scene draws them.
 
 A knit's stretch is modelled as compliance in bending (more, softer links) at a fixed
 length, not as a soft closing ``connect``: that would put all the stretch into the two
@@ -34,7 +35,7 @@ from typing import Dict
 import numpy as np
 
 from soijax.constraints import Bounds
-from soijax.scene import LoopParams, SceneSpec, SimParams
+from soijax.scene import LoopParams, PhysicsRanges, SceneSpec, SimParams
 
 MAX_LINKS = 24  # MJX compile time grows with the tree depth (n_links / 4)
 GRAVITY = 9.81
@@ -102,15 +103,31 @@ class ObjectPreset:
         """Loop length (rest polygon perimeter), m."""
         return loop_length(self.loop)
 
-    def scene(self, n_particles: int = SceneSpec.n_particles) -> SceneSpec:
-        """The scene record of this object with ``n_particles`` particles per frame."""
-        return SceneSpec(self.loop, self.sim, self.bounds, n_particles, self.name)
+    def scene(self, n_particles: int = SceneSpec.n_particles, physics: PhysicsRanges = PhysicsRanges()) -> SceneSpec:
+        """The scene record of this object with ``n_particles`` particles per frame.
+
+        ``physics``: the ranges its episodes draw their physics from (fixed by default; the
+        datasets switch to :data:`FABRIC_RANGES` when they are remade with it).
+        """
+        return SceneSpec(self.loop, self.sim, self.bounds, n_particles, self.name, physics)
 
     def plant(self, backend: str = "mujoco"):
         """A stateful scene of this object (:func:`soijax.sim.plant.make_plant`), at rest."""
         from soijax.sim.plant import make_plant
 
         return make_plant(backend, self.loop, self.sim)
+
+
+# How much one kind of object differs from the next, as factors on a preset's values
+# (:class:`~soijax.scene.PhysicsRanges`), for episodes that each draw their own physics.
+FABRIC_RANGES = PhysicsRanges(
+    bend_stiffness=(0.7, 1.4),  # two totes or two shirts of one kind differ in bending by about that
+    damping=(0.7, 1.4),  # with the stiffness: the relaxation time stays near the preset's
+    bend_friction=(0.5, 2.0),  # fabric hysteresis varies more: weave, finish, wear, humidity
+    mass=(0.8, 1.25),  # a heavier or lighter canvas or jersey of the same cut
+    table_friction=(0.7, 1.3),  # a tablecloth (about 0.7) to a rubber mat (about 1.3)
+    table_below=(0.8, 1.25),  # the table a little higher or lower under the handles
+)
 
 
 def _make(name: str, loop: LoopParams, description: str, sim: SimParams = SimParams()) -> ObjectPreset:
