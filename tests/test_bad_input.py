@@ -117,6 +117,14 @@ CASES = [
     (["generate", "{dir}/g", "--data.cameras.dropout_rate", "1.5"], "CameraConfig.dropout_rate must be in [0, 1)"),
     (["generate", "{dir}/g", "--data.policy.max_tries", "0"], "PolicyConfig.max_tries must be at least 1"),
     (["generate", "{dir}/g", "--object", "sock"], "unknown object 'sock'; choose one of: bag, collar, hem"),
+    (
+        ["generate", "{dir}/g", "--data.physics.mass", "2,1"],
+        "PhysicsRanges.mass must be a (low, high) pair of factors 0 < low <= high, got (2.0, 1.0) "
+        "(from --data.physics.mass 2.0,1.0)",
+    ),
+    (["generate", "{dir}/g", "--data.physics.table_below", "0.8"], "PhysicsRanges.table_below must be a (low, high)"),
+    (["generate", "{dir}/g", "--data.physics.damping", "0,1"], "PhysicsRanges.damping must be a (low, high) pair"),
+    (["generate", "{dir}/g", "--data.physics.damping", "a,1"], "expected comma-separated numbers, got 'a,1'"),
     (["train", "{emptydir}", "--train.epochs", "0"], "TrainConfig.epochs must be >= 1, got 0"),
     (["train", "{emptydir}", "--train.split", "0.5,0.5,0.5"], "TrainConfig.split must be three positive"),
     (["train", "{emptydir}", "--model.radius", "0"], "ModelConfig.radius must be positive"),
@@ -125,6 +133,7 @@ CASES = [
     (["evaluate", "--eval.object", "sock"], "unknown object 'sock'"),
     (["evaluate", "--eval.trials", "0"], "EvaluateConfig.trials must be >= 1"),
     (["evaluate", "--eval.perception", "eyes"], "EvaluateConfig.perception must be one of"),
+    (["evaluate", "--eval.physics", "unseen"], "EvaluateConfig.physics must be one of ('fixed', 'train', 'held_out')"),
     (["demo", "--object", "sock"], "DemoConfig.object must be one of bag, collar, hem"),
     (["demo", "--demo.task", "servo:XX"], "DemoConfig.task must be one of servo:LO-SO"),
     (["demo", "--demo.backend", "gpu"], "DemoConfig.backend must be auto, mujoco or mjx"),

@@ -117,3 +117,123 @@ def test_start_state_replays_in_a_plant(drawn):
     plant.set_state(t.start_state)
     np.testing.assert_allclose(plant.particles(32), t.start_particles, atol=1e-12)
     np.testing.assert_allclose(plant.gripper_pose(), t.start_grippers, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- physics of a trial
+
+
+def _reach(loop, sim, bounds, grippers, settle: int, n: int) -> np.ndarray:
+    """(n, 3) particles of a scene of ``loop`` moved from rest to ``grippers`` as a trial's start is."""
+    from soijax.sim.host import HostLoop
+
+    plant = HostLoop(loop, sim)
+    for a in T.move_actions(plant.gripper_pose(), grippers, bounds, settle):
+        plant.step(a)
+    return plant.particles(n)
+
+
+def _same(a: T.Trial, b: T.Trial) -> bool:
+    return all(np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y for x, y in zip(a, b, strict=True))
+
+
+def test_a_trials_physics_is_drawn_from_its_key_and_simulated(drawn):
+    from soijax.scene import FACTOR_FIELDS, PhysicsRanges
+    from soijax.sim.objects import FABRIC_RANGES
+
+    task, p = T.Task("servo:LO-SO"), preset("bag")
+    fixed = drawn[("bag", "servo:LO-SO")][1]
+    assert fixed.physics is None and _same(T.draw_trial(task, "bag", 1, seed=3, n_particles=32, physics="fixed"), fixed)
+    with pytest.raises(ValueError, match="a trial's physics must be one of"):
+        T.draw_trial(task, "bag", 1, seed=3, physics="unseen")
+    for kind in ("train", "held_out"):
+        t = T.draw_trial(task, "bag", 1, seed=3, n_particles=32, physics=kind)
+        assert _same(t, T.draw_trial(task, "bag", 1, seed=3, n_particles=32, physics=kind))  # reproducible
+        assert t.key == fixed.key and t.physics in T.trial_loops("bag", t.key, kind)
+        for k in FACTOR_FIELDS:
+            lo, hi = getattr(FABRIC_RANGES, k)
+            f = getattr(t.physics, k) / getattr(p.loop, k) if getattr(p.loop, k) else 1.0
+            inside = lo - 1e-12 <= f <= hi + 1e-12
+            assert inside if kind == "train" or not getattr(p.loop, k) else not lo < f < hi, (kind, k, f)
+        # the start and the target are where that loop, not the preset's, goes on the way to their poses
+        for grippers, particles in ((t.start_grippers, t.start_particles), (t.target_grippers, t.target_particles)):
+            own = _reach(t.physics, p.sim, p.bounds, grippers, task.settle_actions, 32)
+            nominal = _reach(p.loop, p.sim, p.bounds, grippers, task.settle_actions, 32)
+            np.testing.assert_allclose(own, particles, atol=1e-9)  # the same path up to the poses' rounding
+            assert np.abs(nominal - particles).max() > 1e-3
+    narrow = T.draw_trial(
+        task, "bag", 1, seed=3, n_particles=32, physics="train", ranges=PhysicsRanges(mass=(1.1, 1.2))
+    )
+    assert 1.1 <= narrow.physics.mass / p.loop.mass <= 1.2 and narrow.physics.bend_stiffness == p.loop.bend_stiffness
+
+
+def test_trial_plants_are_built_with_each_trials_physics():
+    from soijax.control.runner import PlantList
+    from soijax.sim.batch import HostBatch
+    from soijax.tasks import evaluation as E
+
+    p, task = preset("bag"), T.Task("servo:LO-SO")
+    chunk = [T.draw_trial(task, "bag", i, seed=3, n_particles=32, physics="train") for i in range(2)]
+    plants = E.trial_plants("mujoco", p, chunk, 2)
+    assert isinstance(plants, PlantList) and plants.size == 2
+    for scene, t in zip(plants.plants, chunk):  # the MJCF writes 9 significant digits
+        np.testing.assert_allclose(scene.model.jnt_stiffness[-1], t.physics.bend_stiffness, rtol=1e-8)
+        np.testing.assert_allclose(scene.model.body_mass[scene.layout.link_body].sum(), t.physics.mass, rtol=1e-8)
+    fixed = [T.draw_trial(task, "bag", i, seed=3, n_particles=32) for i in range(2)]
+    batch = E.trial_plants("mujoco", p, fixed, 2)
+    assert isinstance(batch, HostBatch)
+    # a PlantList of the preset's scenes steps as the batch does, to the bit
+    same = PlantList([type(batch.plants[0])(p.loop, p.sim) for _ in range(2)])
+    actions = np.random.default_rng(0).uniform(-1, 1, (3, 2, 8)) * p.bounds.eps * 0.1
+    for b in (batch, same):
+        b.set_states(np.stack([t.start_state for t in fixed]))
+        for a in actions:
+            b.step(a)
+    np.testing.assert_array_equal(same.particles(32), batch.particles(32))
+    np.testing.assert_array_equal(same.gripper_pose(), batch.gripper_pose())
+    np.testing.assert_array_equal(same.closing_residual(), batch.closing_residual())
+
+
+def test_an_evaluation_runs_each_trial_in_its_own_physics(tmp_path):
+    """``EvaluateConfig.physics``: the log's trials replay, action by action, in their recorded loop only."""
+    import dataclasses
+
+    import jax
+
+    from soijax.control import Controller
+    from soijax.costs import CostConfig
+    from soijax.models import GNN, ModelConfig, load_model, save_model
+    from soijax.models.gnn import init_params
+    from soijax.planning import PlannerConfig
+    from soijax.scene import SceneSpec
+    from soijax.sim.host import HostLoop
+    from soijax.tasks import evaluation as E
+
+    n, p = 16, preset("bag")
+    planner, cost = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1), CostConfig(sinkhorn_iterations=5)
+    mcfg = ModelConfig(hidden=16, propagation_steps=1)
+    scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=n, object="bag")
+    params = init_params(mcfg, jax.random.PRNGKey(0), n)
+    path = save_model(tmp_path / "bag.msgpack", GNN(mcfg, n), params, scene=scene, cost=cost)
+    ckpt = load_model(path)
+    controller = Controller(ckpt.model.config, ckpt.params, planner, p.bounds, cost)
+    cfg = E.EvaluateConfig(
+        task="servo:LO-SO", object="bag", trials=3, steps=2, model=str(path), out=str(tmp_path / "log.jsonl"),
+        batch=2, backend="mujoco", planner=planner, solver="batch", cost=cost, physics="held_out",
+    )  # fmt: skip
+    res = E.evaluate(cfg, progress=False, controller=controller, echo=lambda *a: None)
+    header = E.read_log(res.path)["header"]
+    assert header["config"]["physics"] == "held_out" and header["config"]["backend"] == "mujoco"
+    assert "physics" not in E._header(dataclasses.replace(cfg, physics="fixed"), {}, scene, planner, cost, 2, "m", "b")
+    for r in res.records:
+        t = T.draw_trial(cfg.task_spec, "bag", r["index"], cfg.seed, n, physics="held_out")
+        assert r["physics"] == {k: getattr(t.physics, k) for k in r["physics"]}
+        for loop, same in ((t.physics, True), (p.loop, False)):
+            plant = HostLoop(loop, p.sim)
+            plant.set_state(t.start_state)
+            for a in np.asarray(r["actions"]):
+                plant.step(a)
+            d = 100 * hybrid_metric(plant.particles(n), t.target_particles)
+            if same:  # the logged actions are rounded to 1e-9: the replay is that close
+                assert abs(d - r["final_cm"]) < 1e-4, (d, r["final_cm"])
+            else:
+                assert abs(d - r["final_cm"]) > 1e-3

@@ -230,6 +230,36 @@ class OnePlant:
         self.plant.step(actions[0])
 
 
+class PlantList:
+    """Stateful plants, each a scene of its own (e.g. its own physics, a
+    :class:`~soijax.sim.host.HostLoop` of a trial's loop), as one batch for :func:`run_episodes`;
+    scene ``i`` is ``plants[i]`` itself, as a :class:`~soijax.sim.batch.HostBatch`'s is."""
+
+    def __init__(self, plants):
+        self.plants = tuple(plants)
+        self.size = len(self.plants)
+
+    def scene(self, i: int):
+        return self.plants[i]
+
+    def set_states(self, states) -> None:
+        for p, s in zip(self.plants, np.asarray(states, np.float64), strict=True):
+            p.set_state(s)
+
+    def particles(self, n: int) -> np.ndarray:
+        return np.stack([np.asarray(p.particles(n)) for p in self.plants])
+
+    def gripper_pose(self) -> np.ndarray:
+        return np.stack([np.asarray(p.gripper_pose()) for p in self.plants])
+
+    def closing_residual(self) -> np.ndarray:
+        return np.stack([np.asarray(p.closing_residual()) for p in self.plants])
+
+    def step(self, actions) -> None:
+        for p, a in zip(self.plants, np.asarray(actions, np.float64), strict=True):
+            p.step(a)
+
+
 def _scene_of(plants, i: int):
     return plants.scene(i) if hasattr(plants, "scene") else _SceneView(plants, i)
 
@@ -263,8 +293,8 @@ def run_episodes(
     Args:
       controller: any :class:`~soijax.control.mpc.ClosedLoopController` (the MPC
         :class:`~soijax.control.mpc.Controller`, visual servoing).
-      plants: a :class:`~soijax.sim.batch.PlantBatch` of ``B`` scenes (or :class:`OnePlant`),
-        advanced in place.
+      plants: a :class:`~soijax.sim.batch.PlantBatch` of ``B`` scenes (or :class:`OnePlant`,
+        :class:`PlantList`), advanced in place.
       seeds: (B,) each scene's random-shooting seed.
       starts: (B, S) physics states to start from (:meth:`~soijax.sim.batch.PlantBatch.set_states`);
         None: the plants' current states.
@@ -433,6 +463,7 @@ __all__ = [
     "EpisodeLog",
     "EpisodeResult",
     "OnePlant",
+    "PlantList",
     "StepView",
     "model_predictor",
     "observation_guard",

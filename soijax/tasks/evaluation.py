@@ -32,6 +32,7 @@ from soijax.costs import CostConfig
 from soijax.device import defaults
 from soijax.fileio import check_writable
 from soijax.planning.mpc import PlannerConfig
+from soijax.scene import FACTOR_FIELDS
 from soijax.tasks import trials as trials_lib
 from soijax.tasks.evaluation_log import (
     append,
@@ -65,6 +66,10 @@ class EvaluateConfig(RunConfig):
         trial) or ``auto``: the device's.
       particles: particles a scene is observed with when the controller has no model file
         to say (``vs``); 0: as many as the object's shipped GNN.
+      physics: the trials' physics (:data:`soijax.tasks.trials.PHYSICS`): ``fixed`` (the
+        preset's), ``train`` (drawn from the model's training ranges, or
+        :data:`~soijax.sim.objects.FABRIC_RANGES` if it learned fixed physics) or ``held_out``
+        (from just outside them); other than fixed, each trial runs in C MuJoCo in its own loop.
     """
 
     task: str = "servo:LO-SO"
@@ -75,6 +80,7 @@ class EvaluateConfig(RunConfig):
     planner: Optional[PlannerConfig] = None
     solver: str = "auto"
     particles: int = 0
+    physics: str = "fixed"
 
     _positive = ("trials",)
 
@@ -90,6 +96,8 @@ class EvaluateConfig(RunConfig):
             raise ValueError(f"EvaluateConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.particles < 0:
             raise ValueError(f"EvaluateConfig.particles must be >= 0 (0: the model's), got {self.particles}")
+        if self.physics not in trials_lib.PHYSICS:
+            raise ValueError(f"EvaluateConfig.physics must be one of {trials_lib.PHYSICS}, got {self.physics!r}")
 
     @property
     def task_spec(self) -> trials_lib.Task:
@@ -196,6 +204,9 @@ def _header(config: EvaluateConfig, model_info: dict, scene, planner, cost, batc
     }
     if config.controller != "mpc":  # logs from before other controllers existed stay resumable
         cfg["controller"] = config.controller
+    if config.physics != "fixed":  # as are those from before trials drew their physics
+        cfg["physics"] = config.physics
+        cfg["physics_ranges"] = dataclasses.asdict(trial_ranges(scene))
     return {
         "kind": "header",
         "format": 1,
@@ -207,6 +218,27 @@ def _header(config: EvaluateConfig, model_info: dict, scene, planner, cost, batc
         "jax": jax.__version__,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def trial_ranges(scene):
+    """The ranges trials draw their physics from: the scene's if it varies, else
+    :data:`~soijax.sim.objects.FABRIC_RANGES`."""
+    from soijax.sim.objects import FABRIC_RANGES
+
+    return scene.physics if scene.physics.varied else FABRIC_RANGES
+
+
+def trial_plants(backend: str, obj, chunk, size: int):
+    """The plants a chunk of trials runs on: one :class:`~soijax.sim.batch.PlantBatch` of the
+    preset (``backend``) when every trial has the preset's physics, else one C MuJoCo scene of
+    each trial's own loop (:class:`~soijax.control.runner.PlantList`)."""
+    from soijax.control.runner import PlantList
+    from soijax.sim.batch import make_batch
+    from soijax.sim.host import HostLoop
+
+    if all(t.physics is None for t in chunk):
+        return make_batch(backend, obj.loop, obj.sim, size)
+    return PlantList([HostLoop(obj.loop if t.physics is None else t.physics, obj.sim) for t in chunk])
 
 
 def _model_info(path, fitted) -> dict:
@@ -286,7 +318,6 @@ def evaluate(
     holds the whole trial); the trials' results do not depend on it.
     """
     from soijax.control.runner import run_episodes
-    from soijax.sim.batch import make_batch
     from soijax.sim.objects import preset
 
     obj = preset(config.object)
@@ -295,7 +326,10 @@ def evaluate(
     batch = min(config.batch or device.chunk or config.trials, config.trials)
     solver = device.solver if config.solver == "auto" else config.solver
     backend = device.backend if config.backend == "auto" else config.backend
+    if config.physics != "fixed":  # a scene of its own a trial: C MuJoCo's (a batch in MJX has one model)
+        backend = "mujoco"
     task = config.task_spec
+    ranges = trial_ranges(scene)
 
     path = config.log_path()
     # a trial's line: three particle sets and per-step numbers as text, about 10 bytes a number
@@ -332,7 +366,7 @@ def evaluate(
     if todo:
         if controller is None:
             controller = built
-        plants = make_batch(backend, obj.loop, obj.sim, batch)
+        plants = None if config.physics != "fixed" else trial_plants(backend, obj, [], batch)
         bar = None
         if progress:
             from tqdm.auto import tqdm
@@ -342,8 +376,13 @@ def evaluate(
         compile_s = None
         for k in todo:
             idx = list(range(k, min(k + batch, config.trials)))
-            chunk = [trials_lib.draw_trial(task, config.object, i, config.seed, n) for i in idx]
+            chunk = [
+                trials_lib.draw_trial(task, config.object, i, config.seed, n, physics=config.physics, ranges=ranges)
+                for i in idx
+            ]
             chunk = chunk + [chunk[-1]] * (batch - len(chunk))  # the last chunk padded: one compiled shape
+            if config.physics != "fixed":  # each trial's own loop
+                plants = trial_plants(backend, obj, chunk, batch)
             observers = None
             if config.perception != "none":
                 from soijax.perception import PerceptionConfig, observer
@@ -412,6 +451,10 @@ def evaluate(
                 for j in range(len(idx))
                 if idx[j] not in done
             ]
+            for r in recs:
+                t = chunk[idx.index(r["index"])]
+                if t.physics is not None:
+                    r["physics"] = {k: getattr(t.physics, k) for k in FACTOR_FIELDS}
             append(path, recs)
             faults.checkpoint("evaluate.chunk")
             for r in recs:
@@ -462,5 +505,7 @@ __all__ = [
     "perception_record",
     "read_log",
     "summarize",
+    "trial_plants",
+    "trial_ranges",
     "trial_record",
 ]

@@ -13,8 +13,13 @@ A draw jitters the category's separation and mirrored yaw from
 and puts the target a further random rigid motion away (lengths the same for every object,
 as the 5 cm threshold is). A draw that starts within ``min_initial`` of its target, or
 whose start or target is not of its category, is redrawn from the same stream. The physics
-is not jittered: a model is trained on one preset, and other physics would test
-generalisation to unseen objects, which the paper's tables do not measure.
+is the preset's by default (``physics="fixed"``, the paper's tables); ``"train"`` simulates
+the start and target in physics drawn from ranges around the preset
+(:class:`~soijax.scene.PhysicsRanges`, by default :data:`~soijax.sim.objects.FABRIC_RANGES`)
+and ``"held_out"`` from just outside them (an unseen object), on a stream of the trial's key
+of its own; the category poses are then found on that loop, and an object on which the task
+has no such shapes is replaced by the next one drawn. The :class:`Trial` records the loop it
+used, which the plant that runs it must be built with.
 
 A trial reports the hybrid distance (:func:`soijax.costs.hybrid_metric`, m) to the target
 before the first and after the last step; success is a final distance under ``threshold``.
@@ -29,16 +34,20 @@ import dataclasses
 import functools
 import math
 import zlib
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
 from soijax import constraints as cons
 from soijax.costs import hybrid_metric
+from soijax.scene import LoopParams, PhysicsRanges
 from soijax.tasks import shapes
 
 KINDS = ("servo", "preserve")
 SERVO_CASES = ("LO-SO", "SO-RO", "LO-RO", "SO-LO", "RO-LO", "RO-SO")
+PHYSICS = ("fixed", "train", "held_out")  # where a trial's physics comes from
+PHYSICS_TRIES = 5  # objects a trial draws in turn until one has its task's shapes
+_PHYSICS_WORD = zlib.crc32(b"trial physics")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,6 +151,7 @@ class Trial(NamedTuple):
       target_particles: (n, 3), target_grippers: (2, 4) of the target state.
       initial_distance: hybrid distance start → target, m.
       draws: how many draws it took (1 unless one was rejected).
+      physics: the loop the start and target were simulated with, None for the preset's.
     """
 
     task: str
@@ -158,6 +168,7 @@ class Trial(NamedTuple):
     target_grippers: np.ndarray
     initial_distance: float
     draws: int
+    physics: Optional[LoopParams] = None
 
 
 # ----------------------------------------------------------------------------- gripper frames
@@ -279,7 +290,7 @@ def _drive(plant, bounds, actions) -> None:
         plant.step(act)
 
 
-def _category_pose(rng, obj: str, category: str, bounds: cons.Bounds, task: Task):
+def _category_pose(rng, obj, category: str, bounds: cons.Bounds, task: Task):
     plan = shapes.find_grippers(obj, category)
     lo, hi = bounds.d_lb * 1.003, bounds.d_ub * 0.997
     d = float(np.clip(plan.separation * (1 + rng.uniform(-1, 1) * task.separation_jitter), lo, hi))
@@ -292,22 +303,75 @@ def _direction(rng) -> np.ndarray:
     return np.array([math.cos(phi), math.sin(phi), 0.0])
 
 
-def draw_trial(task: Task, obj: str, index: int, seed: int = 0, n_particles: int = 64, max_draws: int = 50) -> Trial:
-    """Trial ``index`` of ``task`` on object preset ``obj`` (see the module docstring)."""
+def trial_loops(obj: str, key: int, physics: str, ranges: Optional[PhysicsRanges] = None) -> tuple:
+    """The loops a trial with key ``key`` tries in turn (:data:`PHYSICS`): ``(None,)`` for
+    ``"fixed"``, else :data:`PHYSICS_TRIES` draws from ``ranges`` (None:
+    :data:`~soijax.sim.objects.FABRIC_RANGES`) around the preset's, on the key's own stream."""
+    from soijax.sim.objects import FABRIC_RANGES, preset
+
+    if physics not in PHYSICS:
+        raise ValueError(f"a trial's physics must be one of {PHYSICS}, got {physics!r}")
+    if physics == "fixed":
+        return (None,)
+    rng = np.random.default_rng(np.random.SeedSequence((int(key), _PHYSICS_WORD)))
+    r, loop = ranges or FABRIC_RANGES, preset(obj).loop
+    return tuple(r.draw(loop, rng, held_out=physics == "held_out") for _ in range(PHYSICS_TRIES))
+
+
+def draw_trial(
+    task: Task,
+    obj: str,
+    index: int,
+    seed: int = 0,
+    n_particles: int = 64,
+    max_draws: int = 50,
+    physics: str = "fixed",
+    ranges: Optional[PhysicsRanges] = None,
+) -> Trial:
+    """Trial ``index`` of ``task`` on object preset ``obj`` (see the module docstring).
+
+    Its loop is the first of :func:`trial_loops` ``(obj, key, physics, ranges)`` whose category
+    shapes exist (:func:`soijax.tasks.shapes.find_grippers` on that loop) and meet the task
+    within ``max_draws`` draws: an object drawn for which the task has no such shapes is
+    replaced by the next one drawn.
+    """
+    key = trial_key(seed, obj, task.name, index)
+    failure = None
+    for loop in trial_loops(obj, key, physics, ranges):
+        try:
+            found = _draw(task, obj, loop, key, index, n_particles, max_draws)
+        except ValueError as e:  # no shape of a category on this object, or no draw met the task
+            failure = e
+            continue
+        return Trial(task.name, obj, int(index), int(seed), key, *task.categories(index), *found, loop)
+    if physics == "fixed":
+        raise failure
+    raise ValueError(f"{obj} {task.name}: none of the {PHYSICS_TRIES} {physics} objects drawn suits it ({failure})")
+
+
+def _draw(task: Task, obj: str, loop: Optional[LoopParams], key: int, index: int, n_particles: int, max_draws: int):
+    """``(start_state, start_particles, start_grippers, target_particles, target_grippers,
+    initial_distance, draws)`` of a trial simulated in ``loop`` (None: the preset's)."""
     p, plant, rest = _scene(obj)
     bounds = p.bounds
-    key = trial_key(seed, obj, task.name, index)
+    shaped = obj  # whose category poses (shapes.find_grippers): the object's as the trial simulates it
+    if loop is not None:
+        from soijax.sim.host import HostLoop
+
+        plant = HostLoop(loop, p.sim)
+        rest = plant.gripper_pose()
+        shaped = dataclasses.replace(p, loop=loop)
     rng = np.random.default_rng(key)
     c0, c1 = task.categories(index)
     for draw in range(1, max_draws + 1):
-        d0, y0 = _category_pose(rng, obj, c0, bounds, task)
+        d0, y0 = _category_pose(rng, shaped, c0, bounds, task)
         shift = task.start_offset * rng.uniform(-1, 1, 3) * np.array([1.0, 1.0, 0.5])
         g_start = pose_at(rest, d0, y0, rest, shift, rng.uniform(-1, 1) * task.start_turn)
         plant.reset()
         _drive(plant, bounds, move_actions(rest, g_start, bounds, task.settle_actions))
         start_state, start_p, start_g = plant.state(), plant.particles(n_particles), plant.gripper_pose()
         if task.kind == "servo":
-            d1, y1 = _category_pose(rng, obj, c1, bounds, task)
+            d1, y1 = _category_pose(rng, shaped, c1, bounds, task)
             offset = rng.uniform(*task.target_shift) * _direction(rng)
             g_target = pose_at(g_start, d1, y1, rest, offset, rng.uniform(-1, 1) * task.target_turn)
             plant.reset()
@@ -335,26 +399,13 @@ def draw_trial(task: Task, obj: str, index: int, seed: int = 0, n_particles: int
         )
     for arr in (start_state, start_p, start_g, target_p, target_g):
         arr.setflags(write=False)
-    return Trial(
-        task.name,
-        obj,
-        int(index),
-        int(seed),
-        key,
-        c0,
-        c1,
-        start_state,
-        start_p,
-        start_g,
-        target_p,
-        target_g,
-        float(initial),
-        draw,
-    )
+    return start_state, start_p, start_g, target_p, target_g, float(initial), draw
 
 
 __all__ = [
     "KINDS",
+    "PHYSICS",
+    "PHYSICS_TRIES",
     "PRESERVE_BAG_TABLE",
     "PRESERVE_OBJECT_TABLE",
     "SERVO_CASES",
@@ -370,4 +421,5 @@ __all__ = [
     "shape_error",
     "task_names",
     "trial_key",
+    "trial_loops",
 ]
