@@ -24,6 +24,7 @@ import jax
 from _common import add_output_args, device_name, finish, record_json, record_row
 
 from soijax.data import GenerateConfig, generate
+from soijax.sim.objects import preset
 
 SECTION = "## Data generation (`benchmarks/bench_generate.py`)\n\n"
 HEADER = "| configuration | device | frames/s | run s | compile s | jax | date |\n|---|---|---|---|---|---|---|\n"
@@ -48,6 +49,7 @@ def run(config: GenerateConfig) -> dict:
         "batch": config.batch_size,
         "vmap_width": meta.get("vmap_width"),
         "links": config.loop.n_links,
+        "object": config.object or "bag",
         "run_s": times[1],
         "compile_s": max(times[0] - times[1], 0.0),
         "frames_per_s": frames / times[1],
@@ -62,6 +64,7 @@ def describe(r: dict) -> str:
     return (
         f"{r['backend']}, {r['episodes']} episodes × {r['frames_per_episode']} frames, batch {r['batch']}"
         f" (vmap width {r['vmap_width']}), {r['links']} links"
+        + ("" if r.get("object", "bag") == "bag" else f", {r['object']}")
     )
 
 
@@ -82,13 +85,19 @@ def main(argv=None) -> None:
     ap.add_argument("--actions", type=int, default=20)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--frames-per-action", type=int, default=None, help="frames recorded per action, if supported")
+    ap.add_argument("--object", default="bag", help="object preset whose scene is simulated (bag, bag-table, ...)")
     add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
         record_json(args.from_json, write_results)
         return
+    scene = preset(args.object).scene()
     cfg = GenerateConfig(
-        n_episodes=args.episodes, actions_per_episode=args.actions, batch_size=args.batch, backend=args.backend
+        **{f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)},
+        n_episodes=args.episodes,
+        actions_per_episode=args.actions,
+        batch_size=args.batch,
+        backend=args.backend,
     )
     if args.frames_per_action is not None:
         cfg = dataclasses.replace(cfg, frames_per_action=args.frames_per_action)

@@ -8,6 +8,10 @@ gap, and C MuJoCo's time per physics step. Rows go to ``benchmarks/RESULTS.md``.
 
     python benchmarks/bench_memory.py                      # 32 draws x 2 seeds, three objects
     python benchmarks/bench_memory.py --objects bag --draws 8 --seeds 1 --no-write
+    python benchmarks/bench_memory.py --mjx-cost --batch 600     # what each term costs MJX (a GPU)
+
+``--mjx-cost`` times one action (``jit(vmap(step))``, ``--batch`` scenes) of each variant in
+MJX instead, compile apart, with its constraint rows; it prints and writes JSON only.
 """
 
 from __future__ import annotations
@@ -15,11 +19,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import json
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
-from _common import add_output_args, finish, record_json, record_row
+from _common import add_output_args, device_name, finish, record_json, record_row
 
 from soijax.sim.objects import preset
 from soijax.tasks.memory import path_memory
@@ -68,6 +74,42 @@ def measure(name: str, terms: str, draws: int, seeds: int) -> dict:
     }
 
 
+def mjx_cost(name: str, terms: str, batch: int, repeats: int = 5) -> dict:
+    """Median time of one action of ``batch`` scenes in MJX, compile apart, and the constraint rows."""
+    import jax
+    import jax.numpy as jnp
+
+    from soijax.sim import env
+    from soijax.sim.cphysics import rest_mjx_data
+
+    base = preset(name)
+    loop = dataclasses.replace(base.loop, **TERMS[terms])
+    model, mj_model = env.make_loop(loop, base.sim)
+    data = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), rest_mjx_data(loop, base.sim, mj_model))
+    rng = np.random.default_rng(0)
+    actions = jnp.asarray(rng.uniform(-1, 1, (batch, 8)) * np.array([0.01, 0.01, 0.005, 0.05] * 2), jnp.float32)
+    step = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0)))
+    t = time.perf_counter()
+    data = jax.block_until_ready(step(model, data, actions))
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        data = jax.block_until_ready(step(model, data, actions))
+        times.append(time.perf_counter() - t)
+    return {
+        "object": name,
+        "terms": terms,
+        "batch": batch,
+        "action_ms": float(np.median(times) * 1e3),
+        "compile_s": compile_s,
+        "rows": int(data.efc_J.shape[-2]),
+        "device": device_name(),
+        "jax": jax.__version__,
+        "date": datetime.date.today().isoformat(),
+    }
+
+
 def write_results(r: dict) -> None:
     q1, q3 = r["iqr_cm"]
     record_row(
@@ -84,10 +126,26 @@ def main(argv=None) -> None:
     ap.add_argument("--objects", nargs="+", default=["bag", "collar", "hem"])
     ap.add_argument("--draws", type=int, default=32)
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--mjx-cost", action="store_true", help="time each variant's MJX step instead")
+    ap.add_argument("--batch", type=int, default=8, help="--mjx-cost: scenes stepped at once")
     add_output_args(ap)
     args = ap.parse_args(argv)
     if args.from_json:
         return record_json(args.from_json, write_results)
+    if args.mjx_cost:
+        costs = []
+        for obj in args.objects:
+            for name, terms in [(obj, "neither"), *((f"{obj}-table", t) for t in TERMS)]:
+                costs.append(mjx_cost(name, terms, args.batch))
+                c = costs[-1]
+                print(
+                    f"{name:>13} {terms:>16}: {c['action_ms']:.1f} ms an action of {args.batch} scenes, "
+                    f"{c['rows']} rows, compile {c['compile_s']:.1f} s, {c['device']}",
+                    flush=True,
+                )
+        if args.json:
+            Path(args.json).write_text(json.dumps(costs, indent=2))
+        return None
     results = []
     for obj in args.objects:
         results.append(measure(obj, "neither", args.draws, args.seeds))  # the preset as it is
@@ -97,7 +155,6 @@ def main(argv=None) -> None:
             print(f"{r['object']:>13} {r['terms']:>16}: median {r['median_cm']:.3f} cm, step {r['step_us']:.0f} µs")
     summary = ", ".join(f"{r['object']} {r['median_cm']:.2f} cm" for r in results if r["terms"] == "both")
     finish(args, results, None, lambda rs: [write_results(r) for r in rs], f"path memory: {summary}")
-
 
 
 if __name__ == "__main__":

@@ -282,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help=COMMANDS["demo"])
     p.add_argument("--strict", action="store_true", help="exit 1 if the episode fails")
-    from soijax.sim.objects import PRESETS
+    from soijax.sim.objects import ON_TABLE, PRESETS
 
     # the short spellings write the same destinations as --demo.object and --demo.task
     p.add_argument(
@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--object",
         default="",
         metavar="NAME",
-        help=f"object preset ({', '.join(PRESETS)}; see soijax.sim.objects): sets data.loop, data.sim "
+        help=f"object preset ({', '.join([*PRESETS, *ON_TABLE])}; see soijax.sim.objects): sets data.loop, data.sim "
         "and data.bounds before the --data.* options apply",
     )
     p.add_argument(

@@ -102,4 +102,3 @@ def without_memory(p):
 
 
 __all__ = ["PathMemory", "path_memory", "random_pose", "without_memory"]
-
