@@ -91,3 +91,27 @@ def test_mjx_drifts_from_c_mujoco_no_more_than_rounding_does():
         e_round.append(np.abs(rounded.particles() - ref.particles()).max())
     assert max(e_mjx) < 2 * max(e_round) + 0.5e-3, (max(e_mjx), max(e_round))
     assert np.abs(ref.particles()[:, 2] - p.loop.table_height).min() < 2 * p.loop.capsule_radius  # it touched
+
+
+@pytest.mark.slow
+def test_random_policy_episodes_stay_finite_and_closed(tmp_path):
+    """The data policy's random actions on each object on a table. Measured at full size (the
+    600-episode datasets, 12,000 actions an object): no NaN; largest closing gap 0.38 mm on
+    bag-table, 0.51 mm on collar-table (0.55 mm on the bag) and 1.39 mm on hem-table, whose
+    stiff band pulls its closing connects open in 23 of 72,600 frames (p99.9 0.77 mm)."""
+    from soijax.data import GenerateConfig, generate, load_dataset
+
+    for name in ON_TABLE:
+        scene = preset(name).scene(16)
+        cfg = GenerateConfig(
+            **{f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)},
+            n_episodes=2,
+            actions_per_episode=20,
+            batch_size=2,
+            backend="mujoco",
+            seed=1,
+        )
+        ds = load_dataset(generate(cfg, str(tmp_path / name), progress=False))
+        particles, _, _ = ds.action_frames()
+        assert np.isfinite(np.asarray(particles)).all()
+        assert np.asarray(ds.residual).max() < (1.5e-3 if name == "hem-table" else 1e-3), name

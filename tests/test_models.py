@@ -8,7 +8,7 @@ import pytest
 
 from soijax.costs import CostConfig
 from soijax.models import GNN, ModelConfig, TrainConfig, load_model
-from soijax.sim.objects import PRESETS
+from soijax.sim.objects import ON_TABLE, PRESETS
 from soijax.tasks.evaluation import MODELS, check_scene, default_model
 from soijax.tasks.servoing import DEMO_CHECKPOINT
 
@@ -41,8 +41,13 @@ def _losses(extra: dict):
     return initial, extra.get("test", extra.get("best_test"))
 
 
-@pytest.mark.parametrize("kind", BASELINES)
-@pytest.mark.parametrize("obj", sorted(PRESETS))
+TABLE_BASELINES = ("msm",)  # refitted on the table objects' datasets so far
+
+
+@pytest.mark.parametrize(
+    "obj, kind",
+    [(o, k) for o in sorted(PRESETS) for k in BASELINES] + [(o, k) for o in sorted(ON_TABLE) for k in TABLE_BASELINES],
+)
 def test_shipped_baseline_is_fitted_on_its_objects_dataset(obj, kind):
     """Each baseline is shipped for each object, of its kind, on that object's scene, fitted on
     the dataset the object's GNN learned from, and better on held-out episodes than unfitted."""
@@ -59,7 +64,7 @@ def test_shipped_baseline_is_fitted_on_its_objects_dataset(obj, kind):
 
 
 def test_every_object_has_its_small_model_and_the_demo_uses_the_bags():
-    for obj in PRESETS:
+    for obj in (*PRESETS, *ON_TABLE):
         assert default_model(obj, "small").exists()
     assert DEMO_CHECKPOINT == default_model("bag", "small")
 
@@ -101,12 +106,17 @@ def test_a_model_is_refused_on_another_object():
 
 
 def test_shipped_gnn_files_read_bit_exactly_through_the_one_reader():
-    """The shipped GNNs stay version-2 checkpoints; load_model gives their stored parameters bit for bit."""
+    """The shipped GNNs of the contact-free objects stay version-2 checkpoints (those of the table
+    objects are of today's format); load_model gives their stored parameters bit for bit."""
     import jax
     import numpy as np
     from flax import serialization
 
     for path in _shipped():
+        if path.stem.rsplit("-", 1)[0] in ON_TABLE:
+            assert serialization.msgpack_restore(path.read_bytes())["version"] == 4, path
+            assert load_model(path).model.kind == "gnn"
+            continue
         raw = serialization.msgpack_restore(path.read_bytes())
         assert raw["format"] == "soijax-checkpoint" and raw["version"] == 2, path
         fitted = load_model(path)

@@ -30,6 +30,10 @@ def split_first_step(dynamics: Callable[[Any, jax.Array], Any], state, action: j
     # make_jaxpr returns what partial_eval_jaxpr_nounits takes in every jax it runs on
     # (a ClosedJaxpr up to 0.10, a Jaxpr with its constants from 0.11)
     jaxpr, out_shape = jax.make_jaxpr(dynamics, return_shape=True)(state, action)
+    if "custom_vjp" in str(jaxpr):
+        # a custom_vjp (the FEM's equilibrium) does not split: its backward would be handed the
+        # residuals of another program, so such a step runs whole, as without hoisting
+        return (lambda a: dynamics(state, a)), []
     unknowns = [False] * len(leaves) + [True]  # the state is known now, the action is not
     known, unknown, _, res_avals = pe.partial_eval_jaxpr_nounits(jaxpr, unknowns, instantiate=True)
     residuals = jaxpr_as_fun(known)(*leaves)  # every output is instantiated unknown: residuals alone
