@@ -41,7 +41,7 @@ def _losses(extra: dict):
     return initial, extra.get("test", extra.get("best_test"))
 
 
-TABLE_BASELINES = ("msm",)  # refitted on the table objects' datasets so far
+TABLE_BASELINES = ("msm", "gdoom")  # refitted on the table objects' datasets so far (not the FEM yet)
 
 
 @pytest.mark.parametrize(
