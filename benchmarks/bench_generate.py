@@ -92,8 +92,8 @@ def main(argv=None) -> None:
         record_json(args.from_json, write_results)
         return
     scene = preset(args.object).scene()
-    cfg = GenerateConfig(
-        **{f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)},
+    cfg = GenerateConfig.in_scene(
+        scene,
         n_episodes=args.episodes,
         actions_per_episode=args.actions,
         batch_size=args.batch,

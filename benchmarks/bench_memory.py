@@ -43,11 +43,15 @@ TERMS = {
 }
 
 
+def random_actions(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 8) small random gripper motions: up to 1 cm across, 5 mm up or down, 0.05 rad a step."""
+    return np.random.default_rng(seed).uniform(-1, 1, (n, 8)) * np.array([0.01, 0.01, 0.005, 0.05] * 2)
+
+
 def step_us(p, actions: int = 40) -> float:
     """C MuJoCo's time per physics step of ``p`` under random small actions, µs."""
     plant = p.plant("mujoco")
-    rng = np.random.default_rng(0)
-    acts = rng.uniform(-1, 1, (actions, 8)) * np.array([0.01, 0.01, 0.005, 0.05] * 2)
+    acts = random_actions(actions)
     t = time.perf_counter()
     for a in acts:
         plant.step(a)
@@ -86,8 +90,7 @@ def mjx_cost(name: str, terms: str, batch: int, repeats: int = 5) -> dict:
     loop = dataclasses.replace(base.loop, **TERMS[terms])
     model, mj_model = env.make_loop(loop, base.sim)
     data = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), rest_mjx_data(loop, base.sim, mj_model))
-    rng = np.random.default_rng(0)
-    actions = jnp.asarray(rng.uniform(-1, 1, (batch, 8)) * np.array([0.01, 0.01, 0.005, 0.05] * 2), jnp.float32)
+    actions = jnp.asarray(random_actions(batch), jnp.float32)
     step = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0)))
     t = time.perf_counter()
     data = jax.block_until_ready(step(model, data, actions))

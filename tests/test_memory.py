@@ -103,8 +103,8 @@ def test_random_policy_episodes_stay_finite_and_closed(tmp_path):
 
     for name in ON_TABLE:
         scene = preset(name).scene(16)
-        cfg = GenerateConfig(
-            **{f.name: getattr(scene, f.name) for f in dataclasses.fields(scene)},
+        cfg = GenerateConfig.in_scene(
+            scene,
             n_episodes=2,
             actions_per_episode=20,
             batch_size=2,

@@ -21,8 +21,7 @@ TABLE = ON_TABLE["bag-table"]
 
 
 def _config(scene: SceneSpec, **run) -> GenerateConfig:
-    fields = {f.name: getattr(scene, f.name) for f in dataclasses.fields(SceneSpec)}
-    return GenerateConfig(**{**fields, **run})
+    return GenerateConfig.in_scene(scene, **run)
 
 
 # ----------------------------------------------------------------------------- the ranges

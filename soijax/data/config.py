@@ -95,6 +95,11 @@ class GenerateConfig(SceneSpec):
         """The scene alone: what a model trained on these episodes learns."""
         return SceneSpec(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SceneSpec)})
 
+    @classmethod
+    def in_scene(cls, scene: SceneSpec, **run) -> "GenerateConfig":
+        """Episodes made in ``scene``, the inverse of :attr:`scene`; ``run`` sets any field, a scene's too."""
+        return cls(**{**{f.name: getattr(scene, f.name) for f in dataclasses.fields(SceneSpec)}, **run})
+
     def episode_loop(self, episode: int) -> LoopParams:
         """The loop episode ``episode`` is simulated with: ``loop`` itself with fixed physics,
         else drawn from ``physics`` on :func:`physics_rng` ``(seed, episode)``."""
