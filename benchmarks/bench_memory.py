@@ -32,8 +32,8 @@ from soijax.tasks.memory import path_memory
 
 SECTION = "## Path memory (`benchmarks/bench_memory.py`)\n\n"
 HEADER = (
-    "| object | terms | median cm | IQR cm | max cm | max gap mm | C µs/step | draws | mujoco | date |\n"
-    "|---|---|---|---|---|---|---|---|---|---|\n"
+    "| object | terms | median cm | IQR cm | max cm | max gap mm | C µs/step | C ms/action | draws | mujoco | date |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|\n"
 )
 TERMS = {
     "both": {},
@@ -49,7 +49,8 @@ def random_actions(n: int, seed: int = 0) -> np.ndarray:
 
 
 def step_us(p, actions: int = 40) -> float:
-    """C MuJoCo's time per physics step of ``p`` under random small actions, µs."""
+    """C MuJoCo's time per physics step of ``p`` under random small actions, µs (an action is
+    ``move_steps + settle_steps`` of them: 50 at the 2 ms step, 100 at 1 ms)."""
     plant = p.plant("mujoco")
     acts = random_actions(actions)
     t = time.perf_counter()
@@ -71,7 +72,8 @@ def measure(name: str, terms: str, draws: int, seeds: int) -> dict:
         "iqr_cm": [float(q1 * 100), float(q3 * 100)],
         "max_cm": float(d.max() * 100),
         "max_gap_mm": float(max(r.gaps.max() for r in runs) * 1e3),
-        "step_us": step_us(p),
+        "step_us": (us := step_us(p)),
+        "action_ms": us * (p.sim.move_steps + p.sim.settle_steps) / 1e3,
         "draws": int(d.size),
         "mujoco": mujoco.__version__,
         "date": datetime.date.today().isoformat(),
@@ -120,7 +122,8 @@ def write_results(r: dict) -> None:
         HEADER,
         f"| {r['object']} | {r['terms']} |",
         f" {r['median_cm']:.3f} | {q1:.2f}-{q3:.2f} | {r['max_cm']:.2f} | {r['max_gap_mm']:.2f} | "
-        f"{r['step_us']:.0f} | {r['draws']} | {r['mujoco']} | {r['date']} |\n",
+        f"{r['step_us']:.0f} | {r.get('action_ms', r['step_us'] * 0.05):.1f} | "  # older records: 50 steps an action
+        f"{r['draws']} | {r['mujoco']} | {r['date']} |\n",
     )
 
 
@@ -155,7 +158,10 @@ def main(argv=None) -> None:
         for terms in TERMS:
             results.append(measure(f"{obj}-table", terms, args.draws, args.seeds))
         for r in results[-5:]:
-            print(f"{r['object']:>13} {r['terms']:>16}: median {r['median_cm']:.3f} cm, step {r['step_us']:.0f} µs")
+            print(
+                f"{r['object']:>13} {r['terms']:>16}: median {r['median_cm']:.3f} cm, "
+                f"step {r['step_us']:.0f} µs, action {r['action_ms']:.1f} ms, gap {r['max_gap_mm']:.2f} mm"
+            )
     summary = ", ".join(f"{r['object']} {r['median_cm']:.2f} cm" for r in results if r["terms"] == "both")
     finish(args, results, None, lambda rs: [write_results(r) for r in rs], f"path memory: {summary}")
 

@@ -91,10 +91,12 @@ def _generate(args) -> int:
     if args.object:  # the preset's scene and bounds first, then the --data.* overrides on top
         import dataclasses
 
+        from soijax.scene import PhysicsRanges
         from soijax.sim.objects import preset
 
         obj = preset(args.object)
-        cfg = dataclasses.replace(cfg, loop=obj.loop, sim=obj.sim, bounds=obj.bounds, object=obj.name)
+        physics = PhysicsRanges() if args.fixed_physics else obj.physics  # the table objects' vary
+        cfg = dataclasses.replace(cfg, loop=obj.loop, sim=obj.sim, bounds=obj.bounds, object=obj.name, physics=physics)
     cfg = from_options(args, "data", cfg)
     out = generate(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite, devices=args.devices)
     print(f"wrote {cfg.n_episodes} episodes × {cfg.n_frames} frames to {out}")
@@ -311,8 +313,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--object",
         default="",
         metavar="NAME",
-        help=f"object preset ({', '.join([*PRESETS, *ON_TABLE])}; see soijax.sim.objects): sets data.loop, data.sim "
-        "and data.bounds before the --data.* options apply",
+        help=f"object preset ({', '.join([*PRESETS, *ON_TABLE])}; see soijax.sim.objects): sets data.loop, data.sim, "
+        "data.bounds and data.physics (the ranges each episode draws its physics from: those of the objects on a "
+        "table vary) before the --data.* options apply",
+    )
+    p.add_argument(
+        "--fixed-physics",
+        action="store_true",
+        help="with --object: every episode in the preset's own physics (data.physics fixed), as before the ranges",
     )
     p.add_argument(
         "--devices",

@@ -93,12 +93,38 @@ def test_mjx_drifts_from_c_mujoco_no_more_than_rounding_does():
     assert np.abs(ref.particles()[:, 2] - p.loop.table_height).min() < 2 * p.loop.capsule_radius  # it touched
 
 
+def test_the_hem_on_a_table_stays_closed_at_its_1ms_step():
+    """Episode 370 of the fixed-physics hem-table dataset (seed 0), the worst of its 600 at the 2 ms
+    step: the stiff band pulled nearly taut and dragged opens the closing connects 1.39 mm; at the
+    preset's 1 ms step (closing time constant 0.002 s) 0.57 mm. The other objects keep 2 ms."""
+    from soijax.data import GenerateConfig
+    from soijax.data.host import generate_batch_host
+    from soijax.scene import PhysicsRanges, SimParams
+
+    p = preset("hem-table")
+    half = dict(timestep=0.001, move_steps=50, settle_steps=50, closing_solref=0.002)
+    assert p.sim == dataclasses.replace(SimParams(), iterations=20, **half)
+    assert p.sim.action_period == pytest.approx(SimParams().action_period)  # the same 0.1 s action
+    assert all(
+        ON_TABLE[n].sim == dataclasses.replace(SimParams(), iterations=20) for n in ("bag-table", "collar-table")
+    )
+    two_ms = dataclasses.replace(p.sim, timestep=0.002, move_steps=25, settle_steps=25, closing_solref=0.004)
+    gaps = {}
+    for name, sim in (("1 ms", p.sim), ("2 ms", two_ms)):
+        cfg = GenerateConfig.in_scene(
+            p.scene(16, PhysicsRanges()), sim=sim, actions_per_episode=20, frames_per_action=6, seed=0
+        )
+        gaps[name] = float(generate_batch_host(cfg, np.array([370]))["residual"].max())
+    assert gaps["2 ms"] > 1.2e-3 and gaps["1 ms"] < 0.7e-3, gaps
+
+
 @pytest.mark.slow
 def test_random_policy_episodes_stay_finite_and_closed(tmp_path):
-    """The data policy's random actions on each object on a table. Measured at full size (the
-    600-episode datasets, 12,000 actions an object): no NaN; largest closing gap 0.38 mm on
-    bag-table, 0.51 mm on collar-table (0.55 mm on the bag) and 1.39 mm on hem-table, whose
-    stiff band pulls its closing connects open in 23 of 72,600 frames (p99.9 0.77 mm)."""
+    """The data policy's random actions on each object on a table, each episode in its own physics
+    (FABRIC_RANGES). Measured at full size with fixed physics (the first 600-episode datasets,
+    12,000 actions an object): no NaN; largest closing gap 0.38 mm on bag-table, 0.51 mm on
+    collar-table (0.55 mm on the bag); hem-table's was 1.39 mm at the 2 ms step (23 of 72,600
+    frames above 1 mm), which its 1 ms step brought down to 0.57 mm on the worst episodes."""
     from soijax.data import GenerateConfig, generate, load_dataset
 
     for name in ON_TABLE:
@@ -114,4 +140,5 @@ def test_random_policy_episodes_stay_finite_and_closed(tmp_path):
         ds = load_dataset(generate(cfg, str(tmp_path / name), progress=False))
         particles, _, _ = ds.action_frames()
         assert np.isfinite(np.asarray(particles)).all()
-        assert np.asarray(ds.residual).max() < (1.5e-3 if name == "hem-table" else 1e-3), name
+        assert ds.scene.physics.varied and len({tuple(row) for row in ds.physics}) == 2
+        assert np.asarray(ds.residual).max() < 1e-3, name

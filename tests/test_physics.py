@@ -52,11 +52,45 @@ def test_ranges_from_the_command_line():
         from_options(bad, "data", GenerateConfig())
 
 
-def test_presets_stay_fixed_and_carry_ranges_when_asked():
+def test_the_table_objects_vary_the_presets_stay_fixed_and_either_carries_ranges_when_asked():
+    for p in PRESETS.values():
+        assert p.physics == PhysicsRanges() and not p.scene().physics.varied, p.name
+    for p in ON_TABLE.values():
+        assert p.physics == FABRIC_RANGES and p.scene(16).physics == FABRIC_RANGES, p.name
+        assert p.scene(16, PhysicsRanges()).physics == PhysicsRanges()  # fixed when asked
     for p in (*PRESETS.values(), *ON_TABLE.values()):
-        assert not p.scene().physics.varied, p.name
         assert p.scene(16, FABRIC_RANGES).physics == FABRIC_RANGES and p.scene(16, FABRIC_RANGES).loop == p.loop
     assert all(lo < 1 < hi for lo, hi in (getattr(FABRIC_RANGES, k) for k in FACTOR_FIELDS))
+
+
+def _generate_object(out, obj: str, *extra: str):
+    from soijax import cli
+
+    argv = ["--quiet", "generate", str(out), "--object", obj, "--data.n_episodes", "3", "--data.actions_per_episode"]
+    argv += ["1", "--data.batch_size", "3", "--data.n_particles", "16", "--data.backend", "mujoco", *extra]
+    assert cli.main(argv) == 0
+    return load_dataset(str(out))
+
+
+def test_generate_object_draws_the_presets_physics(tmp_path):
+    """`soijax generate --object` on a table object: each episode its own physics, inside the
+    preset's ranges, recorded in the scene; --fixed-physics and the contact-free presets keep
+    the preset's values in every episode."""
+    p = ON_TABLE["hem-table"]
+    ds = _generate_object(tmp_path / "table", p.name)
+    assert ds.scene.physics == FABRIC_RANGES and ds.scene.sim == p.sim and ds.scene.loop == p.loop
+    factors = ds.physics / fmt.physics_row(p.loop)
+    assert len({tuple(row) for row in ds.physics}) == 3 and np.all(np.ptp(factors, axis=0) > 0)  # every field varies
+    lo, hi = (np.array([getattr(FABRIC_RANGES, k)[j] for k in FACTOR_FIELDS]) for j in (0, 1))
+    assert np.all(factors >= lo * (1 - 1e-12)) and np.all(factors <= hi * (1 + 1e-12))
+    np.testing.assert_array_equal(ds.physics, np.stack([fmt.physics_row(ds.config.episode_loop(i)) for i in range(3)]))
+    fixed = _generate_object(tmp_path / "fixed", p.name, "--fixed-physics")
+    assert not fixed.scene.physics.varied
+    np.testing.assert_array_equal(fixed.physics, np.tile(fmt.physics_row(p.loop), (3, 1)))
+    assert np.abs(fixed.particles[:, 0] - ds.particles[:, 0]).max() > 1e-3  # another physics, another rest shape
+    bag = _generate_object(tmp_path / "bag", "bag")
+    assert not bag.scene.physics.varied and bag.scene == PRESETS["bag"].scene(16)
+    np.testing.assert_array_equal(bag.physics, np.tile(fmt.physics_row(PRESETS["bag"].loop), (3, 1)))
 
 
 def _factors(loops, base: LoopParams) -> np.ndarray:

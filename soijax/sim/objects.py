@@ -13,11 +13,12 @@ rest; more holds the loop up against its weight instead of letting it sag) and a
 (``table_below`` under the handles, about 3 cm above the lowest point the loop hangs to
 without it) that the loop's lower part rests and drags on (``table_friction`` 1.0: canvas on
 a tablecloth or a rubber mat, whose static coefficients run 0.8-1.2), solved to convergence
-(20 solver iterations: friction only holds in a converged solve). How much the settled shape
+(20 solver iterations: friction only holds in a converged solve; the hem's at a 1 ms step, at
+which its stiff band no longer pulls its closing connects 1 mm open). How much the settled shape
 depends on the path is :func:`soijax.tasks.memory.path_memory`, in ``benchmarks/RESULTS.md``.
-They are not in :data:`PRESETS`, the objects the shipped datasets and models are made on,
-until those are remade on them. :data:`FABRIC_RANGES` are the ranges around a preset that
-an episode's physics is drawn from; no preset's default scene draws them.
+Their datasets draw each episode's physics from :data:`FABRIC_RANGES` around the preset's
+values (``ObjectPreset.physics``, which :meth:`ObjectPreset.scene` records); the contact-free
+:data:`PRESETS`, on which the first shipped datasets and models were made, keep fixed physics.
 
 A knit's stretch is modelled as compliance in bending (more, softer links) at a fixed
 length, not as a soft closing ``connect``: that would put all the stretch into the two
@@ -82,6 +83,7 @@ class ObjectPreset:
       loop, sim: the :class:`~soijax.scene.SceneSpec` fields of the object.
       bounds: step / gripper-distance constraints for this object's size.
       description: what the object is, in one line.
+      physics: the ranges its datasets' episodes draw their physics from (fixed by default).
     """
 
     name: str
@@ -89,6 +91,7 @@ class ObjectPreset:
     sim: SimParams
     bounds: Bounds
     description: str
+    physics: PhysicsRanges = PhysicsRanges()
 
     def __post_init__(self):
         n = self.loop.n_links
@@ -103,13 +106,14 @@ class ObjectPreset:
         """Loop length (rest polygon perimeter), m."""
         return loop_length(self.loop)
 
-    def scene(self, n_particles: int = SceneSpec.n_particles, physics: PhysicsRanges = PhysicsRanges()) -> SceneSpec:
+    def scene(self, n_particles: int = SceneSpec.n_particles, physics: PhysicsRanges | None = None) -> SceneSpec:
         """The scene record of this object with ``n_particles`` particles per frame.
 
-        ``physics``: the ranges its episodes draw their physics from (fixed by default; the
-        datasets switch to :data:`FABRIC_RANGES` when they are remade with it).
+        ``physics``: the ranges its episodes draw their physics from (None: the preset's own).
         """
-        return SceneSpec(self.loop, self.sim, self.bounds, n_particles, self.name, physics)
+        return SceneSpec(
+            self.loop, self.sim, self.bounds, n_particles, self.name, self.physics if physics is None else physics
+        )
 
     def plant(self, backend: str = "mujoco"):
         """A stateful scene of this object (:func:`soijax.sim.plant.make_plant`), at rest."""
@@ -172,10 +176,16 @@ PRESETS: Dict[str, ObjectPreset] = {
 }
 
 
-def _on_table(base: ObjectPreset, description: str, **loop) -> ObjectPreset:
+def _on_table(base: ObjectPreset, description: str, sim: Dict[str, float] | None = None, **loop) -> ObjectPreset:
     loop = dataclasses.replace(base.loop, **loop)
-    sim = dataclasses.replace(base.sim, iterations=20)
-    return ObjectPreset(f"{base.name}-table", loop, sim, scaled_bounds(loop), description)
+    sim = dataclasses.replace(base.sim, iterations=20, **(sim or {}))
+    return ObjectPreset(f"{base.name}-table", loop, sim, scaled_bounds(loop), description, FABRIC_RANGES)
+
+
+# MuJoCo keeps a constraint's time constant at 2 timesteps or more, so the closing connects
+# tighten only with the step: at 1 ms and 0.002 s, half the 2 ms step's, they pull closed four
+# times as hard, and the same 0.1 s action is 100 physics steps
+_HALF_STEP = dict(timestep=0.001, move_steps=50, settle_steps=50, closing_solref=0.002)
 
 
 ON_TABLE: Dict[str, ObjectPreset] = {
@@ -198,9 +208,12 @@ ON_TABLE: Dict[str, ObjectPreset] = {
             bend_friction=0.00025,
             table_below=0.025,
         ),
+        # at the 2 ms step the stiff, heavy band pulled nearly taut and dragged on the table opened its
+        # closing connects by up to 1.4 mm (the < 1 mm the data hold the loop to); at 1 ms, 0.6 mm
         _on_table(
             PRESETS["hem"],
             "the hem of a shirt lying on a table, lifted by two points",
+            sim=_HALF_STEP,
             bend_friction=0.0048,
             table_below=0.024,
         ),
