@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# Remake the models shipped in soijax/assets/models/ for one object preset (bag, collar, hem):
+# Remake the models shipped in soijax/assets/models/ for one object preset (bag, collar, hem, or one
+# on a table: bag-table, collar-table, hem-table; experiments/remake_table_objects.sh runs this for
+# those and fits their baselines):
 #   1. the paper's dataset: 600 random-policy episodes of 20 actions, 6 frames an action
-#      (`soijax generate --object OBJ`, MJX on an accelerator, C MuJoCo on a CPU);
+#      (`soijax generate --object OBJ`, MJX on an accelerator, C MuJoCo on a CPU), each episode in
+#      the preset's physics, or in its own drawn from the preset's ranges (the objects on a table);
 #   2. OBJ-paper.msgpack: the paper's GNN (hidden 300, 3 message-passing steps, history 1) and
 #      training (Adam 5e-4, batch 32, 120 epochs, 70/15/15 split, best-validation weights), every
 #      `soijax train` default;
