@@ -62,6 +62,33 @@ def readme_demo(tmp_path_factory):
     return code, out.getvalue(), png, results[-1]
 
 
+# the small evaluation the CLI tests run (tests/test_evaluate.py's planner), as `--eval.*` options;
+# a value of None leaves its option out (e.g. solver=None: the device's)
+EVAL_OPTIONS = {
+    "task": "servo:LO-SO",
+    "object": "bag",
+    "trials": 3,
+    "steps": 2,
+    "model": None,
+    "out": None,
+    "batch": 2,
+    "backend": "mujoco",
+    "seed": None,
+    "solver": "batch",
+    "planner.horizon": 2,
+    "planner.samples": 8,
+    "planner.refine": 1,
+    "planner.lbfgs_steps": 1,
+}
+
+
+def eval_argv(model, out, **overrides) -> list:
+    """``--eval.FIELD VALUE`` for ``soijax evaluate``: :data:`EVAL_OPTIONS` with ``model``, ``out``
+    and ``overrides`` (``**{"planner.hoist": "false"}`` for a dotted one; new ones go last)."""
+    options = {**EVAL_OPTIONS, "model": model, "out": out, **overrides}
+    return [s for k, v in options.items() if v is not None for s in (f"--eval.{k}", str(v))]
+
+
 @pytest.fixture(scope="session")
 def make_bag_dataset():
     """:func:`generate_bag`, for a test module that needs another size."""

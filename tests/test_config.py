@@ -3,6 +3,7 @@ None) and the configurations on it: the run configuration, the planner presets, 
 
 import argparse
 import dataclasses
+import typing
 from typing import Optional
 
 import pytest
@@ -145,11 +146,54 @@ def test_the_run_configuration_is_shared():
     from soijax.tasks.run_config import RunConfig
 
     shared = {f.name for f in dataclasses.fields(RunConfig)}
-    assert shared == {"model", "controller", "steps", "threshold", "seed", "backend", "perception", "cost"}
+    assert shared == {"model", "controller", "steps", "threshold", "seed", "backend", "perception", "cost"} | {
+        "object",
+        "task",
+        "out",
+        "planner",
+    }
     for cls in (DemoConfig, EvaluateConfig):
         assert issubclass(cls, RunConfig)
+        # declared once: a config's own fields are RunConfig's or none of the other's
+        hints = typing.get_type_hints(cls)
+        assert all(hints[name] == typing.get_type_hints(RunConfig)[name] for name in shared)
+        own = {f.name for f in dataclasses.fields(cls)} - shared
+        other = DemoConfig if cls is EvaluateConfig else EvaluateConfig
+        assert not own & {f.name for f in dataclasses.fields(other)}
         with pytest.raises(ValueError, match=f"{cls.__name__}.perception must be one of none, gps, lps"):
             cls(perception="true")
         with pytest.raises(ValueError, match=f"{cls.__name__}.model must be gnn, msm, fem or gdoom"):
             cls(model="spring")
     assert DemoConfig(model="runs/x.msgpack").model_kind is None and DemoConfig().model_kind == "gnn"
+
+
+def test_each_run_keeps_its_defaults_of_the_shared_fields():
+    """The demo and evaluation differ in their defaults of object, task, out and planner, not in
+    the fields' declaration or validation; an empty object or task is the demo's only."""
+    from soijax.device import defaults
+    from soijax.planning import PlannerConfig
+    from soijax.tasks.evaluation import EvaluateConfig
+    from soijax.tasks.run_config import RunConfig
+
+    demo, ev = DemoConfig(), EvaluateConfig()
+    assert (demo.object, demo.task, demo.out, demo.planner) == ("", "", "soijax_demo.png", PlannerConfig.preset("demo"))
+    assert (ev.object, ev.task, ev.out, ev.planner) == ("bag", "servo:LO-SO", "", None)
+    assert ev.run_planner() == PlannerConfig.preset(defaults().planner) == DemoConfig(planner=None).run_planner()
+    assert demo.run_planner() is demo.planner
+    assert DemoConfig(object="hem-table").object == "hem-table" == EvaluateConfig(object="hem-table").object
+    for field, value in (("object", "sock"), ("task", "servo:XX")):
+        with pytest.raises(ValueError, match=f"DemoConfig.{field} must be one of .* \\(or empty: "):
+            DemoConfig(**{field: value})
+        for bad in (value, ""):
+            with pytest.raises(ValueError, match=f"EvaluateConfig.{field}: unknown {field} '{bad}'; choose one of: "):
+                EvaluateConfig(**{field: bad})
+    with pytest.raises(TypeError, match="RunConfig.object is set by defaults=, not declared again"):
+
+        @dataclasses.dataclass(frozen=True)
+        class Twice(RunConfig, defaults={"object": "hem"}):
+            object: str = "collar"
+
+    with pytest.raises(TypeError, match="'trials', which is not a field of RunConfig"):
+
+        class Unknown(RunConfig, defaults={"trials": 3}):
+            pass

@@ -1,6 +1,7 @@
 """``soijax evaluate``: batched trials equal to one-by-one closed loops, a JSONL log that
 survives SIGKILL and resumes to the same table, refusals of wrong models and logs."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -11,6 +12,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import eval_argv
 
 from soijax.control import Controller, run_episode, run_episodes
 from soijax.costs import CostConfig
@@ -137,39 +139,7 @@ def test_each_solver_takes_the_batch_actions(setup):
 def test_resume_after_sigkill_gives_the_same_table(setup):
     d, model, ckpt, controller, cfg, full = setup
     out = d / "killed.jsonl"
-    cmd = [
-        sys.executable,
-        "-m",
-        "soijax.cli",
-        "--quiet",
-        "evaluate",
-        "--eval.task",
-        cfg.task,
-        "--eval.object",
-        "bag",
-        "--eval.trials",
-        "3",
-        "--eval.steps",
-        str(STEPS),
-        "--eval.model",
-        str(model),
-        "--eval.out",
-        str(out),
-        "--eval.batch",
-        "2",
-        "--eval.backend",
-        "mujoco",
-        "--eval.solver",
-        "batch",
-        "--eval.planner.horizon",
-        "2",
-        "--eval.planner.samples",
-        "8",
-        "--eval.planner.refine",
-        "1",
-        "--eval.planner.lbfgs_steps",
-        "1",
-    ]
+    cmd = [sys.executable, "-m", "soijax.cli", "--quiet", "evaluate", *eval_argv(str(model), str(out), task=cfg.task)]
     # killed halfway through the append of the second chunk (header, run record, chunk 0, chunk 1):
     # trials 0 and 1 on disk, trial 2's line torn
     env = dict(
@@ -249,3 +219,65 @@ def test_summary_counts_only_successes():
     assert s["success_rate"] == pytest.approx(200 / 3) and s["mean_cm"] == 2.0 and s["std_cm"] == 1.0
     assert s["median_final_cm"] == 3.0 and s["scenes_per_s"] == pytest.approx(2e3 / 15)
     assert "2/3 succeeded (66.7 %)" in E.format_summary(s)
+
+
+# a committed log of the manipulation tables (format 1, before PlannerConfig.hoist): the shipped
+# small bag GNN, the CPU preset's planner, 4 trials on C MuJoCo, one solve per trial
+OLD_LOG = (
+    Path(__file__).resolve().parents[1] / "experiments/results/manipulation/cpu_trials4/logs/gnn/bag_servo_LO-SO.jsonl"
+)
+OLD_RUN = {
+    "trials": 4,
+    "steps": 20,
+    "batch": 4,
+    "solver": "each",
+    "planner.horizon": 4,
+    "planner.samples": 32,
+    "planner.refine": 2,
+    "planner.lbfgs_steps": 3,
+    "planner.hoist": "false",  # the program before the hoist
+}
+
+
+def test_an_old_header_resumes_as_the_same_run(tmp_path, capsys):
+    """`soijax evaluate` with the configuration that wrote a format-1 log resumes it (every trial
+    there, nothing run or written); another seed, or the hoisted planner, is another run."""
+    from soijax import cli
+
+    log = tmp_path / "old.jsonl"
+    log.write_bytes(OLD_LOG.read_bytes())
+    assert E.read_log(log)["header"]["format"] == 1 and "hoist" not in E.read_log(log)["header"]["config"]["planner"]
+    model = str(E.MODELS / "bag-small.msgpack")
+    assert cli.main(["--quiet", "evaluate", *eval_argv(model, str(log), **OLD_RUN)]) == 0
+    assert "(0 trials run now, 4 in all)" in capsys.readouterr().out
+    assert log.read_bytes() == OLD_LOG.read_bytes()
+    for changed in ({"seed": 1}, {"planner.hoist": "true"}, {"planner.samples": 33}):
+        assert cli.main(["--quiet", "evaluate", *eval_argv(model, str(log), **{**OLD_RUN, **changed})]) == 2
+        assert f"is the log of another run (it differs from this one in config.{next(iter(changed))});" in (
+            capsys.readouterr().err
+        )
+    assert log.read_bytes() == OLD_LOG.read_bytes()
+
+
+def test_run_identity_reads_both_header_formats():
+    """A format-1 header (defaults left out, no planner.hoist) and the format-2 header of the same
+    run are one run; JSON's lists and the writer's tuples compare equal."""
+    from soijax.sim.objects import FABRIC_RANGES
+
+    planner = dataclasses.asdict(PlannerConfig.preset("cpu"))
+    ranges = dataclasses.asdict(FABRIC_RANGES)
+    new = {
+        "config": {"task": "servo:LO-SO", "planner": {**planner, "hoist": False}, "cost": CostConfig().to_dict()},
+        "model": {"sha256": "ab", "kind": "gnn"},
+    }
+    new["config"].update(controller="mpc", physics="train", physics_ranges=ranges)
+    old = json.loads(json.dumps(new))
+    del old["config"]["controller"], old["config"]["planner"]["hoist"], old["model"]["kind"]
+    assert E.run_identity(old) == E.run_identity(new)
+    assert any(isinstance(v, tuple) for v in ranges.values())  # the writer's header holds tuples
+    for field, value in (("hoist", True), ("samples", 33)):
+        other = {**new, "config": {**new["config"], "planner": {**planner, "hoist": False, field: value}}}
+        assert E.run_identity(other) != E.run_identity(old)
+    assert E.run_identity({**new, "model": {"sha256": "ab", "kind": "msm"}}) != E.run_identity(old)
+    del old["config"]["physics"]  # format 1 left fixed physics out
+    assert E.run_identity(old)["config"]["physics"] == "fixed"

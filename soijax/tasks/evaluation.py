@@ -21,7 +21,7 @@ import dataclasses
 import datetime
 import time
 from pathlib import Path
-from typing import Any, List, NamedTuple, Optional
+from typing import Any, List, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -35,11 +35,13 @@ from soijax.planning.mpc import PlannerConfig
 from soijax.scene import FACTOR_FIELDS
 from soijax.tasks import trials as trials_lib
 from soijax.tasks.evaluation_log import (
+    HEADER_FORMAT,
     append,
     file_digest,
     format_summary,
     perception_record,
     read_log,
+    run_identity,
     summarize,
     trial_record,
 )
@@ -56,12 +58,8 @@ class EvaluateConfig(RunConfig):
     """One evaluation run: a :class:`~soijax.tasks.run_config.RunConfig` and these.
 
     Attributes:
-      task: a task name (:func:`soijax.tasks.trials.task_names`).
-      object: the object preset the trials are drawn on (bag, collar, hem).
       trials: how many trials (the paper: 60 per case).
-      out: the JSONL log; empty: ``runs/evaluate/<object>_<task>[_<perception>].jsonl``.
       batch: trials run at once (fixed chunks); 0: the device's (:func:`soijax.device.defaults`).
-      planner: MPC settings; None: the device's preset (``paper`` on an accelerator, ``cpu`` on a CPU).
       solver: ``batch`` (one batched solve of the chunk a step), ``each`` (one solve per
         trial) or ``auto``: the device's.
       particles: particles a scene is observed with when the controller has no model file
@@ -72,12 +70,8 @@ class EvaluateConfig(RunConfig):
         (from just outside them); other than fixed, each trial runs in C MuJoCo in its own loop.
     """
 
-    task: str = "servo:LO-SO"
-    object: str = "bag"
     trials: int = 60
-    out: str = ""
     batch: int = 0
-    planner: Optional[PlannerConfig] = None
     solver: str = "auto"
     particles: int = 0
     physics: str = "fixed"
@@ -85,10 +79,6 @@ class EvaluateConfig(RunConfig):
     _positive = ("trials",)
 
     def __post_init__(self):
-        trials_lib.parse(self.task)
-        from soijax.sim.objects import preset
-
-        preset(self.object)
         super().__post_init__()
         if self.batch < 0:
             raise ValueError(f"EvaluateConfig.batch must be >= 0 (0: automatic), got {self.batch}")
@@ -201,15 +191,14 @@ def _header(config: EvaluateConfig, model_info: dict, scene, planner, cost, batc
         "perception": config.perception,
         "planner": dataclasses.asdict(planner),
         "cost": cost.to_dict(),
+        "controller": config.controller,
+        "physics": config.physics,
     }
-    if config.controller != "mpc":  # logs from before other controllers existed stay resumable
-        cfg["controller"] = config.controller
-    if config.physics != "fixed":  # as are those from before trials drew their physics
-        cfg["physics"] = config.physics
+    if config.physics != "fixed":
         cfg["physics_ranges"] = dataclasses.asdict(trial_ranges(scene))
     return {
         "kind": "header",
-        "format": 1,
+        "format": HEADER_FORMAT,
         "config": cfg,
         "model": model_info,
         "scene": scene.to_dict(),
@@ -242,15 +231,13 @@ def trial_plants(backend: str, obj, chunk, size: int):
 
 
 def _model_info(path, fitted) -> dict:
-    info = {
+    return {
         "path": str(path),
         "sha256": file_digest(path),
         "config": dataclasses.asdict(fitted.model.config),
         "dataset_fingerprint": (fitted.extra or {}).get("dataset_fingerprint"),
+        "kind": fitted.model.kind,
     }
-    if fitted.model.kind != "gnn":  # a GNN's header reads as it did before other kinds existed
-        info["kind"] = fitted.model.kind
-    return info
 
 
 class Built(NamedTuple):
@@ -272,7 +259,7 @@ def build_controller(config: EvaluateConfig, planner=None, cost=None) -> Built:
     from soijax.sim.objects import preset
 
     obj = preset(config.object)
-    planner = planner or config.planner or PlannerConfig.preset(defaults().planner)
+    planner = planner or config.run_planner()
     if config.controller == "vs":
         from soijax.control.vs import VisualServo, VSConfig
 
@@ -296,14 +283,6 @@ def build_controller(config: EvaluateConfig, planner=None, cost=None) -> Built:
     cost = cost or config.planning_cost(fitted)
     controller = Controller(fitted.model, fitted.params, planner, obj.bounds, cost)
     return Built(controller, _model_info(path, fitted), fitted.scene, n, planner, cost)
-
-
-def _same_run(a: dict, b: dict) -> bool:
-    return (
-        a["config"] == b["config"]
-        and a["model"]["sha256"] == b["model"]["sha256"]
-        and a["model"].get("kind") == b["model"].get("kind")
-    )
 
 
 def evaluate(
@@ -343,9 +322,10 @@ def evaluate(
         if log["trials"]:
             raise ValueError(f"{path} holds trials but no header line; move it away to start over")
         append(path, [header])
-    elif not _same_run(log["header"], header):
+    elif run_identity(log["header"]) != run_identity(header):
+        differ = ", ".join(_differences(run_identity(log["header"]), run_identity(header)))
         raise ValueError(
-            f"{path} is the log of another run (its configuration or model differs from this one); "
+            f"{path} is the log of another run (it differs from this one in {differ}); "
             f"pass --fresh to start it over, or another --eval.out"
         )
     done = log["trials"]
@@ -474,6 +454,13 @@ def evaluate(
     return EvaluateResult(path, summarize(records), records, ran)
 
 
+def _differences(a, b, prefix: str = "") -> List[str]:
+    """The dotted keys where the nested dicts ``a`` and ``b`` differ."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [] if a == b else [prefix.rstrip(".")]
+    return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+
+
 def _warm_up(controller, chunk, n, batch, solver) -> None:
     from soijax.control.mpc import stack_memory
     from soijax.control.runner import scene_inputs
@@ -504,6 +491,7 @@ __all__ = [
     "format_summary",
     "perception_record",
     "read_log",
+    "run_identity",
     "summarize",
     "trial_plants",
     "trial_ranges",

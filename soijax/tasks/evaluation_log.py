@@ -6,12 +6,14 @@ date); ``{"kind": "run", ...}`` each time a process starts on it (device, compil
 seconds); then ``{"kind": "trial", ...}`` per trial (:func:`trial_record`). Every record is
 written whole and flushed (:func:`append`), so a run killed at any point leaves whole
 lines, a torn last one at most, which :func:`read_log` drops and the next append cuts off.
-A write that fails on a full or read-only disk is an :class:`~soijax.fileio.OutputError`
+:func:`run_identity` reads a header of any format as today's, so that a run resumes the log
+its own configuration wrote. A write that fails on a full or read-only disk is an :class:`~soijax.fileio.OutputError`
 naming the log. :func:`summarize` makes a case's table numbers from its trial records.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -21,9 +23,16 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from soijax import faults
-from soijax.costs import hybrid_metric
+from soijax.costs import CostConfig, hybrid_metric
 from soijax.fileio import raise_write_error
+from soijax.planning.mpc import PlannerConfig
 from soijax.tasks import trials as trials_lib
+
+# 2: every key of the configuration and the model's kind written; 1 left out the defaults
+# (controller mpc, physics fixed, model kind gnn) and the planner fields added since
+HEADER_FORMAT = 2
+# PlannerConfig fields whose default runs another program than a header without them ran
+PLANNER_BEFORE = {"hoist": False}
 
 
 def file_digest(path) -> str:
@@ -65,6 +74,37 @@ def read_log(path) -> Dict:
         elif kind == "trial":
             out["trials"][int(rec["index"])] = rec
     return out
+
+
+def _as_today(cls, recorded: dict, before: dict) -> dict:
+    """``recorded`` (a dataclass's fields) with the fields it lacks: ``before``'s, else the defaults."""
+    from soijax.config import from_dict
+
+    try:
+        return dataclasses.asdict(from_dict(cls, {**before, **recorded}))
+    except (TypeError, ValueError):  # a field gone since, or a value refused now: no run of today's
+        return recorded
+
+
+def run_identity(header: dict) -> dict:
+    """What a log's runs share, from its header (of any format) in today's layout: the
+    configuration (the resolved planner and cost included) and the model's digest and kind.
+
+    A run appends to a log only where the two are equal. A key a format-1 header left out
+    takes the value it meant; a planner or cost field missing from a header did not exist
+    when it was written and takes the value that runs the program the log ran
+    (:data:`PLANNER_BEFORE`, else the field's default). Compared as JSON reads it back
+    (tuples as lists).
+    """
+    cfg = {"controller": "mpc", "physics": "fixed", **(header.get("config") or {})}
+    if isinstance(cfg.get("planner"), dict):
+        cfg["planner"] = _as_today(PlannerConfig, cfg["planner"], PLANNER_BEFORE)
+    if isinstance(cfg.get("cost"), dict):
+        cfg["cost"] = _as_today(CostConfig, cfg["cost"], {})
+    model = header.get("model") or {}
+    return json.loads(
+        json.dumps({"config": cfg, "model": {"sha256": model.get("sha256"), "kind": model.get("kind", "gnn")}})
+    )
 
 
 def append(path: Path, records: List[dict]) -> None:
@@ -252,11 +292,14 @@ def format_summary(s: dict) -> str:
 
 
 __all__ = [
+    "HEADER_FORMAT",
+    "PLANNER_BEFORE",
     "append",
     "file_digest",
     "format_summary",
     "perception_record",
     "read_log",
+    "run_identity",
     "summarize",
     "trial_record",
 ]

@@ -51,53 +51,29 @@ def rollout_target(plant, actions: np.ndarray, n_particles: int):
 
 
 @dataclasses.dataclass(frozen=True)
-class DemoConfig(RunConfig):
-    """The closed-loop servoing demo: a :class:`~soijax.tasks.run_config.RunConfig` and these.
+class DemoConfig(
+    RunConfig,
+    defaults={"object": "", "task": "", "out": "soijax_demo.png", "planner": PlannerConfig.preset("demo")},
+):
+    """The closed-loop servoing demo: a :class:`~soijax.tasks.run_config.RunConfig` (with the
+    demo's defaults) and these.
 
     Attributes:
       checkpoint: model file (any kind); empty: the one ``model`` names (a kind: the file
         shipped for the object, the GNN's small one). With ``object`` set, its scene must be
         that object's (a model only knows what it learned).
-      object: ``bag``, ``collar`` or ``hem`` (:mod:`soijax.sim.objects`); empty: the bag,
-        unchecked against the model's scene.
-      task: a task of the evaluation (:func:`soijax.tasks.trials.task_names`, e.g.
-        ``servo:LO-RO``): the episode starts and aims where that task's trial 0 of
-        ``seed`` does (:func:`soijax.tasks.trials.draw_trial`); empty: from rest towards
-        the scripted squeeze (:func:`squeeze_and_turn`, ``target_steps`` actions).
       target_steps: scripted actions that make the target shape.
-      out: where the figure goes (PNG); an animation (GIF) and the recorded episode
-        (``.episode.npz``, for ``soijax view``: :mod:`soijax.viewer`) go beside it.
-      planner: the MPC's settings (``PlannerConfig.preset("demo")``).
     """
 
     checkpoint: str = ""
-    object: str = ""
-    task: str = ""
     target_steps: int = 10
-    out: str = "soijax_demo.png"
-    planner: PlannerConfig = PlannerConfig.preset("demo")
 
-    _positive = ("target_steps",)
+    _empty = {"object": "the bag", "task": "the scripted squeeze"}
 
     def __post_init__(self):
         super().__post_init__()
-        if self.object:
-            from soijax.sim.objects import PRESETS
-
-            if self.object not in PRESETS:
-                raise ValueError(
-                    f"DemoConfig.object must be one of {', '.join(PRESETS)} (or empty: the bag), got {self.object!r}"
-                )
-        if self.task:
-            from soijax.tasks.trials import parse, task_names
-
-            try:
-                parse(self.task)
-            except ValueError:
-                raise ValueError(
-                    f"DemoConfig.task must be one of {', '.join(task_names())} (or empty: the scripted "
-                    f"squeeze), got {self.task!r}"
-                ) from None
+        if self.target_steps < 1:
+            raise ValueError(f"DemoConfig.target_steps must be >= 1, got {self.target_steps}")
 
 
 def planning_cost(config: DemoConfig, ckpt) -> CostConfig:
@@ -185,7 +161,7 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = True, echo=prin
 
         controller = VisualServo(VSConfig(), bounds, n)
     else:
-        controller = Controller(ckpt.model, ckpt.params, config.planner, bounds, cost)
+        controller = Controller(ckpt.model, ckpt.params, config.run_planner(), bounds, cost)
     observe = None
     if config.perception != "none":
         from soijax.perception import PerceptionConfig, observer
