@@ -5,20 +5,11 @@ history in CHANGELOG.md (`python scripts/docstring_share.py` prints the share pe
 """
 
 import functools
-import importlib.util
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from soijax.tasks.docstrings import docstring_lines, shares
+
 MAX_SHARE = 0.22  # of soijax/'s lines that are docstrings
 MAX_LINES = 600  # per module
-
-
-@functools.cache
-def _script():
-    spec = importlib.util.spec_from_file_location("docstring_share", ROOT / "scripts" / "docstring_share.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_docstring_lines_counts_docstrings_only():
@@ -40,12 +31,12 @@ class C:
     def g(self):
         pass
 '''
-    assert _script().docstring_lines(source) == 2 + 1 + 2
+    assert docstring_lines(source) == 2 + 1 + 2
 
 
 @functools.cache
 def _shares():
-    return _script().shares(ROOT / "soijax")
+    return shares()
 
 
 def test_docstring_share_of_the_package():
