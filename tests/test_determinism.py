@@ -13,6 +13,7 @@ import json
 import jax
 import numpy as np
 import pytest
+from conftest import eval_argv
 
 from soijax import cli
 from soijax.costs import CostConfig
@@ -90,41 +91,7 @@ def model(tmp_path_factory):
 
 def _evaluate(model, out, seed=0):
     # the CPU's default solver ("each": one solve per trial in turn), tests/test_evaluate.py's planner
-    assert (
-        cli.main(
-            [
-                "--quiet",
-                "evaluate",
-                "--eval.task",
-                "servo:LO-SO",
-                "--eval.object",
-                "bag",
-                "--eval.trials",
-                "3",
-                "--eval.steps",
-                "2",
-                "--eval.model",
-                str(model),
-                "--eval.out",
-                str(out),
-                "--eval.batch",
-                "2",
-                "--eval.backend",
-                "mujoco",
-                "--eval.seed",
-                str(seed),
-                "--eval.planner.horizon",
-                "2",
-                "--eval.planner.samples",
-                "8",
-                "--eval.planner.refine",
-                "1",
-                "--eval.planner.lbfgs_steps",
-                "1",
-            ]
-        )
-        == 0
-    )
+    assert cli.main(["--quiet", "evaluate", *eval_argv(str(model), str(out), seed=seed, solver=None)]) == 0
     log = E.read_log(out)
     return [log["trials"][i] for i in sorted(log["trials"])]
 

@@ -29,6 +29,7 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 import pytest
+from conftest import eval_argv
 
 from soijax import fileio
 from soijax.constraints import is_feasible
@@ -329,35 +330,7 @@ def _eval_config(model, out) -> E.EvaluateConfig:
 
 
 def _eval_args(model, out):
-    return [
-        "evaluate",
-        "--eval.task",
-        "servo:LO-SO",
-        "--eval.object",
-        "bag",
-        "--eval.trials",
-        str(EVAL_TRIALS),
-        "--eval.steps",
-        str(STEPS),
-        "--eval.model",
-        model,
-        "--eval.out",
-        out,
-        "--eval.batch",
-        "2",
-        "--eval.backend",
-        "mujoco",
-        "--eval.solver",
-        "batch",
-        "--eval.planner.horizon",
-        "2",
-        "--eval.planner.samples",
-        "8",
-        "--eval.planner.refine",
-        "1",
-        "--eval.planner.lbfgs_steps",
-        "1",
-    ]
+    return ["evaluate", *eval_argv(model, out, trials=EVAL_TRIALS, steps=STEPS)]
 
 
 # where each command can be killed with work left to do: (lo, hi), the n of SOIJAX_KILL_AT=point:n
