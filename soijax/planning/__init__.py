@@ -2,6 +2,7 @@
 in the closed loop are :mod:`soijax.control`'s)."""
 
 from soijax.costs import CostConfig  # the one cost definition, shared with training
+from soijax.planning.lbfgs import lbfgs_unrolled, scale_by_lbfgs_unrolled
 from soijax.planning.mpc import (
     PRESETS,
     PlannerConfig,
@@ -20,7 +21,9 @@ __all__ = [
     "PlanResult",
     "PlannerConfig",
     "feasible_actions",
+    "lbfgs_unrolled",
     "plan",
+    "scale_by_lbfgs_unrolled",
     "shift",
     "squash",
     "trajectory_cost",

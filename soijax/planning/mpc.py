@@ -29,6 +29,7 @@ import optax
 from soijax import constraints as cons
 from soijax.costs import resolve_unroll
 from soijax.planning.hoist import split_first_step
+from soijax.planning.lbfgs import lbfgs_unrolled
 from soijax.planning.linesearch import scale_by_backtracking, scale_by_parallel_backtracking
 
 Dynamics = Callable[[Any, jax.Array], Any]
@@ -74,6 +75,9 @@ class PlannerConfig:
         GNN: the graph, edge features and edge encoder of the current state) once per
         solve instead of once per sample and evaluation (:mod:`soijax.planning.hoist`);
         the same function, False computes it where it is used.
+      unrolled_lbfgs: L-BFGS's two-loop recursion written out over its memory
+        (:func:`soijax.planning.lbfgs.lbfgs_unrolled`: optax's iterates, no loop inside a
+        step) instead of ``optax.lbfgs``'s two rolled loops (optax only).
     """
 
     horizon: int = 6
@@ -91,6 +95,7 @@ class PlannerConfig:
     unroll_lbfgs: bool = False
     shooting_batch: Optional[int] = None
     hoist: bool = True
+    unrolled_lbfgs: bool = False
 
     def __post_init__(self):
         if self.optimizer not in ("optax", "jaxopt"):
@@ -117,8 +122,11 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.learning_rate must be positive, got {self.learning_rate}")
         if not self.tol >= 0:
             raise ValueError(f"PlannerConfig.tol must be >= 0, got {self.tol}")
-        if not isinstance(self.hoist, bool):
-            raise ValueError(f"PlannerConfig.hoist must be True or False, got {self.hoist!r}")
+        for name in ("hoist", "unrolled_lbfgs"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"PlannerConfig.{name} must be True or False, got {getattr(self, name)!r}")
+        if self.unrolled_lbfgs and self.optimizer == "jaxopt":
+            raise ValueError("PlannerConfig.unrolled_lbfgs is optax's only; with optimizer='jaxopt' leave it False")
         if self.shooting_batch is not None and self.shooting_batch < 1:
             raise ValueError(f"PlannerConfig.shooting_batch must be >= 1 or None, got {self.shooting_batch}")
 
@@ -277,10 +285,11 @@ def _refine(objective, u0, config: PlannerConfig):
     """L-BFGS from ``u0`` (T, 8); returns the best (u, cost, grad_norm) seen."""
     if config.optimizer == "jaxopt":
         return _refine_jaxopt(objective, u0, config)
+    lbfgs = lbfgs_unrolled if config.unrolled_lbfgs else optax.lbfgs
     if config.linesearch == "none":
-        opt = optax.lbfgs(learning_rate=config.learning_rate, memory_size=config.memory, linesearch=None)
+        opt = lbfgs(learning_rate=config.learning_rate, memory_size=config.memory, linesearch=None)
     else:
-        opt = optax.lbfgs(memory_size=config.memory, linesearch=_linesearch(config))
+        opt = lbfgs(memory_size=config.memory, linesearch=_linesearch(config))
     if config.linesearch == "none":
         value_and_grad = lambda u, state: jax.value_and_grad(objective)(u)  # noqa: E731
     else:  # the line search stores the value and gradient of the accepted point
