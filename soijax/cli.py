@@ -17,6 +17,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Callable, NamedTuple, Optional
 
 from soijax.cli_tools import check_output, run_inspect, run_perceive, run_plan
 
@@ -273,26 +274,17 @@ def _top_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from soijax.config import add_options
-    from soijax.data import GenerateConfig
-    from soijax.models import ModelConfig, TrainConfig
-    from soijax.tasks.servoing import DemoConfig
+def _demo_arguments(p) -> None:
+    from soijax.tasks.run_config import object_names
 
-    parser = _top_parser()
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("demo", help=COMMANDS["demo"])
     p.add_argument("--strict", action="store_true", help="exit 1 if the episode fails")
-    from soijax.sim.objects import ON_TABLE, PRESETS
-
     # the short spellings write the same destinations as --demo.object and --demo.task
     p.add_argument(
         "--object",
         dest="demo.object",
         default=None,
         metavar="NAME",
-        help=f"{' | '.join(PRESETS)}: the object and its shipped model (same as --demo.object)",
+        help=f"{' | '.join(object_names())}: the object and its shipped model (same as --demo.object)",
     )
     p.add_argument(
         "--task",
@@ -303,17 +295,18 @@ def build_parser() -> argparse.ArgumentParser:
         "instead of the scripted squeeze (same as --demo.task)",
     )
     _add_view_options(p, "the episode")
-    add_options(p, "demo", DemoConfig())
-    p.set_defaults(func=_demo)
 
-    p = sub.add_parser("generate", help=COMMANDS["generate"])
+
+def _generate_arguments(p) -> None:
+    from soijax.tasks.run_config import object_names
+
     p.add_argument("out", help="dataset directory")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset with another configuration")
     p.add_argument(
         "--object",
         default="",
         metavar="NAME",
-        help=f"object preset ({', '.join([*PRESETS, *ON_TABLE])}; see soijax.sim.objects): sets data.loop, data.sim, "
+        help=f"object preset ({', '.join(object_names())}; see soijax.sim.objects): sets data.loop, data.sim, "
         "data.bounds and data.physics (the ranges each episode draws its physics from: those of the objects on a "
         "table vary) before the --data.* options apply",
     )
@@ -329,50 +322,22 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="MJX backend: local devices to shard the episodes over (0: all; the data do not depend on it)",
     )
-    add_options(p, "data", GenerateConfig())
-    p.set_defaults(func=_generate)
 
-    p = sub.add_parser("train", help="train the particle dynamics on a dataset")
+
+def _train_arguments(p) -> None:
     p.add_argument("dataset", help="dataset directory (from `soijax generate`)")
     p.add_argument("--out", default="model.msgpack", help="checkpoint path (a loss-curve PNG goes beside it)")
-    add_options(p, "model", ModelConfig())
-    add_options(p, "train", TrainConfig())
-    p.set_defaults(func=_train)
 
-    from soijax.models import FITTING, KINDS
 
-    p = sub.add_parser(
-        "fit",
-        help="fit a baseline dynamics model (mass-spring, FEM, keypoint graph) to a dataset",
-        description="Fit a baseline model of soijax.models to a dataset's training split, on the "
-        "GNN's split and loss; writes a model file `soijax evaluate --eval.model PATH` "
-        "plans with. The --fit.* defaults shown are the generic ones; each kind starts "
-        "from its own budget (TrainConfig.for_kind), and options given replace its fields.",
-    )
+def _fit_arguments(p) -> None:
+    from soijax.models import KINDS
+
     p.add_argument("dataset", help="dataset directory (from `soijax generate`)")
     p.add_argument("--kind", required=True, choices=tuple(k for k in KINDS if k != "gnn"), help="which baseline")
     p.add_argument("--out", default="", help="model file (default KIND.msgpack); its history goes beside it")
-    add_options(p, "fit", FITTING)
-    p.set_defaults(func=_fit)
 
-    from soijax.tasks.evaluation import EvaluateConfig
-    from soijax.tasks.run_config import model_kinds
-    from soijax.tasks.trials import task_names
 
-    p = sub.add_parser(
-        "evaluate",
-        help=COMMANDS["evaluate"],
-        description="Run the trials of a manipulation task with a model, as a batch, logging each trial to a "
-        "JSONL file; a killed run resumes. Tasks: "
-        + ", ".join(task_names())
-        + ". Objects: "
-        + ", ".join(PRESETS)
-        + ". Example: soijax evaluate --eval.task servo:LO-SO --eval.object bag "
-        "--eval.trials 60 --eval.model PATH. Methods: --eval.model "
-        + "|".join(model_kinds())
-        + " (the model shipped for the object, or a model file's path) with the MPC, or --eval.controller vs "
-        "(model-free visual servoing).",
-    )
+def _evaluate_arguments(p) -> None:
     p.add_argument("--fresh", action="store_true", help="start the log over instead of resuming it")
     _add_view_options(p, "the first trial run")
     p.add_argument(
@@ -381,41 +346,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="write the first trial run as an episode file (.npz) for `soijax view FILE`",
     )
-    add_options(p, "eval", EvaluateConfig())
-    p.set_defaults(func=_evaluate)
 
-    from soijax.planning import PlannerConfig
 
-    p = sub.add_parser(
-        "plan",
-        help=COMMANDS["plan"],
-        description="One solve of the planner: the model file's model (any kind), a target of "
-        "(n, 3) particles (.npy, or the 'target' array of an .npz), from an observation "
-        "(.npz with 'particles' (n, 3) and 'grippers' (2, 4)) or the scene at rest. "
-        "Planner defaults: the paper's on an accelerator, evaluate's light one on a CPU.",
-    )
+def _plan_arguments(p) -> None:
     p.add_argument("model", help="model file (a GNN checkpoint or a baseline's, see `soijax fit`)")
     p.add_argument("--target", required=True, help="target particles, .npy or .npz")
     p.add_argument("--observation", default="", help=".npz with particles and grippers (default: the scene at rest)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=5, help="timed solves after the first (compiling) one")
     p.add_argument("--out", default="", help="write the plan and timings here (JSON)")
-    add_options(p, "planner", PlannerConfig(), "; default: the device's preset, 'paper' or 'cpu'")
-    p.set_defaults(func=run_plan)
 
-    from soijax.perception import PerceptionConfig
-    from soijax.sim.cameras import CameraConfig
 
-    p = sub.add_parser(
-        "perceive",
-        help=COMMANDS["perceive"],
-        description="Perception on its own: Global Particle Sampling (the paper's) or Local Particle Sampling on "
-        "saved RGB-D frames (an .npz with rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3) "
-        "and T_world_cam (V, 4, 4) camera-to-world, optional grippers (2, 4) and reference particles "
-        "(n, 3)), or on an object's simulated scene rendered by the four cameras (--scene). Prints "
-        "the particle count, the time and, with a reference, the error; writes the particles (.npy, "
-        "n × 3, m) and a figure.",
-    )
+def _perceive_arguments(p) -> None:
+    from soijax.sim.objects import PRESETS
+
     p.add_argument("frames", nargs="?", default="", help="frames .npz (see above); or --scene")
     p.add_argument(
         "--scene",
@@ -447,17 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="--scene: also write the rendered frames "
         "(with the grippers and the simulator's particles) as a frames .npz",
     )
-    add_options(p, "perception", PerceptionConfig())
-    add_options(p, "cameras", CameraConfig(), "; --scene only")
-    p.set_defaults(func=run_perceive)
-    p = sub.add_parser(
-        "view",
-        help=COMMANDS["view"],
-        description="Serve a recorded episode (from `soijax demo`, or `soijax evaluate --record`) "
-        "as a 3-D page: the loop's particles, the target, the grippers and their bounds, "
-        "the planner's predicted rollout and the distance over time. Prints the URL; on "
-        "a remote machine forward the port: ssh -L PORT:localhost:PORT HOST.",
-    )
+
+
+def _view_arguments(p) -> None:
     p.add_argument("episode", help="episode file (.npz), e.g. soijax_demo.episode.npz")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
@@ -467,12 +403,104 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="print the URL, open no browser (a machine without a display never opens one)",
     )
-    p.set_defaults(func=_view)
 
-    p = sub.add_parser("inspect", help=COMMANDS["inspect"])
+
+def _inspect_arguments(p) -> None:
     p.add_argument("dataset")
     p.add_argument("--figure", default="soijax_inspect.png", help="where the figure goes")
-    p.set_defaults(func=run_inspect)
+
+
+class Subcommand(NamedTuple):
+    """How :func:`build_parser` makes one subcommand's parser."""
+
+    run: Callable  # the subcommand: args -> exit status
+    arguments: Callable  # adds its own arguments to its parser
+    options: tuple = ()  # (section, configuration, note): a dataclass whose fields are --section.FIELD options
+    description: Optional[str] = None
+
+
+def _evaluate_description() -> str:
+    from soijax.tasks.run_config import model_kinds, object_names, task_names
+
+    return (
+        "Run the trials of a manipulation task with a model, as a batch, logging each trial to a JSONL file; a "
+        f"killed run resumes. Tasks: {', '.join(task_names())}. Objects: {', '.join(object_names())}. Example: "
+        "soijax evaluate --eval.task servo:LO-SO --eval.object bag --eval.trials 60 --eval.model PATH. Methods: "
+        f"--eval.model {'|'.join(model_kinds())} (the model shipped for the object, or a model file's path) with "
+        "the MPC, or --eval.controller vs (model-free visual servoing)."
+    )
+
+
+def subcommands() -> dict:
+    """``{name: Subcommand}`` of every subcommand, in :data:`COMMANDS`' order (imports the configurations)."""
+    from soijax.data import GenerateConfig
+    from soijax.models import FITTING, ModelConfig, TrainConfig
+    from soijax.perception import PerceptionConfig
+    from soijax.planning import PlannerConfig
+    from soijax.sim.cameras import CameraConfig
+    from soijax.tasks.evaluation import EvaluateConfig
+    from soijax.tasks.servoing import DemoConfig
+
+    return {
+        "demo": Subcommand(_demo, _demo_arguments, (("demo", DemoConfig(), ""),)),
+        "generate": Subcommand(_generate, _generate_arguments, (("data", GenerateConfig(), ""),)),
+        "train": Subcommand(_train, _train_arguments, (("model", ModelConfig(), ""), ("train", TrainConfig(), ""))),
+        "fit": Subcommand(
+            _fit,
+            _fit_arguments,
+            (("fit", FITTING, ""),),
+            "Fit a baseline model of soijax.models to a dataset's training split, on the GNN's split and loss; "
+            "writes a model file `soijax evaluate --eval.model PATH` plans with. The --fit.* defaults shown are the "
+            "generic ones; each kind starts from its own budget (TrainConfig.for_kind), and options given replace "
+            "its fields.",
+        ),
+        "evaluate": Subcommand(
+            _evaluate, _evaluate_arguments, (("eval", EvaluateConfig(), ""),), _evaluate_description()
+        ),
+        "plan": Subcommand(
+            run_plan,
+            _plan_arguments,
+            (("planner", PlannerConfig(), "; default: the device's preset, 'paper' or 'cpu'"),),
+            "One solve of the planner: the model file's model (any kind), a target of (n, 3) particles (.npy, or "
+            "the 'target' array of an .npz), from an observation (.npz with 'particles' (n, 3) and 'grippers' "
+            "(2, 4)) or the scene at rest. Planner defaults: the paper's on an accelerator, evaluate's light one "
+            "on a CPU.",
+        ),
+        "perceive": Subcommand(
+            run_perceive,
+            _perceive_arguments,
+            (("perception", PerceptionConfig(), ""), ("cameras", CameraConfig(), "; --scene only")),
+            "Perception on its own: Global Particle Sampling (the paper's) or Local Particle Sampling on saved "
+            "RGB-D frames (an .npz with rgb (V, H, W, 3) uint8, depth (V, H, W) metres, K (V, 3, 3) and "
+            "T_world_cam (V, 4, 4) camera-to-world, optional grippers (2, 4) and reference particles (n, 3)), or "
+            "on an object's simulated scene rendered by the four cameras (--scene). Prints the particle count, the "
+            "time and, with a reference, the error; writes the particles (.npy, n × 3, m) and a figure.",
+        ),
+        "view": Subcommand(
+            _view,
+            _view_arguments,
+            (),
+            "Serve a recorded episode (from `soijax demo`, or `soijax evaluate --record`) as a 3-D page: the "
+            "loop's particles, the target, the grippers and their bounds, the planner's predicted rollout and the "
+            "distance over time. Prints the URL; on a remote machine forward the port: ssh -L "
+            "PORT:localhost:PORT HOST.",
+        ),
+        "inspect": Subcommand(run_inspect, _inspect_arguments),
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``soijax`` parser with every subcommand's (:func:`subcommands`)."""
+    from soijax.config import add_options
+
+    parser = _top_parser()
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, command in subcommands().items():
+        p = sub.add_parser(name, help=COMMANDS[name], description=command.description)
+        command.arguments(p)
+        for section, instance, note in command.options:
+            add_options(p, section, instance, note)
+        p.set_defaults(func=command.run)
     return parser
 
 
