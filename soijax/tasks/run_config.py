@@ -78,7 +78,7 @@ class RunConfig:
       planner: the MPC's settings; None: the device's preset (``paper`` on an accelerator,
         ``cpu`` on a CPU, :meth:`run_planner`).
       out: where the run writes: the demo's figure (PNG; an animation and the recorded episode
-        go beside it) or evaluation's JSONL log; empty: ``runs/evaluate/<object>_<task>[_<perception>].jsonl``.
+        go beside it) or evaluation's JSONL log (empty: ``runs/evaluate/<object>_<task>[_<perception>].jsonl``).
     """
 
     object: str = "bag"
