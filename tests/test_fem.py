@@ -273,7 +273,7 @@ def test_planned_actions_are_feasible(obs, frames):
             grippers,
             target,
             key,
-            PlannerConfig(horizon=2, samples=6, refine=2, lbfgs_steps=2),
+            PlannerConfig(horizon=2, samples=6, refine=2, lbfgs_steps=2, linesearch="none"),
             bounds,
         )
     )

@@ -33,7 +33,7 @@ from soijax.sim.host import HostLoop
 from soijax.sim.objects import preset
 
 N = 16
-PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1)
+PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1, linesearch="none")
 COST = CostConfig(sinkhorn_iterations=5)
 
 

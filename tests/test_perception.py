@@ -435,6 +435,7 @@ def test_observer_renders_host_and_mjx_plants_alike(scene):
     assert not np.array_equal(a(host), pa)  # the next call draws new depth noise
 
 
+@pytest.mark.slow
 def test_closed_loop_on_perceived_particles():
     """run_episode(perception=...) plans on perceived particles (tiny planner, 2 steps);
     the configuration of tests/test_closed_loop.py, so the solve comes from the cache."""
@@ -450,7 +451,7 @@ def test_closed_loop_on_perceived_particles():
     controller = Controller(
         model,
         model_lib.init_params(model, jax.random.PRNGKey(0), n),
-        PlannerConfig(samples=16, refine=2, lbfgs_steps=2, horizon=3),
+        PlannerConfig(samples=16, refine=2, lbfgs_steps=2, horizon=3, linesearch="none"),
         cost=CostConfig(sinkhorn_iterations=10),
     )
     plant = HostLoop()

@@ -5,12 +5,14 @@ one interpreter (so the blocks may not lean on each other), from a scratch direc
 """
 
 import json
+import os
 import re
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,9 +54,13 @@ def outcomes(tmp_path_factory):
     d = tmp_path_factory.mktemp("readme")
     (d / "blocks.json").write_text(json.dumps(BLOCKS))
     (d / "runner.py").write_text(RUNNER)
+    # the suite's persistent compile cache (conftest.py), so a solve the demo's test compiled is reused;
+    # the examples' own code is as the README has it
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir)
     r = subprocess.run(
         [sys.executable, str(d / "runner.py"), str(d / "blocks.json"), str(d / "out.json")],
         cwd=d,
+        env=env,
         capture_output=True,
         text=True,
         timeout=900,
@@ -63,6 +69,7 @@ def outcomes(tmp_path_factory):
     return json.loads((d / "out.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("i", range(len(BLOCKS)))
 def test_readme_example_runs(outcomes, i):
     assert outcomes[i] is None, f"README python block {i}:\n{BLOCKS[i]}\nfailed:\n{outcomes[i]}"

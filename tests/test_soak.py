@@ -32,7 +32,7 @@ from soijax.tasks.timing import solve_stats
 ROOT = Path(__file__).resolve().parent.parent
 
 N = 16
-PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1)
+PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1, linesearch="none")
 COST = CostConfig(sinkhorn_iterations=5)
 STEPS, EPISODE = 7, 3  # episodes of 3, 3 and 1 steps
 TASKS = ("servo:LO-SO", "preserve:RO")

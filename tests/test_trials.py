@@ -193,6 +193,7 @@ def test_trial_plants_are_built_with_each_trials_physics():
     np.testing.assert_array_equal(same.closing_residual(), batch.closing_residual())
 
 
+@pytest.mark.slow
 def test_an_evaluation_runs_each_trial_in_its_own_physics(tmp_path):
     """``EvaluateConfig.physics``: the log's trials replay, action by action, in their recorded loop only."""
     import dataclasses
@@ -209,7 +210,10 @@ def test_an_evaluation_runs_each_trial_in_its_own_physics(tmp_path):
     from soijax.tasks import evaluation as E
 
     n, p = 16, preset("bag")
-    planner, cost = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1), CostConfig(sinkhorn_iterations=5)
+    planner, cost = (
+        PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1, linesearch="none"),
+        CostConfig(sinkhorn_iterations=5),
+    )
     mcfg = ModelConfig(hidden=16, propagation_steps=1)
     scene = SceneSpec(loop=p.loop, sim=p.sim, bounds=p.bounds, n_particles=n, object="bag")
     params = init_params(mcfg, jax.random.PRNGKey(0), n)

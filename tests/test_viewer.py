@@ -33,7 +33,7 @@ from soijax.sim.objects import preset
 S, N, T = 5, 32, 3
 # the small model and planner of tests/test_evaluate.py: the same compiled solve (persistent cache)
 N_MODEL = 16
-PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1)
+PLANNER = PlannerConfig(horizon=2, samples=8, refine=1, lbfgs_steps=1, linesearch="none")
 COST = CostConfig(sinkhorn_iterations=5)
 
 
