@@ -43,18 +43,6 @@ from soijax.tasks.timing import (  # noqa: F401  (the benchmarks import these fr
 )
 
 
-def load_test_module(name: str):
-    """A test module of ``tests/`` loaded by its path: a tolerance benchmark measures the very
-    constants and fixtures its test compares."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parent.parent / "tests" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def finish(args, result: dict, describe, write_results, summary: str) -> None:
     """Print, then write the JSON and the RESULTS.md row as the command line asks."""
     print(summary)

@@ -34,15 +34,13 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import load_test_module
 
 from soijax import costs
 from soijax import sim as sim_lib
 from soijax.control import Controller
 from soijax.models import gnn as model_lib
 from soijax.planning import mpc
-
-t = load_test_module("test_closed_loop")
+from soijax.planning.problems import CLOSED_LOOP as t  # the test's loop: n_particles, model, planner, cost, bounds
 
 B = 3
 TEST_OFFSETS = np.array([[0.02, 0, 0], [0, 0.02, 0], [-0.01, 0, 0.01]], np.float32)
@@ -54,7 +52,7 @@ def rest_pose(cache: str):
         z = np.load(cache)
         return z["particles"], z["grippers"]
     plant = sim_lib.MjxLoop()
-    p, g = np.asarray(plant.particles(t.N_PARTICLES)), np.asarray(plant.gripper_pose())
+    p, g = np.asarray(plant.particles(t.n_particles)), np.asarray(plant.gripper_pose())
     if cache:
         np.savez(cache, particles=p, grippers=g)
     return p, g
@@ -104,23 +102,23 @@ def main():
     args = ap.parse_args()
 
     p_np, g_np = rest_pose(args.rest_cache)
-    params = model_lib.init_params(t.MODEL, jax.random.PRNGKey(0), t.N_PARTICLES)
+    params = model_lib.init_params(t.model, jax.random.PRNGKey(0), t.n_particles)
     p = jnp.asarray(p_np, jnp.float32)
-    state = model_lib.initial_state(p, jnp.asarray(g_np, jnp.float32), t.MODEL.history)
+    state = model_lib.initial_state(p, jnp.asarray(g_np, jnp.float32), t.model.history)
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), state)
-    whole_c = Controller(t.MODEL, params, t.PLANNER, t.BOUNDS, t.COST)
+    whole_c = Controller(t.model, params, t.planner, t.bounds, t.cost)
     chunk_c = Controller(
-        t.MODEL,
+        t.model,
         params,
-        dataclasses.replace(t.PLANNER, shooting_batch=SHOOTING_BATCH),
-        t.BOUNDS,
-        t.COST,
+        dataclasses.replace(t.planner, shooting_batch=SHOOTING_BATCH),
+        t.bounds,
+        t.cost,
         scene_batch=SCENE_BATCH,
     )
     el_whole = elite_fn(whole_c, None, None)
     el_chunk = elite_fn(whole_c, SHOOTING_BATCH, SCENE_BATCH)
-    w = np.asarray(t.BOUNDS.weights, np.float64)
-    eps = t.BOUNDS.eps
+    w = np.asarray(t.bounds.weights, np.float64)
+    eps = t.bounds.eps
 
     def rel(a, b):
         a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -146,7 +144,7 @@ def main():
         ew, cw = el_whole(params, states, states.grippers, targets, keys)
         ec, cc = el_chunk(params, states, states.grippers, targets, keys)
         srt = np.sort(np.asarray(cw, np.float64), axis=1)
-        k = t.PLANNER.refine
+        k = t.planner.refine
         # how close the ranking came to a flip: the smallest relative gap among the top refine+1 sample costs
         gap = float(np.min(np.diff(srt[:, : k + 1], axis=1) / srt[:, 1 : k + 1]))
         # and the refined candidates: the smallest relative gap between two of them (the test

@@ -28,11 +28,9 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import load_test_module
 
+from soijax.planning import problems as t  # the test's problems
 from soijax.planning.mpc import feasible_actions, plan, trajectory_cost, unsquash
-
-t = load_test_module("test_planner")
 
 
 def main():
@@ -66,7 +64,7 @@ def main():
             target, key = t.ADVERSARIAL["far_apart"][0], jax.random.PRNGKey(3)
         else:
             d = rng.choice([rng.uniform(0.5, 1.5), rng.uniform(-0.1, 0.08)])
-            target = t._target_at_distance(
+            target = t.target_at_distance(
                 d,
                 direction=rng.normal(size=3),
                 centre=rng.normal(size=3) * 0.05 + [0, 0, 0.5],
