@@ -15,17 +15,15 @@ import pytest
 
 from soijax import costs
 from soijax import sim as sim_lib
-from soijax.constraints import Bounds, is_feasible
+from soijax.constraints import is_feasible
 from soijax.control import Controller, run_episode
 from soijax.models import gnn as model_lib
 from soijax.planning import CostConfig, PlannerConfig
+from soijax.planning.problems import CLOSED_LOOP
 
 STEPS = 20
-N_PARTICLES = 32
-MODEL = model_lib.ModelConfig(hidden=32, propagation_steps=1, history=2)
-PLANNER = PlannerConfig(samples=16, refine=2, lbfgs_steps=2, horizon=3)
-COST = CostConfig(sinkhorn_iterations=10)
-BOUNDS = Bounds()
+# the loop benchmarks/tolerance_chunked.py measures too
+N_PARTICLES, MODEL, PLANNER, COST, BOUNDS = CLOSED_LOOP
 SHIFT = np.array([0.02, 0.0, 0.0])  # the target: the rest pose moved 2 cm along x
 
 
