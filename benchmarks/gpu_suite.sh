@@ -9,7 +9,7 @@
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR 3      # profiler traces (paper solve, shooting alone)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR 4      # whole-loop CUDA graphs
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR train  # paper-scale bag dataset, then the paper's 120 epochs
-#   bash benchmarks/gpu_suite.sh RESULTS_DIR gen    # generation, 600 episodes x 121 frames
+#   bash benchmarks/gpu_suite.sh RESULTS_DIR gen    # generation, 600 episodes x 121 frames (OBJECTS="bag hem-table ...")
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR scaling  # bench_scaling over every GPU of the machine (1 on one GPU)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR ablation # the loss ablation at the paper's scale (resumable)
 #   bash benchmarks/gpu_suite.sh RESULTS_DIR models OBJ        # OBJ's shipped models (experiments/make_models.sh)
@@ -65,9 +65,12 @@ eval)  # the manipulation tables at 60 trials a case with RESULTS_DIR/models/OBJ
 baselines)  # one control step of every method at the paper's planner, and the models' fitting times
   timeout 560 python3 benchmarks/bench_baselines.py --preset paper --no-write --json "$RESULTS_DIR/baselines.json" \
     2>&1 | grep -vi warp | tail -8 ;;
-gen)
-  timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
-    --no-write --json "$RESULTS_DIR/gen_600x120.json" 2>&1 | tail -2 ;;
+gen)  # OBJECTS (default bag): each one's generation, one after the other (the bag's file keeps its old name)
+  for o in ${OBJECTS:-bag}; do
+    f=gen_600x120.json; [[ $o == bag ]] || f=gen_600x120_$o.json
+    timeout 150 python3 benchmarks/bench_generate.py --backend mjx --episodes 600 --batch 600 --frames-per-action 6 \
+      --object "$o" --no-write --json "$RESULTS_DIR/$f" 2>&1 | tail -2
+  done ;;
 train)
   # the paper's bag dataset: 600 episodes of 20 actions, 6 frames an action (121 frames)
   D=/tmp/soijax_bag_600
