@@ -8,7 +8,7 @@ import pytest
 
 from soijax.costs import CostConfig
 from soijax.models import GNN, ModelConfig, TrainConfig, load_model
-from soijax.sim.objects import ON_TABLE, PRESETS
+from soijax.sim.objects import FABRIC_RANGES, ON_TABLE, PRESETS, preset
 from soijax.tasks.evaluation import MODELS, check_scene, default_model
 from soijax.tasks.servoing import DEMO_CHECKPOINT
 
@@ -32,7 +32,22 @@ def _shipped():
     return sorted(p for p in MODELS.glob("*.msgpack") if p.stem.rsplit("-", 1)[1] in ("paper", "small"))
 
 
-BASELINES = ("msm", "gdoom")  # the FEM's files are not shipped yet
+BASELINES = ("msm", "gdoom", "fem")
+
+
+# Objects whose datasets and models are not yet remade with drawn physics (and, for the hem, its
+# 1 ms step): their files still hold the fixed-physics recipe. The checks that need the remake are
+# expected to fail, strictly, so the marks must go when `bash experiments/remake_table_objects.sh`
+# has remade them (bag-table is remade).
+NOT_REMADE = {
+    "collar-table": "not remade yet: no FEM, fixed-physics dataset",
+    "hem-table": "not remade yet: its models predate its 1 ms step and drawn physics",
+}
+STALE_BASELINES = {("collar-table", "fem"), ("hem-table", "msm"), ("hem-table", "gdoom"), ("hem-table", "fem")}
+
+
+def _stale(params, reason):
+    return pytest.param(*params, marks=pytest.mark.xfail(strict=True, reason=reason))
 
 
 def _losses(extra: dict):
@@ -41,12 +56,13 @@ def _losses(extra: dict):
     return initial, extra.get("test", extra.get("best_test"))
 
 
-TABLE_BASELINES = ("msm", "gdoom")  # refitted on the table objects' datasets so far (not the FEM yet)
-
-
 @pytest.mark.parametrize(
     "obj, kind",
-    [(o, k) for o in sorted(PRESETS) for k in BASELINES] + [(o, k) for o in sorted(ON_TABLE) for k in TABLE_BASELINES],
+    [
+        _stale((o, k), NOT_REMADE[o]) if (o, k) in STALE_BASELINES else (o, k)
+        for o in sorted((*PRESETS, *ON_TABLE))
+        for k in BASELINES
+    ],
 )
 def test_shipped_baseline_is_fitted_on_its_objects_dataset(obj, kind):
     """Each baseline is shipped for each object, of its kind, on that object's scene, fitted on
@@ -63,13 +79,39 @@ def test_shipped_baseline_is_fitted_on_its_objects_dataset(obj, kind):
     assert len(history) >= 1 and all("val" in h for h in history)
 
 
+@pytest.mark.parametrize("obj", [_stale((o,), NOT_REMADE[o]) if o in NOT_REMADE else o for o in sorted(ON_TABLE)])
+def test_the_table_objects_models_learned_one_dataset_of_drawn_physics(obj):
+    """The small GNN and every baseline of an object on a table: today's file format, the preset's
+    scene as it is now with the ranges its episodes drew their physics from (FABRIC_RANGES, which
+    `soijax generate --object` records), and one dataset (fingerprint), the recipe's."""
+    from flax import serialization
+
+    from soijax.models.files import FORMAT, VERSION
+
+    paths = [default_model(obj, "small")] + [default_model(obj, kind=k) for k in BASELINES]
+    fingerprints = set()
+    for path in paths:
+        raw = serialization.msgpack_restore(path.read_bytes())
+        assert raw["format"] == FORMAT and raw["version"] == VERSION, path
+        fitted = load_model(path)
+        assert fitted.scene == preset(obj).scene(64), path  # loop, sim, bounds and the physics ranges
+        assert fitted.scene.physics == FABRIC_RANGES and fitted.scene.physics.varied
+        assert fitted.extra["dataset"] == f"runs/data/{obj}"  # experiments/make_models.sh's DATA
+        fingerprints.add(fitted.extra["dataset_fingerprint"])
+    assert len(fingerprints) == 1, fingerprints
+
+
 def test_every_object_has_its_small_model_and_the_demo_uses_the_bags():
     for obj in (*PRESETS, *ON_TABLE):
         assert default_model(obj, "small").exists()
     assert DEMO_CHECKPOINT == default_model("bag", "small")
 
 
-@pytest.mark.parametrize("path", _shipped(), ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path",
+    [_stale((p,), NOT_REMADE["hem-table"]) if p.stem == "hem-table-small" else p for p in _shipped()],
+    ids=lambda p: p.stem,
+)
 def test_shipped_model_is_what_its_recipe_makes(path):
     obj, size = path.stem.rsplit("-", 1)
     sizes, gen = _recipe_args()
