@@ -38,12 +38,11 @@ BASELINES = ("msm", "gdoom", "fem")
 # Objects whose datasets and models are not yet remade with drawn physics (and, for the hem, its
 # 1 ms step): their files still hold the fixed-physics recipe. The checks that need the remake are
 # expected to fail, strictly, so the marks must go when `bash experiments/remake_table_objects.sh`
-# has remade them (bag-table is remade).
+# has remade them (bag-table and collar-table are remade).
 NOT_REMADE = {
-    "collar-table": "not remade yet: no FEM, fixed-physics dataset",
     "hem-table": "not remade yet: its models predate its 1 ms step and drawn physics",
 }
-STALE_BASELINES = {("collar-table", "fem"), ("hem-table", "msm"), ("hem-table", "gdoom"), ("hem-table", "fem")}
+STALE_BASELINES = {("hem-table", "msm"), ("hem-table", "gdoom"), ("hem-table", "fem")}
 
 
 def _stale(params, reason):
